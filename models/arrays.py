@@ -1,0 +1,88 @@
+"""Validated numeric building blocks: finite numbers, vectors, matrices, covariances.
+
+JSON ``NaN``/``Infinity`` literals (which Python's JSON parser accepts) and numbers that
+overflow to infinity are refused; so are strings and booleans where numbers belong.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import AfterValidator, BeforeValidator, Field
+
+from . import limits
+
+#: Relative tolerances for covariances: symmetric when max|Σ − Σᵀ| ≤ SYMMETRY_TOL · max|Σ|,
+#: positive semidefinite when λ_min ≥ −PSD_TOL · λ_max.
+SYMMETRY_TOL = 1e-9
+PSD_TOL = 1e-9
+
+FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+
+
+def _cap_length(limit: str, what: str):
+    def check(value: Any) -> Any:
+        if isinstance(value, list):
+            limits.check(limit, len(value), what)
+        return value
+
+    return BeforeValidator(check)
+
+
+def _rectangular(rows: list[list[float]]) -> list[list[float]]:
+    if not rows or not rows[0]:
+        raise ValueError("must be a non-empty list of non-empty rows")
+    width = len(rows[0])
+    for i, row in enumerate(rows):
+        if len(row) != width:
+            raise ValueError(f"ragged matrix: row 0 has {width} entries but row {i} has {len(row)}")
+    return rows
+
+
+Vector = Annotated[
+    list[FiniteFloat], Field(min_length=1), _cap_length("max_dimension", "vector length")
+]
+
+Matrix = Annotated[
+    list[Annotated[list[FiniteFloat], _cap_length("max_dimension", "matrix width")]],
+    _cap_length("max_dimension", "matrix height"),
+    AfterValidator(_rectangular),
+]
+
+
+def _square(rows: list[list[float]]) -> list[list[float]]:
+    if len(rows) != len(rows[0]):
+        raise ValueError(f"must be square, got {len(rows)}×{len(rows[0])}")
+    return rows
+
+
+def check_covariance(rows: list[list[float]]) -> list[list[float]]:
+    """Square, symmetric and PSD within the stated relative tolerances."""
+    S = np.asarray(_square(rows), dtype=float)
+    scale = float(np.max(np.abs(S)))
+    asym = float(np.max(np.abs(S - S.T)))
+    if asym > SYMMETRY_TOL * scale:
+        raise ValueError(
+            f"covariance must be symmetric: max |Σ − Σᵀ| = {asym:.3g} exceeds {SYMMETRY_TOL:g} × max |Σ|"
+        )
+    w = np.linalg.eigvalsh(0.5 * (S + S.T))
+    if w[0] < -PSD_TOL * max(w[-1], 0.0):
+        raise ValueError(
+            f"covariance must be positive semidefinite: smallest eigenvalue {w[0]:.3g} "
+            f"(largest {w[-1]:.3g}, tolerance {PSD_TOL:g} relative)"
+        )
+    return rows
+
+
+SquareMatrix = Annotated[Matrix, AfterValidator(_square)]
+Covariance = Annotated[Matrix, AfterValidator(check_covariance)]
+
+
+def as_array(values: Any) -> np.ndarray:
+    return np.asarray(values, dtype=float)
+
+
+def symmetric_array(rows: list[list[float]]) -> np.ndarray:
+    S = as_array(rows)
+    return 0.5 * (S + S.T)

@@ -1,0 +1,205 @@
+"""The ``Density`` union of the API (Gaussian, samples, grid) and the ``Grid`` it refers to."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal, Optional, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from ocp import discrete
+from ocp import gaussian as og
+from ocp import grid as ogrid
+
+from . import limits
+from .arrays import Covariance, FiniteFloat, Vector, _cap_length, as_array, symmetric_array
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Gaussian(_Model):
+    """A Gaussian ``N(mean, cov)``; ``cov`` symmetric PSD (tolerances in the API docs)."""
+
+    mean: Vector = Field(description="mean, length d")
+    cov: Covariance = Field(description="covariance, d×d, symmetric positive semidefinite")
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}]},
+    )
+
+    @model_validator(mode="after")
+    def _dims_agree(self):
+        if len(self.cov) != len(self.mean):
+            raise ValueError(
+                f"cov is {len(self.cov)}×{len(self.cov)} but mean has length {len(self.mean)}"
+            )
+        return self
+
+    @property
+    def dim(self) -> int:
+        return len(self.mean)
+
+    def to_ocp(self) -> og.Gaussian:
+        return og.Gaussian(as_array(self.mean), symmetric_array(self.cov))
+
+
+class GaussianDensity(Gaussian):
+    kind: Literal["gaussian"]
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}]
+        },
+    )
+
+
+NonNegative = Annotated[FiniteFloat, Field(ge=0)]
+Point = Annotated[list[FiniteFloat], Field(min_length=1), _cap_length("max_dimension", "point dimension")]
+
+
+class SamplesDensity(_Model):
+    """Points, optionally with probability masses (``weights``) or PDF values (``density``).
+
+    ``weights`` are normalised by the service. ``density`` are PDF values at the points (the
+    paper's coloured scattered data): the points are then taken as draws from that density,
+    equally weighted for discrete transport, and the values are used where the density must
+    be put on a grid. With neither, the points are equally weighted.
+    """
+
+    kind: Literal["samples"]
+    points: Annotated[
+        list[Point], Field(min_length=1), _cap_length("max_samples", "number of samples")
+    ] = Field(description="n×d sample points")
+    weights: Optional[list[NonNegative]] = Field(None, description="n probability masses ≥ 0, not all 0")
+    density: Optional[list[NonNegative]] = Field(None, description="n PDF values ≥ 0 at the points")
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"kind": "samples", "points": [[0.0, 0.0], [1.0, 0.5]], "weights": [0.25, 0.75]}]
+        },
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        width = len(self.points[0])
+        for i, p in enumerate(self.points):
+            if len(p) != width:
+                raise ValueError(f"points: row 0 has {width} coordinates but row {i} has {len(p)}")
+        for name in ("weights", "density"):
+            values = getattr(self, name)
+            if values is None:
+                continue
+            if len(values) != len(self.points):
+                raise ValueError(f"{name}: {len(values)} values for {len(self.points)} points")
+            total = math.fsum(values)
+            if not total > 0:
+                raise ValueError(f"{name}: all values are zero; at least one must be positive")
+            if not math.isfinite(total):
+                raise ValueError(f"{name}: the values sum to infinity; rescale them")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return len(self.points[0])
+
+    def to_ocp(self) -> discrete.Empirical:
+        return discrete.Empirical.from_masses(as_array(self.points), None if self.weights is None else as_array(self.weights))
+
+
+class Grid(_Model):
+    """A regular grid of cells on the box ``[lower, upper]``; values live at cell centres."""
+
+    lower: Vector
+    upper: Vector
+    shape: list[Annotated[int, Field(strict=True, ge=1)]] = Field(min_length=1)
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [32, 32]}]},
+    )
+
+    @model_validator(mode="after")
+    def _box(self):
+        if not (len(self.lower) == len(self.upper) == len(self.shape)):
+            raise ValueError(
+                f"lower, upper and shape must have one entry per axis "
+                f"(got {len(self.lower)}, {len(self.upper)}, {len(self.shape)})"
+            )
+        bad = [i for i, (lo, hi) in enumerate(zip(self.lower, self.upper)) if not hi > lo]
+        if bad:
+            raise ValueError(f"upper must exceed lower on every axis; not on axis {bad}")
+        limits.check("max_grid_cells", math.prod(self.shape), "number of grid cells")
+        volume = math.prod((hi - lo) / n for lo, hi, n in zip(self.lower, self.upper, self.shape))
+        if not (math.isfinite(volume) and volume > 0):
+            raise ValueError(f"the cell volume {volume:g} is not a positive finite number; rescale the box")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return len(self.shape)
+
+    def to_ocp(self) -> ogrid.Grid:
+        return ogrid.Grid(tuple(self.lower), tuple(self.upper), tuple(self.shape))
+
+
+def _check_nested(values: Any, shape: list[int], path: str = "values") -> None:
+    """``values`` must be nested lists following ``shape`` with finite numbers ≥ 0 as leaves."""
+    if len(shape) == 0:
+        if isinstance(values, bool) or not isinstance(values, (int, float)):
+            raise ValueError(f"{path} must be a number, got {type(values).__name__}")
+        if not math.isfinite(values) or values < 0:
+            raise ValueError(f"{path} must be finite and ≥ 0, got {values}")
+        return
+    if not isinstance(values, list) or len(values) != shape[0]:
+        got = f"a list of {len(values)}" if isinstance(values, list) else type(values).__name__
+        raise ValueError(f"{path} must be a list of {shape[0]} (following grid.shape), got {got}")
+    for i, v in enumerate(values):
+        _check_nested(v, shape[1:], f"{path}[{i}]")
+
+
+class GridDensity(_Model):
+    """Non-negative density values at the cell centres of ``grid``, nested following ``grid.shape``
+    (axis 0 outermost). The service normalises the mass to 1 and reports the mass it was given."""
+
+    kind: Literal["grid"]
+    grid: Grid
+    values: list[Any] = Field(description="nested arrays following grid.shape, values ≥ 0")
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "kind": "grid",
+                    "grid": {"lower": [0.0], "upper": [1.0], "shape": [4]},
+                    "values": [0.5, 1.5, 1.5, 0.5],
+                }
+            ]
+        },
+    )
+
+    @model_validator(mode="after")
+    def _values_follow_grid(self):
+        _check_nested(self.values, list(self.grid.shape))
+        mass = float(np.sum(as_array(self.values)))
+        if not mass > 0:
+            raise ValueError("values: all zero; a density needs positive mass")
+        if not math.isfinite(mass * self.grid.to_ocp().cell_volume):
+            raise ValueError("values: the total mass overflows; rescale the values")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return self.grid.dim
+
+    def to_ocp(self) -> ogrid.GridDensity:
+        return ogrid.GridDensity.normalised(self.grid.to_ocp(), as_array(self.values))
+
+
+Density = Annotated[Union[GaussianDensity, SamplesDensity, GridDensity], Field(discriminator="kind")]

@@ -1,0 +1,39 @@
+"""Size limits checked while a request is validated.
+
+The limits in force are a context variable that the service sets for each request from
+its settings, so validators can refuse an absurd size *before* doing work on it (an
+eigendecomposition of a 1000×1000 "covariance", say). :class:`LimitExceeded` is not a
+``ValueError`` on purpose: pydantic lets it through, and the service answers 413.
+"""
+
+from __future__ import annotations
+
+from contextvars import ContextVar
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_dimension: int = 64
+    max_samples: int = 5000
+    max_grid_cells: int = 262_144
+    max_horizons: int = 1000
+    max_path_steps: int = 1000
+
+
+class LimitExceeded(Exception):
+    def __init__(self, limit: str, value: int, maximum: int, what: str) -> None:
+        self.limit, self.value, self.maximum, self.what = limit, value, maximum, what
+        super().__init__(
+            f"{what} is {value}, over the server's limit {limit} = {maximum} "
+            f"(setting DENSITRACK_{limit.upper()})"
+        )
+
+
+current_limits: ContextVar[Limits] = ContextVar("densitrack_limits", default=Limits())
+
+
+def check(limit: str, value: int, what: str) -> None:
+    maximum = getattr(current_limits.get(), limit)
+    if value > maximum:
+        raise LimitExceeded(limit, value, maximum, what)

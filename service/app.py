@@ -1,0 +1,102 @@
+"""The ASGI application: ``service.app:app``, built by :func:`create_app`."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from fastapi.routing import APIRoute
+from fastapi.staticfiles import StaticFiles
+
+from . import __version__, problems
+from .middleware import RequestLimits
+from .problems import PROBLEM_MEDIA_TYPE
+from .routers import control, modelling, ops, transport
+from .settings import Settings
+from .workers import SolverPool
+
+DESCRIPTION = """\
+Optimal transport and optimal control for distributional observations (Halder &
+Bhattacharya, *Geodesic Density Tracking with Applications to Data Driven Modeling*):
+Wasserstein distances and Brenier maps, density feedback for linear systems (Problem 1.1),
+data-driven models along Wasserstein geodesics (Problem 1.2) and model refinement (Problem 1.3).
+
+Every error is `application/problem+json` (RFC 9457).
+"""
+
+TAGS = [
+    {"name": "transport", "description": "Wasserstein distances, Brenier maps, geodesics"},
+    {"name": "control", "description": "Feedback that steers densities (Problem 1.1)"},
+    {"name": "models", "description": "Data-driven modelling and model refinement (Problems 1.2, 1.3)"},
+    {"name": "operations", "description": "Health, readiness, metrics"},
+]
+
+
+def _operation_id(route: APIRoute) -> str:
+    return route.name
+
+
+def _openapi(app: FastAPI):
+    """The generated schema, with error responses declared as ``application/problem+json``."""
+
+    def build():
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(
+            title=app.title,
+            version=app.version,
+            description=app.description,
+            routes=app.routes,
+            tags=TAGS,
+            separate_input_output_schemas=False,
+        )
+        for path in schema["paths"].values():
+            for op in path.values():
+                for status, response in op.get("responses", {}).items():
+                    content = response.get("content", {})
+                    if status[0] in "45" and "application/json" in content:
+                        content[PROBLEM_MEDIA_TYPE] = content.pop("application/json")
+        app.openapi_schema = schema
+        return schema
+
+    return build
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    pool = SolverPool(settings.workers, settings.blas_threads)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await pool.warm_up()
+        try:
+            yield
+        finally:
+            pool.close()
+
+    app = FastAPI(
+        title="densitrack",
+        version=__version__,
+        description=DESCRIPTION,
+        docs_url=None,
+        redoc_url=None,
+        lifespan=lifespan,
+        generate_unique_id_function=_operation_id,
+        separate_input_output_schemas=False,
+    )
+    app.state.settings = settings
+    app.state.pool = pool
+    problems.install(app)
+    for router in (transport.router, control.router, modelling.router, ops.router):
+        app.include_router(router)
+    app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
+    app.add_middleware(RequestLimits, max_body_bytes=settings.max_body_bytes, limits=settings.limits)
+    app.openapi = _openapi(app)
+    logging.getLogger("densitrack").setLevel(settings.log_level.upper())
+    return app
+
+
+app = create_app()

@@ -1,0 +1,36 @@
+"""``densitrack`` command line: ``densitrack serve [--host H] [--port P]``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="densitrack", description="densitrack HTTP service")
+    sub = parser.add_subparsers(dest="command", required=True)
+    serve = sub.add_parser("serve", help="serve the HTTP API (settings also from DENSITRACK_* env vars)")
+    serve.add_argument("--host", help="interface to bind (default DENSITRACK_HOST or 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="port (default DENSITRACK_PORT or 8000)")
+    serve.add_argument("--workers", type=int, help="solver worker processes (default: CPUs available)")
+    args = parser.parse_args(argv)
+
+    import uvicorn
+
+    from .app import create_app
+    from .settings import Settings
+
+    overrides = {k: v for k, v in vars(args).items() if k in ("host", "port", "workers") and v is not None}
+    settings = Settings(**overrides)
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        proxy_headers=True,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

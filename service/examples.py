@@ -1,0 +1,85 @@
+"""Request examples shown in the OpenAPI document (and used as smoke tests)."""
+
+from __future__ import annotations
+
+from fastapi.openapi.models import Example
+
+_I2 = [[1.0, 0.0], [0.0, 1.0]]
+
+WASSERSTEIN = {
+    "gaussians": Example(
+        summary="Two Gaussians (closed form)",
+        value={
+            "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": _I2},
+            "target": {"kind": "gaussian", "mean": [1.0, 2.0], "cov": [[2.0, 0.5], [0.5, 1.0]]},
+        },
+    ),
+    "weighted_samples": Example(
+        summary="Weighted samples (exact LP)",
+        value={
+            "source": {"kind": "samples", "points": [[0.0, 0.0], [1.0, 0.0]], "weights": [0.5, 0.5]},
+            "target": {"kind": "samples", "points": [[0.0, 1.0], [1.0, 1.0], [2.0, 1.0]]},
+        },
+    ),
+    "grids_1d": Example(
+        summary="Two densities on a 1-D grid",
+        value={
+            "source": {"kind": "grid", "grid": {"lower": [0.0], "upper": [1.0], "shape": [4]}, "values": [1, 1, 0, 0]},
+            "target": {"kind": "grid", "grid": {"lower": [0.0], "upper": [1.0], "shape": [4]}, "values": [0, 0, 1, 1]},
+        },
+    ),
+}
+
+BRENIER = {
+    "gaussians": Example(
+        summary="Affine Brenier map and McCann path between two Gaussians",
+        value={
+            "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": _I2},
+            "target": {"kind": "gaussian", "mean": [1.0, 2.0], "cov": [[2.0, 0.5], [0.5, 1.0]]},
+            "steps": [0.0, 0.5, 1.0],
+        },
+    ),
+    "samples": Example(
+        summary="Discrete map between samples",
+        value={
+            "source": {"kind": "samples", "points": [[0.0, 0.0], [1.0, 0.0]]},
+            "target": {"kind": "samples", "points": [[0.0, 1.0], [1.0, 1.0]]},
+        },
+    ),
+}
+
+DENSITY_FEEDBACK = {
+    "double_integrator": Example(
+        summary="One horizon, fully actuated",
+        value={
+            "systems": [{"A": [[1.0, 0.1], [0.0, 1.0]], "B": _I2}],
+            "targets": [
+                {"mean": [0.0, 0.0], "cov": _I2},
+                {"mean": [1.0, 0.0], "cov": [[0.5, 0.1], [0.1, 0.3]]},
+            ],
+            "objective": "transport",
+        },
+    ),
+    "underactuated": Example(
+        summary="Rank-deficient B: existence is tested",
+        value={
+            "systems": [{"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.0], [1.0]]}],
+            "targets": [
+                {"mean": [0.0, 0.0], "cov": _I2},
+                {"mean": [0.0, 1.0], "cov": [[2.0, 0.0], [0.0, 1.0]]},
+            ],
+        },
+    ),
+}
+
+REFINE = {
+    "paper_section_v_j1": Example(
+        summary="The paper's Section V example at j = 1",
+        value={
+            "prediction": {"kind": "gaussian", "mean": [-1.9, 0.0], "cov": [[5.48, -4.27], [-4.27, 4.62]]},
+            "measurement": {"kind": "gaussian", "mean": [-0.134, 5.66], "cov": [[2.0, -7.9], [-7.9, 36.4]]},
+            "output_map": {"C": _I2},
+            "steps": [0.0, 0.5, 1.0],
+        },
+    ),
+}

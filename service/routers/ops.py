@@ -1,0 +1,54 @@
+"""Operations: liveness, readiness, offline API docs."""
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse
+
+from .. import __version__
+from ..problems import Problem
+from ..schemas import Health, Readiness
+from ..workers import SolverPool, solver_versions
+from . import solver_pool
+
+router = APIRouter(tags=["operations"])
+
+STATIC = "/static/vendor"
+
+
+@router.get("/healthz", summary="Liveness: the process answers")
+async def healthz() -> Health:
+    return Health()
+
+
+@router.get(
+    "/readyz",
+    summary="Readiness: solver workers answer; versions of the solvers",
+    responses={503: {"model": Problem, "description": "No solver worker available"}},
+)
+async def readyz(pool: SolverPool = Depends(solver_pool)) -> Readiness:
+    """Runs a call in a worker process, so it fails (503) while none can take work."""
+    versions = await pool.run(solver_versions)
+    return Readiness(version=__version__, workers=pool.workers, solvers=versions)
+
+
+@router.get("/docs", include_in_schema=False)
+async def swagger_ui(request: Request) -> HTMLResponse:
+    return get_swagger_ui_html(
+        openapi_url=request.app.openapi_url,
+        title="densitrack API",
+        swagger_js_url=f"{STATIC}/swagger-ui-bundle.js",
+        swagger_css_url=f"{STATIC}/swagger-ui.css",
+        swagger_favicon_url=f"{STATIC}/favicon-32x32.png",
+        swagger_ui_parameters={"validatorUrl": None},
+    )
+
+
+@router.get("/redoc", include_in_schema=False)
+async def redoc(request: Request) -> HTMLResponse:
+    return get_redoc_html(
+        openapi_url=request.app.openapi_url,
+        title="densitrack API",
+        redoc_js_url=f"{STATIC}/redoc.standalone.js",
+        redoc_favicon_url=f"{STATIC}/favicon-32x32.png",
+        with_google_fonts=False,
+    )

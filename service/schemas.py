@@ -1,0 +1,190 @@
+"""Response bodies, and their construction from ``ocp`` results.
+
+Request bodies are problem descriptions and live in :mod:`models.problems`.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Annotated, Literal, Optional, Union
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from ocp.distances import BrenierResult, DiscreteMap as OcpDiscreteMap, DistanceResult
+from ocp.feedback import FeedbackHorizon
+from ocp.gaussian import GaussianMap, PathPoint
+from ocp.refinement import Refinement
+
+Matrix = list[list[float]]
+Vector = list[float]
+
+
+def _l(a: np.ndarray) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+class WassersteinMethod(str, Enum):
+    """How the distance was computed."""
+
+    gaussian_closed_form = "gaussian_closed_form"
+    exact_lp = "exact_lp"
+    quantile_1d = "quantile_1d"
+    grid = "grid"
+
+
+class WassersteinResponse(BaseModel):
+    distance: float = Field(description="W₂")
+    squared_distance: float = Field(description="W₂²")
+    method: WassersteinMethod
+
+    @classmethod
+    def of(cls, r: DistanceResult) -> "WassersteinResponse":
+        return cls(distance=r.distance, squared_distance=r.squared_distance, method=r.method)
+
+
+class AffineMap(BaseModel):
+    """``y = matrix @ x + offset``."""
+
+    kind: Literal["affine"] = "affine"
+    matrix: Matrix
+    offset: Vector
+
+    @classmethod
+    def of(cls, matrix: np.ndarray, offset: np.ndarray) -> "AffineMap":
+        return cls(matrix=_l(matrix), offset=_l(offset))
+
+
+class DiscreteMap(BaseModel):
+    """The barycentric projection of the optimal plan: ``points[i]`` is carried to ``images[i]``;
+    ``weights[i]`` is the (normalised) mass of ``points[i]``."""
+
+    kind: Literal["discrete"] = "discrete"
+    points: Matrix
+    images: Matrix
+    weights: Vector
+
+    @classmethod
+    def of(cls, m: OcpDiscreteMap) -> "DiscreteMap":
+        return cls(points=_l(m.points), images=_l(m.images), weights=_l(m.weights))
+
+
+Map = Annotated[Union[AffineMap, DiscreteMap], Field(discriminator="kind")]
+
+
+class PathEntry(BaseModel):
+    """The displacement interpolant at synthetic time ``s``; ``mean`` and ``cov`` for Gaussians."""
+
+    s: float
+    distance_from_source: float
+    distance_to_target: float
+    mean: Optional[Vector] = None
+    cov: Optional[Matrix] = None
+
+    @classmethod
+    def of(cls, p) -> "PathEntry":
+        if isinstance(p, PathPoint):
+            return cls(
+                s=p.s,
+                distance_from_source=p.distance_from_source,
+                distance_to_target=p.distance_to_target,
+                mean=_l(p.gaussian.mean),
+                cov=_l(p.gaussian.cov),
+            )
+        return cls(s=p.s, distance_from_source=p.distance_from_source, distance_to_target=p.distance_to_target)
+
+
+def _map_of(m) -> Union[AffineMap, DiscreteMap]:
+    return AffineMap.of(m.matrix, m.offset) if isinstance(m, GaussianMap) else DiscreteMap.of(m)
+
+
+class BrenierMapResponse(BaseModel):
+    map: Map
+    distance: float = Field(description="W₂ between source and target")
+    squared_distance: float
+    method: WassersteinMethod
+    path: list[PathEntry]
+
+    @classmethod
+    def of(cls, r: BrenierResult) -> "BrenierMapResponse":
+        return cls(
+            map=_map_of(r.map),
+            distance=r.distance,
+            squared_distance=r.distance**2,
+            method=r.method,
+            path=[PathEntry.of(p) for p in r.path],
+        )
+
+
+class FeedbackHorizonResult(BaseModel):
+    index: int = Field(description="horizon j, from η_j to η_{j+1}")
+    exists: bool = Field(description="an exact affine feedback realising the map exists")
+    unique: bool = Field(description="B_j has full column rank, so the feedback is unique")
+    gain: Matrix = Field(description="K_j, m×d: u_j = gain @ x_j + feedforward")
+    feedforward: Vector = Field(description="κ_j, length m")
+    transport_map: AffineMap = Field(description="the closed loop x_{j+1} = (A + BK) x_j + Bκ")
+    residual: float = Field(description="W₂ between the closed loop's push-forward of η_j and η_{j+1}; 0 up to rounding when exists")
+    gain_residual: float = Field(description="‖(I − BB⁺)(G − A)‖_F, the part of the map B cannot reach")
+    feedforward_residual: float = Field(description="‖(I − BB⁺) g‖")
+    cost: float = Field(description="the objective's value under the returned feedback")
+    transport_cost: float = Field(description="E‖x_{j+1} − x_j‖²")
+    control_energy: float = Field(description="E‖u_j‖²")
+
+    @classmethod
+    def of(cls, h: FeedbackHorizon) -> "FeedbackHorizonResult":
+        return cls(
+            index=h.index,
+            exists=h.exists,
+            unique=h.unique,
+            gain=_l(h.gain),
+            feedforward=_l(h.feedforward),
+            transport_map=AffineMap.of(h.closed_loop_matrix, h.closed_loop_offset),
+            residual=h.residual,
+            gain_residual=h.gain_residual,
+            feedforward_residual=h.feedforward_residual,
+            cost=h.cost,
+            transport_cost=h.transport_cost,
+            control_energy=h.control_energy,
+        )
+
+
+class DensityFeedbackResponse(BaseModel):
+    horizons: list[FeedbackHorizonResult]
+
+
+class OutputMapResult(BaseModel):
+    C: Matrix
+    offset: Vector
+
+
+class RefineResponse(BaseModel):
+    map: Map
+    distance_before: float = Field(description="W₂(prediction, measurement)")
+    distance_after: float = Field(description="W₂(β♯prediction, measurement): 0 up to rounding for Gaussians")
+    refined_output_map: Optional[OutputMapResult] = Field(
+        None, description="β∘h: y = (Γ C) x + offset, when an output map was given"
+    )
+    path: list[PathEntry]
+
+    @classmethod
+    def of(cls, r: Refinement) -> "RefineResponse":
+        return cls(
+            map=_map_of(r.brenier.map),
+            distance_before=r.distance_before,
+            distance_after=r.distance_after,
+            refined_output_map=None
+            if r.refined_output_map is None
+            else OutputMapResult(C=_l(r.refined_output_map.C), offset=_l(r.refined_output_map.offset)),
+            path=[PathEntry.of(p) for p in r.brenier.path],
+        )
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Readiness(BaseModel):
+    status: Literal["ready"] = "ready"
+    version: str
+    workers: int
+    solvers: dict[str, str] = Field(description="versions of the numerical back ends in the workers")

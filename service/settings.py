@@ -1,0 +1,62 @@
+"""Service settings, read from ``DENSITRACK_*`` environment variables."""
+
+from __future__ import annotations
+
+import os
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from models.limits import Limits
+
+
+def available_cpus() -> int:
+    """CPUs this process may use: the affinity mask, capped by a cgroup v2 CPU quota."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    try:
+        with open("/sys/fs/cgroup/cpu.max") as f:
+            quota, period = f.read().split()
+        if quota != "max":
+            cpus = min(cpus, max(1, int(int(quota) // int(period))))
+    except (OSError, ValueError):
+        pass
+    return max(1, cpus)
+
+
+class Settings(BaseSettings):
+    """Every field can be set as ``DENSITRACK_<FIELD>`` (e.g. ``DENSITRACK_PORT=9000``)."""
+
+    model_config = SettingsConfigDict(env_prefix="DENSITRACK_", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="Interface `densitrack serve` binds to.")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port `densitrack serve` listens on.")
+    workers: int = Field(
+        default_factory=available_cpus,
+        ge=1,
+        description="Solver worker processes (default: the CPUs this process may use, cgroup quota included).",
+    )
+    blas_threads: int = Field(
+        1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
+    )
+    max_body_bytes: int = Field(
+        8 * 1024 * 1024, ge=1024, description="Largest request body accepted; larger ones get 413."
+    )
+    max_dimension: int = Field(64, ge=1, description="Largest dimension d of a state, output or point.")
+    max_samples: int = Field(5000, ge=1, description="Most sample points in one density.")
+    max_grid_cells: int = Field(262_144, ge=1, description="Most cells in one grid.")
+    max_horizons: int = Field(1000, ge=1, description="Most targets/systems in one density-feedback request.")
+    max_path_steps: int = Field(1000, ge=1, description="Most synthetic times s in one path.")
+    log_level: str = Field("info", description="Log level of the service (debug, info, warning, error).")
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(
+            max_dimension=self.max_dimension,
+            max_samples=self.max_samples,
+            max_grid_cells=self.max_grid_cells,
+            max_horizons=self.max_horizons,
+            max_path_steps=self.max_path_steps,
+        )
