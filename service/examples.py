@@ -76,8 +76,8 @@ REFINE = {
     "paper_section_v_j1": Example(
         summary="The paper's Section V example at j = 1",
         value={
-            "prediction": {"kind": "gaussian", "mean": [-1.9, 0.0], "cov": [[5.48, -4.27], [-4.27, 4.62]]},
-            "measurement": {"kind": "gaussian", "mean": [-0.134, 5.66], "cov": [[2.0, -7.9], [-7.9, 36.4]]},
+            "prediction": {"kind": "gaussian", "mean": [-1.9, -0.4], "cov": [[2.15, 1.17], [1.17, 4.13]]},
+            "measurement": {"kind": "gaussian", "mean": [0.014, 3.02], "cov": [[0.772, -4.6988], [-4.6988, 33.974]]},
             "output_map": {"C": _I2},
             "steps": [0.0, 0.5, 1.0],
         },
