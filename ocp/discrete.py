@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import ot
 
-from .errors import SolverFailure
+from .errors import DomainError, SolverFailure
 
 #: Network-simplex iteration cap; ample for the service's sample limits (the default of
 #: POT, 1e5, is too small beyond a few hundred points and returns a non-optimal plan).
@@ -58,6 +58,8 @@ class DiscretePlan:
 
 def _emd(source: Empirical, target: Empirical, want_plan: bool):
     cost = ot.dist(source.points, target.points)  # squared Euclidean
+    if not np.all(np.isfinite(cost)):
+        raise DomainError("squared distances between the points overflow; rescale the coordinates")
     plan, log = ot.emd(source.weights, target.weights, cost, numItermax=EMD_MAX_ITERATIONS, log=True)
     if log.get("warning"):
         raise SolverFailure(f"the exact transport LP stopped early: {log['warning']}")

@@ -46,6 +46,14 @@ Objective = Literal["transport", "control_energy"]
 EXISTENCE_TOLERANCE = 1e-9
 
 
+#: An existing feedback must reproduce the target to this fraction of the densities' spread.
+ACCURACY_TOLERANCE = 1e-6
+
+
+def _spread(*gs: Gaussian) -> float:
+    return sum(float(np.sqrt(max(np.trace(g.cov), 0.0)) + np.linalg.norm(g.mean)) for g in gs)
+
+
 @dataclass(frozen=True)
 class LinearSystem:
     """``x⁺ = A x + B u``; ``A`` (d, d), ``B`` (d, m)."""
@@ -113,6 +121,14 @@ def solve_horizon(
     M = A + B @ K
     m_off = B @ kappa
     achieved = source.pushforward(M, m_off)
+    residual = float(np.sqrt(bures_squared(achieved, target)))
+    if exists and residual > ACCURACY_TOLERANCE * _spread(source, target):
+        raise DomainError(
+            f"horizon {index}: the feedback exists but cannot be computed accurately in floating "
+            f"point (the closed loop misses the target by W₂ = {residual:.3g} through cancellation; "
+            "A and B are far larger than the densities): rescale the state",
+            loc=("systems",),
+        )
     step = M - np.eye(A.shape[0])
     transport = float(np.sum((achieved.mean - source.mean) ** 2) + np.trace(step @ source.cov @ step.T))
     u_mean = K @ source.mean + kappa
@@ -125,7 +141,7 @@ def solve_horizon(
         feedforward=kappa,
         closed_loop_matrix=M,
         closed_loop_offset=m_off,
-        residual=float(np.sqrt(bures_squared(achieved, target))),
+        residual=residual,
         gain_residual=gain_res,
         feedforward_residual=ff_res,
         transport_cost=transport,

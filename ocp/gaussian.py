@@ -80,7 +80,7 @@ def brenier_matrix(source_cov: np.ndarray, target_cov: np.ndarray) -> np.ndarray
     middle = root_t @ source_cov @ root_t
     if psd_rank(middle) != psd_rank(target_cov):
         raise NoBrenierMap(
-            "the source covariance is singular in a direction the target covariance spreads "
+            "the source covariance is singular (to working precision) in a direction the target covariance spreads "
             "into (ker Σ0 ∩ Im Σ1 ≠ {0}), so no map pushes the source Gaussian onto the target; "
             "a Wasserstein distance is still defined"
         )

@@ -45,19 +45,25 @@ def _all_finite(value: Any) -> bool:
     return True
 
 
+OVERFLOW = (
+    "the computation overflowed or lost all precision (non-finite intermediate or result); "
+    "the input's magnitudes are too extreme, rescale them"
+)
+
+
 def run_checked(fn: Callable[..., Any], args: tuple) -> Any:
     """Run ``fn(*args)`` in a worker; results with NaN or ∞ become a :class:`DomainError`.
 
     Floating-point overflow comes from input of extreme magnitude (coordinates of 1e200,
     say), which the schema cannot refuse on its own; saying so beats returning NaN.
     """
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        result = fn(*args)
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            result = fn(*args)
+    except np.linalg.LinAlgError as exc:  # eigen/SVD routines meet inf or NaN from an overflow
+        raise DomainError(f"{OVERFLOW} ({exc})") from None
     if not _all_finite(result):
-        raise DomainError(
-            "the computation overflowed or lost all precision (non-finite result); the input's "
-            "magnitudes are too extreme, rescale them"
-        )
+        raise DomainError(OVERFLOW)
     return result
 
 

@@ -1,0 +1,148 @@
+"""Every malformed input gets a 4xx problem+json that says what is wrong; the service keeps serving."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+
+G2 = {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}
+S2 = {"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0]]}
+GRID1 = {"lower": [0.0], "upper": [1.0], "shape": [3]}
+
+
+def w(source, target=G2):
+    return {"source": source, "target": target}
+
+
+def fb(**over):
+    body = {
+        "systems": [{"A": [[1.0, 0.0], [0.0, 1.0]], "B": [[1.0], [0.0]]}],
+        "targets": [{"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}] * 2,
+    }
+    body.update(over)
+    return body
+
+
+# (id, path, body (dict or raw str), expected status, words the problem must contain)
+CASES = [
+    ("cov-wrong-size", "/v1/wasserstein", w({**G2, "cov": [[1.0]]}), 422, ["cov", "mean"]),
+    ("cov-ragged", "/v1/wasserstein", w({**G2, "cov": [[1.0, 0.0], [0.0]]}), 422, ["ragged"]),
+    ("cov-not-square", "/v1/wasserstein", w({**G2, "cov": [[1.0, 0.0]]}), 422, ["square"]),
+    ("cov-non-symmetric", "/v1/wasserstein", w({**G2, "cov": [[1.0, 0.5], [0.0, 1.0]]}), 422, ["symmetric"]),
+    ("cov-indefinite", "/v1/wasserstein", w({**G2, "cov": [[1.0, 2.0], [2.0, 1.0]]}), 422, ["positive semidefinite"]),
+    ("dims-mismatch", "/v1/wasserstein", w({"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]}), 422, ["dimensional"]),
+    ("nan-literal", "/v1/wasserstein", '{"source": {"kind": "gaussian", "mean": [NaN, 0], "cov": [[1,0],[0,1]]}, "target": {"kind": "gaussian", "mean": [0, 0], "cov": [[1,0],[0,1]]}}', 422, ["finite"]),
+    ("infinity-literal", "/v1/wasserstein", '{"source": {"kind": "gaussian", "mean": [0, 0], "cov": [[Infinity,0],[0,1]]}, "target": {"kind": "gaussian", "mean": [0, 0], "cov": [[1,0],[0,1]]}}', 422, ["finite"]),
+    ("overflowing-number", "/v1/wasserstein", '{"source": {"kind": "gaussian", "mean": [1e400, 0], "cov": [[1,0],[0,1]]}, "target": {"kind": "gaussian", "mean": [0, 0], "cov": [[1,0],[0,1]]}}', 422, ["finite"]),
+    ("string-number", "/v1/wasserstein", w({**G2, "mean": ["0", 0.0]}), 422, ["number"]),
+    ("bool-number", "/v1/wasserstein", w({**G2, "mean": [True, 0.0]}), 422, ["number"]),
+    ("unknown-kind", "/v1/wasserstein", w({"kind": "histogram"}), 422, ["kind"]),
+    ("missing-kind", "/v1/wasserstein", w({"mean": [0.0, 0.0]}), 422, ["kind"]),
+    ("extra-field", "/v1/wasserstein", w({**G2, "covariance": [[1.0]]}), 422, ["covariance"]),
+    ("empty-samples", "/v1/wasserstein", w({"kind": "samples", "points": []}, S2), 422, ["points"]),
+    ("empty-point", "/v1/wasserstein", w({"kind": "samples", "points": [[]]}, S2), 422, ["points"]),
+    ("ragged-points", "/v1/wasserstein", w({"kind": "samples", "points": [[0.0, 1.0], [1.0]]}, S2), 422, ["row 1"]),
+    ("negative-weight", "/v1/wasserstein", w({**S2, "weights": [1.0, -0.5]}, S2), 422, ["greater than or equal to 0"]),
+    ("zero-weights", "/v1/wasserstein", w({**S2, "weights": [0.0, 0.0]}, S2), 422, ["all values are zero"]),
+    ("weights-length", "/v1/wasserstein", w({**S2, "weights": [1.0]}, S2), 422, ["1 values for 2 points"]),
+    ("negative-density", "/v1/wasserstein", w({**S2, "density": [1.0, -1.0]}, S2), 422, ["density"]),
+    ("grid-upper-below-lower", "/v1/wasserstein", w({"kind": "grid", "grid": {"lower": [1.0], "upper": [0.0], "shape": [3]}, "values": [1, 1, 1]}, {"kind": "samples", "points": [[0.0]]}), 422, ["upper must exceed lower"]),
+    ("grid-axes-disagree", "/v1/wasserstein", w({"kind": "grid", "grid": {"lower": [0.0, 0.0], "upper": [1.0], "shape": [3]}, "values": [1, 1, 1]}, S2), 422, ["one entry per axis"]),
+    ("grid-zero-shape", "/v1/wasserstein", w({"kind": "grid", "grid": {**GRID1, "shape": [0]}, "values": []}, {"kind": "samples", "points": [[0.0]]}), 422, ["shape"]),
+    ("grid-values-shape", "/v1/wasserstein", w({"kind": "grid", "grid": GRID1, "values": [1, 1]}, {"kind": "samples", "points": [[0.0]]}), 422, ["grid.shape"]),
+    ("grid-values-nested-wrong", "/v1/wasserstein", w({"kind": "grid", "grid": GRID1, "values": [[1], [1], [1]]}, {"kind": "samples", "points": [[0.0]]}), 422, ["must be a number"]),
+    ("grid-negative", "/v1/wasserstein", w({"kind": "grid", "grid": GRID1, "values": [1, -1, 1]}, {"kind": "samples", "points": [[0.0]]}), 422, ["≥ 0"]),
+    ("grid-all-zero", "/v1/wasserstein", w({"kind": "grid", "grid": GRID1, "values": [0, 0, 0]}, {"kind": "samples", "points": [[0.0]]}), 422, ["all zero"]),
+    ("grid-nan-string", "/v1/wasserstein", w({"kind": "grid", "grid": GRID1, "values": [1, "NaN", 1]}, {"kind": "samples", "points": [[0.0]]}), 422, ["must be a number"]),
+    ("invalid-json", "/v1/wasserstein", '{"source": ', 422, ["JSON"]),
+    ("body-not-object", "/v1/wasserstein", "[1, 2]", 422, ["object"]),
+    ("steps-out-of-range", "/v1/brenier-map", {**w(G2), "steps": [0.5, 1.5]}, 422, ["less than or equal to 1"]),
+    ("steps-empty", "/v1/brenier-map", {**w(G2), "steps": []}, 422, ["steps"]),
+    ("no-brenier-map", "/v1/brenier-map", w({"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 0.0]]}), 422, ["ker"]),
+    ("feedback-B-rows", "/v1/control/density-feedback", fb(systems=[{"A": [[1.0, 0.0], [0.0, 1.0]], "B": [[1.0]]}]), 422, ["B has 1 rows"]),
+    ("feedback-A-not-square", "/v1/control/density-feedback", fb(systems=[{"A": [[1.0, 0.0]], "B": [[1.0]]}]), 422, ["square"]),
+    ("feedback-one-target", "/v1/control/density-feedback", fb(targets=[{"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}]), 422, ["targets"]),
+    ("feedback-systems-count", "/v1/control/density-feedback", fb(systems=[{"A": [[1.0, 0.0], [0.0, 1.0]], "B": [[1.0], [0.0]]}] * 2, targets=[{"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}] * 4), 422, ["one per horizon"]),
+    ("feedback-target-dim", "/v1/control/density-feedback", fb(targets=[{"mean": [0.0], "cov": [[1.0]]}] * 2), 422, ["state dimension"]),
+    ("feedback-objective", "/v1/control/density-feedback", fb(objective="speed"), 422, ["objective"]),
+    ("refine-C-rows", "/v1/models/refine", {"prediction": G2, "measurement": G2, "output_map": {"C": [[1.0, 0.0]]}}, 422, ["output_map.C"]),
+    ("refine-offset-length", "/v1/models/refine", {"prediction": G2, "measurement": G2, "output_map": {"C": [[1.0, 0.0], [0.0, 1.0]], "offset": [1.0]}}, 422, ["offset"]),
+    ("ill-conditioned-covariance", "/v1/brenier-map", w({"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e200, 0.0], [0.0, 1.0]]}, {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e200, 0.0], [0.0, 1e-200]]}), 422, ["working precision"]),
+    ("huge-covariance-distance", "/v1/wasserstein", w({"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e300, 0.0], [0.0, 1.0]]}, {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e300, 0.0], [0.0, 1.0]]}), 422, ["rescale"]),
+    ("huge-feedback", "/v1/control/density-feedback", fb(systems=[{"A": [[1e300, 0.0], [0.0, 1.0]], "B": [[1e300], [0.0]]}]), 422, ["rescale"]),
+    ("huge-magnitudes", "/v1/wasserstein", w({"kind": "samples", "points": [[1e200, 0.0], [0.0, 1e200]]}, {"kind": "samples", "points": [[-1e200, 0.0], [0.0, 1.0]]}), 422, ["rescale"]),
+]
+
+
+@pytest.mark.parametrize("path,body,status,words", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_input_is_a_problem_that_names_it(client, path, body, status, words):
+    if isinstance(body, str):
+        r = client.post(path, content=body, headers={"content-type": "application/json"})
+    else:
+        r = client.post(path, json=body)
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    problem = r.json()
+    assert problem["status"] == status and problem["title"] and problem["type"]
+    text = json.dumps(problem, ensure_ascii=False)
+    for word in words:
+        assert word in text, f"{word!r} not in {text}"
+    # and the service keeps serving
+    assert client.get("/healthz").status_code == 200
+    assert client.post("/v1/wasserstein", json=w(G2)).status_code == 200
+
+
+def test_table_is_large_enough():
+    assert len(CASES) >= 40
+
+
+@pytest.fixture(scope="module")
+def small_client():
+    settings = Settings(
+        workers=1, max_dimension=3, max_samples=10, max_grid_cells=50, max_path_steps=4, max_body_bytes=4096
+    )
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        yield c
+
+
+@pytest.mark.parametrize(
+    "body,limit",
+    [
+        (w({"kind": "gaussian", "mean": [0.0] * 4, "cov": [[0.0] * 4] * 4}, G2), "max_dimension"),
+        (w({"kind": "samples", "points": [[0.0]] * 11}, S2), "max_samples"),
+        (w({"kind": "grid", "grid": {"lower": [0.0, 0.0], "upper": [1.0, 1.0], "shape": [8, 8]}, "values": [[1.0] * 8] * 8}, S2), "max_grid_cells"),
+        ({**w(G2), "steps": [0.0, 0.1, 0.2, 0.3, 0.4]}, "max_path_steps"),
+    ],
+)
+def test_over_limit_requests_get_413_naming_the_limit(small_client, body, limit):
+    r = small_client.post("/v1/brenier-map" if "steps" in body else "/v1/wasserstein", json=body)
+    assert r.status_code == 413, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    assert limit in r.json()["detail"] and f"DENSITRACK_{limit.upper()}" in r.json()["detail"]
+    assert small_client.get("/healthz").status_code == 200
+
+
+def test_body_over_limit_is_refused_from_its_declared_length(small_client):
+    body = json.dumps(w({"kind": "samples", "points": [[0.0]] * 2000}, S2))
+    r = small_client.post("/v1/wasserstein", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert r.headers["content-type"] == "application/problem+json"
+    assert "max_body_bytes" in r.json()["detail"]
+
+
+def test_chunked_body_over_limit_is_refused_while_reading(small_client):
+    sent = []
+
+    def chunks():
+        for _ in range(100):
+            sent.append(1)
+            yield b" " * 1000
+
+    r = small_client.post("/v1/wasserstein", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert "max_body_bytes" in r.json()["detail"]
