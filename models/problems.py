@@ -82,7 +82,7 @@ class DensityFeedbackRequest(_Problem):
         return self
 
 
-class OutputMapModel(_Problem):
+class OutputMap(_Problem):
     """Linear output map ``y = C x + offset``; ``C`` p×n."""
 
     C: Matrix
@@ -103,7 +103,7 @@ class OutputMapModel(_Problem):
 class RefineRequest(_Problem):
     prediction: Density = Field(description="the nominal model's predicted output PDF")
     measurement: Density = Field(description="the measured output PDF, at the same physical time")
-    output_map: Optional[OutputMapModel] = None
+    output_map: Optional[OutputMap] = None
     steps: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS))
 
     @model_validator(mode="after")

@@ -1,0 +1,147 @@
+"""The OpenAPI document suits generated clients, and the docs work with no internet."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import ot.gaussian as potg
+import pytest
+
+
+@pytest.fixture(scope="module")
+def spec(client):
+    return client.get("/openapi.json").json()
+
+
+def operations(spec):
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            yield path, method, op
+
+
+def test_every_operation_has_a_snake_case_id_a_tag_and_a_summary(spec):
+    from service.routers import control, modelling, ops, transport
+
+    route_names = {
+        r.name
+        for m in (control, modelling, ops, transport)
+        for r in m.router.routes
+        if getattr(r, "include_in_schema", False)
+    }
+    ids = []
+    for path, method, op in operations(spec):
+        assert re.fullmatch(r"[a-z][a-z0-9_]*", op["operationId"]), op["operationId"]
+        assert len(op["tags"]) == 1 and op["summary"]
+        ids.append(op["operationId"])
+    assert sorted(ids) == sorted(route_names)
+    assert len(set(ids)) == len(ids)
+    assert {"wasserstein", "brenier_map", "density_feedback", "refine", "healthz", "readyz"} <= set(ids)
+
+
+def test_every_request_body_has_examples_that_the_service_accepts(spec, client):
+    for path, method, op in operations(spec):
+        if "requestBody" not in op:
+            continue
+        examples = op["requestBody"]["content"]["application/json"]["examples"]
+        assert examples
+        for name, ex in examples.items():
+            r = client.request(method, path, json=ex["value"])
+            assert r.status_code == 200, (path, name, r.text)
+
+
+def test_schemas_are_shared_and_enums_named(spec):
+    names = set(spec["components"]["schemas"])
+    assert not any(n.endswith(("-Input", "-Output")) for n in names)
+    assert {"Objective", "WassersteinMethod", "Problem", "Gaussian", "Grid"} <= names
+    assert spec["components"]["schemas"]["Objective"]["enum"] == ["transport", "control_energy"]
+
+
+def test_error_responses_are_declared_as_problem_json(spec):
+    for path, method, op in operations(spec):
+        for status, response in op["responses"].items():
+            if status.startswith(("4", "5")):
+                assert list(response["content"]) == ["application/problem+json"], (path, status)
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_docs_are_served_with_no_internet(client, page):
+    html = client.get(page)
+    assert html.status_code == 200
+    urls = re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", html.text)
+    urls += re.findall(r"""url:\s*['"]([^'"]+)['"]""", html.text)
+    assert urls
+    for url in urls:
+        assert not url.startswith(("http:", "https:", "//")), f"{page} loads {url} from outside"
+    for url in urls:
+        r = client.get(url)
+        assert r.status_code == 200, url
+    assert "fonts.googleapis" not in html.text
+    assert client.get("/static/vendor/swagger-ui-bundle.js").headers["content-type"].startswith(
+        ("application/javascript", "text/javascript")
+    )
+
+
+@pytest.mark.slow
+def test_a_generated_python_client_calls_the_live_service(live_server, tmp_path):
+    spec_file = tmp_path / "openapi.json"
+    spec_file.write_text(httpx.get(f"{live_server}/openapi.json").text)
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"post_hooks": [], "package_name_override": "densitrack_client"}))
+    exe = Path(sys.executable).with_name("openapi-python-client")
+    subprocess.run(
+        [str(exe), "generate", "--path", str(spec_file), "--meta", "none", "--config", str(config),
+         "--output-path", str(tmp_path / "densitrack_client")],
+        check=True, capture_output=True,
+    )
+    sys.path.insert(0, str(tmp_path))
+    try:
+        pkg = importlib.import_module("densitrack_client")
+        wasserstein = importlib.import_module("densitrack_client.api.transport.wasserstein")
+        density_feedback = importlib.import_module("densitrack_client.api.control.density_feedback")
+        m = importlib.import_module("densitrack_client.models")
+        client = pkg.Client(base_url=live_server)
+
+        mu0, mu1, S0, S1 = np.zeros(2), np.array([1.0, 2.0]), np.eye(2), np.array([[2.0, 0.5], [0.5, 1.0]])
+        body = m.WassersteinRequest.from_dict(
+            {
+                "source": {"kind": "gaussian", "mean": mu0.tolist(), "cov": S0.tolist()},
+                "target": {"kind": "gaussian", "mean": mu1.tolist(), "cov": S1.tolist()},
+            }
+        )
+        res = wasserstein.sync(client=client, body=body)
+        assert isinstance(res, m.WassersteinResponse)
+        assert res.method == m.WassersteinMethod.GAUSSIAN_CLOSED_FORM
+        np.testing.assert_allclose(res.distance, potg.bures_wasserstein_distance(mu0, mu1, S0, S1), rtol=1e-10)
+
+        fb = m.DensityFeedbackRequest.from_dict(
+            {
+                "systems": [{"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[1.0, 0.0], [0.0, 1.0]]}],
+                "targets": [{"mean": mu0.tolist(), "cov": S0.tolist()}, {"mean": mu1.tolist(), "cov": S1.tolist()}],
+                "objective": "control_energy",
+            }
+        )
+        out = density_feedback.sync(client=client, body=fb)
+        assert isinstance(out, m.DensityFeedbackResponse)
+        h = out.horizons[0]
+        assert h.exists and h.unique
+        G = np.array([[1.0, 0.1], [0.0, 1.0]]) + np.asarray(h.gain)
+        np.testing.assert_allclose(G @ S0 @ G.T, S1, atol=1e-9)
+
+        # errors come back typed as Problem
+        bad = m.WassersteinRequest.from_dict(
+            {
+                "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 2.0], [2.0, 1.0]]},
+                "target": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+            }
+        )
+        problem = wasserstein.sync(client=client, body=bad)
+        assert isinstance(problem, m.Problem) and problem.status == 422
+    finally:
+        sys.path.remove(str(tmp_path))

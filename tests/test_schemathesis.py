@@ -1,0 +1,51 @@
+"""Property-based conformance of the live service to its own OpenAPI document (schemathesis).
+
+Every operation, inputs generated from the live schema: no 5xx, and every status code,
+content type and body as declared.
+"""
+
+from __future__ import annotations
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from schemathesis.checks import (
+    content_type_conformance,
+    not_a_server_error,
+    response_schema_conformance,
+    status_code_conformance,
+)
+
+from service.app import create_app
+from service.settings import Settings
+
+pytestmark = pytest.mark.slow
+
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
+OPERATION_IDS = [
+    op["operationId"]
+    for path in create_app(Settings(workers=1)).openapi()["paths"].values()
+    for op in path.values()
+]
+
+
+@pytest.fixture(scope="module")
+def api_schema(live_server):
+    return schemathesis.openapi.from_url(f"{live_server}/openapi.json")
+
+
+def test_live_schema_has_every_operation(api_schema):
+    live = {op.ok().definition.raw.get("operationId") for op in api_schema.get_all_operations()}
+    assert live == set(OPERATION_IDS)
+
+
+@pytest.mark.parametrize("operation_id", OPERATION_IDS)
+def test_operation_conforms(api_schema, operation_id):
+    operation = api_schema.find_operation_by_id(operation_id)
+
+    @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    @given(case=operation.as_strategy())
+    def check(case):
+        case.call_and_validate(checks=CHECKS)
+
+    check()
