@@ -71,11 +71,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        await pool.warm_up()
+        await pool.start()
         try:
             yield
         finally:
-            pool.close()
+            await pool.close()
 
     app = FastAPI(
         title="densitrack",

@@ -13,7 +13,12 @@ def main(argv: list[str] | None = None) -> int:
     serve.add_argument("--host", help="interface to bind (default DENSITRACK_HOST or 127.0.0.1)")
     serve.add_argument("--port", type=int, help="port (default DENSITRACK_PORT or 8000)")
     serve.add_argument("--workers", type=int, help="solver worker processes (default: CPUs available)")
+    check = sub.add_parser("healthcheck", help="exit 0 when the local service answers /healthz (for containers)")
+    check.add_argument("--port", type=int, help="port (default DENSITRACK_PORT or 8000)")
+    check.add_argument("--timeout", type=float, default=4.0)
     args = parser.parse_args(argv)
+    if args.command == "healthcheck":
+        return healthcheck(args.port, args.timeout)
 
     import uvicorn
 
@@ -30,6 +35,21 @@ def main(argv: list[str] | None = None) -> int:
         proxy_headers=True,
     )
     return 0
+
+
+def healthcheck(port: int | None, timeout: float) -> int:
+    """GET /healthz on the loopback with the standard library only (no curl in the image)."""
+    import urllib.request
+
+    from .settings import Settings
+
+    port = port or Settings().port
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=timeout) as r:
+            return 0 if r.status == 200 else 1
+    except OSError as exc:
+        print(f"densitrack healthcheck: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

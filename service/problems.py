@@ -147,7 +147,12 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):
         incident = uuid.uuid4().hex
-        log.exception("unexpected error %s on %s %s", incident, request.method, request.url.path)
+        log.error(
+            "unexpected error %s on %s %s: %s%s",
+            incident, request.method, request.url.path, exc,
+            f"\nin the worker:\n{exc.remote_traceback}" if hasattr(exc, "remote_traceback") else "",
+            exc_info=exc,
+        )
         return problem_response(
             500,
             f"an unexpected error occurred; quote incident {incident} when reporting it",

@@ -1,137 +1,217 @@
-"""Solver worker processes: every solve runs here, never on the event loop.
+"""Solver worker processes: every solve runs in one, never on the event loop.
 
-A :class:`SolverPool` owns a spawn-started :class:`~concurrent.futures.ProcessPoolExecutor`
-(CasADi and BLAS state are not fork-safe). BLAS/OpenMP threads per worker are bounded by
-environment variables the children inherit. A crashed worker breaks the executor; the pool
-replaces it and the request that met the crash gets 503 with ``Retry-After``.
+Each worker is ``python -P -m service.worker FD`` (see :mod:`service.worker`), started as a
+fresh interpreter — no fork of the service's state, no re-import of its ``__main__`` — and
+connected by a socket pair carrying pickle frames. A worker runs one task at a time, so a
+task can be stopped by killing its process. BLAS/OpenMP threads per worker are bounded by
+environment variables given to the child. A worker that dies is replaced; the task it was
+running fails with :class:`WorkerLost` (the service answers 503 with ``Retry-After``).
+
+The event loop only pickles, writes and reads frames: the handshake costs tens of
+microseconds, so even closed forms that take 50 µs are worth sending to a worker.
 """
 
 from __future__ import annotations
 
 import asyncio
-import dataclasses
-import glob
 import logging
-import math
-import multiprocessing
 import os
-import threading
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+import pickle
+import socket
+import sys
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
-import numpy as np
-
-from ocp.errors import DomainError
-
 from .problems import ServiceUnavailable
+from .worker import HEADER
 
 log = logging.getLogger("densitrack")
 
-BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS")
+BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 
 
-def _all_finite(value: Any) -> bool:
-    if isinstance(value, np.ndarray):
-        return bool(np.all(np.isfinite(value))) if value.dtype.kind in "fc" else True
-    if isinstance(value, float):
-        return math.isfinite(value)
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return all(_all_finite(getattr(value, f.name)) for f in dataclasses.fields(value))
-    if isinstance(value, (list, tuple)):
-        return all(_all_finite(v) for v in value)
-    if isinstance(value, dict):
-        return all(_all_finite(v) for v in value.values())
-    return True
+class WorkerLost(ServiceUnavailable):
+    """The worker running the task died (killed, out of memory, crashed in native code)."""
 
 
-OVERFLOW = (
-    "the computation overflowed or lost all precision (non-finite intermediate or result); "
-    "the input's magnitudes are too extreme, rescale them"
-)
+class RemoteError(Exception):
+    """An unexpected exception in a worker; carries the worker's traceback for the log."""
+
+    def __init__(self, exc: BaseException, remote_traceback: str) -> None:
+        super().__init__(f"{type(exc).__name__}: {exc}")
+        self.original, self.remote_traceback = exc, remote_traceback
 
 
-def run_checked(fn: Callable[..., Any], args: tuple) -> Any:
-    """Run ``fn(*args)`` in a worker; results with NaN or ∞ become a :class:`DomainError`.
-
-    Floating-point overflow comes from input of extreme magnitude (coordinates of 1e200,
-    say), which the schema cannot refuse on its own; saying so beats returning NaN.
-    """
-    try:
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            result = fn(*args)
-    except np.linalg.LinAlgError as exc:  # eigen/SVD routines meet inf or NaN from an overflow
-        raise DomainError(f"{OVERFLOW} ({exc})") from None
-    if not _all_finite(result):
-        raise DomainError(OVERFLOW)
-    return result
+@dataclass
+class _Task:
+    fn: Callable[..., Any]
+    args: tuple
+    future: asyncio.Future
+    on_progress: Callable[[dict], None] | None = None
 
 
-def _ping() -> int:
-    import ocp.distances  # noqa: F401  (warm the imports)
-    import ocp.feedback  # noqa: F401
+@dataclass
+class _Worker:
+    process: asyncio.subprocess.Process
+    reader: asyncio.StreamReader
+    writer: asyncio.StreamWriter
+    pid: int
+    tasks_done: int = 0
+    current: _Task | None = field(default=None, repr=False)
 
-    return os.getpid()
+    async def read(self):
+        header = await self.reader.readexactly(HEADER.size)
+        (size,) = HEADER.unpack(header)
+        return pickle.loads(await self.reader.readexactly(size))
 
+    async def send(self, obj) -> None:
+        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        self.writer.write(HEADER.pack(len(data)) + data)
+        await self.writer.drain()
 
-def solver_versions() -> dict[str, str]:
-    """Versions of the numerical back ends, as installed in the worker processes."""
-    import casadi
-    import osqp
-    import ot
-    import scipy
-
-    libs = sorted(glob.glob(os.path.join(os.path.dirname(casadi.__file__), "libipopt.so.*.*.*")))
-    ipopt = libs[-1].rsplit("libipopt.so.", 1)[1] if libs else ("bundled" if casadi.has_nlpsol("ipopt") else "missing")
-    return {
-        "casadi": casadi.__version__,
-        "ipopt": ipopt,
-        "osqp": osqp.__version__,
-        "pot": ot.__version__,
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-    }
+    def kill(self) -> None:
+        if self.process.returncode is None:
+            self.process.kill()
 
 
 class SolverPool:
-    def __init__(self, workers: int, blas_threads: int) -> None:
-        self.workers, self.blas_threads = workers, blas_threads
-        self._executor: ProcessPoolExecutor | None = None
-        self._lock = threading.Lock()
+    """``workers`` solver processes fed from one queue; ``await pool.run(fn, *args)``."""
 
-    def _make(self) -> ProcessPoolExecutor:
-        for name in BLAS_ENV:  # inherited by the spawned children
-            os.environ[name] = str(self.blas_threads)
-        return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+    def __init__(self, workers: int, blas_threads: int = 1, start_timeout: float = 120.0) -> None:
+        self.workers, self.blas_threads, self.start_timeout = workers, blas_threads, start_timeout
+        self._queue: asyncio.Queue[_Task] | None = None
+        self._slots: list[asyncio.Task] = []
+        self._live: dict[int, _Worker] = {}
+        self._starting: asyncio.Future | None = None
+        self.restarts = 0
 
-    def executor(self) -> ProcessPoolExecutor:
-        with self._lock:
-            if self._executor is None:
-                self._executor = self._make()
-            return self._executor
+    # -- lifecycle -------------------------------------------------------------------------
+    async def start(self) -> None:
+        """Start every worker and wait until each has imported the solvers."""
+        if self._starting is None:
+            self._starting = asyncio.get_running_loop().create_future()
+            self._queue = asyncio.Queue()
+            try:
+                ready = await asyncio.gather(*(self._spawn() for _ in range(self.workers)))
+            except BaseException as exc:
+                self._starting.set_exception(exc)
+                self._starting = None
+                raise
+            self._slots = [asyncio.create_task(self._serve(w)) for w in ready]
+            self._starting.set_result(None)
+        await asyncio.shield(self._starting)
 
-    def _replace(self, broken: ProcessPoolExecutor) -> None:
-        with self._lock:
-            if self._executor is broken:
-                log.warning("a solver worker died; replacing the pool")
-                broken.shutdown(wait=False, cancel_futures=True)
-                self._executor = self._make()
+    warm_up = start
 
-    async def run(self, fn: Callable[..., Any], *args: Any) -> Any:
-        executor = self.executor()
-        loop = asyncio.get_running_loop()
+    async def close(self) -> None:
+        for slot in self._slots:
+            slot.cancel()
+        await asyncio.gather(*self._slots, return_exceptions=True)
+        for w in list(self._live.values()):
+            w.writer.close()
+            try:
+                await asyncio.wait_for(w.process.wait(), 5)
+            except asyncio.TimeoutError:
+                w.kill()
+                await w.process.wait()
+        self._live.clear()
+        self._slots, self._starting, self._queue = [], None, None
+
+    @property
+    def alive(self) -> int:
+        return sum(1 for w in self._live.values() if w.process.returncode is None)
+
+    def _child_env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        env.update({name: str(self.blas_threads) for name in BLAS_ENV})
+        return env
+
+    async def _spawn(self) -> _Worker:
+        parent, child = socket.socketpair()
         try:
-            return await loop.run_in_executor(executor, run_checked, fn, args)
-        except BrokenProcessPool:
-            self._replace(executor)
-            raise ServiceUnavailable("a solver worker stopped unexpectedly and is being replaced; retry") from None
+            process = await asyncio.create_subprocess_exec(
+                sys.executable, "-P", "-m", "service.worker", str(child.fileno()),
+                pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
+                stdout=asyncio.subprocess.DEVNULL, env=self._child_env(),
+            )
+        finally:
+            child.close()
+        reader, writer = await asyncio.open_connection(sock=parent, limit=1 << 20)
+        worker = _Worker(process, reader, writer, process.pid)
+        try:
+            hello = await asyncio.wait_for(worker.read(), self.start_timeout)
+        except (asyncio.TimeoutError, asyncio.IncompleteReadError, ConnectionError) as exc:
+            worker.kill()
+            raise RuntimeError(f"solver worker {process.pid} did not start: {exc!r}") from None
+        assert hello[0] == "ready"
+        self._live[worker.pid] = worker
+        return worker
 
-    async def warm_up(self) -> None:
-        """Start every worker and import the solvers, so the first requests are not slow."""
-        await asyncio.gather(*(self.run(_ping) for _ in range(self.workers)))
+    # -- scheduling ------------------------------------------------------------------------
+    async def _serve(self, worker: _Worker) -> None:
+        """One slot: feed tasks to its worker one at a time; replace the worker if it dies."""
+        assert self._queue is not None
+        while True:
+            task = await self._queue.get()
+            if task.future.done():  # the caller gave up while it was queued
+                continue
+            try:
+                await self._run_on(worker, task)
+                worker.tasks_done += 1
+            except (asyncio.IncompleteReadError, ConnectionError, BrokenPipeError):
+                code = await worker.process.wait()
+                log.warning("solver worker %s died (exit %s); starting a new one", worker.pid, code)
+                self._live.pop(worker.pid, None)
+                if not task.future.done():
+                    task.future.set_exception(
+                        WorkerLost(f"the solver worker stopped unexpectedly (exit code {code}); retry")
+                    )
+                self.restarts += 1
+                worker = await self._respawn()
 
-    def close(self) -> None:
-        with self._lock:
-            if self._executor is not None:
-                self._executor.shutdown(wait=True, cancel_futures=True)
-                self._executor = None
+    async def _respawn(self) -> _Worker:
+        delay = 0.1
+        while True:
+            try:
+                return await self._spawn()
+            except RuntimeError:
+                log.exception("could not start a solver worker; retrying in %.1fs", delay)
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, 10.0)
+
+    async def _run_on(self, worker: _Worker, task: _Task) -> None:
+        worker.current = task
+        try:
+            await worker.send((id(task), task.fn, task.args))
+            while True:
+                message = await worker.read()
+                kind = message[0]
+                if kind == "progress":
+                    if task.on_progress is not None:
+                        task.on_progress(message[2])
+                    continue
+                if task.future.done():
+                    return
+                if kind == "ok":
+                    task.future.set_result(message[2])
+                else:
+                    _, _, exc, tb = message
+                    task.future.set_exception(exc if _is_expected(exc) else RemoteError(exc, tb))
+                return
+        finally:
+            worker.current = None
+
+    async def run(self, fn: Callable[..., Any], *args: Any, on_progress: Callable[[dict], None] | None = None) -> Any:
+        """Run ``fn(*args)`` in a worker and return its result (or raise its exception)."""
+        await self.start()
+        assert self._queue is not None
+        future = asyncio.get_running_loop().create_future()
+        self._queue.put_nowait(_Task(fn, args, future, on_progress))
+        return await future
+
+
+def _is_expected(exc: BaseException) -> bool:
+    from models.limits import LimitExceeded
+    from ocp.errors import DomainError
+
+    return isinstance(exc, (DomainError, LimitExceeded))

@@ -5,7 +5,7 @@ from fastapi import Request
 from ..workers import SolverPool
 
 
-def solver_pool(request: Request) -> SolverPool:
+async def solver_pool(request: Request) -> SolverPool:
     return request.app.state.pool
 
 

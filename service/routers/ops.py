@@ -7,7 +7,8 @@ from fastapi.responses import HTMLResponse
 from .. import __version__
 from ..problems import Problem
 from ..schemas import Health, Readiness
-from ..workers import SolverPool, solver_versions
+from ..calls import solver_versions
+from ..workers import SolverPool
 from . import solver_pool
 
 router = APIRouter(tags=["operations"])

@@ -1,0 +1,29 @@
+# densitrack service image: a wheel built in one stage, installed into a venv, run as non-root.
+# Build: docker build -t densitrack .      Run: docker run -p 8000:8000 densitrack
+FROM python:3.11-slim AS build
+WORKDIR /src
+RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir --upgrade pip build
+COPY pyproject.toml README.md ./
+COPY service ./service
+COPY ocp ./ocp
+COPY models ./models
+RUN /opt/venv/bin/python -m build --wheel --outdir /dist \
+ && /opt/venv/bin/pip uninstall -y build \
+ && /opt/venv/bin/pip install --no-cache-dir /dist/*.whl
+
+FROM python:3.11-slim
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    OMP_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1 \
+    DENSITRACK_HOST=0.0.0.0 \
+    DENSITRACK_PORT=8000
+COPY --from=build /opt/venv /opt/venv
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin densitrack
+USER densitrack
+WORKDIR /home/densitrack
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 CMD ["densitrack", "healthcheck"]
+CMD ["densitrack", "serve"]

@@ -1,0 +1,139 @@
+"""Shared pieces of the benchmarks: a served densitrack, a concurrent HTTP load, a table."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import platform
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}"
+
+
+@contextmanager
+def served(workers: int = 2, **env):
+    """``densitrack serve`` in a subprocess on a free port; yields the base URL."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    exe = Path(sys.executable).with_name("densitrack")
+    full_env = {**os.environ, "DENSITRACK_PORT": str(port), "DENSITRACK_WORKERS": str(workers),
+                "DENSITRACK_LOG_LEVEL": "warning", **{k: str(v) for k, v in env.items()}}
+    proc = subprocess.Popen([str(exe), "serve"], env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        else:
+            raise RuntimeError("server did not become ready")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+async def _load(url: str, method: str, path: str, body, total: int, concurrency: int):
+    latencies: list[float] = []
+    statuses: dict[int, int] = {}
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=60) as client:
+        queue = iter(range(total))
+
+        async def worker():
+            for _ in queue:
+                t0 = time.perf_counter()
+                r = await client.request(method, path, json=body)
+                latencies.append(time.perf_counter() - t0)
+                statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(worker() for _ in range(concurrency)))
+        elapsed = time.perf_counter() - t0
+    lat = np.asarray(latencies) * 1e3
+    return {
+        "requests": total,
+        "rps": total / elapsed,
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "statuses": statuses,
+    }
+
+
+def _unit_ms(text: str) -> float:
+    value, unit = float(re.match(r"[\d.]+", text).group()), re.sub(r"[\d.]+", "", text)
+    return value * {"us": 1e-3, "ms": 1.0, "s": 1e3, "m": 6e4}[unit]
+
+
+def _wrk(url: str, method: str, path: str, body, seconds: float, concurrency: int) -> dict:
+    script = tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False)
+    script.write(
+        f'wrk.method = "{method}"\n'
+        + (f"wrk.body = [==[{json.dumps(body)}]==]\n" if body is not None else "")
+        + 'wrk.headers["Content-Type"] = "application/json"\n'
+    )
+    script.close()
+    try:
+        out = subprocess.run(
+            ["wrk", "-t1", f"-c{concurrency}", f"-d{int(round(seconds))}s", "--latency", "-s", script.name, url + path],
+            capture_output=True, text=True, check=True,
+        ).stdout
+    finally:
+        os.unlink(script.name)
+    pct = dict(re.findall(r"^\s+(50|99)%\s+(\S+)", out, re.M))
+    total = int(re.search(r"(\d+) requests in", out).group(1))
+    non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    sockets = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), timeout (\d+)", out)
+    bad = (int(non2xx.group(1)) if non2xx else 0) + (sum(map(int, sockets.groups())) if sockets else 0)
+    return {
+        "requests": total,
+        "rps": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1)),
+        "p50_ms": _unit_ms(pct["50"]),
+        "p99_ms": _unit_ms(pct["99"]),
+        "statuses": {200: total - bad, **({"non-2xx": bad} if bad else {})},
+    }
+
+
+def load_generator() -> str:
+    return "wrk (1 thread)" if shutil.which("wrk") else "httpx.AsyncClient"
+
+
+def load(url: str, method: str, path: str, body=None, total: int = 2000, concurrency: int = 16,
+         seconds: float = 10.0) -> dict:
+    """Throughput and latency from ``concurrency`` keep-alive connections: ``wrk`` for
+    ``seconds`` when installed (apt-get install wrk), else ``total`` requests from httpx."""
+    if shutil.which("wrk"):
+        return _wrk(url, method, path, body, seconds, concurrency)
+    return asyncio.run(_load(url, method, path, body, total, concurrency))
+
+
+def table(headers: list[str], rows: list[list]) -> str:
+    cells = [[str(h) for h in headers]] + [[f"{c:.4g}" if isinstance(c, float) else str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
+    line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
+    return "\n".join([line(cells[0]), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, cells[1:])])
