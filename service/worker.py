@@ -39,9 +39,9 @@ def recv_exactly(sock: socket.socket, n: int) -> bytes:
     return b"".join(chunks)
 
 
-def recv_frame(sock: socket.socket):
+def recv_frame(sock: socket.socket) -> bytes:
     (size,) = HEADER.unpack(recv_exactly(sock, HEADER.size))
-    return pickle.loads(recv_exactly(sock, size))
+    return recv_exactly(sock, size)
 
 
 _channel: socket.socket | None = None
@@ -71,11 +71,13 @@ def main(fd: int) -> None:
     send_frame(sock, ("ready", os.getpid()))
     while True:
         try:
-            task_id, fn, args = recv_frame(sock)
+            frame = recv_frame(sock)
         except (EOFError, ConnectionError):
             return
-        _task = task_id
+        task_id = None
         try:
+            task_id, fn, args = pickle.loads(frame)
+            _task = task_id
             result = run_checked(fn, args)
             reply = ("ok", task_id, result)
         except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller

@@ -158,6 +158,9 @@ class SolverPool:
             try:
                 await self._run_on(worker, task)
                 worker.tasks_done += 1
+            except (pickle.PicklingError, TypeError, AttributeError) as exc:  # the call would not pickle
+                if not task.future.done():
+                    task.future.set_exception(RemoteError(exc, "(while sending the call to a worker)"))
             except (asyncio.IncompleteReadError, ConnectionError, BrokenPipeError):
                 code = await worker.process.wait()
                 log.warning("solver worker %s died (exit %s); starting a new one", worker.pid, code)
@@ -167,6 +170,14 @@ class SolverPool:
                         WorkerLost(f"the solver worker stopped unexpectedly (exit code {code}); retry")
                     )
                 self.restarts += 1
+                worker = await self._respawn()
+            except Exception as exc:  # a fault of the pool itself: fail the task, renew the worker
+                log.exception("solver pool fault on worker %s", worker.pid)
+                if not task.future.done():
+                    task.future.set_exception(exc)
+                worker.kill()
+                await worker.process.wait()
+                self._live.pop(worker.pid, None)
                 worker = await self._respawn()
 
     async def _respawn(self) -> _Worker:

@@ -1,0 +1,85 @@
+"""The solver pool: results, errors, and recovery from a worker killed mid-task."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import operator
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from ocp.errors import DomainError
+from service.workers import RemoteError, SolverPool, WorkerLost
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+def test_results_errors_and_overflow_guard():
+    async def scenario():
+        pool = SolverPool(2)
+        try:
+            assert await pool.run(operator.add, 2, 3) == 5
+            results = await asyncio.gather(*(pool.run(math.factorial, n) for n in range(20)))
+            assert results == [math.factorial(n) for n in range(20)]
+            with pytest.raises(RemoteError, match="ZeroDivisionError"):
+                await pool.run(operator.truediv, 1, 0)
+            with pytest.raises(DomainError, match="rescale"):
+                await pool.run(np.exp, np.array([1e3]))  # overflows to inf
+            with pytest.raises(RemoteError, match="pickle"):
+                await pool.run(operator.add, lambda: 0, 1)  # a lambda cannot be sent
+            assert await pool.run(operator.add, 1, 1) == 2
+            assert pool.alive == 2
+        finally:
+            await pool.close()
+
+    run(scenario())
+
+
+def test_a_worker_killed_mid_task_fails_that_task_and_is_replaced():
+    async def scenario():
+        pool = SolverPool(1)
+        try:
+            await pool.start()
+            (pid,) = pool._live
+            task = asyncio.create_task(pool.run(time.sleep, 30))
+            await asyncio.sleep(0.5)
+            os.kill(pid, signal.SIGKILL)
+            with pytest.raises(WorkerLost, match="exit code -9"):
+                await asyncio.wait_for(task, 10)
+            assert await asyncio.wait_for(pool.run(operator.mul, 6, 7), 60) == 42
+            assert pool.restarts == 1 and pool.alive == 1 and pid not in pool._live
+        finally:
+            await pool.close()
+
+    run(scenario())
+
+
+def test_workers_print_nothing_to_the_services_stdout(capfd):
+    async def scenario():
+        pool = SolverPool(1)
+        try:
+            await pool.run(os.system, "echo from-a-worker")  # a child writing to fd 1
+            await pool.run(print, "printed-in-a-worker")
+        finally:
+            await pool.close()
+
+    run(scenario())
+    out = capfd.readouterr().out
+    assert "from-a-worker" not in out and "printed-in-a-worker" not in out
+
+
+def test_blas_threads_are_bounded_in_workers():
+    async def scenario():
+        pool = SolverPool(1, blas_threads=1)
+        try:
+            return await pool.run(os.getenv, "OPENBLAS_NUM_THREADS")
+        finally:
+            await pool.close()
+
+    assert run(scenario()) == "1"
