@@ -50,7 +50,8 @@ def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 60.0) -> Non
 
 def start_server(command: list[str], env: dict | None = None, cwd: str | None = None, **popen):
     port = free_port()
-    full_env = {**os.environ, **(env or {}), "DENSITRACK_PORT": str(port), "DENSITRACK_WORKERS": "2"}
+    full_env = {**os.environ, **(env or {}), "DENSITRACK_WORKERS": "2"}
+    command = [*command, "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(
         command, env=full_env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **popen
     )

@@ -129,3 +129,41 @@ def test_discrete_map_and_its_displacement_interpolation(client):
     w_s = np.sqrt(ot.emd2(np.full(40, 1 / 40), np.full(40, 1 / 40), ot.dist(x, xs)))
     np.testing.assert_allclose(out["path"][1]["distance_from_source"], w_s, rtol=1e-9)
     np.testing.assert_allclose(out["path"][1]["distance_to_target"], (1 - s) * w, rtol=1e-9)
+
+
+# ---- properties of the discrete distance (hypothesis, against the service's ocp layer) -----
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+from ocp.discrete import Empirical  # noqa: E402
+from ocp.distances import wasserstein  # noqa: E402
+
+
+@st.composite
+def clouds(draw, d):
+    n = draw(st.integers(1, 12))
+    pts = draw(arrays(float, (n, d), elements=st.floats(-10, 10)))
+    w = draw(arrays(float, n, elements=st.floats(0.01, 1.0)))
+    return Empirical.from_masses(pts, w)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.data())
+def test_discrete_w2_is_a_metric(data):
+    d = data.draw(st.integers(1, 3))
+    a, b, c = (data.draw(clouds(d)) for _ in range(3))
+    ab, ba = wasserstein(a, b).distance, wasserstein(b, a).distance
+    np.testing.assert_allclose(ab, ba, rtol=1e-9, atol=1e-9)
+    assert wasserstein(a, a).distance < 1e-6
+    assert wasserstein(a, c).distance <= ab + wasserstein(b, c).distance + 1e-7
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_translating_samples_moves_w2_by_exactly_the_shift(data):
+    d = data.draw(st.integers(1, 3))
+    a = data.draw(clouds(d))
+    shift = data.draw(arrays(float, d, elements=st.floats(-5, 5)))
+    moved = Empirical(a.points + shift, a.weights)
+    np.testing.assert_allclose(wasserstein(a, moved).squared_distance, shift @ shift, rtol=1e-7, atol=1e-9)
