@@ -19,6 +19,7 @@ class Limits:
     max_grid_cells: int = 262_144
     max_horizons: int = 1000
     max_path_steps: int = 1000
+    max_steering_steps: int = 512
 
 
 class LimitExceeded(Exception):

@@ -9,6 +9,7 @@ from __future__ import annotations
 from enum import Enum
 from typing import Annotated, Optional
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ocp.refinement import OutputMap as OcpOutputMap
@@ -115,3 +116,92 @@ class RefineRequest(_Problem):
                 f"{self.prediction.dim}-dimensional"
             )
         return self
+
+
+class StochasticSystem(_Problem):
+    """``x_{k+1} = A x_k + B u_k + D w_k`` with ``w_k ~ N(0, I)``; ``D`` n×p, default no noise."""
+
+    A: Matrix
+    B: Matrix
+    D: Optional[Matrix] = None
+
+    @model_validator(mode="after")
+    def _shapes(self):
+        n = len(self.A)
+        if len(self.A[0]) != n:
+            raise ValueError(f"A must be square, got {n}×{len(self.A[0])}")
+        if len(self.B) != n:
+            raise ValueError(f"B has {len(self.B)} rows but A is {n}×{n}")
+        if self.D is not None and len(self.D) != n:
+            raise ValueError(f"D has {len(self.D)} rows but A is {n}×{n}")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return len(self.A)
+
+    def to_ocp(self):
+        from ocp.covariance_steering import StochasticSystem as Ocp
+
+        A, B = as_array(self.A), as_array(self.B)
+        D = as_array(self.D) if self.D is not None else np.zeros((A.shape[0], 1))
+        return Ocp(A, B, D)
+
+
+class TerminalCondition(str, Enum):
+    """``exact``: x_N ~ N(μ_f, Σ_f); ``bounded``: μ_N = μ_f and Σ_N ⪯ Σ_f."""
+
+    exact = "exact"
+    bounded = "bounded"
+
+
+class CovarianceSteeringRequest(_Problem):
+    system: Optional[StochasticSystem] = Field(None, description="one system for every step")
+    systems: Optional[
+        Annotated[list[StochasticSystem], Field(min_length=1), _cap_length("max_steering_steps", "number of systems")]
+    ] = Field(None, description="one system per step (LTV); instead of system")
+    steps: Annotated[int, Field(strict=True, ge=1, description="horizon N")]
+    initial: Gaussian
+    target: Gaussian
+    terminal: TerminalCondition = TerminalCondition.exact
+    control_weight: Optional[Matrix] = Field(None, description="R, m×m positive definite; default I")
+    state_weight: Optional[Matrix] = Field(None, description="Q, n×n positive semidefinite; default none")
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        from . import limits
+
+        limits.check("max_steering_steps", self.steps, "number of steps")
+        if (self.system is None) == (self.systems is None):
+            raise ValueError("give either system (one for all steps) or systems (one per step)")
+        systems = self.systems or [self.system]
+        if self.systems is not None and len(self.systems) != self.steps:
+            raise ValueError(f"systems: {len(self.systems)} systems for {self.steps} steps")
+        n, m = systems[0].dim, len(systems[0].B[0])
+        p = len(systems[0].D[0]) if systems[0].D is not None else None
+        for i, s in enumerate(systems):
+            if s.dim != n or len(s.B[0]) != m or (len(s.D[0]) if s.D is not None else None) != p:
+                raise ValueError(f"systems[{i}] has other dimensions than systems[0]")
+        for name in ("initial", "target"):
+            if getattr(self, name).dim != n:
+                raise ValueError(f"{name} is {getattr(self, name).dim}-dimensional but the state is {n}-dimensional")
+        for name, size in (("control_weight", m), ("state_weight", n)):
+            W = getattr(self, name)
+            if W is not None and (len(W) != size or len(W[0]) != size):
+                raise ValueError(f"{name} must be {size}×{size}")
+            if W is not None:
+                M = as_array(W)
+                if np.max(np.abs(M - M.T)) > 1e-9 * max(np.max(np.abs(M)), 1e-300):
+                    raise ValueError(f"{name} must be symmetric")
+        return self
+
+    def to_ocp(self):
+        from ocp.covariance_steering import CovarianceSteeringProblem
+
+        systems = [s.to_ocp() for s in self.systems] if self.systems else [self.system.to_ocp()] * self.steps
+        g0, gf = self.initial.to_ocp(), self.target.to_ocp()
+        sym = lambda W: None if W is None else 0.5 * (as_array(W) + as_array(W).T)  # noqa: E731
+        return CovarianceSteeringProblem(
+            tuple(systems), g0.mean, g0.cov, gf.mean, gf.cov, self.terminal.value,
+            sym(self.control_weight), sym(self.state_weight),
+        )

@@ -10,7 +10,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-import ocp.distances  # noqa: F401  (imported once per worker, before it reports ready)
+import ocp.covariance_steering  # noqa: F401  (imported once per worker, before it reports ready)
+import ocp.distances  # noqa: F401
 import ocp.feedback  # noqa: F401
 import ocp.refinement  # noqa: F401
 from ocp.errors import DomainError

@@ -83,3 +83,26 @@ REFINE = {
         },
     ),
 }
+
+COVARIANCE_STEERING = {
+    "double_integrator": Example(
+        summary="Steer a noisy double integrator to a tighter Gaussian in 20 steps",
+        value={
+            "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]], "D": [[0.01, 0.0], [0.0, 0.01]]},
+            "steps": 20,
+            "initial": {"mean": [1.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+            "target": {"mean": [0.0, 0.0], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+            "terminal": "exact",
+        },
+    ),
+    "bounded": Example(
+        summary="Terminal covariance bounded by Σ_f",
+        value={
+            "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]]},
+            "steps": 10,
+            "initial": {"mean": [1.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+            "target": {"mean": [0.0, 0.0], "cov": [[0.2, 0.0], [0.0, 0.2]]},
+            "terminal": "bounded",
+        },
+    ),
+}

@@ -188,3 +188,41 @@ class Readiness(BaseModel):
     version: str
     workers: int
     solvers: dict[str, str] = Field(description="versions of the numerical back ends in the workers")
+
+
+class SolverReport(BaseModel):
+    name: str
+    status: str
+    iterations: int
+    seconds: float = Field(description="solve time, after any build")
+    build_seconds: Optional[float] = Field(None, description="time to build the symbolic problem (0 when cached)")
+    cached: Optional[bool] = Field(None, description="the built problem came from this worker's cache")
+    passes: Optional[int] = Field(None, description="NLP solves (a bounded terminal may first try exact)")
+    mean: Optional["SolverReport"] = Field(None, description="the mean part's QP solver")
+
+
+class CovarianceSteeringResponse(BaseModel):
+    gains: list[Matrix] = Field(description="K_k, N × (m×n): u_k = gains[k] @ (x_k − means[k]) + feedforward[k]")
+    feedforward: list[Vector] = Field(description="v_k, N × m")
+    means: list[Vector] = Field(description="μ_k, N+1 × n")
+    covariances: list[Matrix] = Field(description="Σ_k, N+1 × (n×n), propagated exactly with the returned gains")
+    cost: float = Field(description="Σ_k E[u_kᵀ R u_k + x_kᵀ Q x_k]")
+    mean_cost: float
+    covariance_cost: float
+    status: str
+    converged: bool
+    solver: SolverReport
+
+    @classmethod
+    def of(cls, r) -> "CovarianceSteeringResponse":
+        c, m = r.covariance, r.mean
+        return cls(
+            gains=_l(r.gains), feedforward=_l(r.feedforward), means=_l(r.means), covariances=_l(r.covariances),
+            cost=r.cost, mean_cost=r.mean_cost, covariance_cost=r.covariance_cost, status=r.status,
+            converged=r.converged,
+            solver=SolverReport(
+                name="ipopt", status=c.status, iterations=c.iterations, seconds=c.seconds,
+                build_seconds=c.build_seconds, cached=c.cached, passes=c.passes,
+                mean=SolverReport(name="osqp", status=m.status, iterations=m.iterations, seconds=m.seconds),
+            ),
+        )

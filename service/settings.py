@@ -49,6 +49,10 @@ class Settings(BaseSettings):
     max_grid_cells: int = Field(262_144, ge=1, description="Most cells in one grid.")
     max_horizons: int = Field(1000, ge=1, description="Most targets/systems in one density-feedback request.")
     max_path_steps: int = Field(1000, ge=1, description="Most synthetic times s in one path.")
+    max_steering_steps: int = Field(512, ge=1, description="Longest covariance-steering horizon N.")
+    solver_time_limit: float = Field(
+        60.0, gt=0, description="Wall-time limit of one IPOPT solve, seconds (then the best iterate, with its status)."
+    )
     log_level: str = Field("info", description="Log level of the service (debug, info, warning, error).")
 
     @property
@@ -59,4 +63,5 @@ class Settings(BaseSettings):
             max_grid_cells=self.max_grid_cells,
             max_horizons=self.max_horizons,
             max_path_steps=self.max_path_steps,
+            max_steering_steps=self.max_steering_steps,
         )

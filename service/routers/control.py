@@ -2,13 +2,14 @@
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Depends
+from fastapi import APIRouter, Body, Depends, Request
 
-from models.problems import DensityFeedbackRequest
+from models.problems import CovarianceSteeringRequest, DensityFeedbackRequest
+from ocp.covariance_steering import steer
 from ocp.feedback import density_feedback as solve_density_feedback
 
 from .. import examples
-from ..schemas import DensityFeedbackResponse, FeedbackHorizonResult
+from ..schemas import CovarianceSteeringResponse, DensityFeedbackResponse, FeedbackHorizonResult
 from ..workers import SolverPool
 from . import ERRORS, solver_pool
 
@@ -29,3 +30,16 @@ async def density_feedback(
         body.objective.value,
     )
     return DensityFeedbackResponse(horizons=[FeedbackHorizonResult.of(h) for h in horizons])
+
+
+@router.post("/covariance-steering", summary="Multi-step covariance steering (CasADi/IPOPT, OSQP)")
+async def covariance_steering(
+    body: Annotated[CovarianceSteeringRequest, Body(openapi_examples=examples.COVARIANCE_STEERING)],
+    request: Request,
+    pool: SolverPool = Depends(solver_pool),
+) -> CovarianceSteeringResponse:
+    """Minimum expected control effort from N(μ0, Σ0) to N(μf, Σf) in N steps of
+    ``x⁺ = A x + B u + D w``, with ``u_k = K_k (x_k − μ_k) + v_k``: the mean by a QP (OSQP), the
+    covariance by an NLP in Cholesky factors (IPOPT). Non-convergence is reported in ``status``."""
+    result = await pool.run(steer, body.to_ocp(), request.app.state.settings.solver_time_limit)
+    return CovarianceSteeringResponse.of(result)

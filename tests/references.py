@@ -1,0 +1,71 @@
+"""Independent references used by tests and benchmarks (never by the service)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.linalg import expm
+
+
+def spring_chain(masses: int, dt: float = 0.1, stiffness: float = 1.0, damping: float = 0.1):
+    """A chain of unit masses coupled by springs (fixed ends), force on every mass, ZOH at dt.
+
+    State (positions, velocities), n = 2·masses, m = masses."""
+    n = 2 * masses
+    lap = 2 * np.eye(masses) - np.eye(masses, k=1) - np.eye(masses, k=-1)
+    Ac = np.zeros((n, n))
+    Ac[:masses, masses:] = np.eye(masses)
+    Ac[masses:, :masses] = -stiffness * lap
+    Ac[masses:, masses:] = -damping * np.eye(masses)
+    Bc = np.vstack([np.zeros((masses, masses)), np.eye(masses)])
+    M = expm(np.block([[Ac, Bc], [np.zeros((masses, n + masses))]]) * dt)
+    return M[:n, :n], M[:n, n:]
+
+
+def random_stable(rng: np.random.Generator, n: int, m: int, radius: float = 0.95):
+    A = rng.normal(size=(n, n))
+    A *= radius / max(abs(np.linalg.eigvals(A)))
+    return A, rng.normal(size=(n, m))
+
+
+def covariance_sdp(problem, accuracy: float = 1e-10):
+    """The lossless convex relaxation (Liu, Rapakoulias & Tsiotras 2022), by cvxpy + Clarabel.
+
+    Variables Σ_k, U_k = K_k Σ_k, Y_k ⪰ U_k Σ_k⁻¹ U_kᵀ (as [[Σ, Uᵀ], [U, Y]] ⪰ 0);
+    Σ_{k+1} = AΣAᵀ + BUAᵀ + AUᵀBᵀ + BYBᵀ + DDᵀ; cost Σ tr(R Y_k) + tr(Q Σ_k).
+    Returns (covariance cost, gains K_k = U_k Σ_k⁻¹, solver seconds, status)."""
+    import cvxpy as cp
+
+    N, n, m = problem.steps, problem.n, problem.m
+    S = [cp.Variable((n, n), symmetric=True) for _ in range(N + 1)]
+    U = [cp.Variable((m, n)) for _ in range(N)]
+    Y = [cp.Variable((m, m), symmetric=True) for _ in range(N)]
+    def sym_eq(E):  # a symmetric equality, once per entry: n² rows would be rank deficient
+        return [cp.diag(E) == 0, cp.upper_tri(E) == 0]
+
+    cons = sym_eq(S[0] - problem.initial_cov)
+    cost = 0
+    for k, s in enumerate(problem.systems):
+        cons.append(cp.bmat([[S[k], U[k].T], [U[k], Y[k]]]) >> 0)
+        cons += sym_eq(S[k + 1] - (s.A @ S[k] @ s.A.T + s.B @ U[k] @ s.A.T + s.A @ U[k].T @ s.B.T + s.B @ Y[k] @ s.B.T + s.D @ s.D.T))
+        cost += cp.trace(problem.R @ Y[k])
+        if problem.state_weight is not None:
+            cost += cp.trace(problem.state_weight @ S[k])
+    if problem.terminal == "exact":
+        cons += sym_eq(S[N] - problem.target_cov)
+    else:
+        cons.append(problem.target_cov - S[N] >> 0)
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    t0 = time.perf_counter()
+    tolerances = (accuracy, 100 * accuracy)  # relax once if Clarabel stalls
+    for tol in tolerances:
+        try:
+            prob.solve(solver=cp.CLARABEL, tol_gap_abs=tol, tol_gap_rel=tol, tol_feas=tol, max_iter=400)
+            break
+        except cp.error.SolverError:
+            if tol == tolerances[-1]:
+                raise
+    seconds = time.perf_counter() - t0
+    gains = [U[k].value @ np.linalg.inv(S[k].value) for k in range(N)]
+    return float(prob.value), np.stack(gains), seconds, prob.status, prob.solver_stats.solve_time

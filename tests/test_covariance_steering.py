@@ -1,0 +1,260 @@
+"""Covariance steering against the SDP relaxation, the exact KKT of the mean QP, the paper's
+one-step closed form, exact propagation and a Monte-Carlo of the returned policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import ot.gaussian as potg
+import pytest
+
+from ocp.covariance_steering import (
+    CovarianceSteeringProblem,
+    StochasticSystem,
+    mean_qp,
+    solve_covariance,
+    solve_mean,
+)
+
+from .factories import gaussian_json, rng, spd
+from .references import covariance_sdp, random_stable, spring_chain
+
+
+def chain_problem(masses, N, terminal, target_cov=None, seed=0, noise=0.05):
+    A, B = spring_chain(masses)
+    n = A.shape[0]
+    r = rng(seed)
+    S0 = spd(r, n, floor=1.0)
+    Sf = 0.5 * np.eye(n) if target_cov is None else target_cov
+    systems = tuple(StochasticSystem(A, B, noise * np.eye(n)) for _ in range(N))
+    return CovarianceSteeringProblem(systems, r.normal(size=n), S0, np.zeros(n), Sf, terminal)
+
+
+def assert_matches_sdp(problem):
+    """Cost within 1e-6 relative; gains within 1e-4 relative to their scale max(1, max|K|); and
+    the IPOPT solution certified by its own duality gap (an independent Riccati pass).
+
+    The gains tolerance is what the reference can resolve: Clarabel's gains K = U Σ⁻¹ at its
+    1e-10 tolerance miss Σ_f by up to 1e-6 and differ from ours by ~3e-5·max|K| on random
+    systems (gains up to ~8); tightening it to 1e-11 brings them to ours within 5e-8·max|K|
+    where it still converges. Ours reach Σ_f to 1e-12."""
+    sdp_cost, sdp_gains, _, status, _ = covariance_sdp(problem)
+    assert status == "optimal", status
+    sol = solve_covariance(problem)
+    assert sol.success, sol.status
+    np.testing.assert_allclose(sol.cost, sdp_cost, rtol=1e-6)
+    np.testing.assert_allclose(sol.gains, sdp_gains, rtol=0, atol=1e-4 * max(1.0, float(np.abs(sdp_gains).max())))
+    assert sol.certified and abs(sol.duality_gap) < 1e-9
+    return sol
+
+
+FAST = [(1, 10), (1, 20), (1, 40), (2, 10), (2, 20)]
+SLOW = [(2, 40), (4, 10), (4, 20), (4, 40)]  # n = 2·masses: 2, 4, 8
+
+
+@pytest.mark.parametrize("terminal", ["exact", "bounded"])
+@pytest.mark.parametrize("masses,N", FAST + [pytest.param(*c, marks=pytest.mark.slow) for c in SLOW])
+def test_spring_chains_match_the_sdp_relaxation(masses, N, terminal):
+    sol = assert_matches_sdp(chain_problem(masses, N, terminal, seed=masses * 100 + N))
+    Sf = 0.5 * np.eye(2 * masses)
+    if terminal == "exact":
+        np.testing.assert_allclose(sol.covariances[-1], Sf, atol=1e-8)
+    else:
+        assert np.linalg.eigvalsh(Sf - sol.covariances[-1]).min() > -1e-9
+
+
+def test_bounded_target_active_in_some_directions_only_matches_the_sdp():
+    problem = chain_problem(2, 20, "bounded", target_cov=np.diag([0.3, 0.4, 30.0, 50.0]), seed=3)
+    sol = assert_matches_sdp(problem)
+    gap = np.linalg.eigvalsh(problem.target_cov - sol.covariances[-1])
+    assert gap.min() > -1e-9 and gap.max() > 1.0  # PSD, and inactive in some direction
+    assert sol.passes == 2
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_stable_systems_match_the_sdp(seed):
+    r = rng(seed)
+    n, m, N = 3, 2, 12
+    A, B = random_stable(r, n, m)
+    D = 0.1 * r.normal(size=(n, 2))
+    Sf = spd(r, n, floor=0.5)
+    systems = tuple(StochasticSystem(A, B, D) for _ in range(N))
+    problem = CovarianceSteeringProblem(
+        systems, r.normal(size=n), spd(r, n, floor=0.5), r.normal(size=n), Sf, "exact",
+        control_weight=spd(r, m, floor=0.5), state_weight=0.1 * spd(r, n),
+    )
+    assert_matches_sdp(problem)
+
+
+def test_time_varying_systems_match_the_sdp():
+    r = rng(9)
+    n, m, N = 3, 1, 15
+    systems = tuple(StochasticSystem(*random_stable(r, n, m, radius=1.05), 0.05 * np.eye(n)) for _ in range(N))
+    problem = CovarianceSteeringProblem(systems, np.zeros(n), np.eye(n), np.ones(n), 0.3 * np.eye(n), "exact")
+    assert_matches_sdp(problem)
+
+
+def test_mean_qp_matches_the_exact_kkt_solution():
+    r = rng(4)
+    n, m, N = 4, 2, 15
+    systems = tuple(StochasticSystem(*random_stable(r, n, m, radius=1.1), np.zeros((n, 1))) for _ in range(N))
+    problem = CovarianceSteeringProblem(
+        systems, r.normal(size=n), np.eye(n), r.normal(size=n), np.eye(n), "exact",
+        control_weight=spd(r, m), state_weight=spd(r, n),
+    )
+    P, E, e = mean_qp(problem)
+    P, E = P.toarray(), E.toarray()
+    kkt = np.block([[2 * P, E.T], [E, np.zeros((E.shape[0], E.shape[0]))]])
+    z = np.linalg.solve(kkt, np.concatenate([np.zeros(P.shape[0]), e]))[: P.shape[0]]
+    sol = solve_mean(problem)
+    assert sol.status == "solved"
+    blocks = z.reshape(N, m + n)
+    np.testing.assert_allclose(sol.feedforward, blocks[:, :m], atol=1e-8)
+    np.testing.assert_allclose(sol.means[1:], blocks[:, m:], atol=1e-8)
+    np.testing.assert_allclose(sol.means[-1], problem.target_mean, atol=1e-9)
+    mu0, Q = problem.initial_mean, problem.state_weight
+    np.testing.assert_allclose(sol.cost, z @ P @ z + mu0 @ Q @ mu0, rtol=1e-9)  # k = 0 term is constant
+
+
+def steer_http(client, body):
+    r = client.post("/v1/control/covariance-steering", json=body)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_http_policy_propagates_exactly_and_survives_monte_carlo(client):
+    A, B = spring_chain(2)
+    n, N = 4, 20
+    D = 0.05 * np.eye(n)
+    r = rng(21)
+    mu0, S0, muf, Sf = r.normal(size=n), spd(r, n, floor=1.0), np.zeros(n), 0.3 * np.eye(n)
+    out = steer_http(
+        client,
+        {
+            "system": {"A": A.tolist(), "B": B.tolist(), "D": D.tolist()},
+            "steps": N,
+            "initial": gaussian_json(mu0, S0, kind=False),
+            "target": gaussian_json(muf, Sf, kind=False),
+            "terminal": "exact",
+        },
+    )
+    assert out["converged"] and out["status"] == "solved"
+    K, v = np.asarray(out["gains"]), np.asarray(out["feedforward"])
+    # exact propagation with the returned gains, recomputed here
+    S, mu = S0, mu0
+    for k in range(N):
+        M = A + B @ K[k]
+        S, mu = M @ S @ M.T + D @ D.T, A @ mu + B @ v[k]
+    np.testing.assert_allclose(S, Sf, atol=1e-8)
+    np.testing.assert_allclose(mu, muf, atol=1e-8)
+    np.testing.assert_allclose(out["covariances"][-1], Sf, atol=1e-8)
+    # the reported cost is the expected control effort Σ E[uᵀu] of the policy
+    covs, means = np.asarray(out["covariances"]), np.asarray(out["means"])
+    effort = sum(np.trace(K[k] @ covs[k] @ K[k].T) + v[k] @ v[k] for k in range(N))
+    np.testing.assert_allclose(out["cost"], effort, rtol=1e-9)
+    # Monte-Carlo of the closed loop with noise: 20 000 samples land on N(μf, Σf)
+    samples = 20_000
+    x = r.multivariate_normal(mu0, S0, size=samples)
+    energy = np.zeros(samples)
+    for k in range(N):
+        u = (x - means[k]) @ K[k].T + v[k]
+        energy += (u**2).sum(1)
+        x = x @ A.T + u @ B.T + r.normal(size=(samples, n)) @ D.T
+    se_mean = np.sqrt(np.diag(Sf) / samples)
+    np.testing.assert_array_less(np.abs(x.mean(0) - muf), 5 * se_mean)
+    se_cov = np.sqrt((np.outer(np.diag(Sf), np.diag(Sf)) + Sf**2) / samples)
+    np.testing.assert_array_less(np.abs(np.cov(x.T) - Sf), 5 * se_cov)
+    assert abs(energy.mean() - out["cost"]) < 5 * energy.std() / np.sqrt(samples)
+
+
+def test_bounded_terminal_over_http_stays_below_the_bound(client):
+    out = steer_http(
+        client,
+        {
+            "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]], "D": [[0.02, 0.0], [0.0, 0.02]]},
+            "steps": 15,
+            "initial": {"mean": [1.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+            "target": {"mean": [0.0, 0.0], "cov": [[0.2, 0.0], [0.0, 5.0]]},
+            "terminal": "bounded",
+        },
+    )
+    SN = np.asarray(out["covariances"][-1])
+    assert np.linalg.eigvalsh(np.diag([0.2, 5.0]) - SN).min() > -1e-9
+    np.testing.assert_allclose(out["means"][-1], [0.0, 0.0], atol=1e-9)
+
+
+def test_one_step_with_r_equal_btb_is_the_papers_closed_form(client):
+    """N = 1, A = I, square full-rank B, R = BᵀB, no noise: E[uᵀRu] = E‖x₁ − x₀‖², so the
+    closed loop must be the Brenier map Γ of /v1/control/density-feedback."""
+    r = rng(31)
+    n = 3
+    B = r.normal(size=(n, n)) + 2 * np.eye(n)
+    mu0, S0, mu1, S1 = r.normal(size=n), spd(r, n), r.normal(size=n), spd(r, n)
+    out = steer_http(
+        client,
+        {
+            "system": {"A": np.eye(n).tolist(), "B": B.tolist()},
+            "steps": 1,
+            "initial": gaussian_json(mu0, S0, kind=False),
+            "target": gaussian_json(mu1, S1, kind=False),
+            "control_weight": (B.T @ B).tolist(),
+        },
+    )
+    fb = client.post(
+        "/v1/control/density-feedback",
+        json={"systems": [{"A": np.eye(n).tolist(), "B": B.tolist()}],
+              "targets": [gaussian_json(mu0, S0, kind=False), gaussian_json(mu1, S1, kind=False)]},
+    ).json()["horizons"][0]
+    K = np.asarray(out["gains"][0])
+    np.testing.assert_allclose(np.eye(n) + B @ K, np.asarray(fb["transport_map"]["matrix"]), atol=1e-6)
+    gamma, _ = potg.bures_wasserstein_mapping(mu0, mu1, S0, S1)
+    np.testing.assert_allclose(np.eye(n) + B @ K, gamma, atol=1e-6)
+    # u = K(x − μ0) + v equals the feedback's Kx + κ
+    np.testing.assert_allclose(np.asarray(out["feedforward"][0]) - K @ mu0, fb["feedforward"], atol=1e-6)
+    np.testing.assert_allclose(out["cost"], potg.bures_wasserstein_distance(mu0, mu1, S0, S1) ** 2, rtol=1e-6)
+
+
+def test_the_nlp_is_built_once_per_structure(client):
+    body = {
+        "system": {"A": [[1.0, 0.2], [0.0, 1.0]], "B": [[0.0], [0.2]]},
+        "steps": 7,
+        "initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+        "target": {"mean": [1.0, 0.0], "cov": [[0.5, 0.0], [0.0, 0.5]]},
+    }
+    steer_http(client, body)  # either worker may take it; after a few calls both have it
+    for _ in range(3):
+        steer_http(client, body)
+    body["target"]["mean"] = [2.0, 0.5]  # other data, same structure
+    out = [steer_http(client, body)["solver"] for _ in range(2)]
+    assert all(s["cached"] and s["build_seconds"] == 0 for s in out)
+
+
+G2 = {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}
+DI = {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.0], [0.1]]}
+
+
+@pytest.mark.parametrize(
+    "change,status,words",
+    [
+        ({"system": {"A": [[1.0, 0.0], [0.0, 1.0]], "B": [[1.0], [0.0]]}}, 422, ["not controllable", "rank 1"]),
+        ({"control_weight": [[0.0]]}, 422, ["positive definite"]),
+        ({"control_weight": [[1.0, 0.0], [0.0, 1.0]]}, 422, ["1×1"]),
+        ({"state_weight": [[1.0, 0.0], [0.0, -1.0]]}, 422, ["positive semidefinite"]),
+        ({"steps": 0}, 422, ["steps"]),
+        ({"steps": 100000}, 413, ["max_steering_steps"]),
+        ({"system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.0, 1.0]]}}, 422, ["B has 1 rows"]),
+        ({"initial": {"mean": [0.0], "cov": [[1.0]]}}, 422, ["initial"]),
+        ({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 0.0]]}}, 422, ["positive definite"]),
+        ({"system": {**DI, "D": [[1.0, 0.0], [0.0, 1.0]]}, "target": {"mean": [0, 0], "cov": [[0.5, 0], [0, 0.5]]}}, 422, ["noise of the last step"]),
+        ({"systems": [DI, DI]}, 422, ["either system"]),
+        ({"terminal": "loose"}, 422, ["terminal"]),
+    ],
+)
+def test_bad_steering_requests_are_refused_with_reasons(client, change, status, words):
+    body = {"system": DI, "steps": 5, "initial": G2, "target": G2, **change}
+    if "systems" in change:
+        body["system"] = DI
+    r = client.post("/v1/control/covariance-steering", json=body)
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    for w in words:
+        assert w in r.text, r.text
