@@ -190,7 +190,7 @@ def solve_mean(problem: CovarianceSteeringProblem) -> MeanSolution:
         P=sp.triu(P, format="csc"), q=np.zeros(P.shape[0]), A=E, l=e, u=e,
         eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=100_000, verbose=False,
     )
-    res = solver.solve()
+    res = solver.solve(raise_error=False)  # the status is reported, not raised
     seconds = time.perf_counter() - t0
     z = np.asarray(res.x, dtype=float)
     blocks = z.reshape(N, m + n)
@@ -226,9 +226,14 @@ def _tril_entries(M, n: int):
     return ca.vertcat(*[M[i, j] for j in range(n) for i in range(j, n)])
 
 
+def _tril_index(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the lower triangle in column-major order, as ``_tril_entries`` lists it."""
+    cols, rows = np.triu_indices(n)
+    return rows, cols
+
+
 def _tril_np(M: np.ndarray) -> np.ndarray:
-    n = M.shape[0]
-    return np.array([M[i, j] for j in range(n) for i in range(j, n)])
+    return M[_tril_index(M.shape[0])]
 
 
 @dataclass(frozen=True)
@@ -526,11 +531,7 @@ def _cost(problem: CovarianceSteeringProblem, gains: np.ndarray) -> float:
 
 def _tril_from_np(vec: np.ndarray, n: int) -> np.ndarray:
     out = np.zeros((n, n))
-    idx = 0
-    for j in range(n):
-        for i in range(j, n):
-            out[i, j] = vec[idx]
-            idx += 1
+    out[_tril_index(n)] = vec
     return out
 
 
