@@ -3,10 +3,11 @@
     python bench/covariance_steering.py [--sizes 2x10,4x20,8x40,8x80] [--big 16x128] [--no-sdp-above 80]
 
 One table from one run: per case (spring-coupled masses, n = 2·masses, m = masses, noise
-D = 0.05 I) the n, N, terminal; IPOPT's build seconds (first call; repeats are cached),
-solve seconds of a repeat call (after build), iterations and NLP passes; the SDP's solver
-seconds and the relative cost difference. Goals on 2 cores: n = 8, N = 80 solved in ≤ 0.5 s
-and ≥ 5× faster than the SDP; n = 16, N = 128 solves.
+D = 0.05 I) the n, N, terminal; for method ``ipopt`` the build seconds (first call; repeats
+are cached), the solve seconds of a repeat call, iterations and NLP passes; for method
+``dual`` (Newton on the dual, no build) its seconds; the SDP relaxation's solver seconds
+(cvxpy + Clarabel) and each method's relative cost difference to it. Goals on 2 cores:
+n = 8, N = 80 solved in ≤ 0.5 s and ≥ 5× faster than the SDP; n = 16, N = 128 solves.
 """
 
 from __future__ import annotations
@@ -53,18 +54,22 @@ def main() -> None:
             first = solve_covariance(pr, time_limit=600)
             first_wall = time.perf_counter() - t0
             again = solve_covariance(pr, time_limit=600)
-            sdp_s, diff = "—", "—"
+            dual = solve_covariance(pr, time_limit=600, method="dual")
+            sdp_s, diff, diff_dual = "—", "—", "—"
             if with_sdp:
                 sdp_cost, _, _, status, solver_s = covariance_sdp(pr)
                 sdp_s = solver_s
                 diff = abs(again.cost - sdp_cost) / sdp_cost
+                diff_dual = abs(dual.cost - sdp_cost) / sdp_cost
             rows.append([n, N, terminal, first.build_seconds, first_wall, again.seconds, again.iterations,
-                         again.passes, again.status, "yes" if again.certified else "no", sdp_s,
-                         (sdp_s / again.seconds) if with_sdp else "—", diff])
+                         again.passes, "yes" if again.certified else "no", dual.seconds,
+                         "yes" if dual.certified else "no", sdp_s,
+                         (sdp_s / again.seconds) if with_sdp else "—",
+                         (sdp_s / dual.seconds) if with_sdp else "—", diff, diff_dual])
             print(" ".join(map(str, rows[-1])), flush=True)
     print()
-    print(table(["n", "N", "terminal", "build s", "first call s", "solve s (cached)", "IPOPT iters", "passes",
-                 "status", "certified", "SDP solver s", "SDP s / solve s", "|Δcost|/cost"], rows))
+    print(table(["n", "N", "terminal", "ipopt build s", "ipopt first call s", "ipopt solve s", "iters", "passes",
+                 "certified", "dual s", "certified", "SDP s", "SDP/ipopt", "SDP/dual", "ipopt Δcost", "dual Δcost"], rows))
 
 
 if __name__ == "__main__":

@@ -155,6 +155,14 @@ class TerminalCondition(str, Enum):
     bounded = "bounded"
 
 
+class SteeringMethod(str, Enum):
+    """``ipopt``: the Cholesky-factor NLP by IPOPT (certified by the dual); ``dual``: Newton
+    ascent on the dual of the convex relaxation (faster, no symbolic build)."""
+
+    ipopt = "ipopt"
+    dual = "dual"
+
+
 class CovarianceSteeringRequest(_Problem):
     system: Optional[StochasticSystem] = Field(None, description="one system for every step")
     systems: Optional[
@@ -166,6 +174,7 @@ class CovarianceSteeringRequest(_Problem):
     terminal: TerminalCondition = TerminalCondition.exact
     control_weight: Optional[Matrix] = Field(None, description="R, m×m positive definite; default I")
     state_weight: Optional[Matrix] = Field(None, description="Q, n×n positive semidefinite; default none")
+    method: SteeringMethod = SteeringMethod.ipopt
 
     @model_validator(mode="after")
     def _consistent(self):

@@ -312,6 +312,7 @@ class CovarianceSolution:
     passes: int = 1  # a bounded terminal may take an exact pass and a slack pass
     duality_gap: float | None = None  # (cost − dual bound)/cost at IPOPT's multiplier; None: not dual feasible
     certified: bool = False  # the gap certifies a global optimum
+    solver: str = "ipopt"
 
 
 def _propagated_factors(problem: CovarianceSteeringProblem, gains) -> tuple[list[np.ndarray], np.ndarray]:
@@ -419,54 +420,109 @@ def duality_gap(problem: CovarianceSteeringProblem, cost: float, Lam: np.ndarray
     return (cost - value) / max(abs(cost), 1e-300)
 
 
-def _dual_ascent(problem: CovarianceSteeringProblem, iterations: int = 100) -> np.ndarray:
-    """Maximise the concave dual g(Λ) by Newton steps with a finite-difference Hessian,
-    backtracking to stay in its domain; from Λ = 0, which is in it. The remedy when IPOPT
-    stops at a KKT point of the nonconvex NLP that the dual does not certify."""
-    n = problem.n
-    idx = list(zip(*np.tril_indices(n)))
+def _dual_ascent(problem: CovarianceSteeringProblem, tolerance: float = 1e-11, max_iterations: int = 60):
+    """Newton ascent on the concave dual g(Λ) of an exact terminal, from Λ = 0 (in its domain).
 
-    def unpack(vec):
-        M = np.zeros((n, n))
-        for v, (i, j) in zip(vec, idx):
-            M[i, j] = M[j, i] = v
-        return M
+    The gradient is Σ_N(Λ) − Σ_f. The Hessian comes from exact sensitivities, for all
+    n(n+1)/2 directions E at once: backward ``dP_k = M_kᵀ dP_{k+1} M_k`` (the gains are
+    optimal in the inner minimisation, so their variation drops out of dP),
+    ``dK_k = −G_k⁻¹ B_kᵀ dP_{k+1} M_k``, and forward
+    ``dΣ_{k+1} = M dΣ_k Mᵀ + B dK Σ_k Mᵀ + (B dK Σ_k Mᵀ)ᵀ``. Steps backtrack to stay in the
+    domain (every G_k ≻ 0) and ascend (Armijo). Returns (Λ, gains, iterations)."""
+    n, N, m = problem.n, problem.steps, problem.m
+    rows, cols = _tril_index(n)
+    t = len(rows)
+    basis = np.zeros((t, n, n))
+    basis[np.arange(t), rows, cols] = 1.0
+    basis[np.arange(t), cols, rows] = 1.0
+    weights = np.where(rows == cols, 1.0, 2.0)  # ⟨G, E_c⟩ = G_ij · (1 or 2)
+    As = [s.A for s in problem.systems]
+    Bs = [s.B for s in problem.systems]
+    DD = [s.D @ s.D.T for s in problem.systems]
+    R, Q, S0, Sf = problem.R, problem.state_weight, problem.initial_cov, problem.target_cov
 
-    def grad(Lam):
-        gains, value, ok = _riccati(problem, Lam)
-        SN = propagate_covariances(problem, gains)[-1]
-        G = SN - problem.target_cov
-        return value, ok, np.array([G[i, j] * (1.0 if i == j else 2.0) for i, j in idx])
+    def backward(Lam):
+        P, value = Lam, -float(np.sum(Lam * Sf))
+        gains, loops, G_inv = [None] * N, [None] * N, [None] * N
+        for k in range(N - 1, -1, -1):
+            G = R + Bs[k].T @ P @ Bs[k]
+            if np.linalg.eigvalsh(0.5 * (G + G.T)).min() <= 0:
+                return None  # outside the dual's domain
+            G_inv[k] = np.linalg.inv(G)
+            gains[k] = -G_inv[k] @ (Bs[k].T @ P @ As[k])
+            loops[k] = As[k] + Bs[k] @ gains[k]
+            value += float(np.sum(P * DD[k]))
+            P = As[k].T @ P @ loops[k] + (Q if Q is not None else 0.0)
+            P = 0.5 * (P + P.T)
+        return value + float(np.sum(P * S0)), gains, loops, G_inv
 
-    lam = np.zeros(len(idx))
-    value, ok, g = grad(unpack(lam))
-    for _ in range(iterations):
-        if np.linalg.norm(g) < 1e-12 * max(1.0, np.abs(problem.target_cov).max()):
+    def forward(loops):
+        covs = [S0]
+        for k in range(N):
+            covs.append(loops[k] @ covs[-1] @ loops[k].T + DD[k])
+        return covs
+
+    Lam = np.zeros((n, n))
+    state = backward(Lam)
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        value, gains, loops, G_inv = state
+        covs = forward(loops)
+        grad = covs[-1] - Sf
+        if np.abs(grad).max() <= tolerance * max(1.0, float(np.abs(Sf).max())):
             break
-        h = 1e-6 * max(1.0, np.abs(lam).max())
-        H = np.empty((len(idx), len(idx)))
-        for c in range(len(idx)):
-            e = np.zeros(len(idx))
-            e[c] = h
-            H[:, c] = (grad(unpack(lam + e))[2] - g) / h
-        H = 0.5 * (H + H.T)
-        w, v = np.linalg.eigh(H)
-        step = -(v / np.minimum(w, -1e-12)) @ (v.T @ g)  # ascent on a concave function
-        t = 1.0
-        while t > 1e-12:
-            cand = lam + t * step
-            c_value, c_ok, c_g = grad(unpack(cand))
-            if c_ok and c_value >= value + 1e-4 * t * (g @ step):
+        g = grad[rows, cols] * weights
+        dP, dK = basis.copy(), [None] * N
+        for k in range(N - 1, -1, -1):
+            dK[k] = -G_inv[k] @ (Bs[k].T @ dP @ loops[k])
+            dP = loops[k].T @ dP @ loops[k]
+        dS = np.zeros((t, n, n))
+        for k in range(N):
+            X = (Bs[k] @ dK[k]) @ (covs[k] @ loops[k].T)
+            dS = loops[k] @ dS @ loops[k].T + X + X.transpose(0, 2, 1)
+        H = dS[:, rows, cols] * weights
+        step = np.linalg.solve(0.5 * (H + H.T), -g)
+        a = 1.0
+        while a > 1e-12:
+            d = np.zeros((n, n))
+            d[rows, cols] = a * step
+            d = d + d.T - np.diag(np.diag(d))
+            cand = backward(Lam + d)
+            if cand is not None and cand[0] >= value + 1e-4 * a * float(g @ step) - 1e-13 * abs(value):
                 break
-            t *= 0.5
+            a *= 0.5
         else:
             break
-        lam, value, g = cand, c_value, c_g
-    return unpack(lam)
+        Lam, state = Lam + d, cand
+    return Lam, np.stack(state[1]), iterations
 
 
-def solve_covariance(problem: CovarianceSteeringProblem, time_limit: float = 60.0) -> CovarianceSolution:
-    """IPOPT on the Cholesky-factor NLP.
+def _dual_pass(problem: CovarianceSteeringProblem):
+    """The exact terminal by :func:`_dual_ascent`, shaped like a :func:`_solve_nlp` pass."""
+    t0 = time.perf_counter()
+    Lam, gains, iterations = _dual_ascent(problem)
+    seconds = time.perf_counter() - t0
+    miss = np.abs(propagate_covariances(problem, gains)[-1] - problem.target_cov).max()
+    success = bool(miss <= 1e-9 * max(1.0, float(np.abs(problem.target_cov).max())))
+    status = "Dual_Newton_Converged" if success else "Dual_Newton_Stalled"
+    return gains, {"return_status": status, "success": success, "iter_count": iterations}, Lam, seconds, 0.0, True
+
+
+Method = Literal["ipopt", "dual"]
+
+
+def solve_covariance(
+    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt"
+) -> CovarianceSolution:
+    """The covariance part, by ``method``:
+
+    ``ipopt``
+        IPOPT on the Cholesky-factor NLP, its answer certified by the dual; an uncertified
+        KKT point is replaced by Newton ascent on the dual, polished by IPOPT.
+    ``dual``
+        Newton ascent on the concave dual of the convex relaxation (:func:`_dual_ascent`),
+        which is global by convexity and needs no symbolic build: about 10× faster than
+        IPOPT at n = 8, N = 80 and 40× at n = 16, N = 128 (``bench/covariance_steering.py``).
 
     A bounded terminal is first tried as exact: if the multiplier Λ of Σ_N = Σ_f is PSD, that
     point satisfies the KKT conditions of Σ_N ⪯ Σ_f too (the problem is convex in (Σ, KΣ)), so
@@ -478,7 +534,8 @@ def solve_covariance(problem: CovarianceSteeringProblem, time_limit: float = 60.
     exact_feasible = np.linalg.eigvalsh(problem.target_cov - last @ last.T).min() > 0
     passes = []
     if problem.terminal == "exact" or exact_feasible:
-        gains, stats, Lam, seconds, build, cached = _solve_nlp(problem, "exact", time_limit)
+        first = _dual_pass(problem) if method == "dual" else _solve_nlp(problem, "exact", time_limit)
+        gains, stats, Lam, seconds, build, cached = first
         passes.append((stats, seconds, build, cached))
         scale = max(1.0, float(np.abs(Lam).max()))
         accept = problem.terminal == "exact" or (
@@ -491,11 +548,11 @@ def solve_covariance(problem: CovarianceSteeringProblem, time_limit: float = 60.
         passes.append((stats, seconds, build, cached))
     cost = _cost(problem, gains)
     gap = duality_gap(problem, cost, Lam)
-    if (gap is None or gap > CERTIFICATE_TOLERANCE) and problem.terminal == "exact":
+    if (gap is None or gap > CERTIFICATE_TOLERANCE) and problem.terminal == "exact" and method == "ipopt":
         # a KKT point of the nonconvex NLP that the dual does not certify: climb the concave
         # dual to its maximum and let IPOPT polish from the gains it gives
         t0 = time.perf_counter()
-        start = _riccati(problem, _dual_ascent(problem))[0]
+        start = _dual_ascent(problem)[1]
         dual_seconds = time.perf_counter() - t0
         gains2, stats2, Lam2, seconds2, build2, cached2 = _solve_nlp(problem, "exact", time_limit, start)
         passes.append((stats2, seconds2 + dual_seconds, build2, cached2))
@@ -518,6 +575,7 @@ def solve_covariance(problem: CovarianceSteeringProblem, time_limit: float = 60.
         passes=len(passes),
         duality_gap=gap,
         certified=certified,
+        solver="ipopt" if method == "ipopt" or len(passes) > 1 else "dual_newton",
     )
 
 
@@ -563,11 +621,11 @@ class CovarianceSteeringResult:
     mean: MeanSolution
 
 
-def steer(problem: CovarianceSteeringProblem, time_limit: float = 60.0) -> CovarianceSteeringResult:
-    """Solve both parts; the status is IPOPT's and OSQP's, ``converged`` when both succeeded."""
+def steer(problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt") -> CovarianceSteeringResult:
+    """Solve both parts; ``converged`` when both succeeded and the covariance is certified."""
     problem.validate()
     mean = solve_mean(problem)
-    cov = solve_covariance(problem, time_limit)
+    cov = solve_covariance(problem, time_limit, method)
     converged = cov.success and cov.certified and mean.status == "solved"
     if converged:
         status = "solved"

@@ -198,6 +198,10 @@ class SolverReport(BaseModel):
     build_seconds: Optional[float] = Field(None, description="time to build the symbolic problem (0 when cached)")
     cached: Optional[bool] = Field(None, description="the built problem came from this worker's cache")
     passes: Optional[int] = Field(None, description="NLP solves (a bounded terminal may first try exact)")
+    duality_gap: Optional[float] = Field(
+        None, description="(cost − dual bound)/cost of the covariance part; ≈ 0 certifies a global optimum"
+    )
+    certified: Optional[bool] = None
     mean: Optional["SolverReport"] = Field(None, description="the mean part's QP solver")
 
 
@@ -221,8 +225,9 @@ class CovarianceSteeringResponse(BaseModel):
             cost=r.cost, mean_cost=r.mean_cost, covariance_cost=r.covariance_cost, status=r.status,
             converged=r.converged,
             solver=SolverReport(
-                name="ipopt", status=c.status, iterations=c.iterations, seconds=c.seconds,
+                name=c.solver, status=c.status, iterations=c.iterations, seconds=c.seconds,
                 build_seconds=c.build_seconds, cached=c.cached, passes=c.passes,
+                duality_gap=c.duality_gap, certified=c.certified,
                 mean=SolverReport(name="osqp", status=m.status, iterations=m.iterations, seconds=m.seconds),
             ),
         )

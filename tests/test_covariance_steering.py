@@ -29,7 +29,7 @@ def chain_problem(masses, N, terminal, target_cov=None, seed=0, noise=0.05):
     return CovarianceSteeringProblem(systems, r.normal(size=n), S0, np.zeros(n), Sf, terminal)
 
 
-def assert_matches_sdp(problem):
+def assert_matches_sdp(problem, method="ipopt"):
     """Cost within 1e-6 relative; gains within 1e-4 relative to their scale max(1, max|K|); and
     the IPOPT solution certified by its own duality gap (an independent Riccati pass).
 
@@ -39,7 +39,7 @@ def assert_matches_sdp(problem):
     where it still converges. Ours reach Σ_f to 1e-12."""
     sdp_cost, sdp_gains, _, status, _ = covariance_sdp(problem)
     assert status == "optimal", status
-    sol = solve_covariance(problem)
+    sol = solve_covariance(problem, method=method)
     assert sol.success, sol.status
     np.testing.assert_allclose(sol.cost, sdp_cost, rtol=1e-6)
     np.testing.assert_allclose(sol.gains, sdp_gains, rtol=0, atol=1e-4 * max(1.0, float(np.abs(sdp_gains).max())))
@@ -51,10 +51,11 @@ FAST = [(1, 10), (1, 20), (1, 40), (2, 10), (2, 20)]
 SLOW = [(2, 40), (4, 10), (4, 20), (4, 40)]  # n = 2·masses: 2, 4, 8
 
 
+@pytest.mark.parametrize("method", ["ipopt", "dual"])
 @pytest.mark.parametrize("terminal", ["exact", "bounded"])
 @pytest.mark.parametrize("masses,N", FAST + [pytest.param(*c, marks=pytest.mark.slow) for c in SLOW])
-def test_spring_chains_match_the_sdp_relaxation(masses, N, terminal):
-    sol = assert_matches_sdp(chain_problem(masses, N, terminal, seed=masses * 100 + N))
+def test_spring_chains_match_the_sdp_relaxation(masses, N, terminal, method):
+    sol = assert_matches_sdp(chain_problem(masses, N, terminal, seed=masses * 100 + N), method)
     Sf = 0.5 * np.eye(2 * masses)
     if terminal == "exact":
         np.testing.assert_allclose(sol.covariances[-1], Sf, atol=1e-8)
@@ -62,16 +63,18 @@ def test_spring_chains_match_the_sdp_relaxation(masses, N, terminal):
         assert np.linalg.eigvalsh(Sf - sol.covariances[-1]).min() > -1e-9
 
 
-def test_bounded_target_active_in_some_directions_only_matches_the_sdp():
+@pytest.mark.parametrize("method", ["ipopt", "dual"])
+def test_bounded_target_active_in_some_directions_only_matches_the_sdp(method):
     problem = chain_problem(2, 20, "bounded", target_cov=np.diag([0.3, 0.4, 30.0, 50.0]), seed=3)
-    sol = assert_matches_sdp(problem)
+    sol = assert_matches_sdp(problem, method)
     gap = np.linalg.eigvalsh(problem.target_cov - sol.covariances[-1])
     assert gap.min() > -1e-9 and gap.max() > 1.0  # PSD, and inactive in some direction
     assert sol.passes == 2
 
 
+@pytest.mark.parametrize("method", ["ipopt", "dual"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_random_stable_systems_match_the_sdp(seed):
+def test_random_stable_systems_match_the_sdp(seed, method):
     r = rng(seed)
     n, m, N = 3, 2, 12
     A, B = random_stable(r, n, m)
@@ -82,15 +85,16 @@ def test_random_stable_systems_match_the_sdp(seed):
         systems, r.normal(size=n), spd(r, n, floor=0.5), r.normal(size=n), Sf, "exact",
         control_weight=spd(r, m, floor=0.5), state_weight=0.1 * spd(r, n),
     )
-    assert_matches_sdp(problem)
+    assert_matches_sdp(problem, method)
 
 
-def test_time_varying_systems_match_the_sdp():
+@pytest.mark.parametrize("method", ["ipopt", "dual"])
+def test_time_varying_systems_match_the_sdp(method):
     r = rng(9)
     n, m, N = 3, 1, 15
     systems = tuple(StochasticSystem(*random_stable(r, n, m, radius=1.05), 0.05 * np.eye(n)) for _ in range(N))
     problem = CovarianceSteeringProblem(systems, np.zeros(n), np.eye(n), np.ones(n), 0.3 * np.eye(n), "exact")
-    assert_matches_sdp(problem)
+    assert_matches_sdp(problem, method)
 
 
 def test_mean_qp_matches_the_exact_kkt_solution():
@@ -121,7 +125,8 @@ def steer_http(client, body):
     return r.json()
 
 
-def test_http_policy_propagates_exactly_and_survives_monte_carlo(client):
+@pytest.mark.parametrize("method", ["ipopt", "dual"])
+def test_http_policy_propagates_exactly_and_survives_monte_carlo(client, method):
     A, B = spring_chain(2)
     n, N = 4, 20
     D = 0.05 * np.eye(n)
@@ -135,9 +140,11 @@ def test_http_policy_propagates_exactly_and_survives_monte_carlo(client):
             "initial": gaussian_json(mu0, S0, kind=False),
             "target": gaussian_json(muf, Sf, kind=False),
             "terminal": "exact",
+            "method": method,
         },
     )
     assert out["converged"] and out["status"] == "solved"
+    assert out["solver"]["certified"] and abs(out["solver"]["duality_gap"]) < 1e-9
     K, v = np.asarray(out["gains"]), np.asarray(out["feedforward"])
     # exact propagation with the returned gains, recomputed here
     S, mu = S0, mu0

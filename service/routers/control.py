@@ -41,5 +41,5 @@ async def covariance_steering(
     """Minimum expected control effort from N(μ0, Σ0) to N(μf, Σf) in N steps of
     ``x⁺ = A x + B u + D w``, with ``u_k = K_k (x_k − μ_k) + v_k``: the mean by a QP (OSQP), the
     covariance by an NLP in Cholesky factors (IPOPT). Non-convergence is reported in ``status``."""
-    result = await pool.run(steer, body.to_ocp(), request.app.state.settings.solver_time_limit)
+    result = await pool.run(steer, body.to_ocp(), request.app.state.settings.solver_time_limit, body.method.value)
     return CovarianceSteeringResponse.of(result)
