@@ -12,6 +12,7 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from . import __version__, problems
+from .metrics import Metrics, RequestMetrics
 from .middleware import RequestLimits
 from .problems import PROBLEM_MEDIA_TYPE
 from .routers import control, modelling, ops, transport
@@ -93,7 +94,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in (transport.router, control.router, modelling.router, ops.router):
         app.include_router(router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
+    app.state.metrics = Metrics(pool)
     app.add_middleware(RequestLimits, max_body_bytes=settings.max_body_bytes, limits=settings.limits)
+    app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # outermost: counts 413s too
     app.openapi = _openapi(app)
     logging.getLogger("densitrack").setLevel(settings.log_level.upper())
     return app

@@ -19,6 +19,7 @@ import os
 import pickle
 import socket
 import sys
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -84,6 +85,8 @@ class SolverPool:
         self._live: dict[int, _Worker] = {}
         self._starting: asyncio.Future | None = None
         self.restarts = 0
+        #: called with (kind, seconds, outcome) after every task: "ok", "error" or "lost"
+        self.observers: list[Callable[[str, float, str], None]] = []
 
     # -- lifecycle -------------------------------------------------------------------------
     async def start(self) -> None:
@@ -116,6 +119,13 @@ class SolverPool:
                 await w.process.wait()
         self._live.clear()
         self._slots, self._starting, self._queue = [], None, None
+
+    @property
+    def started(self) -> bool:
+        return self._starting is not None and self._starting.done()
+
+    def queue_depth(self) -> int:
+        return self._queue.qsize() if self._queue is not None else 0
 
     @property
     def alive(self) -> int:
@@ -218,7 +228,17 @@ class SolverPool:
         assert self._queue is not None
         future = asyncio.get_running_loop().create_future()
         self._queue.put_nowait(_Task(fn, args, future, on_progress))
-        return await future
+        t0, outcome = time.perf_counter(), "error"
+        try:
+            result = await future
+            outcome = "ok"
+            return result
+        except WorkerLost:
+            outcome = "lost"
+            raise
+        finally:
+            for observe in self.observers:
+                observe(getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
 
 
 def _is_expected(exc: BaseException) -> bool:

@@ -2,10 +2,11 @@
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import HTMLResponse
+from fastapi.responses import HTMLResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from .. import __version__
-from ..problems import Problem
+from ..problems import Problem, ServiceUnavailable
 from ..schemas import Health, Readiness
 from ..calls import solver_versions
 from ..workers import SolverPool
@@ -28,8 +29,22 @@ async def healthz() -> Health:
 )
 async def readyz(pool: SolverPool = Depends(solver_pool)) -> Readiness:
     """Runs a call in a worker process, so it fails (503) while none can take work."""
+    if pool.started and pool.alive == 0:
+        raise ServiceUnavailable("no solver worker is alive; they are being restarted")
     versions = await pool.run(solver_versions)
     return Readiness(version=__version__, workers=pool.workers, solvers=versions)
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}}, "description": "Prometheus text format"}},
+)
+async def metrics(request: Request) -> Response:
+    """Requests by route and status, latency histograms, solve seconds by kind, solver queue
+    depth, workers alive and worker restarts."""
+    return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
 @router.get("/docs", include_in_schema=False)

@@ -1,0 +1,43 @@
+"""Operations endpoints: health, readiness, Prometheus metrics."""
+
+from __future__ import annotations
+
+import re
+
+
+def test_health_and_readiness(client):
+    assert client.get("/healthz").json() == {"status": "ok"}
+    ready = client.get("/readyz").json()
+    assert ready["status"] == "ready" and ready["workers"] == 2
+    assert re.fullmatch(r"\d+\.\d+\.\d+", ready["solvers"]["ipopt"])
+    assert {"casadi", "osqp", "pot", "numpy", "scipy"} <= set(ready["solvers"])
+
+
+def metric(text: str, name: str, **labels) -> float:
+    for line in text.splitlines():
+        if not line.startswith(name + "{") and not line.startswith(name + " "):
+            continue
+        if all(f'{k}="{v}"' in line for k, v in labels.items()):
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0
+
+
+def test_metrics_count_requests_by_route_template_and_solves_by_kind(client):
+    before = client.get("/metrics").text
+    body = {"source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]},
+            "target": {"kind": "gaussian", "mean": [2.0], "cov": [[1.0]]}}
+    for _ in range(3):
+        assert client.post("/v1/wasserstein", json=body).status_code == 200
+    client.post("/v1/wasserstein", json={"source": {}})  # a 422
+    client.get("/no/such/path")
+    r = client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    after = r.text
+    d = lambda name, **l: metric(after, name, **l) - metric(before, name, **l)  # noqa: E731
+    assert d("densitrack_http_requests_total", route="/v1/wasserstein", method="POST", status="200") == 3
+    assert d("densitrack_http_requests_total", route="/v1/wasserstein", method="POST", status="422") == 1
+    assert d("densitrack_http_requests_total", route="unmatched", method="GET", status="404") == 1
+    assert d("densitrack_solve_seconds_count", kind="wasserstein", outcome="ok") == 3
+    assert d("densitrack_http_request_duration_seconds_count", route="/v1/wasserstein", method="POST") == 4
+    assert metric(after, "densitrack_solver_workers_alive") == 2
+    assert "densitrack_solver_queue_depth" in after and "densitrack_solver_worker_restarts" in after
