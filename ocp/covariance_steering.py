@@ -420,7 +420,9 @@ def duality_gap(problem: CovarianceSteeringProblem, cost: float, Lam: np.ndarray
     return (cost - value) / max(abs(cost), 1e-300)
 
 
-def _dual_ascent(problem: CovarianceSteeringProblem, tolerance: float = 1e-11, max_iterations: int = 60):
+def _dual_ascent(
+    problem: CovarianceSteeringProblem, tolerance: float = 1e-11, max_iterations: int = 60, bounded: bool = False
+):
     """Newton ascent on the concave dual g(Λ) of an exact terminal, from Λ = 0 (in its domain).
 
     The gradient is Σ_N(Λ) − Σ_f. The Hessian comes from exact sensitivities, for all
@@ -428,7 +430,11 @@ def _dual_ascent(problem: CovarianceSteeringProblem, tolerance: float = 1e-11, m
     optimal in the inner minimisation, so their variation drops out of dP),
     ``dK_k = −G_k⁻¹ B_kᵀ dP_{k+1} M_k``, and forward
     ``dΣ_{k+1} = M dΣ_k Mᵀ + B dK Σ_k Mᵀ + (B dK Σ_k Mᵀ)ᵀ``. Steps backtrack to stay in the
-    domain (every G_k ≻ 0) and ascend (Armijo). Returns (Λ, gains, iterations)."""
+    domain (every G_k ≻ 0) and ascend (Armijo). Returns (Λ, gains, iterations).
+
+    ``bounded``: the dual of Σ_N ⪯ Σ_f has Λ ⪰ 0; it is kept by a log-det barrier,
+    maximising g(Λ) + μ log det Λ for μ shrinking tenfold from a scale of g to 1e-12 of it
+    (Λ ≻ 0 keeps every G_k ≻ 0, and Σ_N = Σ_f − μΛ⁻¹ ⪯ Σ_f: every iterate is feasible)."""
     n, N, m = problem.n, problem.steps, problem.m
     rows, cols = _tril_index(n)
     t = len(rows)
@@ -462,15 +468,28 @@ def _dual_ascent(problem: CovarianceSteeringProblem, tolerance: float = 1e-11, m
             covs.append(loops[k] @ covs[-1] @ loops[k].T + DD[k])
         return covs
 
-    Lam = np.zeros((n, n))
+    scale = max(1.0, float(np.abs(Sf).max()))
+    Lam = np.eye(n) if bounded else np.zeros((n, n))
     state = backward(Lam)
+    mu = 1e-2 * max(1.0, abs(state[0])) / n if bounded else 0.0
+    mu_final = 1e-12 * max(1.0, abs(state[0]))
+
+    def merit(st, L):
+        return st[0] + (mu * float(np.linalg.slogdet(L)[1]) if bounded else 0.0)
+
     iterations = 0
-    for iterations in range(1, max_iterations + 1):
+    for iterations in range(1, max_iterations * (8 if bounded else 1) + 1):
         value, gains, loops, G_inv = state
         covs = forward(loops)
         grad = covs[-1] - Sf
-        if np.abs(grad).max() <= tolerance * max(1.0, float(np.abs(Sf).max())):
-            break
+        Lam_inv = np.linalg.inv(Lam) if bounded else None
+        if bounded:
+            grad = grad + mu * Lam_inv
+        if np.abs(grad).max() <= tolerance * scale:
+            if not bounded or mu <= mu_final:
+                break
+            mu = max(mu / 10, mu_final)
+            continue
         g = grad[rows, cols] * weights
         dP, dK = basis.copy(), [None] * N
         for k in range(N - 1, -1, -1):
@@ -480,15 +499,21 @@ def _dual_ascent(problem: CovarianceSteeringProblem, tolerance: float = 1e-11, m
         for k in range(N):
             X = (Bs[k] @ dK[k]) @ (covs[k] @ loops[k].T)
             dS = loops[k] @ dS @ loops[k].T + X + X.transpose(0, 2, 1)
+        if bounded:  # d(μΛ⁻¹)[E] = −μ Λ⁻¹ E Λ⁻¹
+            dS = dS - mu * (Lam_inv @ basis @ Lam_inv)
         H = dS[:, rows, cols] * weights
         step = np.linalg.solve(0.5 * (H + H.T), -g)
+        current = merit(state, Lam)
         a = 1.0
         while a > 1e-12:
             d = np.zeros((n, n))
             d[rows, cols] = a * step
             d = d + d.T - np.diag(np.diag(d))
+            if bounded and np.linalg.eigvalsh(Lam + d).min() <= 0:
+                a *= 0.5
+                continue
             cand = backward(Lam + d)
-            if cand is not None and cand[0] >= value + 1e-4 * a * float(g @ step) - 1e-13 * abs(value):
+            if cand is not None and merit(cand, Lam + d) >= current + 1e-4 * a * float(g @ step) - 1e-13 * abs(current):
                 break
             a *= 0.5
         else:
@@ -497,13 +522,14 @@ def _dual_ascent(problem: CovarianceSteeringProblem, tolerance: float = 1e-11, m
     return Lam, np.stack(state[1]), iterations
 
 
-def _dual_pass(problem: CovarianceSteeringProblem):
-    """The exact terminal by :func:`_dual_ascent`, shaped like a :func:`_solve_nlp` pass."""
+def _dual_pass(problem: CovarianceSteeringProblem, terminal: Terminal = "exact"):
+    """Either terminal by :func:`_dual_ascent`, shaped like a :func:`_solve_nlp` pass."""
     t0 = time.perf_counter()
-    Lam, gains, iterations = _dual_ascent(problem)
+    Lam, gains, iterations = _dual_ascent(problem, bounded=terminal == "bounded")
     seconds = time.perf_counter() - t0
-    miss = np.abs(propagate_covariances(problem, gains)[-1] - problem.target_cov).max()
-    success = bool(miss <= 1e-9 * max(1.0, float(np.abs(problem.target_cov).max())))
+    gap = problem.target_cov - propagate_covariances(problem, gains)[-1]
+    tol = 1e-9 * max(1.0, float(np.abs(problem.target_cov).max()))
+    success = bool(np.linalg.eigvalsh(gap).min() >= -tol if terminal == "bounded" else np.abs(gap).max() <= tol)
     status = "Dual_Newton_Converged" if success else "Dual_Newton_Stalled"
     return gains, {"return_status": status, "success": success, "iter_count": iterations}, Lam, seconds, 0.0, True
 
@@ -533,7 +559,11 @@ def solve_covariance(
     last = problem.systems[-1].D
     exact_feasible = np.linalg.eigvalsh(problem.target_cov - last @ last.T).min() > 0
     passes = []
-    if problem.terminal == "exact" or exact_feasible:
+    if method == "dual" and problem.terminal == "bounded":
+        gains, stats, Lam, seconds, build, cached = _dual_pass(problem, "bounded")
+        passes.append((stats, seconds, build, cached))
+        accept = bool(stats.get("success"))
+    elif problem.terminal == "exact" or exact_feasible:
         first = _dual_pass(problem) if method == "dual" else _solve_nlp(problem, "exact", time_limit)
         gains, stats, Lam, seconds, build, cached = first
         passes.append((stats, seconds, build, cached))

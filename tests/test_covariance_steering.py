@@ -8,6 +8,7 @@ import ot.gaussian as potg
 import pytest
 
 from ocp.covariance_steering import (
+    CERTIFICATE_TOLERANCE,
     CovarianceSteeringProblem,
     StochasticSystem,
     mean_qp,
@@ -43,7 +44,7 @@ def assert_matches_sdp(problem, method="ipopt"):
     assert sol.success, sol.status
     np.testing.assert_allclose(sol.cost, sdp_cost, rtol=1e-6)
     np.testing.assert_allclose(sol.gains, sdp_gains, rtol=0, atol=1e-4 * max(1.0, float(np.abs(sdp_gains).max())))
-    assert sol.certified and abs(sol.duality_gap) < 1e-9
+    assert sol.certified and abs(sol.duality_gap) <= CERTIFICATE_TOLERANCE
     return sol
 
 
@@ -69,7 +70,7 @@ def test_bounded_target_active_in_some_directions_only_matches_the_sdp(method):
     sol = assert_matches_sdp(problem, method)
     gap = np.linalg.eigvalsh(problem.target_cov - sol.covariances[-1])
     assert gap.min() > -1e-9 and gap.max() > 1.0  # PSD, and inactive in some direction
-    assert sol.passes == 2
+    assert sol.passes == (2 if method == "ipopt" else 1)  # ipopt: exact pass, then the slack NLP
 
 
 @pytest.mark.parametrize("method", ["ipopt", "dual"])
