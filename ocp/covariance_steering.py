@@ -213,7 +213,7 @@ def _tril_count(n: int) -> int:
 
 def _tril_to_matrix(vec, n: int):
     """A lower-triangular symbolic matrix from its n(n+1)/2 entries (column-major)."""
-    out = ca.SX.zeros(n, n) if isinstance(vec, ca.SX) else ca.MX.zeros(n, n)
+    out = ca.SX.zeros(n, n)
     idx = 0
     for j in range(n):
         for i in range(j, n):
@@ -239,8 +239,6 @@ def _tril_np(M: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class _Built:
     solver: ca.Function
-    n_w: int  # length of the decision vector
-    n_g: int
     build_seconds: float
 
 
@@ -295,7 +293,7 @@ def _build(n: int, m: int, p: int, N: int, terminal: Terminal, state_cost: bool,
         "ipopt.max_wall_time": float(time_limit),
     }
     solver = ca.nlpsol("covariance_steering", "ipopt", {"x": x, "p": pp, "f": cost, "g": gg}, opts)
-    return _Built(solver, x.shape[0], gg.shape[0], time.perf_counter() - t0)
+    return _Built(solver, time.perf_counter() - t0)
 
 
 @dataclass(frozen=True)
