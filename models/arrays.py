@@ -57,15 +57,17 @@ def _square(rows: list[list[float]]) -> list[list[float]]:
     return rows
 
 
+def check_symmetric(S: np.ndarray, what: str = "covariance") -> None:
+    """max |S − Sᵀ| ≤ SYMMETRY_TOL · max |S|, or a ValueError naming ``what``."""
+    asym = float(np.max(np.abs(S - S.T)))
+    if asym > SYMMETRY_TOL * float(np.max(np.abs(S))):
+        raise ValueError(f"{what} must be symmetric: max |S − Sᵀ| = {asym:.3g} exceeds {SYMMETRY_TOL:g} × max |S|")
+
+
 def check_covariance(rows: list[list[float]]) -> list[list[float]]:
     """Square, symmetric and PSD within the stated relative tolerances."""
     S = np.asarray(_square(rows), dtype=float)
-    scale = float(np.max(np.abs(S)))
-    asym = float(np.max(np.abs(S - S.T)))
-    if asym > SYMMETRY_TOL * scale:
-        raise ValueError(
-            f"covariance must be symmetric: max |Σ − Σᵀ| = {asym:.3g} exceeds {SYMMETRY_TOL:g} × max |Σ|"
-        )
+    check_symmetric(S)
     w = np.linalg.eigvalsh(0.5 * (S + S.T))
     if w[0] < -PSD_TOL * max(w[-1], 0.0):
         raise ValueError(

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ocp.refinement import OutputMap as OcpOutputMap
 
-from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array
+from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array, check_symmetric
 from .densities import Density, Gaussian
 from .systems import LinearSystem
 
@@ -199,9 +199,7 @@ class CovarianceSteeringRequest(_Problem):
             if W is not None and (len(W) != size or len(W[0]) != size):
                 raise ValueError(f"{name} must be {size}×{size}")
             if W is not None:
-                M = as_array(W)
-                if np.max(np.abs(M - M.T)) > 1e-9 * max(np.max(np.abs(M)), 1e-300):
-                    raise ValueError(f"{name} must be symmetric")
+                check_symmetric(as_array(W), name)
         return self
 
     def to_ocp(self):

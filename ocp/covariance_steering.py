@@ -95,6 +95,12 @@ class CovarianceSteeringProblem:
     def R(self) -> np.ndarray:
         return np.eye(self.m) if self.control_weight is None else self.control_weight
 
+    def last_step_slack(self) -> float:
+        """λ_min(Σ_f − D_{N−1}D_{N−1}ᵀ): the last step's noise cannot be steered away, so an
+        exact terminal needs this ≥ 0."""
+        last = self.systems[-1].D
+        return float(np.linalg.eigvalsh(self.target_cov - last @ last.T).min())
+
     def validate(self) -> None:
         """Refuse what the method cannot solve, saying why (raises :class:`DomainError`)."""
         n = self.n
@@ -118,9 +124,7 @@ class CovarianceSteeringProblem:
                 "cannot be reached; add steps or inputs",
                 loc=("steps",),
             )
-        last = self.systems[-1].D
-        slack = np.linalg.eigvalsh(self.target_cov - last @ last.T).min()
-        if self.terminal == "exact" and slack < -1e-9 * max(1.0, np.abs(self.target_cov).max()):
+        if self.terminal == "exact" and self.last_step_slack() < -1e-9 * max(1.0, np.abs(self.target_cov).max()):
             raise DomainError(
                 "the target covariance is smaller than the noise of the last step (Σ_f − D Dᵀ is "
                 "not PSD): no feedback reaches it exactly; use terminal \"bounded\" or a larger Σ_f",
@@ -387,35 +391,45 @@ def _solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limi
     return gains, stats, Lam, seconds, built.build_seconds, was_cached
 
 
-def _riccati(problem: CovarianceSteeringProblem, Lam: np.ndarray):
-    """Backward Riccati from P_N = Λ: gains K_k = −G_k⁻¹ B_kᵀ P_{k+1} A_k, G_k = R + B_kᵀ P_{k+1} B_k.
+@dataclass(frozen=True)
+class _DualPoint:
+    value: float  # g(Λ)
+    gains: list[np.ndarray]  # K_k = −G_k⁻¹ B_kᵀ P_{k+1} A_k
+    loops: list[np.ndarray]  # A_k + B_k K_k
+    G_inv: list[np.ndarray]  # (R + B_kᵀ P_{k+1} B_k)⁻¹
 
-    Returns (gains, the dual value g(Λ), in_domain). The Lagrange dual of the convex
-    relaxation (dualising the covariance dynamics) is
+
+def _dual_backward(problem: CovarianceSteeringProblem, Lam: np.ndarray) -> _DualPoint | None:
+    """Backward Riccati from P_N = Λ; ``None`` outside the dual's domain (some G_k ⊁ 0).
+
+    The Lagrange dual of the convex relaxation (dualising the covariance dynamics) is
     ``g(Λ) = tr(P_0 Σ_0) + Σ_k tr(P_{k+1} D_k D_kᵀ) − tr(Λ Σ_f)``, finite exactly when every
-    G_k ≻ 0; it is concave, a lower bound on every feasible cost, and its gradient is
-    ``Σ_N(Λ) − Σ_f`` under the gains above."""
-    Q = problem.state_weight
-    P, value, ok, gains = Lam, -float(np.trace(Lam @ problem.target_cov)), True, []
-    for s in reversed(problem.systems):
+    ``G_k = R + B_kᵀ P_{k+1} B_k ≻ 0``; it is concave, a lower bound on every feasible cost,
+    and its gradient is ``Σ_N(Λ) − Σ_f`` under the gains K_k."""
+    N, Q = problem.steps, problem.state_weight
+    P, value = Lam, -float(np.sum(Lam * problem.target_cov))
+    gains, loops, G_inv = [None] * N, [None] * N, [None] * N
+    for k in range(N - 1, -1, -1):
+        s = problem.systems[k]
         G = problem.R + s.B.T @ P @ s.B
-        G = 0.5 * (G + G.T)
-        ok = ok and np.linalg.eigvalsh(G).min() > 0
-        K = -np.linalg.solve(G, s.B.T @ P @ s.A)
-        gains.append(K)
-        value += float(np.trace(P @ s.D @ s.D.T))
-        P = s.A.T @ P @ (s.A + s.B @ K) + (Q if Q is not None else 0.0)
+        if np.linalg.eigvalsh(0.5 * (G + G.T)).min() <= 0:
+            return None
+        G_inv[k] = np.linalg.inv(G)
+        gains[k] = -G_inv[k] @ (s.B.T @ P @ s.A)
+        loops[k] = s.A + s.B @ gains[k]
+        value += float(np.sum(P * (s.D @ s.D.T)))
+        P = s.A.T @ P @ loops[k] + (Q if Q is not None else 0.0)
         P = 0.5 * (P + P.T)
-    return np.stack(gains[::-1]), value + float(np.trace(P @ problem.initial_cov)), bool(ok)
+    return _DualPoint(value + float(np.sum(P * problem.initial_cov)), gains, loops, G_inv)
 
 
 def duality_gap(problem: CovarianceSteeringProblem, cost: float, Lam: np.ndarray) -> float | None:
     """``cost − g(Λ)`` relative to the cost: a certificate of global optimality when ≈ 0 and
     Λ is dual feasible (in the domain, and PSD for a bounded terminal); ``None`` otherwise."""
-    _, value, ok = _riccati(problem, Lam)
-    if not ok or (problem.terminal == "bounded" and np.linalg.eigvalsh(Lam).min() < -1e-9 * max(1.0, np.abs(Lam).max())):
+    point = _dual_backward(problem, Lam)
+    if point is None or (problem.terminal == "bounded" and np.linalg.eigvalsh(Lam).min() < -1e-9 * max(1.0, np.abs(Lam).max())):
         return None
-    return (cost - value) / max(abs(cost), 1e-300)
+    return (cost - point.value) / max(abs(cost), 1e-300)
 
 
 def _dual_ascent(
@@ -440,25 +454,9 @@ def _dual_ascent(
     basis[np.arange(t), rows, cols] = 1.0
     basis[np.arange(t), cols, rows] = 1.0
     weights = np.where(rows == cols, 1.0, 2.0)  # ⟨G, E_c⟩ = G_ij · (1 or 2)
-    As = [s.A for s in problem.systems]
     Bs = [s.B for s in problem.systems]
     DD = [s.D @ s.D.T for s in problem.systems]
-    R, Q, S0, Sf = problem.R, problem.state_weight, problem.initial_cov, problem.target_cov
-
-    def backward(Lam):
-        P, value = Lam, -float(np.sum(Lam * Sf))
-        gains, loops, G_inv = [None] * N, [None] * N, [None] * N
-        for k in range(N - 1, -1, -1):
-            G = R + Bs[k].T @ P @ Bs[k]
-            if np.linalg.eigvalsh(0.5 * (G + G.T)).min() <= 0:
-                return None  # outside the dual's domain
-            G_inv[k] = np.linalg.inv(G)
-            gains[k] = -G_inv[k] @ (Bs[k].T @ P @ As[k])
-            loops[k] = As[k] + Bs[k] @ gains[k]
-            value += float(np.sum(P * DD[k]))
-            P = As[k].T @ P @ loops[k] + (Q if Q is not None else 0.0)
-            P = 0.5 * (P + P.T)
-        return value + float(np.sum(P * S0)), gains, loops, G_inv
+    S0, Sf = problem.initial_cov, problem.target_cov
 
     def forward(loops):
         covs = [S0]
@@ -468,16 +466,16 @@ def _dual_ascent(
 
     scale = max(1.0, float(np.abs(Sf).max()))
     Lam = np.eye(n) if bounded else np.zeros((n, n))
-    state = backward(Lam)
-    mu = 1e-2 * max(1.0, abs(state[0])) / n if bounded else 0.0
-    mu_final = 1e-12 * max(1.0, abs(state[0]))
+    state = _dual_backward(problem, Lam)
+    mu = 1e-2 * max(1.0, abs(state.value)) / n if bounded else 0.0
+    mu_final = 1e-12 * max(1.0, abs(state.value))
 
     def merit(st, L):
-        return st[0] + (mu * float(np.linalg.slogdet(L)[1]) if bounded else 0.0)
+        return st.value + (mu * float(np.linalg.slogdet(L)[1]) if bounded else 0.0)
 
     iterations = 0
     for iterations in range(1, max_iterations * (8 if bounded else 1) + 1):
-        value, gains, loops, G_inv = state
+        loops, G_inv = state.loops, state.G_inv
         covs = forward(loops)
         grad = covs[-1] - Sf
         Lam_inv = np.linalg.inv(Lam) if bounded else None
@@ -510,14 +508,14 @@ def _dual_ascent(
             if bounded and np.linalg.eigvalsh(Lam + d).min() <= 0:
                 a *= 0.5
                 continue
-            cand = backward(Lam + d)
+            cand = _dual_backward(problem, Lam + d)
             if cand is not None and merit(cand, Lam + d) >= current + 1e-4 * a * float(g @ step) - 1e-13 * abs(current):
                 break
             a *= 0.5
         else:
             break
         Lam, state = Lam + d, cand
-    return Lam, np.stack(state[1]), iterations
+    return Lam, np.stack(state.gains), iterations
 
 
 def _dual_pass(problem: CovarianceSteeringProblem, terminal: Terminal = "exact"):
@@ -554,8 +552,7 @@ def solve_covariance(
     otherwise is the slack form Σ_f − Σ_N = S Sᵀ solved, which is degenerate where the bound
     is active (S loses rank) and takes many more iterations.
     """
-    last = problem.systems[-1].D
-    exact_feasible = np.linalg.eigvalsh(problem.target_cov - last @ last.T).min() > 0
+    exact_feasible = problem.last_step_slack() > 0
     passes = []
     if method == "dual" and problem.terminal == "bounded":
         gains, stats, Lam, seconds, build, cached = _dual_pass(problem, "bounded")
@@ -574,7 +571,8 @@ def solve_covariance(
     if not accept:
         gains, stats, Lam, seconds, build, cached = _solve_nlp(problem, "bounded", time_limit)
         passes.append((stats, seconds, build, cached))
-    cost = _cost(problem, gains)
+    covs = propagate_covariances(problem, gains)
+    cost = _cost(problem, gains, covs)
     gap = duality_gap(problem, cost, Lam)
     if (gap is None or gap > CERTIFICATE_TOLERANCE) and problem.terminal == "exact" and method == "ipopt":
         # a KKT point of the nonconvex NLP that the dual does not certify: climb the concave
@@ -588,7 +586,7 @@ def solve_covariance(
         gap2 = duality_gap(problem, cost2, Lam2)
         if stats2.get("success") and cost2 < cost:
             gains, stats, cost, gap = gains2, stats2, cost2, gap2
-    covs = propagate_covariances(problem, gains)
+            covs = propagate_covariances(problem, gains)
     certified = gap is not None and gap <= CERTIFICATE_TOLERANCE
     return CovarianceSolution(
         gains=gains,
@@ -607,8 +605,8 @@ def solve_covariance(
     )
 
 
-def _cost(problem: CovarianceSteeringProblem, gains: np.ndarray) -> float:
-    covs = propagate_covariances(problem, gains)
+def _cost(problem: CovarianceSteeringProblem, gains: np.ndarray, covs: np.ndarray | None = None) -> float:
+    covs = propagate_covariances(problem, gains) if covs is None else covs
     cost = sum(np.trace(problem.R @ K @ S @ K.T) for K, S in zip(gains, covs))
     if problem.state_weight is not None:
         cost += sum(np.trace(problem.state_weight @ S) for S in covs[:-1])

@@ -38,7 +38,3 @@ def psd_rank(matrix: np.ndarray) -> int:
     w = np.linalg.eigvalsh(symmetric(matrix))
     return int(np.sum(w > rank_tolerance(w)))
 
-
-def relative_residual(achieved: np.ndarray, wanted: np.ndarray) -> float:
-    """``‖achieved − wanted‖_F / max(‖wanted‖_F, 1)``: a scale-aware miss, 0 when exact."""
-    return float(np.linalg.norm(achieved - wanted) / max(np.linalg.norm(wanted), 1.0))
