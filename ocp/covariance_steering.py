@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Literal, Sequence
 
 import casadi as ca
@@ -94,6 +94,11 @@ class CovarianceSteeringProblem:
     @property
     def R(self) -> np.ndarray:
         return np.eye(self.m) if self.control_weight is None else self.control_weight
+
+    @cached_property
+    def noise_covs(self) -> list[np.ndarray]:
+        """D_k D_kᵀ per step, computed once (the dual passes use them every iteration)."""
+        return [s.D @ s.D.T for s in self.systems]
 
     def last_step_slack(self) -> float:
         """λ_min(Σ_f − D_{N−1}D_{N−1}ᵀ): the last step's noise cannot be steered away, so an
@@ -417,7 +422,7 @@ def _dual_backward(problem: CovarianceSteeringProblem, Lam: np.ndarray) -> _Dual
         G_inv[k] = np.linalg.inv(G)
         gains[k] = -G_inv[k] @ (s.B.T @ P @ s.A)
         loops[k] = s.A + s.B @ gains[k]
-        value += float(np.sum(P * (s.D @ s.D.T)))
+        value += float(np.sum(P * problem.noise_covs[k]))
         P = s.A.T @ P @ loops[k] + (Q if Q is not None else 0.0)
         P = 0.5 * (P + P.T)
     return _DualPoint(value + float(np.sum(P * problem.initial_cov)), gains, loops, G_inv)
@@ -455,7 +460,7 @@ def _dual_ascent(
     basis[np.arange(t), cols, rows] = 1.0
     weights = np.where(rows == cols, 1.0, 2.0)  # ⟨G, E_c⟩ = G_ij · (1 or 2)
     Bs = [s.B for s in problem.systems]
-    DD = [s.D @ s.D.T for s in problem.systems]
+    DD = problem.noise_covs
     S0, Sf = problem.initial_cov, problem.target_cov
 
     def forward(loops):
