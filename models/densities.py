@@ -9,6 +9,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ocp import discrete
+from ocp.errors import DomainError
 from ocp import gaussian as og
 from ocp import grid as ogrid
 
@@ -45,6 +46,10 @@ class Gaussian(_Model):
 
     def to_ocp(self) -> og.Gaussian:
         return og.Gaussian(as_array(self.mean), symmetric_array(self.cov))
+
+    def on_grid(self, grid: ogrid.Grid) -> ogrid.GridDensity:
+        """The PDF at the cell centres, renormalised on the box (the Gaussian truncated to it)."""
+        return ogrid.gaussian_on_grid(as_array(self.mean), symmetric_array(self.cov), grid)
 
 
 class GaussianDensity(Gaussian):
@@ -110,6 +115,15 @@ class SamplesDensity(_Model):
 
     def to_ocp(self) -> discrete.Empirical:
         return discrete.Empirical.from_masses(as_array(self.points), None if self.weights is None else as_array(self.weights))
+
+    def on_grid(self, grid: ogrid.Grid) -> ogrid.GridDensity:
+        """With ``density`` (PDF values): linear interpolation of the values onto the cell
+        centres, 0 outside the points' convex hull. Otherwise: each point's mass binned into
+        its cell (points outside the box are refused)."""
+        points = as_array(self.points)
+        if self.density is not None:
+            return ogrid.scattered_pdf_on_grid(points, as_array(self.density), grid)
+        return ogrid.samples_on_grid(points, self.to_ocp().weights, grid)
 
 
 class Grid(_Model):
@@ -200,6 +214,16 @@ class GridDensity(_Model):
 
     def to_ocp(self) -> ogrid.GridDensity:
         return ogrid.GridDensity.normalised(self.grid.to_ocp(), as_array(self.values))
+
+    def on_grid(self, grid: ogrid.Grid) -> ogrid.GridDensity:
+        """Itself, when ``grid`` is its own grid (no resampling between grids)."""
+        own = self.to_ocp()
+        if own.grid != grid:
+            raise DomainError(
+                f"a grid density on {own.grid.shape} cells of [{list(own.grid.lower)}, {list(own.grid.upper)}] "
+                f"cannot be used on a different grid ({grid.shape} cells of [{list(grid.lower)}, {list(grid.upper)}])"
+            )
+        return own
 
 
 Density = Annotated[Union[GaussianDensity, SamplesDensity, GridDensity], Field(discriminator="kind")]

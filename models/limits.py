@@ -20,6 +20,9 @@ class Limits:
     max_horizons: int = 1000
     max_path_steps: int = 1000
     max_steering_steps: int = 512
+    max_space_time_cells: int = 2_097_152
+    max_ipopt_space_time_cells: int = 16_384
+    max_frame_values: int = 4_194_304
 
 
 class LimitExceeded(Exception):

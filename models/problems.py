@@ -6,6 +6,7 @@ must match) and converts itself into the ``ocp`` objects the solvers take.
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from typing import Annotated, Optional
 
@@ -15,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from ocp.refinement import OutputMap as OcpOutputMap
 
 from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array, check_symmetric
-from .densities import Density, Gaussian
+from .densities import Density, Gaussian, Grid
 from .systems import LinearSystem
 
 DEFAULT_STEPS = [0.0, 0.25, 0.5, 0.75, 1.0]
@@ -212,3 +213,70 @@ class CovarianceSteeringRequest(_Problem):
             tuple(systems), g0.mean, g0.cov, gf.mean, gf.cov, self.terminal.value,
             sym(self.control_weight), sym(self.state_weight),
         )
+
+
+class GeodesicMethod(str, Enum):
+    """``proximal``: Douglas–Rachford splitting (Papadakis, Peyré & Oudet), coarse to fine —
+    any grid; ``ipopt``: the same discretisation solved exactly by IPOPT — small grids and
+    1-D, the accurate reference."""
+
+    proximal = "proximal"
+    ipopt = "ipopt"
+
+
+class GeodesicRequest(_Problem):
+    """Two densities and the grid of the geodesic. Densities that are not grid densities are
+    put on ``grid``: a Gaussian by its PDF at the cell centres (truncated to the box), samples
+    with ``density`` values by linear interpolation of those values, samples with weights (or
+    none) by binning each point's mass into its cell."""
+
+    source: Density
+    target: Density
+    grid: Optional[Grid] = Field(None, description="required unless both densities are grid densities on one grid")
+    time_steps: Annotated[int, Field(strict=True, ge=1, le=4096)] = Field(
+        32, description="T, the number of steps of the synthetic time s ∈ [0, 1]"
+    )
+    method: GeodesicMethod = GeodesicMethod.proximal
+    tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(
+        None, description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-8)"
+    )
+    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = None
+    frames: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS), description="the s to return")
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        from . import limits
+
+        _same_dim(self.source, self.target, "source", "target")
+        grid = self.resolved_grid()
+        if grid.dim != self.source.dim:
+            raise ValueError(f"the grid is {grid.dim}-dimensional but the densities are {self.source.dim}-dimensional")
+        cells = math.prod(grid.shape)
+        if self.method is GeodesicMethod.ipopt:
+            limits.check("max_ipopt_space_time_cells", cells * self.time_steps, "grid cells × time steps")
+        else:
+            limits.check("max_space_time_cells", cells * self.time_steps, "grid cells × time steps")
+        limits.check("max_frame_values", len(self.frames) * cells * (1 + grid.dim), "numbers in the frames")
+        return self
+
+    def resolved_grid(self) -> Grid:
+        if self.grid is not None:
+            return self.grid
+        grids = [d.grid for d in (self.source, self.target) if d.kind == "grid"]
+        if len(grids) == 2 and grids[0] == grids[1]:
+            return grids[0]
+        raise ValueError("grid is required unless source and target are grid densities on the same grid")
+
+    def to_ocp(self):
+        """The :class:`ocp.geodesic.BenamouBrenierProblem` (rasterising as documented)."""
+        from ocp.errors import DomainError
+        from ocp.geodesic import BenamouBrenierProblem
+
+        grid = self.resolved_grid().to_ocp()
+        values = {}
+        for name in ("source", "target"):
+            try:
+                values[name] = getattr(self, name).on_grid(grid).values
+            except DomainError as exc:
+                raise type(exc)(f"{name}: {exc.detail}", (name, *exc.loc)) from None
+        return BenamouBrenierProblem(grid, values["source"], values["target"], self.time_steps)

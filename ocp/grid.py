@@ -62,6 +62,58 @@ class GridDensity:
         return (self.values * self.grid.cell_volume).ravel()
 
 
+def _check_mass(values: np.ndarray, what: str) -> np.ndarray:
+    from .errors import DomainError
+
+    if not values.sum() > 0:
+        raise DomainError(f"{what} puts no mass on the grid; widen the grid's box")
+    return values
+
+
+def samples_on_grid(points: np.ndarray, masses: np.ndarray, grid: Grid) -> GridDensity:
+    """Binning: each point's mass goes to the cell that contains it (a histogram divided by
+    the cell volume). Points outside the box are refused, not dropped."""
+    from .errors import DomainError
+
+    lower, spacing = np.asarray(grid.lower), grid.spacing
+    idx = np.floor((points - lower) / spacing).astype(np.int64)
+    # a point on the upper face belongs to the last cell
+    on_upper = np.isclose(points, np.asarray(grid.upper), rtol=0, atol=1e-12 * np.abs(spacing).max())
+    idx = np.where(on_upper, np.asarray(grid.shape) - 1, idx)
+    outside = np.any((idx < 0) | (idx >= np.asarray(grid.shape)), axis=1)
+    if outside.any():
+        raise DomainError(
+            f"{int(outside.sum())} of {len(points)} points lie outside the grid's box "
+            f"(first: {points[np.argmax(outside)].tolist()}); enlarge the box"
+        )
+    flat = np.ravel_multi_index(tuple(idx.T), grid.shape)
+    values = np.bincount(flat, weights=masses, minlength=grid.size).reshape(grid.shape)
+    return GridDensity.normalised(grid, _check_mass(values, "the samples"))
+
+
+def scattered_pdf_on_grid(points: np.ndarray, pdf: np.ndarray, grid: Grid) -> GridDensity:
+    """Coloured scattered data (points with PDF values) interpolated onto the cell centres,
+    as the paper does: piecewise linear on the Delaunay triangulation of the points (in 1-D
+    linear between sorted points), 0 outside their convex hull, then renormalised."""
+    from scipy.interpolate import LinearNDInterpolator
+
+    from .errors import DomainError
+
+    if grid.dim == 1:
+        order = np.argsort(points[:, 0])
+        values = np.interp(grid.axes()[0], points[order, 0], pdf[order], left=0.0, right=0.0)
+    else:
+        if len(points) < grid.dim + 1:
+            raise DomainError(f"interpolating PDF values in {grid.dim}-D needs at least {grid.dim + 1} points")
+        try:
+            interp = LinearNDInterpolator(points, pdf, fill_value=0.0)
+        except Exception as exc:  # scipy's Qhull error for degenerate (e.g. collinear) points
+            raise DomainError(f"the points cannot be triangulated: {str(exc).splitlines()[0]}") from None
+        values = interp(grid.centres).reshape(grid.shape)
+    values = np.maximum(values, 0.0)
+    return GridDensity.normalised(grid, _check_mass(values, "the interpolated PDF"))
+
+
 def gaussian_on_grid(mean: np.ndarray, cov: np.ndarray, grid: Grid) -> GridDensity:
     """The Gaussian's PDF at the cell centres, renormalised to unit mass on the box.
 

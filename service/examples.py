@@ -106,3 +106,28 @@ COVARIANCE_STEERING = {
         },
     ),
 }
+
+_GRID_1D = {"lower": [0.0], "upper": [1.0], "shape": [8]}
+
+GEODESIC = {
+    "gaussians_2d": Example(
+        summary="Two Gaussians on a 32×32 grid (proximal)",
+        value={
+            "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+            "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.2, 0.05], [0.05, 0.1]]},
+            "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [32, 32]},
+            "time_steps": 16,
+            "frames": [0.0, 0.5, 1.0],
+        },
+    ),
+    "grids_1d_ipopt": Example(
+        summary="Two 1-D grid densities, solved exactly by IPOPT",
+        value={
+            "source": {"kind": "grid", "grid": _GRID_1D, "values": [1, 2, 1, 0, 0, 0, 0, 0]},
+            "target": {"kind": "grid", "grid": _GRID_1D, "values": [0, 0, 0, 0, 0, 1, 2, 1]},
+            "time_steps": 8,
+            "method": "ipopt",
+            "frames": [0.0, 0.5, 1.0],
+        },
+    ),
+}

@@ -11,6 +11,7 @@ from typing import Annotated, Literal, Optional, Union
 import numpy as np
 from pydantic import BaseModel, Field
 
+from models.densities import Grid
 from ocp.distances import BrenierResult, DiscreteMap as OcpDiscreteMap, DistanceResult
 from ocp.feedback import FeedbackHorizon
 from ocp.gaussian import GaussianMap, PathPoint
@@ -229,5 +230,58 @@ class CovarianceSteeringResponse(BaseModel):
                 build_seconds=c.build_seconds, cached=c.cached, passes=c.passes,
                 duality_gap=c.duality_gap, certified=c.certified,
                 mean=SolverReport(name="osqp", status=m.status, iterations=m.iterations, seconds=m.seconds),
+            ),
+        )
+
+
+class GeodesicConvergence(BaseModel):
+    converged: bool
+    status: str = Field(description="the solver's status (converged, max_iterations, time_limit, IPOPT's status)")
+    iterations: int
+    residual: float = Field(
+        description="proximal: relative distance between the iterate satisfying continuity and the one "
+        "consistent with the centred variables; ipopt: relative continuity residual"
+    )
+    energy_change: Optional[float] = Field(None, description="relative change of W₂² over the solver's last check")
+    negative_mass: float = Field(description="largest mass below 0 in any time face before the frames were clipped")
+    seconds: float
+
+
+class GeodesicFrame(BaseModel):
+    s: float
+    density: list = Field(description="ρ(·, s) at the cell centres, nested following grid.shape, unit mass")
+    velocity: list = Field(description="v(·, s): d arrays nested following grid.shape; 0 where ρ is below the floor")
+
+
+class GeodesicResponse(BaseModel):
+    squared_distance: float = Field(description="W₂² of the discrete Benamou–Brenier problem")
+    distance: float = Field(description="W₂")
+    method: str
+    grid: Grid = Field(description="the grid of the frames")
+    time_steps: int
+    density_floor: float = Field(description="velocity is 0 where ρ < density_floor · max ρ(·, s)")
+    frames: list[GeodesicFrame]
+    convergence: GeodesicConvergence
+
+    @classmethod
+    def of(cls, r, grid, frames: list[float]) -> "GeodesicResponse":
+        from ocp.geodesic import DENSITY_FLOOR
+
+        out = []
+        for s in frames:
+            f = r.frame(s)
+            out.append(GeodesicFrame(s=f.s, density=_l(f.density), velocity=_l(f.velocity)))
+        change = r.energy_change if np.isfinite(r.energy_change) else None
+        return cls(
+            squared_distance=r.squared_distance,
+            distance=float(np.sqrt(max(r.squared_distance, 0.0))),
+            method=r.method,
+            grid=grid,
+            time_steps=r.problem.time_steps,
+            density_floor=DENSITY_FLOOR,
+            frames=out,
+            convergence=GeodesicConvergence(
+                converged=r.converged, status=r.status, iterations=r.iterations, residual=r.residual,
+                energy_change=change, negative_mass=r.negative_mass, seconds=r.seconds,
             ),
         )

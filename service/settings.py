@@ -50,6 +50,15 @@ class Settings(BaseSettings):
     max_horizons: int = Field(1000, ge=1, description="Most targets/systems in one density-feedback request.")
     max_path_steps: int = Field(1000, ge=1, description="Most synthetic times s in one path.")
     max_steering_steps: int = Field(512, ge=1, description="Longest covariance-steering horizon N.")
+    max_space_time_cells: int = Field(
+        2_097_152, ge=1, description="Most grid cells × time steps of one geodesic (proximal solver)."
+    )
+    max_ipopt_space_time_cells: int = Field(
+        16_384, ge=1, description="Most grid cells × time steps of one geodesic solved by IPOPT."
+    )
+    max_frame_values: int = Field(
+        4_194_304, ge=1, description="Most numbers in the frames of one geodesic response (frames × cells × (1 + d))."
+    )
     solver_time_limit: float = Field(
         60.0, gt=0, description="Wall-time limit of one IPOPT solve, seconds (then the best iterate, with its status)."
     )
@@ -64,4 +73,7 @@ class Settings(BaseSettings):
             max_horizons=self.max_horizons,
             max_path_steps=self.max_path_steps,
             max_steering_steps=self.max_steering_steps,
+            max_space_time_cells=self.max_space_time_cells,
+            max_ipopt_space_time_cells=self.max_ipopt_space_time_cells,
+            max_frame_values=self.max_frame_values,
         )

@@ -2,13 +2,13 @@
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Depends
+from fastapi import APIRouter, Body, Depends, Request, Response
 
-from models.problems import BrenierMapRequest, WassersteinRequest
+from models.problems import BrenierMapRequest, GeodesicRequest, WassersteinRequest
 from ocp import distances
 
-from .. import examples
-from ..schemas import BrenierMapResponse, WassersteinResponse
+from .. import examples, solves
+from ..schemas import BrenierMapResponse, GeodesicResponse, WassersteinResponse
 from ..workers import SolverPool
 from . import ERRORS, solver_pool
 
@@ -35,3 +35,24 @@ async def brenier_map(
     cov) at each ``s``; for samples the barycentric projection of the optimal plan."""
     result = await pool.run(distances.brenier, body.source.to_ocp(), body.target.to_ocp(), body.steps)
     return BrenierMapResponse.of(result)
+
+
+@router.post(
+    "/transport/geodesic",
+    summary="Benamou–Brenier geodesic between two densities on a grid",
+    response_model=GeodesicResponse,
+)
+async def geodesic(
+    body: Annotated[GeodesicRequest, Body(openapi_examples=examples.GEODESIC)],
+    request: Request,
+    pool: SolverPool = Depends(solver_pool),
+) -> Response:
+    """The curve ρ(·, s), s ∈ [0, 1], of least kinetic energy from ``source`` to ``target``,
+    with its velocity v(·, s) and W₂², on the staggered space-time grid of Papadakis, Peyré &
+    Oudet with T = ``time_steps``. Densities other than grid densities are put on ``grid``
+    (Gaussians by their PDF at the cell centres, samples with PDF values by linear
+    interpolation, weighted samples by binning). A solve that stops at its iteration or time
+    limit returns its last iterate with ``convergence.converged: false``."""
+    limit = request.app.state.settings.solver_time_limit
+    content = await pool.run(solves.geodesic_json, body, limit)
+    return Response(content=content, media_type="application/json")

@@ -1,0 +1,188 @@
+"""The staggered Benamou–Brenier problem as a CasADi NLP solved by IPOPT.
+
+Variables: f on the interior time faces and m on the interior space faces (the fixed
+end densities and the zero boundary fluxes are parameters and constants). The energy
+Σ_cells |I_m m|² / (I_f f + b_f) and the continuity equation D_f f + D_m m + c = 0 are
+written with the sparse operators of :class:`.staggered.Staggered` (sparse DM), with
+f ≥ 0 on the faces (so every centred density, a denominator, is ≥ 0; the proximal
+solver only needs the centred values ≥ 0 — on the cases tested the two optima agree to
+1e-5). The NLP and its IPOPT instance are built once per (grid shape, spacing, T,
+options) and cached in the process; the end densities are parameters. It is the exact
+optimum of the discretisation the proximal solver approximates: the reference for small
+grids and 1-D.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from ..errors import SolverFailure
+from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
+from .staggered import Staggered, StaggeredSolution
+
+DENOMINATOR_SHIFT = 1e-12
+"""|m̄|²/(f̄ + 1e-12) in normalised units (mean density 1): keeps the energy and its
+derivatives finite where the density vanishes (there the optimal m̄ is 0 as well)."""
+
+SILENT = {"print_time": 0, "ipopt.print_level": 0, "ipopt.sb": "yes"}
+
+
+def _dm(a) -> ca.DM:
+    a = a.tocsc()
+    a.sort_indices()
+    return ca.DM(ca.Sparsity(a.shape[0], a.shape[1], a.indptr.tolist(), a.indices.tolist()), a.data.tolist())
+
+
+@lru_cache(maxsize=8)
+def _nlp(shape: tuple[int, ...], time_steps: int, spacing: tuple[float, ...]):
+    disc = Staggered(shape, time_steps, spacing, 1.0, 1.0)
+    ops = disc.sparse_operators()
+    nf, nm = ops["I_f"].shape[1], ops["I_m"].shape[1]
+    cells = disc.cells * time_steps
+    x = ca.MX.sym("x", nf + nm)
+    p = ca.MX.sym("p", 2 * disc.cells)
+    xf, xm = x[:nf], x[nf:]
+    fbar = ca.mtimes(_dm(ops["E_f"]), p)
+    div = ca.mtimes(_dm(ops["D_m"]), xm) + ca.mtimes(_dm(ops["E_c"]), p)
+    if nf:
+        fbar = fbar + ca.mtimes(_dm(ops["I_f"]), xf)
+        div = div + ca.mtimes(_dm(ops["D_f"]), xf)
+    mbar = ca.reshape(ca.mtimes(_dm(ops["I_m"]), xm), cells, disc.dim)
+    # unscaled: each cell contributes O(1) in normalised units, so the gradient's entries
+    # are O(1) and IPOPT's absolute tolerances (dual_inf_tol, compl_inf_tol) mean something
+    energy = ca.sum1(ca.sum2(mbar**2) / (fbar + DENOMINATOR_SHIFT))
+    return {"x": x, "p": p, "f": energy, "g": div * disc.ds}, nf, nm
+
+
+class _Relay(ca.Callback):
+    """IPOPT's iteration callback, forwarding (iteration, max |continuity|, energy) to
+    whatever ``target`` is set for the current solve (the solver object is cached)."""
+
+    def __init__(self, nx: int, ng: int, np_: int):
+        ca.Callback.__init__(self)
+        self._n = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "lam_p": np_}
+        self.target = None
+        self.construct("bb_progress", {"enable_fd": False})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self._n.get(ca.nlpsol_out(i), 1))
+
+    def eval(self, arg):
+        if self.target is not None:
+            names = ca.nlpsol_out()
+            g = np.asarray(arg[names.index("g")]).ravel()
+            self.target(float(arg[names.index("f")]), float(np.abs(g).max()) if g.size else 0.0)
+        return [0]
+
+
+@lru_cache(maxsize=8)
+def _solver(shape, time_steps, spacing, tolerance, max_iterations, time_limit):
+    nlp, nf, nm = _nlp(shape, time_steps, spacing)
+    relay = _Relay(nf + nm, nlp["g"].numel(), nlp["p"].numel())
+    opts = dict(SILENT)
+    opts.update({
+        "expand": True,
+        "iteration_callback": relay,
+        "ipopt.tol": tolerance,
+        "ipopt.dual_inf_tol": tolerance,
+        "ipopt.compl_inf_tol": tolerance,
+        "ipopt.constr_viol_tol": tolerance,
+        "ipopt.max_iter": max_iterations,
+        "ipopt.max_wall_time": time_limit,
+        "ipopt.bound_relax_factor": 0.0,  # f ≥ 0 exactly: f̄ is a denominator
+    })
+    return ca.nlpsol("benamou_brenier", "ipopt", nlp, opts), relay, nf, nm
+
+
+@dataclass(frozen=True)
+class IpoptSolver:
+    """``solver(problem) -> GeodesicResult`` by IPOPT on the same discretisation.
+
+    ``tolerance`` is IPOPT's (scaled) KKT tolerance and its absolute dual-infeasibility,
+    complementarity and constraint-violation tolerances, in normalised units."""
+
+    tolerance: float = 1e-8
+    max_iterations: int = 1000
+    time_limit: float = 600.0
+
+    def __call__(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> GeodesicResult:
+        start = time.perf_counter()
+        return self.staggered(problem, progress).result(problem, "ipopt", time.perf_counter() - start)
+
+    def staggered(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> StaggeredSolution:
+        start = time.perf_counter()
+        disc = Staggered.of(problem)
+        solver, relay, nf, nm = _solver(disc.shape, disc.time_steps, disc.spacing, float(self.tolerance),
+                                        int(self.max_iterations), float(self.time_limit))
+        history: list[Progress] = []
+
+        def report(objective: float, violation: float) -> None:
+            p = Progress(len(history) + 1, violation, objective * disc.energy_scale, time.perf_counter() - start)
+            history.append(p)
+            if progress is not None:
+                progress(p)
+
+        f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
+        U0 = disc.linear_path(f0, f1)
+        relay.target = report
+        try:
+            sol = solver(
+                x0=np.r_[U0[0][1:-1].ravel(), np.zeros(nm)],
+                p=np.r_[f0.ravel(), f1.ravel()],
+                lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)], ubx=np.inf, lbg=0.0, ubg=0.0,
+            )
+        finally:
+            relay.target = None
+        stats = solver.stats()
+        x = np.asarray(sol["x"]).ravel()
+        status = stats.get("return_status", "unknown")
+        if not np.all(np.isfinite(x)):
+            raise SolverFailure(f"IPOPT ended with {status} and no usable iterate")
+        U = _unpack(disc, x, nf, f0, f1)
+        V = disc.interpolate(U)
+        residual = float(np.linalg.norm(disc.divergence(U)) * disc.ds / max(np.linalg.norm(V[0]), 1e-300))
+        energies = [h.squared_distance for h in history[-2:]]
+        change = abs(energies[-1] - energies[0]) / max(abs(energies[-1]), 1e-300) if len(energies) == 2 else float("nan")
+        return StaggeredSolution(
+            disc, U, disc.squared_distance(V), bool(stats.get("success", False)), status,
+            int(stats.get("iter_count", 0)), residual, change, history,
+        )
+
+
+def _unpack(disc: Staggered, x: np.ndarray, nf: int, f0: np.ndarray, f1: np.ndarray) -> list[np.ndarray]:
+    """The staggered U from IPOPT's x (interior faces, C order per variable)."""
+    T = disc.time_steps
+    f = np.empty((T + 1, *disc.shape))
+    f[0], f[-1] = f0, f1
+    f[1:-1] = np.maximum(x[:nf], 0.0).reshape(T - 1, *disc.shape)
+    U = [f]
+    offset = nf
+    for i in range(disc.dim):
+        shape = disc.face_shape(i)
+        inner = list(shape)
+        inner[i + 1] -= 2
+        k = int(np.prod(inner))
+        m = np.zeros(shape)
+        sl = [slice(None)] * m.ndim
+        sl[i + 1] = slice(1, -1)
+        m[tuple(sl)] = x[offset:offset + k].reshape(inner)
+        offset += k
+        U.append(m)
+    return U

@@ -1,0 +1,152 @@
+"""The Benamou–Brenier problem on a regular grid, independent of any solver.
+
+Given two densities ρ₀, ρ₁ of equal mass on the box of a :class:`~ocp.grid.Grid`, find
+the curve s ↦ ρ(·, s), s ∈ [0, 1], and the velocity v(x, s) solving
+
+    W₂²(ρ₀, ρ₁) = min ∫₀¹ ∫ |v|² ρ dx ds   subject to  ∂ₛρ + ∇·(ρ v) = 0,
+                                             ρ(·, 0) = ρ₀, ρ(·, 1) = ρ₁,
+
+with no flux through the boundary of the box (Benamou & Brenier, Numer. Math. 2000).
+In the momentum m = ρ v the problem is convex: min ∫∫ |m|²/ρ subject to the linear
+continuity equation.
+
+Solvers (:mod:`.proximal`, :mod:`.ipopt`) take a :class:`BenamouBrenierProblem` and
+return a :class:`GeodesicResult`; both use the staggered discretisation of
+:mod:`.staggered`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from ..errors import DomainError
+from ..grid import Grid
+
+DENSITY_FLOOR = 1e-4
+"""Relative density floor: where ρ(·, s) < DENSITY_FLOOR · max ρ(·, s) the velocity is
+reported as 0 (the momentum there is 0 up to the solver's tolerance, and m/ρ would be
+noise)."""
+
+
+@dataclass(frozen=True)
+class BenamouBrenierProblem:
+    """Source and target as PDF values at the cell centres of ``grid`` (normalised to unit
+    mass here), and ``time_steps`` T, the number of cells of the synthetic time s ∈ [0, 1]."""
+
+    grid: Grid
+    source: np.ndarray
+    target: np.ndarray
+    time_steps: int = 32
+
+    def __post_init__(self) -> None:
+        shape = tuple(self.grid.shape)
+        extent = np.asarray(self.grid.upper, float) - np.asarray(self.grid.lower, float)
+        if not (np.all(extent > 0) and np.isfinite(float(extent.max()) ** 2 * 4)):
+            raise DomainError("the grid's box is too large (its squared size overflows); rescale it", ("grid",))
+        for name in ("source", "target"):
+            values = np.asarray(getattr(self, name), dtype=float)
+            if values.shape != shape:
+                raise DomainError(f"{name} has shape {values.shape}, the grid {shape}", (name,))
+            if not np.all(np.isfinite(values)) or values.min() < 0:
+                raise DomainError(f"{name} must be finite and non-negative", (name,))
+            total = values.sum()
+            if not total > 0:
+                raise DomainError(f"{name} has no mass on the grid", (name,))
+            # unit mass: values / (Σ values · cell volume), written so it cannot overflow early
+            density = (values / total) / self.grid.cell_volume
+            if not np.all(np.isfinite(density)):
+                raise DomainError(f"{name}: the density overflows on cells this small; rescale the grid", (name,))
+            object.__setattr__(self, name, density)
+        if int(self.time_steps) < 1:
+            raise DomainError("time_steps must be at least 1", ("time_steps",))
+        object.__setattr__(self, "time_steps", int(self.time_steps))
+
+
+@dataclass
+class Progress:
+    """What a solver reports while it runs (to a ``progress`` callback)."""
+
+    iteration: int
+    residual: float
+    squared_distance: float
+    seconds: float
+
+
+ProgressCallback = Callable[[Progress], None]
+
+
+@dataclass
+class GeodesicResult:
+    """A solver's outcome on a :class:`BenamouBrenierProblem`.
+
+    ``density`` is ρ on the T + 1 time faces s_k = k/T, shape (T + 1, *grid.shape), each
+    slice with unit mass; ``momentum`` the cell-centred momentum m at the time centres
+    s = (k + ½)/T, shape (T, d, *grid.shape). ``squared_distance`` is the discrete
+    Benamou–Brenier energy Σ |m|²/ρ · Δx Δs in the grid's units. ``residual`` is the
+    solver's relative violation of the discrete continuity equation (see the solver).
+    """
+
+    problem: BenamouBrenierProblem
+    squared_distance: float
+    density: np.ndarray
+    momentum: np.ndarray
+    converged: bool
+    status: str
+    iterations: int
+    residual: float
+    seconds: float
+    method: str
+    energy_change: float = float("nan")  # relative change of W₂² over the solver's last check
+    history: list[Progress] = field(default_factory=list, repr=False)
+
+    def density_at(self, s: float) -> np.ndarray:
+        """ρ(·, s) by linear interpolation between time faces."""
+        T = self.problem.time_steps
+        x = float(np.clip(s, 0.0, 1.0)) * T
+        k = min(int(np.floor(x)), T - 1)
+        w = x - k
+        return (1 - w) * self.density[k] + w * self.density[k + 1]
+
+    def momentum_at(self, s: float) -> np.ndarray:
+        """m(·, s), (d, *grid.shape), linear between time centres, constant beyond the first
+        and last."""
+        T = self.problem.time_steps
+        x = float(np.clip(s * T - 0.5, 0.0, T - 1))
+        k = min(int(np.floor(x)), max(T - 2, 0))
+        w = x - k if T > 1 else 0.0
+        upper = self.momentum[min(k + 1, T - 1)]
+        return (1 - w) * self.momentum[k] + w * upper
+
+    def velocity_at(self, s: float) -> np.ndarray:
+        """v(·, s) = m/ρ at the cell centres, (d, *grid.shape); 0 where ρ is below the floor."""
+        rho = self.density_at(s)
+        m = self.momentum_at(s)
+        dense = rho > DENSITY_FLOOR * float(rho.max())
+        return np.where(dense, m / np.where(dense, rho, 1.0), 0.0)
+
+    def frame(self, s: float) -> "Frame":
+        """ρ(·, s) made non-negative (values below 0, solver noise, set to 0 and the frame
+        renormalised to unit mass) and v(·, s)."""
+        rho = self.density_at(s)
+        negative = float(-rho[rho < 0].sum() * self.problem.grid.cell_volume)
+        clipped = np.maximum(rho, 0.0)
+        clipped /= clipped.sum() * self.problem.grid.cell_volume
+        return Frame(float(s), clipped, self.velocity_at(s), negative)
+
+    @property
+    def negative_mass(self) -> float:
+        """The largest mass below 0 in any time face of ``density`` (0 for an exactly
+        non-negative solution)."""
+        neg = np.where(self.density < 0, -self.density, 0.0)
+        return float(neg.reshape(len(neg), -1).sum(axis=1).max() * self.problem.grid.cell_volume)
+
+
+@dataclass
+class Frame:
+    s: float
+    density: np.ndarray  # grid.shape, unit mass, ≥ 0
+    velocity: np.ndarray  # (d, *grid.shape)
+    negative_mass: float  # the mass that was below 0 before clipping

@@ -1,0 +1,270 @@
+"""Douglas–Rachford proximal splitting for the staggered Benamou–Brenier problem.
+
+The method of Papadakis, Peyré & Oudet (2014, Sec. 4.2): with z = (U, V) the staggered
+and centred variables of :mod:`.staggered`, minimise G₁(z) + G₂(z) where
+
+    G₁(U, V) = ι{div U = 0}(U) + Σ_cells |m̄|²/f̄     (separable: a Poisson projection
+                                                     and a per-cell cubic)
+    G₂(U, V) = ι{V = I U}                           (a tridiagonal solve per axis)
+
+by w ← w + α (prox_γG₂(2 z − w) − z), z = prox_γG₁(w). In normalised units (mean
+density 1, longest side 1) one (γ, α) works on every grid. The solve runs coarse to fine:
+each level halves space and time until the coarsest is small, the DR state found on a
+level is interpolated to the next, and only the finest level has to meet the tolerance.
+
+Convergence: every ``check_every`` iterations, the relative distance between z (which
+satisfies the continuity equation exactly) and prox_γG₂(2 z − w) (which satisfies
+V = I U exactly), and the relative change of W₂² since the last check; both must fall
+below ``tolerance``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+
+from ..grid import Grid
+from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
+from .staggered import Staggered, StaggeredSolution
+
+
+def prox_energy(V: np.ndarray, gamma: float, out: Optional[np.ndarray] = None) -> np.ndarray:
+    """prox of γ·|m|²/f per cell: argmin ½|f − f̃|² + ½|m − m̃|² + γ|m|²/f.
+
+    With β = 2γ and g = f + β the optimality conditions are m = f m̃/g and the cubic
+    g²(g − a) = c, a = f̃ + β, c = β|m̃|²/2 ≥ 0; its largest root is the prox (f ≤ 0 gives
+    (0, 0)). For a ≥ 0 the cubic has one real root, taken from Cardano's formula in a form
+    without cancellation and polished by one Newton step; for a < 0 (rare: f̃ < −β) g > β
+    iff β²(β − a) < c, and only those cells are solved by Newton's method."""
+    beta = 2.0 * gamma
+    ft = V[0]
+    m2 = np.einsum("i...,i...->...", V[1:], V[1:])
+    a = ft + beta
+    c = m2
+    c *= 0.5 * beta
+    g = _cardano(np.maximum(a, 0.0), c)
+    negative = a < 0
+    if negative.any():
+        an, cn = a[negative], c[negative]
+        gn = np.zeros_like(an)
+        live = beta * beta * (beta - an) < cn
+        if live.any():
+            gn[live] = _newton(an[live], cn[live])
+        g[negative] = gn
+    f = g - beta
+    out = np.empty_like(V) if out is None else out
+    np.maximum(f, 0.0, out=out[0])
+    ratio = np.divide(out[0], g, out=np.zeros_like(g), where=g > 0)
+    np.multiply(V[1:], ratio, out=out[1:])
+    return out
+
+
+def _cardano(a: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The real root of g³ − a g² − c = 0 for a ≥ 0, c ≥ 0: g = u + a²/(9u) + a/3 with
+    u³ = a³/27 + c/2 + √(c (a³/27 + c/4)), then one Newton step."""
+    a3 = a * a * a / 27.0
+    u = np.cbrt(a3 + 0.5 * c + np.sqrt(c * (a3 + 0.25 * c)))
+    g = np.divide(a * a / 9.0, u, out=np.zeros_like(u), where=u > 0)
+    g += u + a / 3.0
+    h = g * g * (g - a) - c
+    dh = g * (3.0 * g - 2.0 * a)
+    g -= np.divide(h, dh, out=np.zeros_like(h), where=dh > 0)
+    return g
+
+
+def _newton(a: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The largest root of g³ − a g² − c = 0 by Newton's method from the upper bound
+    max(a, 0) + c^⅓ (the cubic is convex right of its largest root, so the iterates
+    decrease to it)."""
+    g = np.maximum(a, 0.0) + np.cbrt(c)
+    for _ in range(100):
+        h = g * g * (g - a) - c
+        dh = g * (3.0 * g - 2.0 * a)
+        step = np.divide(h, dh, out=np.zeros_like(h), where=dh > 0)
+        g -= step
+        if np.max(np.abs(step)) <= 1e-15 * max(1.0, float(np.max(g))):
+            break
+    return g
+
+
+@dataclass(frozen=True)
+class ProximalSolver:
+    """``solver(problem) -> GeodesicResult``; see the module docstring."""
+
+    tolerance: float = 3e-4
+    max_iterations: int = 5000
+    gamma: float = 2.0
+    alpha: float = 1.9
+    check_every: int = 10
+    coarsest_cells: int = 8  # the coarsest level has at least this many cells per axis
+    time_limit: float = float("inf")
+    dtype: type = np.float32  # of the iterations; the returned iterate is recomputed in float64
+
+    def __call__(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> GeodesicResult:
+        start = time.perf_counter()
+        sol = self.staggered(problem, progress)
+        return sol.result(problem, "proximal", time.perf_counter() - start)
+
+    def staggered(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> StaggeredSolution:
+        """The solution in the staggered variables (for warm starts of other solvers)."""
+        start = time.perf_counter()
+        levels = _levels(problem, self.coarsest_cells)
+        state = None
+        total = 0
+        history: list[Progress] = []
+        for depth, level in enumerate(levels):
+            last = depth == len(levels) - 1
+            disc = Staggered.of(level)
+            if state is not None:
+                state = _prolong(state, levels[depth - 1], level)
+            tol = self.tolerance if last else max(self.tolerance, 1e-3)
+            state, info = self._iterate(disc, level, state, tol, start, history, progress, total)
+            total += info["iterations"]
+        zU, zV, energy, residual, converged, status, change = info["z"]
+        return StaggeredSolution(disc, zU, energy, converged, status, total, residual, change, history)
+
+    def _iterate(self, disc, problem, state, tol, start, history, progress, offset):
+        layout = _Layout(disc)
+        w = layout.empty(self.dtype)
+        wU, wV = layout.views(w)
+        if state is None:
+            f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
+            for dst, src in zip(wU, disc.linear_path(f0, f1)):
+                dst[...] = src
+            disc.interpolate(wU, out=wV)
+        else:
+            for dst, src in zip(wU, state[0]):
+                dst[...] = src
+            wV[...] = state[1]
+        z, r, y = (layout.empty(self.dtype) for _ in range(3))
+        zU, zV = layout.views(z)
+        rU, rV = layout.views(r)
+        yU, yV = layout.views(y)
+        gamma, alpha = self.gamma, self.alpha
+        previous = np.inf
+        residual = change = np.inf
+        status, converged = "max_iterations", False
+        it = 0
+        while it < self.max_iterations:
+            it += 1
+            disc.project_continuity(wU, out=zU)
+            prox_energy(wV, gamma, out=zV)
+            np.multiply(z, 2.0, out=r)
+            r -= w
+            disc.project_graph(rU, rV, out=(yU, yV))
+            step = np.subtract(y, z, out=y)
+            step *= alpha
+            w += step
+            if it % self.check_every == 0:
+                residual = float(np.linalg.norm(step) / (alpha * max(np.linalg.norm(z), 1e-300)))
+                energy = disc.squared_distance(zV)
+                change = abs(energy - previous) / max(energy, 1e-300)
+                previous = energy
+                seconds = time.perf_counter() - start
+                p = Progress(offset + it, residual, energy, seconds)
+                history.append(p)
+                if progress is not None:
+                    progress(p)
+                if residual < tol and change < tol:
+                    status, converged = "converged", True
+                    break
+                if seconds > self.time_limit:
+                    status = "time_limit"
+                    break
+        # the iterate returned, in double precision
+        wU, wV = [u.astype(np.float64) for u in wU], wV.astype(np.float64)
+        wU[0][0], wU[0][-1] = disc.normalise(problem.source), disc.normalise(problem.target)
+        zU = disc.project_continuity(wU)
+        zV = prox_energy(wV, gamma)
+        energy = disc.squared_distance(zV)
+        return (wU, wV), {
+            "iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
+
+
+class _Layout:
+    """One flat vector holding U = (f, m₁…m_d) and V, so DR's vector updates are single
+    numpy operations."""
+
+    def __init__(self, disc: Staggered):
+        self.shapes = [(disc.time_steps + 1, *disc.shape)] + [disc.face_shape(i) for i in range(disc.dim)]
+        self.shapes.append(disc.centred_shape)
+        self.sizes = [int(np.prod(s)) for s in self.shapes]
+        self.size = sum(self.sizes)
+
+    def empty(self, dtype=np.float64) -> np.ndarray:
+        return np.empty(self.size, dtype=dtype)
+
+    def views(self, x: np.ndarray):
+        parts, o = [], 0
+        for shape, n in zip(self.shapes, self.sizes):
+            parts.append(x[o:o + n].reshape(shape))
+            o += n
+        return parts[:-1], parts[-1]
+
+
+def _levels(problem: BenamouBrenierProblem, coarsest: int) -> list[BenamouBrenierProblem]:
+    """The problem and its coarsenings (space and time halved while every axis keeps at
+    least ``coarsest`` cells and divides by 2), coarsest first."""
+    levels = [problem]
+    while True:
+        p = levels[-1]
+        n = p.grid.shape
+        T = p.time_steps
+        if any(k % 2 or k // 2 < coarsest for k in n) or T % 2 or T // 2 < 2:
+            break
+        grid = Grid(p.grid.lower, p.grid.upper, tuple(k // 2 for k in n))
+        levels.append(BenamouBrenierProblem(grid, _restrict(p.source), _restrict(p.target), T // 2))
+    return levels[::-1]
+
+
+def _restrict(values: np.ndarray) -> np.ndarray:
+    """Average over blocks of 2 cells per axis (keeps the mass of a density)."""
+    out = values
+    for a in range(values.ndim):
+        sl0 = [slice(None)] * out.ndim
+        sl1 = [slice(None)] * out.ndim
+        sl0[a] = slice(0, None, 2)
+        sl1[a] = slice(1, None, 2)
+        out = 0.5 * (out[tuple(sl0)] + out[tuple(sl1)])
+    return out
+
+
+def _prolong(state, coarse: BenamouBrenierProblem, fine: BenamouBrenierProblem):
+    """Interpolate a DR state (U, V) from ``coarse`` to ``fine`` (multilinear, on each
+    variable's own staggered positions), then reset the fixed boundary values."""
+    wU, wV = state
+    dc, df = Staggered.of(coarse), Staggered.of(fine)
+    d = dc.dim
+
+    def positions(disc, staggered_axis):
+        """Coordinates in units of the coarse index, per axis of a (time, space…) array."""
+        out = []
+        sizes = [disc.time_steps, *disc.shape]
+        for a, n in enumerate(sizes):
+            ratio = (dc.time_steps if a == 0 else dc.shape[a - 1]) / n
+            if a == staggered_axis:
+                out.append(np.arange(n + 1) * ratio)  # faces
+            else:
+                out.append((np.arange(n) + 0.5) * ratio - 0.5)  # centres
+        return out
+
+    def interp(arr, staggered_axis):
+        coords = np.meshgrid(*positions(df, staggered_axis), indexing="ij")
+        return map_coordinates(arr, coords, order=1, mode="nearest")
+
+    U = [interp(wU[0], 0)] + [interp(wU[1 + i], i + 1) for i in range(d)]
+    U[0][0] = df.normalise(fine.source)
+    U[0][-1] = df.normalise(fine.target)
+    for i in range(d):
+        m = U[1 + i]
+        sl = [slice(None)] * m.ndim
+        sl[i + 1] = 0
+        m[tuple(sl)] = 0.0
+        sl[i + 1] = -1
+        m[tuple(sl)] = 0.0
+    V = np.stack([interp(wV[v], None) for v in range(1 + d)])
+    return U, V

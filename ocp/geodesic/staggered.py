@@ -1,0 +1,300 @@
+"""The staggered space-time discretisation of Papadakis, Peyré & Oudet (SIAM J. Imaging
+Sci. 7, 2014), shared by every Benamou–Brenier solver.
+
+Units are normalised so that one set of solver parameters fits every grid: coordinates
+are divided by L, the longest side of the box, and densities are multiplied by the box's
+volume (their mean becomes 1). In these units, with T time cells (Δs = 1/T) and a
+spatial grid of n₁ × … × n_d cells of sides h_i:
+
+* the *staggered* variables U = (f, m₁, …, m_d): f on the time faces s_k = k/T,
+  shape (T + 1, n…), with f₀ = ρ₀ and f_T = ρ₁ fixed; m_i on the faces normal to axis i at
+  the time centres, shape (T, …, n_i + 1, …), with m_i = 0 on the boundary faces
+  (no flux);
+* the *centred* variables V = (f̄, m̄₁, …, m̄_d), shape (1 + d, T, n…), the averages of
+  U's two neighbouring faces (the interpolation I);
+* the continuity equation div U = (f_{k+1} − f_k)/Δs + Σ_i (m_{i, j+1} − m_{i, j})/h_i = 0
+  on every space-time cell;
+* the energy Σ_cells |m̄|²/f̄, which times ``energy_scale`` is W₂² in the grid's units
+  (the midpoint rule for ∫∫ |m|²/ρ).
+
+The two projections the proximal solver needs are diagonalised by fast transforms: the
+continuity constraint by a DCT-II (a Neumann Poisson problem in space-time), the graph of
+I by a DST-I per axis (I*I restricted to interior faces is tridiagonal ¼, ½, ¼).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import scipy.fft as sfft
+import scipy.sparse as sp
+
+from .problem import BenamouBrenierProblem, GeodesicResult, Progress
+
+
+@dataclass(frozen=True, eq=False)
+class Staggered:
+    shape: tuple[int, ...]  # spatial cells n₁ … n_d
+    time_steps: int
+    spacing: tuple[float, ...]  # normalised h_i
+    length: float  # L, the unit of length
+    volume: float  # the box's volume in the grid's units
+
+    @classmethod
+    def of(cls, problem: BenamouBrenierProblem, time_steps: int | None = None) -> "Staggered":
+        grid = problem.grid
+        extent = np.asarray(grid.upper, float) - np.asarray(grid.lower, float)
+        length = float(extent.max())
+        return cls(
+            tuple(grid.shape),
+            int(time_steps or problem.time_steps),
+            tuple(float(h) for h in extent / np.asarray(grid.shape) / length),
+            length,
+            float(np.prod(extent)),
+        )
+
+    # -- sizes ---------------------------------------------------------------------------
+    @property
+    def dim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def ds(self) -> float:
+        return 1.0 / self.time_steps
+
+    @property
+    def cells(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def energy_scale(self) -> float:
+        """W₂² = energy_scale · Σ_cells |m̄|²/f̄ (see the module docstring)."""
+        return self.length**2 * self.ds / self.cells
+
+    def face_shape(self, axis: int) -> tuple[int, ...]:
+        shape = [self.time_steps, *self.shape]
+        shape[axis + 1] += 1
+        return tuple(shape)
+
+    @property
+    def centred_shape(self) -> tuple[int, ...]:
+        return (1 + self.dim, self.time_steps, *self.shape)
+
+    # -- variables -----------------------------------------------------------------------
+    def normalise(self, density: np.ndarray) -> np.ndarray:
+        """PDF values (unit mass in the grid's units) → f (mean 1)."""
+        return density * self.volume
+
+    def denormalise(self, f: np.ndarray) -> np.ndarray:
+        return f / self.volume
+
+    def linear_path(self, source: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
+        """U with f linear in s between the end densities (given as f) and no momentum."""
+        s = np.linspace(0.0, 1.0, self.time_steps + 1).reshape(-1, *([1] * self.dim))
+        f = (1 - s) * source[None] + s * target[None]
+        return [f] + [np.zeros(self.face_shape(i)) for i in range(self.dim)]
+
+    # -- operators -----------------------------------------------------------------------
+    def interpolate(self, U: list[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
+        """I U: the centred averages, shape (1 + d, T, n…)."""
+        V = np.empty(self.centred_shape) if out is None else out
+        f = U[0]
+        np.add(f[:-1], f[1:], out=V[0])
+        for i in range(self.dim):
+            m = U[1 + i]
+            a = i + 1
+            np.add(_take(m, a, slice(None, -1)), _take(m, a, slice(1, None)), out=V[1 + i])
+        V *= 0.5
+        return V
+
+    def divergence(self, U: list[np.ndarray]) -> np.ndarray:
+        """div U on the space-time cells, shape (T, n…)."""
+        out = np.diff(U[0], axis=0)
+        out *= 1.0 / self.ds
+        for i in range(self.dim):
+            d = np.diff(U[1 + i], axis=i + 1)
+            d *= 1.0 / self.spacing[i]
+            out += d
+        return out
+
+    @cached_property
+    def _poisson_inverse(self) -> np.ndarray:
+        """1/eigenvalues of div div* (Neumann, DCT-II basis) on the space-time cells; 0 for
+        the constant mode (div U sums to 0 when the masses agree)."""
+        sizes = [self.time_steps, *self.shape]
+        steps = [self.ds, *self.spacing]
+        lam = np.zeros(sizes)
+        for a, (n, h) in enumerate(zip(sizes, steps)):
+            k = np.arange(n)
+            shape = [1] * len(sizes)
+            shape[a] = n
+            lam = lam + ((2 - 2 * np.cos(np.pi * k / n)) / h**2).reshape(shape)
+        lam.flat[0] = np.inf
+        return 1.0 / lam
+
+    def project_continuity(self, U: list[np.ndarray], out: list[np.ndarray] | None = None) -> list[np.ndarray]:
+        """The orthogonal projection of U onto {div U = 0}, boundary values kept.
+
+        U − D* p with D D* p = div U, D the divergence restricted to interior faces (so
+        D D* is the Neumann Laplacian of the space-time cells)."""
+        r = sfft.dctn(self.divergence(U), type=2, norm="ortho", overwrite_x=True)
+        r *= self._cast("poisson", 0, r.dtype)
+        p = sfft.idctn(r, type=2, norm="ortho", overwrite_x=True)
+        out = [np.empty_like(u) for u in U] if out is None else out
+        # D* p on interior faces is minus the difference quotient of p across the face
+        for v, (u, o) in enumerate(zip(U, out)):
+            a = 0 if v == 0 else v
+            h = self.ds if v == 0 else self.spacing[v - 1]
+            if o is not u:
+                o[...] = u
+            _take(o, a, slice(1, -1))[...] += np.diff(p, axis=a) * (1.0 / h)
+        return out
+
+    def project_graph(self, U: list[np.ndarray], V: np.ndarray, out: tuple[list[np.ndarray], np.ndarray] | None = None):
+        """The orthogonal projection of (U, V) onto {V = I U}, boundary values of U kept.
+
+        Per variable, U_int ← U_int + (Id + I*I)⁻¹ I*(V − I U) along its staggered axis,
+        where Id + I*I on interior faces is tridiagonal (¼, 3/2, ¼) — diagonal in the DST-I
+        basis with eigenvalues 3/2 + ½ cos(π j / n), j = 1 … n − 1."""
+        outU, outV = ([np.empty_like(u) for u in U], np.empty_like(V)) if out is None else out
+        R = np.subtract(V, self.interpolate(U, out=outV), out=outV)
+        for v, (u, o) in enumerate(zip(U, outU)):
+            a = 0 if v == 0 else v  # the staggered axis of this variable
+            if o is not u:
+                o[...] = u
+            if u.shape[a] - 1 < 2:  # no interior face
+                continue
+            rhs = _take(R[v], a, slice(None, -1)) + _take(R[v], a, slice(1, None))
+            rhs = sfft.dst(rhs, type=1, axis=a, norm="ortho", overwrite_x=True)
+            rhs *= self._cast("graph", v, rhs.dtype)
+            _take(o, a, slice(1, -1))[...] += sfft.dst(rhs, type=1, axis=a, norm="ortho", overwrite_x=True)
+        return outU, self.interpolate(outU, out=outV)
+
+    @cached_property
+    def _graph_inverses(self) -> list[np.ndarray]:
+        """½ / (3/2 + ½ cos(π j / n)) per variable, shaped to broadcast along its axis (the ½
+        of I* folded in)."""
+        out = []
+        sizes = [self.time_steps, *self.shape]
+        for v in range(1 + self.dim):
+            n = sizes[v]
+            shape = [1] * (1 + self.dim)
+            shape[v] = max(n - 1, 0)
+            j = np.arange(1, n)
+            out.append((0.5 / (1.5 + 0.5 * np.cos(np.pi * j / n))).reshape(shape))
+        return out
+
+    def _cast(self, name: str, v: int, dtype) -> np.ndarray:
+        """The cached diagonal ``name`` (of variable v) in ``dtype``."""
+        cache = self.__dict__.setdefault("_casts", {})
+        key = (name, v, np.dtype(dtype))
+        if key not in cache:
+            base = self._poisson_inverse if name == "poisson" else self._graph_inverses[v]
+            cache[key] = base.astype(dtype)
+        return cache[key]
+
+    # -- energy --------------------------------------------------------------------------
+    @staticmethod
+    def cell_energy(V: np.ndarray) -> np.ndarray:
+        """|m̄|²/f̄ per cell (0 where f̄ ≤ 0 and m̄ = 0; +inf where f̄ ≤ 0 but m̄ ≠ 0)."""
+        f = V[0]
+        m2 = np.sum(V[1:] ** 2, axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.where(f > 0, m2 / np.where(f > 0, f, 1.0), np.where(m2 > 0, np.inf, 0.0))
+        return e
+
+    def squared_distance(self, V: np.ndarray) -> float:
+        return float(self.energy_scale * self.cell_energy(V).sum(dtype=np.float64))
+
+    # -- sparse operators (for the IPOPT formulation) -----------------------------------
+    def sparse_operators(self):
+        """(I_f, b_f, I_m, D_f, D_m, c) with, for the free variables x_f (interior faces of f)
+        and x_m (interior faces of every m_i, concatenated, C order): f̄ = I_f x_f + b_f,
+        m̄ = I_m x_m (all components stacked), div U = D_f x_f + D_m x_m + c, where b_f and c
+        carry the fixed end densities (given later as parameters: ``b_f = E_f [f₀; f_T]``,
+        ``c = E_c [f₀; f_T]``). Returns a dict of scipy.sparse matrices."""
+        T, n = self.time_steps, self.shape
+        cells = self.cells
+        eye = sp.identity(cells, format="csr")
+
+        def avg(k):  # (k cells × k+1 faces) averaging
+            return sp.diags([0.5, 0.5], [0, 1], shape=(k, k + 1), format="csr")
+
+        def dif(k, h):
+            return sp.diags([-1.0 / h, 1.0 / h], [0, 1], shape=(k, k + 1), format="csr")
+
+        def along(op_faces, axis):
+            """Kron of op along ``axis`` of (T, n…) with identities elsewhere."""
+            sizes = [T, *n]
+            mats = [sp.identity(s, format="csr") for s in sizes]
+            mats[axis] = op_faces
+            out = mats[0]
+            for m in mats[1:]:
+                out = sp.kron(out, m, format="csr")
+            return out
+
+        # time: full f faces (T+1) → interior columns 1..T-1 and boundary columns 0, T
+        At, Dt = along(avg(T), 0), along(dif(T, self.ds), 0)
+        interior = np.arange(cells, T * cells)
+        boundary = np.r_[np.arange(cells), np.arange(T * cells, (T + 1) * cells)]
+        ops = {
+            "I_f": At[:, interior], "E_f": At[:, boundary],
+            "D_f": Dt[:, interior], "E_c": Dt[:, boundary],
+        }
+        I_m, D_m = [], []
+        for i in range(self.dim):
+            k = n[i]
+            sizes = [T, *n]
+            sizes[i + 1] = k + 1
+            idx = np.arange(int(np.prod(sizes))).reshape(sizes)
+            inner = _take(idx, i + 1, slice(1, -1)).ravel()
+            I_m.append(along(avg(k), i + 1)[:, inner])
+            D_m.append(along(dif(k, self.spacing[i]), i + 1)[:, inner])
+        ops["I_m"] = sp.block_diag(I_m, format="csr")
+        ops["D_m"] = sp.hstack(D_m, format="csr")
+        del eye
+        return ops
+
+
+@dataclass
+class StaggeredSolution:
+    """A solver's iterate in the staggered variables (normalised units) with its report."""
+
+    disc: Staggered
+    U: list[np.ndarray]
+    squared_distance: float
+    converged: bool
+    status: str
+    iterations: int
+    residual: float
+    energy_change: float = float("nan")
+    history: list[Progress] = field(default_factory=list)
+
+    def result(self, problem: BenamouBrenierProblem, method: str, seconds: float) -> GeodesicResult:
+        """In the grid's units: ρ = f / volume on the time faces, and the cell-centred
+        momentum m = ρ v = (f / volume)(L v') = I(m') · L / volume."""
+        disc = self.disc
+        IU = disc.interpolate(self.U)
+        return GeodesicResult(
+            problem=problem,
+            squared_distance=self.squared_distance,
+            density=disc.denormalise(self.U[0]),
+            momentum=np.moveaxis(IU[1:], 0, 1) * (disc.length / disc.volume),
+            converged=self.converged,
+            status=self.status,
+            iterations=self.iterations,
+            residual=self.residual,
+            seconds=seconds,
+            method=method,
+            energy_change=self.energy_change,
+            history=self.history,
+        )
+
+
+def _take(a: np.ndarray, axis: int, index: slice) -> np.ndarray:
+    """The view a[..., index, ...] with ``index`` on ``axis``."""
+    sl = [slice(None)] * a.ndim
+    sl[axis] = index
+    return a[tuple(sl)]
