@@ -79,6 +79,12 @@ def stop_server(proc: subprocess.Popen) -> str:
 def live_server():
     """The installed ``densitrack serve`` command on a free port; yields its base URL."""
     exe = Path(sys.executable).with_name("densitrack")
-    proc, url = start_server([str(exe), "serve"])
+    # geodesic limits small enough that generated requests stay quick (limits are settings)
+    env = {
+        "DENSITRACK_MAX_SPACE_TIME_CELLS": "20000",
+        "DENSITRACK_MAX_IPOPT_SPACE_TIME_CELLS": "1000",
+        "DENSITRACK_SOLVER_TIME_LIMIT": "10",
+    }
+    proc, url = start_server([str(exe), "serve"], env=env)
     yield url
     stop_server(proc)

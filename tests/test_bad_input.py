@@ -28,6 +28,16 @@ def fb(**over):
     return body
 
 
+GRID2 = {"lower": [0.0, 0.0], "upper": [1.0, 1.0], "shape": [4, 4]}
+GD2 = {"kind": "grid", "grid": GRID2, "values": [[1.0] * 4] * 4}
+
+
+def geo(**over):
+    body = {"source": G2, "target": {**G2, "mean": [0.5, 0.5]}, "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [8, 8]}, "time_steps": 4}
+    body.update(over)
+    return body
+
+
 # (id, path, body (dict or raw str), expected status, words the problem must contain)
 CASES = [
     ("cov-wrong-size", "/v1/wasserstein", w({**G2, "cov": [[1.0]]}), 422, ["cov", "mean"]),
@@ -75,6 +85,19 @@ CASES = [
     ("ill-conditioned-covariance", "/v1/brenier-map", w({"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e200, 0.0], [0.0, 1.0]]}, {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e200, 0.0], [0.0, 1e-200]]}), 422, ["working precision"]),
     ("huge-covariance-distance", "/v1/wasserstein", w({"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e300, 0.0], [0.0, 1.0]]}, {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1e300, 0.0], [0.0, 1.0]]}), 422, ["rescale"]),
     ("huge-feedback", "/v1/control/density-feedback", fb(systems=[{"A": [[1e300, 0.0], [0.0, 1.0]], "B": [[1e300], [0.0]]}]), 422, ["rescale"]),
+    ("geodesic-no-grid", "/v1/transport/geodesic", geo(grid=None), 422, ["grid is required"]),
+    ("geodesic-grids-differ", "/v1/transport/geodesic", {"source": GD2, "target": {**GD2, "grid": {**GRID2, "upper": [2.0, 1.0]}}}, 422, ["grid is required"]),
+    ("geodesic-grid-density-off-grid", "/v1/transport/geodesic", geo(source=GD2), 422, ["different grid"]),
+    ("geodesic-grid-dim", "/v1/transport/geodesic", geo(grid={"lower": [0.0], "upper": [1.0], "shape": [8]}), 422, ["1-dimensional"]),
+    ("geodesic-negative-values", "/v1/transport/geodesic", {"source": {**GD2, "values": [[1.0, -1.0, 1.0, 1.0]] + [[1.0] * 4] * 3}, "target": GD2}, 422, ["≥ 0"]),
+    ("geodesic-zero-mass", "/v1/transport/geodesic", {"source": {**GD2, "values": [[0.0] * 4] * 4}, "target": GD2}, 422, ["all zero"]),
+    ("geodesic-time-steps", "/v1/transport/geodesic", geo(time_steps=0), 422, ["time_steps"]),
+    ("geodesic-method", "/v1/transport/geodesic", geo(method="sinkhorn"), 422, ["method"]),
+    ("geodesic-samples-outside", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[5.0, 5.0], [0.0, 0.0]]}), 422, ["outside the grid"]),
+    ("geodesic-no-mass-on-grid", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0], [0.0, 1.0]], "density": [1.0, 1.0, 1.0]}, grid={"lower": [2.0, 2.0], "upper": [3.0, 3.0], "shape": [4, 4]}), 422, ["no mass"]),
+    ("geodesic-collinear-pdf-points", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]], "density": [1.0, 1.0, 1.0]}), 422, ["triangulated"]),
+    ("geodesic-singular-gaussian", "/v1/transport/geodesic", geo(source={**G2, "cov": [[1.0, 0.0], [0.0, 0.0]]}), 422, ["singular"]),
+    ("geodesic-frames-range", "/v1/transport/geodesic", geo(frames=[0.0, 2.0]), 422, ["frames"]),
     ("huge-magnitudes", "/v1/wasserstein", w({"kind": "samples", "points": [[1e200, 0.0], [0.0, 1e200]]}, {"kind": "samples", "points": [[-1e200, 0.0], [0.0, 1.0]]}), 422, ["rescale"]),
 ]
 
@@ -104,7 +127,8 @@ def test_table_is_large_enough():
 @pytest.fixture(scope="module")
 def small_client():
     settings = Settings(
-        workers=1, max_dimension=3, max_samples=10, max_grid_cells=50, max_path_steps=4, max_body_bytes=4096
+        workers=1, max_dimension=3, max_samples=10, max_grid_cells=50, max_path_steps=4, max_body_bytes=4096,
+        max_space_time_cells=200, max_ipopt_space_time_cells=80, max_frame_values=200,
     )
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
         yield c
@@ -117,10 +141,15 @@ def small_client():
         (w({"kind": "samples", "points": [[0.0]] * 11}, S2), "max_samples"),
         (w({"kind": "grid", "grid": {"lower": [0.0, 0.0], "upper": [1.0, 1.0], "shape": [8, 8]}, "values": [[1.0] * 8] * 8}, S2), "max_grid_cells"),
         ({**w(G2), "steps": [0.0, 0.1, 0.2, 0.3, 0.4]}, "max_path_steps"),
+        (geo(grid={**GRID2, "shape": [5, 5]}, time_steps=9, path="/v1/transport/geodesic"), "max_space_time_cells"),
+        (geo(grid={**GRID2, "shape": [5, 5]}, time_steps=4, method="ipopt", path="/v1/transport/geodesic"), "max_ipopt_space_time_cells"),
+        (geo(grid={**GRID2, "shape": [5, 5]}, frames=[0.0, 0.5, 1.0], path="/v1/transport/geodesic"), "max_frame_values"),
     ],
 )
 def test_over_limit_requests_get_413_naming_the_limit(small_client, body, limit):
-    r = small_client.post("/v1/brenier-map" if "steps" in body else "/v1/wasserstein", json=body)
+    body = dict(body)
+    path = body.pop("path", "/v1/brenier-map" if "steps" in body else "/v1/wasserstein")
+    r = small_client.post(path, json=body)
     assert r.status_code == 413, r.text
     assert r.headers["content-type"] == "application/problem+json"
     assert limit in r.json()["detail"] and f"DENSITRACK_{limit.upper()}" in r.json()["detail"]

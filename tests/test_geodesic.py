@@ -1,0 +1,267 @@
+"""Benamou–Brenier geodesics (ocp.geodesic): the shared discretisation, the proximal solver
+against IPOPT on the same discretisation and against the exact LP, and the geodesic's
+properties on the returned frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import ot
+import pytest
+from scipy.interpolate import RegularGridInterpolator
+from scipy.optimize import minimize
+
+from ocp import gaussian as og
+from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
+from ocp.geodesic.proximal import prox_energy
+from ocp.geodesic.staggered import Staggered
+from ocp.grid import Grid, gaussian_on_grid
+
+from .factories import GEODESIC_CASES, geodesic_case, grid_lp, rng
+
+
+def _problem(name, n, T, d=2):
+    grid, a, b = geodesic_case(name, n, d)
+    return BenamouBrenierProblem(grid, a, b, T)
+
+
+@pytest.fixture(scope="module")
+def solved32():
+    """The proximal solutions at 32²×16, once per module."""
+    return {name: ProximalSolver()(_problem(name, 32, 16)) for name in GEODESIC_CASES}
+
+
+# -- the discretisation -------------------------------------------------------------------
+
+def _random_U(disc, r):
+    U = [r.normal(size=(disc.time_steps + 1, *disc.shape))] + [r.normal(size=disc.face_shape(i)) for i in range(disc.dim)]
+    for i in range(disc.dim):  # no flux through the boundary
+        m = np.moveaxis(U[1 + i], i + 1, 0)
+        m[0] = m[-1] = 0.0
+    return U
+
+
+@pytest.mark.parametrize("shape,T", [((7,), 5), ((6, 5), 4), ((4, 3, 5), 3)])
+def test_sparse_operators_are_the_numpy_operators(shape, T):
+    """The IPOPT formulation and the proximal solver discretise the same problem."""
+    grid = Grid((0.0,) * len(shape), tuple(1.0 + 0.5 * i for i in range(len(shape))), shape)
+    disc = Staggered.of(BenamouBrenierProblem(grid, np.ones(shape), np.ones(shape), T))
+    ops = disc.sparse_operators()
+    U = _random_U(disc, rng(1))
+    f = U[0]
+    xf = f[1:-1].ravel()
+    xm = np.concatenate([np.take(m, range(1, m.shape[i + 1] - 1), axis=i + 1).ravel() for i, m in enumerate(U[1:])])
+    ends = np.r_[f[0].ravel(), f[-1].ravel()]
+    V = disc.interpolate(U)
+    np.testing.assert_allclose(ops["I_f"] @ xf + ops["E_f"] @ ends, V[0].ravel(), atol=1e-12)
+    np.testing.assert_allclose(ops["I_m"] @ xm, V[1:].ravel(), atol=1e-12)
+    div = ops["D_f"] @ xf + ops["D_m"] @ xm + ops["E_c"] @ ends
+    np.testing.assert_allclose(div, disc.divergence(U).ravel(), atol=1e-9)
+
+
+@pytest.mark.parametrize("shape,T", [((9,), 6), ((6, 5), 4), ((4, 3, 5), 3)])
+def test_projections_are_orthogonal_projections(shape, T):
+    r = rng(2)
+    a, b = r.random(shape) + 0.1, r.random(shape) + 0.1
+    grid = Grid((0.0,) * len(shape), (1.0,) * len(shape), shape)
+    problem = BenamouBrenierProblem(grid, a, b, T)
+    disc = Staggered.of(problem)
+    U = _random_U(disc, r)
+    U[0][0], U[0][-1] = disc.normalise(problem.source), disc.normalise(problem.target)
+    P = disc.project_continuity(U)
+    assert np.abs(disc.divergence(P)).max() < 1e-9 * max(1.0, np.abs(disc.divergence(U)).max())
+    np.testing.assert_allclose(P[0][[0, -1]], U[0][[0, -1]])  # ends kept
+    # orthogonality: U − P(U) ⟂ (P(U) − Q) for another feasible Q
+    Q = [u + 0.3 * v for u, v in zip(U, _random_U(disc, r))]
+    Q[0][[0, -1]] = U[0][[0, -1]]
+    Q = disc.project_continuity(Q)
+    inner = sum(float(np.sum((u - p) * (p - q))) for u, p, q in zip(U, P, Q))
+    assert abs(inner) < 1e-8 * sum(float(np.sum(u**2)) for u in U)
+    V = r.normal(size=disc.centred_shape)
+    GU, GV = disc.project_graph(U, V)
+    np.testing.assert_allclose(GV, disc.interpolate(GU), atol=1e-12)
+    np.testing.assert_allclose(GU[0][[0, -1]], U[0][[0, -1]])
+    # optimality of the graph projection: perturbing along the graph does not get closer
+    dU = _random_U(disc, r)
+    dU[0][[0, -1]] = 0.0
+    grad = sum(float(np.sum((gu - u) * du)) for gu, u, du in zip(GU, U, dU)) + float(np.sum((GV - V) * disc.interpolate(dU)))
+    assert abs(grad) < 1e-8 * (1 + sum(float(np.sum(u**2)) for u in U))
+
+
+def test_prox_of_the_energy_minimises_its_objective():
+    r = rng(3)
+    for _ in range(100):
+        V = (r.normal(size=(3, 1)) * r.choice([1e-3, 1.0, 10.0])).astype(float)
+        gamma = float(r.choice([0.1, 1.0, 3.0]))
+        P = prox_energy(V, gamma)[:, 0]
+
+        def objective(z):
+            if z[0] > 0:
+                return 0.5 * np.sum((z - V[:, 0]) ** 2) + gamma * (z[1] ** 2 + z[2] ** 2) / z[0]
+            return 0.5 * np.sum(V[:, 0] ** 2) if not z[1:].any() and z[0] == 0 else np.inf
+
+        best = min(
+            (minimize(objective, x0, method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-14, "maxiter": 20000})
+             for x0 in (np.r_[abs(V[0, 0]) + 1.0, V[1:, 0]], np.r_[1e-3, 0.0, 0.0])),
+            key=lambda res: res.fun,
+        )
+        assert objective(P) <= min(best.fun, objective(np.zeros(3))) + 1e-9 * max(1.0, abs(best.fun))
+
+
+# -- accuracy -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", GEODESIC_CASES)
+def test_proximal_matches_ipopt_on_the_same_discretisation(name):
+    """(a): the proximal solver's W₂² within 0.2 % of the exact optimum of the discretisation."""
+    problem = _problem(name, 16, 8)
+    exact = IpoptSolver()(problem)
+    assert exact.converged, exact.status
+    prox = ProximalSolver()(problem)
+    assert prox.converged
+    np.testing.assert_allclose(prox.squared_distance, exact.squared_distance, rtol=2e-3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", GEODESIC_CASES)
+def test_proximal_at_64_is_within_1_percent_of_the_exact_lp(name):
+    """(b): within 1 % of the exact discrete W₂² (POT on the cell centres), 0.3 % for the
+    Gaussian cases."""
+    problem = _problem(name, 64, 32)
+    result = ProximalSolver()(problem)
+    assert result.converged
+    lp = grid_lp(problem.grid, problem.source, problem.target)
+    rtol = 3e-3 if name in ("translate", "rescale") else 1e-2
+    np.testing.assert_allclose(result.squared_distance, lp, rtol=rtol)
+
+
+@pytest.mark.parametrize("name", ["translate", "rescale", "disk_ring"])
+def test_ipopt_in_1d_is_within_0_1_percent_of_the_exact_value(name):
+    grid, a, b = geodesic_case(name, 256, 1)
+    result = IpoptSolver()(BenamouBrenierProblem(grid, a, b, 32))
+    x = grid.axes()[0]
+    exact = ot.wasserstein_1d(x, x, a / a.sum(), b / b.sum(), p=2)
+    np.testing.assert_allclose(result.squared_distance, exact, rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_3d_geodesic_against_the_exact_lp():
+    problem = _problem("translate", 16, 8, d=3)
+    result = ProximalSolver()(problem)
+    assert result.converged
+    np.testing.assert_allclose(result.squared_distance, grid_lp(problem.grid, problem.source, problem.target), rtol=1e-2)
+
+
+# -- the geodesic's properties on the returned frames -------------------------------------
+
+@pytest.mark.parametrize("name", GEODESIC_CASES)
+def test_frames_conserve_mass_and_meet_the_ends(solved32, name):
+    r = solved32[name]
+    vol = r.problem.grid.cell_volume
+    masses = r.density.reshape(len(r.density), -1).sum(axis=1) * vol
+    np.testing.assert_allclose(masses, 1.0, atol=1e-6)
+    np.testing.assert_allclose(r.density[0], r.problem.source, rtol=0, atol=1e-9 * r.problem.source.max())
+    np.testing.assert_allclose(r.density[-1], r.problem.target, rtol=0, atol=1e-9 * r.problem.target.max())
+    for s in (0.0, 0.3, 0.5, 1.0):
+        frame = r.frame(s)
+        assert frame.density.min() >= 0
+        np.testing.assert_allclose(frame.density.sum() * vol, 1.0, atol=1e-12)
+        assert frame.negative_mass < 1e-2
+        assert np.all(np.isfinite(frame.velocity))
+
+
+@pytest.mark.parametrize("name", GEODESIC_CASES)
+def test_midpoint_is_halfway(solved32, name):
+    """W(ρ₀, ρ(½)) = ½ W(ρ₀, ρ₁) within 2 % (exact LP on the cell centres)."""
+    r = solved32[name]
+    grid = r.problem.grid
+    half = np.sqrt(grid_lp(grid, r.problem.source, r.frame(0.5).density))
+    whole = np.sqrt(grid_lp(grid, r.problem.source, r.problem.target))
+    np.testing.assert_allclose(half, 0.5 * whole, rtol=2e-2)
+
+
+def test_gaussian_frames_follow_mccann():
+    """Between two Gaussians (well inside the box) the frames are McCann's interpolants: at
+    tolerance 1e-5, L1 error below 1 %, mean and covariance within 1e-3."""
+    grid = Grid((-2.0, -2.0), (2.0, 2.0), (48, 48))
+    g0 = og.Gaussian(np.array([-0.6, -0.4]), np.array([[0.12, 0.03], [0.03, 0.08]]))
+    g1 = og.Gaussian(np.array([0.5, 0.6]), np.array([[0.2, -0.05], [-0.05, 0.15]]))
+    a = gaussian_on_grid(g0.mean, g0.cov, grid).values
+    b = gaussian_on_grid(g1.mean, g1.cov, grid).values
+    result = ProximalSolver(tolerance=1e-5)(BenamouBrenierProblem(grid, a, b, 24))
+    np.testing.assert_allclose(result.squared_distance, og.bures_squared(g0, g1), rtol=5e-3)
+    vol = grid.cell_volume
+    gamma = og.brenier_matrix(g0.cov, g1.cov)
+    for s in (0.25, 0.5, 0.75):
+        point = og.mccann(g0, gamma, g1.mean, s)
+        exact = gaussian_on_grid(point.mean, point.cov, grid).values
+        frame = result.frame(s).density
+        l1 = np.abs(frame - exact).sum() * vol
+        assert l1 < 0.01, (s, l1)
+        x = grid.centres
+        mean = (frame.ravel()[:, None] * x).sum(axis=0) * vol
+        cov = np.einsum("n,ni,nj->ij", frame.ravel(), x - mean, x - mean) * vol
+        np.testing.assert_allclose(mean, point.mean, atol=1e-3)
+        np.testing.assert_allclose(cov, point.cov, atol=1e-3)
+
+
+@pytest.mark.parametrize("name", ["translate", "rescale", "split"])
+def test_velocity_transports_source_samples_onto_the_target(solved32, name):
+    """Samples of ρ₀ pushed through v (RK4 in s) land near ρ₁: their W₂ to the target is
+    below a tenth of W₂(ρ₀, ρ₁) plus the sampling floor (W₂ of as many fresh samples of ρ₁
+    to ρ₁)."""
+    r = solved32[name]
+    grid, T = r.problem.grid, r.problem.time_steps
+    r_ = rng(4)
+    n = 1500
+    cells = r_.choice(grid.size, size=n, p=r.problem.source.ravel() / r.problem.source.sum())
+    x = grid.centres[cells] + (r_.random((n, 2)) - 0.5) * grid.spacing
+    steps = 4 * T
+    frames = {k: r.velocity_at(k / steps) for k in range(steps + 1)}
+    axes = grid.axes()
+
+    def v(points, k):
+        vel = frames[k]
+        return np.stack([RegularGridInterpolator(axes, vel[i], bounds_error=False, fill_value=None)(points)
+                         for i in range(2)], axis=1)
+
+    h = 1.0 / steps
+    for k in range(0, steps, 2):  # RK4 with the half step at frame k + 1
+        k1 = v(x, k)
+        k2 = v(x + h * k1, k + 1)
+        k3 = v(x + h * k2, k + 1)
+        k4 = v(x + 2 * h * k3, k + 2)
+        x = x + (2 * h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    target = r.problem.target.ravel() / r.problem.target.sum()
+    moved = ot.emd2(np.full(n, 1.0 / n), target, ot.dist(x, grid.centres), numItermax=10**8)
+    fresh = grid.centres[r_.choice(grid.size, size=n, p=target)] + (r_.random((n, 2)) - 0.5) * grid.spacing
+    floor = ot.emd2(np.full(n, 1.0 / n), target, ot.dist(fresh, grid.centres), numItermax=10**8)
+    whole = grid_lp(grid, r.problem.source, r.problem.target)
+    assert np.sqrt(moved) < 0.1 * np.sqrt(whole) + np.sqrt(floor), (np.sqrt(moved), np.sqrt(whole), np.sqrt(floor))
+
+
+def test_zero_density_regions_give_zero_velocity(solved32):
+    from ocp.geodesic import DENSITY_FLOOR
+
+    r = solved32["disk_ring"]
+    for s in (0.0, 0.5, 1.0):
+        rho, vel = r.density_at(s), r.velocity_at(s)
+        assert np.all(np.isfinite(vel))
+        assert np.all(vel[:, rho < DENSITY_FLOOR * rho.max()] == 0)
+
+
+def test_iteration_limit_returns_the_last_iterate_unconverged():
+    problem = _problem("translate", 32, 16)
+    result = ProximalSolver(max_iterations=5)(problem)
+    assert not result.converged and result.status == "max_iterations"
+    assert np.isfinite(result.squared_distance)
+    np.testing.assert_allclose(result.density.reshape(17, -1).sum(axis=1) * problem.grid.cell_volume, 1.0, atol=1e-6)
+    result = IpoptSolver(max_iterations=3)(_problem("translate", 8, 4))
+    assert not result.converged and np.isfinite(result.squared_distance)
+
+
+def test_progress_is_reported():
+    seen = []
+    ProximalSolver()(_problem("translate", 16, 8), progress=seen.append)
+    assert seen and all(b.iteration > a.iteration for a, b in zip(seen, seen[1:]))
+    seen = []
+    IpoptSolver()(_problem("translate", 8, 4), progress=seen.append)
+    assert len(seen) > 3

@@ -1,0 +1,86 @@
+"""POST /v1/transport/geodesic over HTTP: the contract's fields, rasterisation of each kind
+of density, both methods, and the unconverged case."""
+
+from __future__ import annotations
+
+import numpy as np
+import ot
+
+from ocp import gaussian as og
+from ocp.grid import Grid, samples_on_grid, scattered_pdf_on_grid
+
+from .factories import gaussian_json, rng
+
+GRID = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [24, 24]}
+
+
+def _post(client, body):
+    r = client.post("/v1/transport/geodesic", json=body)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_gaussians_geodesic_matches_the_closed_form(client):
+    g0 = og.Gaussian(np.array([-0.7, -0.5]), np.array([[0.1, 0.02], [0.02, 0.08]]))
+    g1 = og.Gaussian(np.array([0.6, 0.7]), np.array([[0.15, -0.03], [-0.03, 0.1]]))
+    body = {"source": gaussian_json(g0.mean, g0.cov), "target": gaussian_json(g1.mean, g1.cov),
+            "grid": GRID, "time_steps": 16, "frames": [0.0, 0.5, 1.0]}
+    out = _post(client, body)
+    assert out["method"] == "proximal" and out["grid"] == GRID and out["time_steps"] == 16
+    assert out["convergence"]["converged"] and out["convergence"]["iterations"] > 0
+    np.testing.assert_allclose(out["squared_distance"], og.bures_squared(g0, g1), rtol=1e-2)
+    np.testing.assert_allclose(out["distance"] ** 2, out["squared_distance"], rtol=1e-12)
+    assert [f["s"] for f in out["frames"]] == [0.0, 0.5, 1.0]
+    cell = (4.0 / 24) ** 2
+    for f in out["frames"]:
+        rho, v = np.array(f["density"]), np.array(f["velocity"])
+        assert rho.shape == (24, 24) and v.shape == (2, 24, 24)
+        np.testing.assert_allclose(rho.sum() * cell, 1.0, atol=1e-9)
+    # the midpoint's mean is McCann's
+    x = Grid(tuple(GRID["lower"]), tuple(GRID["upper"]), tuple(GRID["shape"])).centres
+    mid = np.array(out["frames"][1]["density"]).ravel()
+    np.testing.assert_allclose((mid[:, None] * x).sum(axis=0) * cell, 0.5 * (g0.mean + g1.mean), atol=5e-3)
+
+
+def test_samples_are_binned_and_pdf_values_interpolated(client):
+    r = rng(7)
+    points = r.normal(scale=0.4, size=(400, 2)) - 0.5
+    weights = r.random(400)
+    scattered = r.uniform(-1.5, 1.5, size=(300, 2))
+    pdf = np.exp(-np.sum((scattered - 0.5) ** 2, axis=1) / 0.3)
+    body = {"source": {"kind": "samples", "points": points.tolist(), "weights": weights.tolist()},
+            "target": {"kind": "samples", "points": scattered.tolist(), "density": pdf.tolist()},
+            "grid": GRID, "time_steps": 8, "frames": [0.0, 1.0]}
+    out = _post(client, body)
+    grid = Grid(tuple(GRID["lower"]), tuple(GRID["upper"]), tuple(GRID["shape"]))
+    binned = samples_on_grid(points, weights / weights.sum(), grid).values
+    # independent binning: numpy's histogram
+    hist, *_ = np.histogram2d(points[:, 0], points[:, 1], bins=24, range=[[-2, 2], [-2, 2]], weights=weights)
+    np.testing.assert_allclose(binned, hist / (hist.sum() * grid.cell_volume), rtol=1e-12)
+    np.testing.assert_allclose(out["frames"][0]["density"], binned, rtol=1e-9, atol=1e-12)
+    interpolated = scattered_pdf_on_grid(scattered, pdf, grid).values
+    np.testing.assert_allclose(out["frames"][1]["density"], interpolated, rtol=1e-9, atol=1e-12)
+
+
+def test_ipopt_1d_geodesic_is_exact(client):
+    grid = {"lower": [0.0], "upper": [1.0], "shape": [32]}
+    x = (np.arange(32) + 0.5) / 32
+    a, b = np.exp(-((x - 0.3) / 0.1) ** 2), np.exp(-((x - 0.7) / 0.05) ** 2)
+    body = {"source": {"kind": "grid", "grid": grid, "values": a.tolist()},
+            "target": {"kind": "grid", "grid": grid, "values": b.tolist()},
+            "time_steps": 16, "method": "ipopt"}
+    out = _post(client, body)
+    assert out["method"] == "ipopt" and out["convergence"]["converged"]
+    exact = ot.wasserstein_1d(x, x, a / a.sum(), b / b.sum(), p=2)
+    np.testing.assert_allclose(out["squared_distance"], exact, rtol=5e-3)
+    prox = _post(client, {**body, "method": "proximal", "tolerance": 1e-5})
+    np.testing.assert_allclose(prox["squared_distance"], out["squared_distance"], rtol=2e-3)
+
+
+def test_iteration_limit_is_a_result_not_an_error(client):
+    body = {"source": gaussian_json([-1.0, 0.0], np.eye(2) * 0.1), "target": gaussian_json([1.0, 0.0], np.eye(2) * 0.1),
+            "grid": GRID, "max_iterations": 3}
+    out = _post(client, body)
+    assert out["convergence"]["converged"] is False
+    assert out["convergence"]["status"] == "max_iterations"
+    assert np.isfinite(out["squared_distance"])
