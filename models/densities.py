@@ -47,7 +47,7 @@ class Gaussian(_Model):
     def to_ocp(self) -> og.Gaussian:
         return og.Gaussian(as_array(self.mean), symmetric_array(self.cov))
 
-    def on_grid(self, grid: ogrid.Grid) -> ogrid.GridDensity:
+    def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
         """The PDF at the cell centres, renormalised on the box (the Gaussian truncated to it)."""
         return ogrid.gaussian_on_grid(as_array(self.mean), symmetric_array(self.cov), grid)
 
@@ -116,14 +116,22 @@ class SamplesDensity(_Model):
     def to_ocp(self) -> discrete.Empirical:
         return discrete.Empirical.from_masses(as_array(self.points), None if self.weights is None else as_array(self.weights))
 
-    def on_grid(self, grid: ogrid.Grid) -> ogrid.GridDensity:
-        """With ``density`` (PDF values): linear interpolation of the values onto the cell
-        centres, 0 outside the points' convex hull. Otherwise: each point's mass binned into
-        its cell (points outside the box are refused)."""
+    def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
+        """``interpolate`` (the default with ``density`` PDF values): linear interpolation of
+        the values onto the cell centres, 0 outside the points' convex hull. ``bin`` (the
+        default otherwise): each point's mass into its cell (points outside the box are
+        refused). ``kernel``: a Gaussian kernel density estimate of the weighted points."""
         points = as_array(self.points)
-        if self.density is not None:
+        if method == "auto":
+            method = "interpolate" if self.density is not None else "bin"
+        if method == "interpolate":
+            if self.density is None:
+                raise DomainError("interpolation needs PDF values (density) at the points")
             return ogrid.scattered_pdf_on_grid(points, as_array(self.density), grid)
-        return ogrid.samples_on_grid(points, self.to_ocp().weights, grid)
+        masses = self.to_ocp().weights
+        if method == "kernel":
+            return ogrid.kernel_on_grid(points, masses, grid, bandwidth)
+        return ogrid.samples_on_grid(points, masses, grid)
 
 
 class Grid(_Model):
@@ -215,7 +223,7 @@ class GridDensity(_Model):
     def to_ocp(self) -> ogrid.GridDensity:
         return ogrid.GridDensity.normalised(self.grid.to_ocp(), as_array(self.values))
 
-    def on_grid(self, grid: ogrid.Grid) -> ogrid.GridDensity:
+    def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
         """Itself, when ``grid`` is its own grid (no resampling between grids)."""
         own = self.to_ocp()
         if own.grid != grid:

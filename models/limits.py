@@ -22,7 +22,7 @@ class Limits:
     max_steering_steps: int = 512
     max_space_time_cells: int = 2_097_152
     max_ipopt_space_time_cells: int = 16_384
-    max_frame_values: int = 4_194_304
+    max_response_values: int = 4_194_304
 
 
 class LimitExceeded(Exception):

@@ -8,16 +8,16 @@ from __future__ import annotations
 
 import math
 from enum import Enum
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ocp.refinement import OutputMap as OcpOutputMap
 
-from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array, check_symmetric
-from .densities import Density, Gaussian, Grid
-from .systems import LinearSystem
+from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array, check_symmetric, symmetric_array
+from .densities import Density, Gaussian, GaussianDensity, Grid, SamplesDensity
+from .systems import ContinuousSystemModel, LinearSystem
 
 DEFAULT_STEPS = [0.0, 0.25, 0.5, 0.75, 1.0]
 
@@ -238,7 +238,7 @@ class GeodesicRequest(_Problem):
     )
     method: GeodesicMethod = GeodesicMethod.proximal
     tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(
-        None, description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-8)"
+        None, description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-7)"
     )
     max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = None
     frames: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS), description="the s to return")
@@ -256,7 +256,7 @@ class GeodesicRequest(_Problem):
             limits.check("max_ipopt_space_time_cells", cells * self.time_steps, "grid cells × time steps")
         else:
             limits.check("max_space_time_cells", cells * self.time_steps, "grid cells × time steps")
-        limits.check("max_frame_values", len(self.frames) * cells * (1 + grid.dim), "numbers in the frames")
+        limits.check("max_response_values", len(self.frames) * cells * (1 + grid.dim), "numbers in the frames")
         return self
 
     def resolved_grid(self) -> Grid:
@@ -280,3 +280,258 @@ class GeodesicRequest(_Problem):
             except DomainError as exc:
                 raise type(exc)(f"{name}: {exc.detail}", (name, *exc.loc)) from None
         return BenamouBrenierProblem(grid, values["source"], values["target"], self.time_steps)
+
+
+class UniformBox(_Problem):
+    """The uniform density on the box [lower, upper] (sampled for propagation)."""
+
+    kind: Literal["uniform"]
+    lower: Vector
+    upper: Vector
+
+    @model_validator(mode="after")
+    def _box(self):
+        if len(self.lower) != len(self.upper):
+            raise ValueError("lower and upper must have the same length")
+        if not all(hi > lo for lo, hi in zip(self.lower, self.upper)):
+            raise ValueError("upper must exceed lower on every axis")
+        volume = math.prod(hi - lo for lo, hi in zip(self.lower, self.upper))
+        if not (math.isfinite(volume) and volume > 0):
+            raise ValueError("the box's volume is not a positive finite number; rescale it")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return len(self.lower)
+
+
+InitialDensity = Annotated[Union[GaussianDensity, SamplesDensity, UniformBox], Field(discriminator="kind")]
+
+
+class PropagateRequest(_Problem):
+    """Samples of ``initial`` — given (``samples`` with PDF values in ``density``) or drawn
+    (``count`` draws of a Gaussian or a uniform box with ``seed``) — propagated through
+    ``system`` with their exact PDF values (Liouville, method of characteristics)."""
+
+    system: ContinuousSystemModel
+    initial: InitialDensity
+    count: Optional[Annotated[int, Field(strict=True, ge=1)]] = Field(None, description="draws of a gaussian or uniform initial density")
+    seed: Annotated[int, Field(strict=True, ge=0)] = 0
+    t0: FiniteFloat = 0.0
+    times: Annotated[list[FiniteFloat], Field(min_length=1), _cap_length("max_path_steps", "number of times")]
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        from . import limits
+
+        if self.initial.dim != self.system.dim:
+            raise ValueError(f"initial is {self.initial.dim}-dimensional but the system has {self.system.dim} states")
+        if self.initial.kind == "samples":
+            if self.initial.density is None:
+                raise ValueError("initial: samples need PDF values (density) to be propagated with their PDF")
+            if self.count is not None:
+                raise ValueError("count is for drawn (gaussian or uniform) initial densities, not given samples")
+            n = len(self.initial.points)
+        else:
+            if self.count is None:
+                raise ValueError(f"count is required to draw samples of a {self.initial.kind} initial density")
+            limits.check("max_samples", self.count, "number of samples")
+            n = self.count
+        if any(t < self.t0 for t in self.times):
+            raise ValueError(f"times must not precede t0 = {self.t0}")
+        limits.check("max_response_values", n * len(self.times) * (3 * self.system.dim + 1), "numbers in the response")
+        return self
+
+    def initial_samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points (N, n), log PDF values (N,)); −inf where the PDF is 0."""
+        init = self.initial
+        if init.kind == "samples":
+            with np.errstate(divide="ignore"):
+                return as_array(init.points), np.log(as_array(init.density))
+        r = np.random.default_rng(self.seed)
+        if init.kind == "uniform":
+            lo, hi = as_array(init.lower), as_array(init.upper)
+            return lo + (hi - lo) * r.random((self.count, len(lo))), np.full(self.count, -np.sum(np.log(hi - lo)))
+        from ocp.errors import DomainError
+
+        mean, cov = as_array(init.mean), symmetric_array(init.cov)
+        w, V = np.linalg.eigh(cov)
+        if w.min() <= 1e-12 * max(w.max(), 1e-300):
+            raise DomainError("a Gaussian with a singular covariance has no PDF to propagate", ("initial", "cov"))
+        z = r.standard_normal((self.count, len(mean)))
+        x = mean + (z * np.sqrt(w)) @ V.T
+        logpdf = -0.5 * np.sum(z**2, axis=1) - 0.5 * (len(mean) * np.log(2 * np.pi) + np.sum(np.log(w)))
+        return x, logpdf
+
+
+class RasterMethod(str, Enum):
+    """How samples are put on the grid: ``auto`` (interpolate PDF values when the samples have
+    them, else bin), ``interpolate`` (linear interpolation of the PDF values, as the paper),
+    ``bin`` (each point's mass into its cell), ``kernel`` (Gaussian kernel density estimate)."""
+
+    auto = "auto"
+    interpolate = "interpolate"
+    bin = "bin"
+    kernel = "kernel"
+
+
+class Observation(_Problem):
+    time: FiniteFloat
+    density: Density
+
+
+class IdentifyRequest(_Problem):
+    """Observations η_j at strictly increasing times t_j (any spacing) → per horizon the
+    Benamou–Brenier geodesic between η_j and η_{j+1} on ``grid``, in physical time."""
+
+    observations: Annotated[list[Observation], Field(min_length=2), _cap_length("max_horizons", "number of observations")]
+    grid: Grid
+    time_steps: Annotated[int, Field(strict=True, ge=1, le=4096)] = 32
+    method: GeodesicMethod = GeodesicMethod.proximal
+    tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = None
+    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = None
+    frames_per_horizon: Annotated[int, Field(strict=True, ge=2, le=1000)] = Field(
+        5, description="frames at t_j + s Δt_j for s = 0, 1/(F−1), …, 1"
+    )
+    rasterise: RasterMethod = RasterMethod.auto
+    bandwidth: Optional[Annotated[FiniteFloat, Field(gt=0)]] = Field(None, description="kernel: factor on the data covariance (Scott's rule by default)")
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        from . import limits
+
+        times = [o.time for o in self.observations]
+        bad = [j for j in range(1, len(times)) if not times[j] > times[j - 1]]
+        if bad:
+            raise ValueError(f"observation times must increase strictly; observations[{bad[0]}] does not")
+        for j, o in enumerate(self.observations):
+            if o.density.dim != self.grid.dim:
+                raise ValueError(f"observations[{j}] is {o.density.dim}-dimensional, the grid {self.grid.dim}-dimensional")
+        cells = math.prod(self.grid.shape)
+        limit = "max_ipopt_space_time_cells" if self.method is GeodesicMethod.ipopt else "max_space_time_cells"
+        limits.check(limit, cells * self.time_steps, "grid cells × time steps")
+        limits.check("max_response_values", (len(times) - 1) * self.frames_per_horizon * cells * (1 + self.grid.dim),
+                     "numbers in the frames")
+        return self
+
+    @property
+    def horizons(self) -> int:
+        return len(self.observations) - 1
+
+    def horizon_problem(self, j: int):
+        """The geodesic problem of horizon j (η_j → η_{j+1}) on the grid."""
+        from ocp.errors import DomainError
+        from ocp.geodesic import BenamouBrenierProblem
+
+        grid = self.grid.to_ocp()
+        values = []
+        for k in (j, j + 1):
+            try:
+                values.append(self.observations[k].density.on_grid(grid, self.rasterise.value, self.bandwidth).values)
+            except DomainError as exc:
+                raise type(exc)(f"observations[{k}]: {exc.detail}", ("observations", k, "density", *exc.loc)) from None
+        return BenamouBrenierProblem(grid, values[0], values[1], self.time_steps)
+
+
+class ModelFrame(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    time: FiniteFloat
+    velocity: list = Field(description="d arrays nested following grid.shape")
+
+
+class ModelHorizon(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    start: FiniteFloat
+    end: FiniteFloat
+    frames: Annotated[list[ModelFrame], Field(min_length=2)]
+
+
+class IdentifiedModel(BaseModel):
+    """An identify result (its grid and horizons; other fields are ignored)."""
+
+    model_config = ConfigDict(extra="ignore")
+    grid: Grid
+    horizons: Annotated[list[ModelHorizon], Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        shape = (self.grid.dim, *self.grid.shape)
+        previous_end = None
+        for j, h in enumerate(self.horizons):
+            if not h.end > h.start:
+                raise ValueError(f"horizons[{j}]: end must exceed start")
+            if previous_end is not None and h.start != previous_end:
+                raise ValueError(f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({previous_end})")
+            previous_end = h.end
+            times = [f.time for f in h.frames]
+            if times[0] != h.start or times[-1] != h.end or any(b <= a for a, b in zip(times, times[1:])):
+                raise ValueError(f"horizons[{j}]: frame times must increase from start to end")
+            for k, f in enumerate(h.frames):
+                try:
+                    v = np.asarray(f.velocity, dtype=float)
+                except (ValueError, TypeError):
+                    raise ValueError(f"horizons[{j}].frames[{k}].velocity is not a numeric array of shape {list(shape)}") from None
+                if v.shape != shape or not np.all(np.isfinite(v)):
+                    raise ValueError(f"horizons[{j}].frames[{k}].velocity must be finite with shape {list(shape)}, not {list(v.shape)}")
+        return self
+
+    def to_ocp(self):
+        from ocp.flow import Horizon, PiecewiseField
+
+        return PiecewiseField(self.grid.to_ocp(), [
+            Horizon(np.array([f.time for f in h.frames]), np.stack([np.asarray(f.velocity, dtype=float) for f in h.frames]))
+            for h in self.horizons
+        ])
+
+
+class VelocityQuery(_Problem):
+    time: FiniteFloat
+    point: Annotated[list[FiniteFloat], Field(min_length=1)]
+
+
+class SimulateRequest(_Problem):
+    """Points (given, or ``count`` draws of ``initial`` with ``seed``) pushed through an
+    identified model from ``t0`` (default: its start) to each of ``times``; and the model's
+    velocity at ``queries``."""
+
+    model: IdentifiedModel
+    points: Optional[Annotated[list[Annotated[list[FiniteFloat], Field(min_length=1)]], Field(min_length=1),
+                               _cap_length("max_samples", "number of points")]] = None
+    initial: Optional[InitialDensity] = None
+    count: Optional[Annotated[int, Field(strict=True, ge=1)]] = None
+    seed: Annotated[int, Field(strict=True, ge=0)] = 0
+    t0: Optional[FiniteFloat] = None
+    times: Annotated[list[FiniteFloat], Field(min_length=1), _cap_length("max_path_steps", "number of times")]
+    queries: Annotated[list[VelocityQuery], Field(default_factory=list), _cap_length("max_samples", "number of queries")]
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        from . import limits
+
+        d = self.model.grid.dim
+        if (self.points is None) == (self.initial is None):
+            raise ValueError("give either points or initial (with count)")
+        if self.points is not None:
+            if any(len(p) != d for p in self.points):
+                raise ValueError(f"points must be {d}-dimensional, like the model's grid")
+            n = len(self.points)
+        else:
+            if self.initial.dim != d:
+                raise ValueError(f"initial is {self.initial.dim}-dimensional, the model's grid {d}-dimensional")
+            if self.initial.kind != "samples" and self.count is None:
+                raise ValueError("count is required to draw points of a gaussian or uniform initial density")
+            n = len(self.initial.points) if self.initial.kind == "samples" else self.count
+            limits.check("max_samples", n, "number of points")
+        for i, q in enumerate(self.queries):
+            if len(q.point) != d:
+                raise ValueError(f"queries[{i}].point must be {d}-dimensional")
+        limits.check("max_response_values", n * len(self.times) * d, "numbers in the response")
+        return self
+
+    def start_points(self) -> np.ndarray:
+        if self.points is not None:
+            return as_array(self.points)
+        if self.initial.kind == "samples":
+            return as_array(self.initial.points)
+        probe = PropagateRequest.model_construct(initial=self.initial, count=self.count, seed=self.seed)
+        return PropagateRequest.initial_samples(probe)[0]

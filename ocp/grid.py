@@ -91,6 +91,22 @@ def samples_on_grid(points: np.ndarray, masses: np.ndarray, grid: Grid) -> GridD
     return GridDensity.normalised(grid, _check_mass(values, "the samples"))
 
 
+def kernel_on_grid(points: np.ndarray, masses: np.ndarray, grid: Grid, bandwidth: float | None = None) -> GridDensity:
+    """A Gaussian kernel density estimate of the weighted points at the cell centres
+    (scipy's ``gaussian_kde``; ``bandwidth`` is its factor on the data covariance, Scott's rule
+    when None), renormalised on the box."""
+    from scipy.stats import gaussian_kde
+
+    from .errors import DomainError
+
+    try:
+        kde = gaussian_kde(points.T, bw_method=bandwidth, weights=masses)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise DomainError(f"no kernel density estimate of these points: {str(exc).splitlines()[0]}") from None
+    values = kde(grid.centres.T).reshape(grid.shape)
+    return GridDensity.normalised(grid, _check_mass(values, "the kernel density estimate"))
+
+
 def scattered_pdf_on_grid(points: np.ndarray, pdf: np.ndarray, grid: Grid) -> GridDensity:
     """Coloured scattered data (points with PDF values) interpolated onto the cell centres,
     as the paper does: piecewise linear on the Delaunay triangulation of the points (in 1-D

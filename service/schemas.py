@@ -244,7 +244,8 @@ class GeodesicConvergence(BaseModel):
     )
     energy_change: Optional[float] = Field(None, description="relative change of W₂² over the solver's last check")
     negative_mass: float = Field(description="largest mass below 0 in any time face before the frames were clipped")
-    seconds: float
+    seconds: float = Field(description="solve time, including any build")
+    build_seconds: float = Field(0.0, description="ipopt: time to build the symbolic problem (0 when cached in the worker)")
 
 
 class GeodesicFrame(BaseModel):
@@ -271,7 +272,6 @@ class GeodesicResponse(BaseModel):
         for s in frames:
             f = r.frame(s)
             out.append(GeodesicFrame(s=f.s, density=_l(f.density), velocity=_l(f.velocity)))
-        change = r.energy_change if np.isfinite(r.energy_change) else None
         return cls(
             squared_distance=r.squared_distance,
             distance=float(np.sqrt(max(r.squared_distance, 0.0))),
@@ -280,8 +280,70 @@ class GeodesicResponse(BaseModel):
             time_steps=r.problem.time_steps,
             density_floor=DENSITY_FLOOR,
             frames=out,
-            convergence=GeodesicConvergence(
-                converged=r.converged, status=r.status, iterations=r.iterations, residual=r.residual,
-                energy_change=change, negative_mass=r.negative_mass, seconds=r.seconds,
-            ),
+            convergence=cls.convergence_of(r),
         )
+
+    @staticmethod
+    def convergence_of(r) -> GeodesicConvergence:
+        change = r.energy_change if np.isfinite(r.energy_change) else None
+        return GeodesicConvergence(
+            converged=r.converged, status=r.status, iterations=r.iterations, residual=r.residual,
+            energy_change=change, negative_mass=r.negative_mass, seconds=r.seconds, build_seconds=r.build_seconds,
+        )
+
+
+class PropagatedSamples(BaseModel):
+    time: float
+    points: Matrix = Field(description="N × n propagated states x_i(t)")
+    density: Vector = Field(description="the exact PDF value at each point")
+    outputs: Matrix = Field(description="N × p outputs y_i = h(x_i(t), t)")
+
+
+class PropagateResponse(BaseModel):
+    times: list[PropagatedSamples]
+
+    @classmethod
+    def of(cls, snapshots) -> "PropagateResponse":
+        return cls(times=[
+            PropagatedSamples(time=s.time, points=_l(s.points), density=_l(np.exp(s.log_density)), outputs=_l(s.outputs))
+            for s in snapshots
+        ])
+
+
+class IdentifyFrame(BaseModel):
+    time: float = Field(description="physical time t_j + s Δt_j")
+    density: list = Field(description="ρ(·, t), nested following grid.shape, unit mass")
+    velocity: list = Field(description="v_j(·, t) in physical time (the geodesic's velocity / Δt_j), d nested arrays")
+
+
+class IdentifyHorizon(BaseModel):
+    start: float
+    end: float
+    squared_distance: float = Field(description="W₂²(η_j, η_{j+1}) of the gridded observations (Benamou–Brenier)")
+    frames: list[IdentifyFrame]
+    convergence: GeodesicConvergence
+
+    @classmethod
+    def of(cls, r, start: float, end: float, frames: int) -> "IdentifyHorizon":
+        dt = end - start
+        out = []
+        for s in np.linspace(0.0, 1.0, frames):
+            f = r.frame(float(s))
+            out.append(IdentifyFrame(time=start + float(s) * dt, density=_l(f.density), velocity=_l(f.velocity / dt)))
+        geo = GeodesicResponse.convergence_of(r)
+        return cls(start=start, end=end, squared_distance=r.squared_distance, frames=out, convergence=geo)
+
+
+class IdentifyResponse(BaseModel):
+    grid: Grid
+    horizons: list[IdentifyHorizon]
+
+
+class SimulatedPoints(BaseModel):
+    time: float
+    points: Matrix
+
+
+class SimulateResponse(BaseModel):
+    times: list[SimulatedPoints]
+    velocities: list[Vector] = Field(description="v at each query (time, point), in its order")

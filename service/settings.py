@@ -56,8 +56,8 @@ class Settings(BaseSettings):
     max_ipopt_space_time_cells: int = Field(
         16_384, ge=1, description="Most grid cells × time steps of one geodesic solved by IPOPT."
     )
-    max_frame_values: int = Field(
-        4_194_304, ge=1, description="Most numbers in the frames of one geodesic response (frames × cells × (1 + d))."
+    max_response_values: int = Field(
+        4_194_304, ge=1, description="Most numbers in the arrays of one response (geodesic frames × cells × (1 + d); propagated samples × times × (2n + p), and the like)."
     )
     solver_time_limit: float = Field(
         60.0, gt=0, description="Wall-time limit of one IPOPT solve, seconds (then the best iterate, with its status)."
@@ -75,5 +75,5 @@ class Settings(BaseSettings):
             max_steering_steps=self.max_steering_steps,
             max_space_time_cells=self.max_space_time_cells,
             max_ipopt_space_time_cells=self.max_ipopt_space_time_cells,
-            max_frame_values=self.max_frame_values,
+            max_response_values=self.max_response_values,
         )

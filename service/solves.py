@@ -10,16 +10,15 @@ from dataclasses import asdict
 
 import numpy as np
 
-from models.problems import GeodesicRequest
-from ocp import geodesic
+from models.problems import GeodesicRequest, IdentifyRequest, PropagateRequest, SimulateRequest
+from ocp import geodesic, liouville
 from ocp.errors import SolverFailure
 
-from .schemas import GeodesicResponse
+from .schemas import GeodesicResponse, IdentifyHorizon, PropagateResponse, SimulatedPoints, SimulateResponse
 from .worker import report_progress
 
 
-def geodesic_json(body: GeodesicRequest, time_limit: float) -> bytes:
-    problem = body.to_ocp()
+def _solve_geodesic(problem, body, time_limit: float):
     result = geodesic.solve(
         problem,
         body.method.value,
@@ -28,16 +27,45 @@ def geodesic_json(body: GeodesicRequest, time_limit: float) -> bytes:
         max_iterations=body.max_iterations,
         time_limit=time_limit,
     )
-    response = GeodesicResponse.of(result, body.resolved_grid(), body.frames)
-    if not _finite(response):
+    return result
+
+
+def _checked(response, result, method: str) -> bytes:
+    """The JSON of ``response``, refused if any number in it is not finite."""
+    finite = np.isfinite(response.squared_distance) and all(
+        np.all(np.isfinite(f.density)) and np.all(np.isfinite(f.velocity)) for f in response.frames
+    )
+    if not finite:
         raise SolverFailure(
-            f"the {body.method.value} solver ended ({result.status}) with non-finite values; "
+            f"the {method} solver ended ({result.status}) with non-finite values; "
             "check the scales of the grid and the densities"
         )
     return response.model_dump_json().encode()
 
 
-def _finite(response: GeodesicResponse) -> bool:
-    if not np.isfinite(response.squared_distance):
-        return False
-    return all(np.all(np.isfinite(f.density)) and np.all(np.isfinite(f.velocity)) for f in response.frames)
+def geodesic_json(body: GeodesicRequest, time_limit: float) -> bytes:
+    result = _solve_geodesic(body.to_ocp(), body, time_limit)
+    return _checked(GeodesicResponse.of(result, body.resolved_grid(), body.frames), result, body.method.value)
+
+
+def identify_horizon_json(body: IdentifyRequest, j: int, time_limit: float) -> bytes:
+    """Horizon j of an identify request: the geodesic η_j → η_{j+1} in physical time."""
+    result = _solve_geodesic(body.horizon_problem(j), body, time_limit)
+    start, end = body.observations[j].time, body.observations[j + 1].time
+    return _checked(IdentifyHorizon.of(result, start, end, body.frames_per_horizon), result, body.method.value)
+
+
+def simulate_json(body: SimulateRequest) -> bytes:
+    field = body.model.to_ocp()
+    t0 = field.span[0] if body.t0 is None else body.t0
+    paths = field.integrate(body.start_points(), t0, body.times)
+    velocities = [field.velocity(np.asarray([q.point], float), q.time)[0].tolist() for q in body.queries]
+    return SimulateResponse(
+        times=[SimulatedPoints(time=t, points=p.tolist()) for t, p in zip(body.times, paths)], velocities=velocities
+    ).model_dump_json().encode()
+
+
+def propagate_json(body: PropagateRequest) -> bytes:
+    points, log_pdf = body.initial_samples()
+    snapshots = liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times)
+    return PropagateResponse.of(snapshots).model_dump_json().encode()

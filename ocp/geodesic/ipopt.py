@@ -103,7 +103,7 @@ def _solver(shape, time_steps, spacing, tolerance, max_iterations, time_limit):
         "ipopt.tol": tolerance,
         "ipopt.dual_inf_tol": tolerance,
         "ipopt.compl_inf_tol": tolerance,
-        "ipopt.constr_viol_tol": tolerance,
+        "ipopt.constr_viol_tol": min(tolerance, 1e-9),
         "ipopt.max_iter": max_iterations,
         "ipopt.max_wall_time": time_limit,
         "ipopt.bound_relax_factor": 0.0,  # f ≥ 0 exactly: f̄ is a denominator
@@ -118,7 +118,7 @@ class IpoptSolver:
     ``tolerance`` is IPOPT's (scaled) KKT tolerance and its absolute dual-infeasibility,
     complementarity and constraint-violation tolerances, in normalised units."""
 
-    tolerance: float = 1e-8
+    tolerance: float = 1e-7
     max_iterations: int = 1000
     time_limit: float = 600.0
 
@@ -131,6 +131,7 @@ class IpoptSolver:
         disc = Staggered.of(problem)
         solver, relay, nf, nm = _solver(disc.shape, disc.time_steps, disc.spacing, float(self.tolerance),
                                         int(self.max_iterations), float(self.time_limit))
+        build_seconds = time.perf_counter() - start
         history: list[Progress] = []
 
         def report(objective: float, violation: float) -> None:
@@ -162,7 +163,7 @@ class IpoptSolver:
         change = abs(energies[-1] - energies[0]) / max(abs(energies[-1]), 1e-300) if len(energies) == 2 else float("nan")
         return StaggeredSolution(
             disc, U, disc.squared_distance(V), bool(stats.get("success", False)), status,
-            int(stats.get("iter_count", 0)), residual, change, history,
+            int(stats.get("iter_count", 0)), residual, change, history, build_seconds,
         )
 
 

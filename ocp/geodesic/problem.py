@@ -100,6 +100,7 @@ class GeodesicResult:
     seconds: float
     method: str
     energy_change: float = float("nan")  # relative change of W₂² over the solver's last check
+    build_seconds: float = 0.0  # time to build a symbolic problem (IPOPT; 0 when cached)
     history: list[Progress] = field(default_factory=list, repr=False)
 
     def density_at(self, s: float) -> np.ndarray:

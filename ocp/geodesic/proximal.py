@@ -10,7 +10,15 @@ and centred variables of :mod:`.staggered`, minimise G₁(z) + G₂(z) where
 by w ← w + α (prox_γG₂(2 z − w) − z), z = prox_γG₁(w). In normalised units (mean
 density 1, longest side 1) one (γ, α) works on every grid. The solve runs coarse to fine:
 each level halves space and time until the coarsest is small, the DR state found on a
-level is interpolated to the next, and only the finest level has to meet the tolerance.
+level is interpolated to the next. Coarse levels are solved to 0.3 × ``tolerance``: their
+iterations are cheap, and the intermediate densities — which converge much more slowly
+than W₂² — start closer on the fine level (measured at 64²×32 against the loose 1e-3:
+both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half the L1 error of the frames).
+
+Accuracy: W₂² converges first; the frames follow. With the default tolerance 3e-4, W₂²
+is within 0.2 % of the discretisation's optimum while the intermediate densities are a
+few per cent off in L1 (4–5 % for a pair of Gaussians at 48²–64²); tolerance 1e-5 brings
+that below 1 %.
 
 Convergence: every ``check_every`` iterations, the relative distance between z (which
 satisfies the continuity equation exactly) and prox_γG₂(2 z − w) (which satisfies
@@ -101,6 +109,7 @@ class ProximalSolver:
     alpha: float = 1.9
     check_every: int = 10
     coarsest_cells: int = 8  # the coarsest level has at least this many cells per axis
+    coarse_tolerance_ratio: float = 0.3  # coarser levels are solved to 0.3 × tolerance (see below)
     time_limit: float = float("inf")
     dtype: type = np.float32  # of the iterations; the returned iterate is recomputed in float64
 
@@ -121,7 +130,7 @@ class ProximalSolver:
             disc = Staggered.of(level)
             if state is not None:
                 state = _prolong(state, levels[depth - 1], level)
-            tol = self.tolerance if last else max(self.tolerance, 1e-3)
+            tol = self.tolerance if last else self.tolerance * self.coarse_tolerance_ratio
             state, info = self._iterate(disc, level, state, tol, start, history, progress, total)
             total += info["iterations"]
         zU, zV, energy, residual, converged, status, change = info["z"]

@@ -271,6 +271,7 @@ class StaggeredSolution:
     residual: float
     energy_change: float = float("nan")
     history: list[Progress] = field(default_factory=list)
+    build_seconds: float = 0.0
 
     def result(self, problem: BenamouBrenierProblem, method: str, seconds: float) -> GeodesicResult:
         """In the grid's units: ρ = f / volume on the time faces, and the cell-centred
@@ -289,6 +290,7 @@ class StaggeredSolution:
             seconds=seconds,
             method=method,
             energy_change=self.energy_change,
+            build_seconds=self.build_seconds,
             history=self.history,
         )
 

@@ -2,13 +2,15 @@
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Depends
+import asyncio
 
-from models.problems import RefineRequest
+from fastapi import APIRouter, Body, Depends, Request, Response
+
+from models.problems import IdentifyRequest, PropagateRequest, RefineRequest, SimulateRequest
 from ocp.refinement import refine as solve_refine
 
-from .. import examples
-from ..schemas import RefineResponse
+from .. import examples, solves
+from ..schemas import IdentifyResponse, PropagateResponse, RefineResponse, SimulateResponse
 from ..workers import SolverPool
 from . import ERRORS, solver_pool
 
@@ -30,3 +32,42 @@ async def refine(
         body.steps,
     )
     return RefineResponse.of(result)
+
+
+@router.post("/propagate", summary="Propagate a density through a system (Liouville, exact PDF values)",
+             response_model=PropagateResponse)
+async def propagate(
+    body: Annotated[PropagateRequest, Body(openapi_examples=examples.PROPAGATE)],
+    pool: SolverPool = Depends(solver_pool),
+) -> Response:
+    """Samples of the initial density and their PDF values carried along the characteristics of
+    ẋ = f(x, t): d log ξ/dt = −∇·f (the divergence from CasADi's Jacobian), integrated by
+    DOP853 (relative tolerance 1e-10); the outputs y = h(x, t) at every requested time."""
+    return Response(content=await pool.run(solves.propagate_json, body), media_type="application/json")
+
+
+@router.post("/identify", summary="Per-horizon Benamou–Brenier models from observed densities (Problem 1.2)",
+             response_model=IdentifyResponse)
+async def identify(
+    body: Annotated[IdentifyRequest, Body(openapi_examples=examples.IDENTIFY)],
+    request: Request,
+    pool: SolverPool = Depends(solver_pool),
+) -> Response:
+    """For each horizon [t_j, t_{j+1}] the geodesic between the gridded η_j and η_{j+1}: its
+    frames at t_j + s Δt_j with the velocity in physical time (v / Δt_j) and W₂². The
+    horizons are independent and solved in parallel by the worker processes."""
+    limit = request.app.state.settings.solver_time_limit
+    parts = await asyncio.gather(*[pool.run(solves.identify_horizon_json, body, j, limit) for j in range(body.horizons)])
+    grid = body.grid.model_dump_json().encode()
+    return Response(content=b'{"grid":' + grid + b',"horizons":[' + b",".join(parts) + b"]}", media_type="application/json")
+
+
+@router.post("/simulate", summary="Push points through an identified model", response_model=SimulateResponse)
+async def simulate(
+    body: Annotated[SimulateRequest, Body(openapi_examples=examples.SIMULATE)],
+    pool: SolverPool = Depends(solver_pool),
+) -> Response:
+    """Trajectories of the points under the identified piecewise-in-time field (multilinear in
+    x, linear in t between frames; classical Runge–Kutta), at each requested time; and v at
+    each query (time, point)."""
+    return Response(content=await pool.run(solves.simulate_json, body), media_type="application/json")
