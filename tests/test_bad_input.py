@@ -98,6 +98,19 @@ CASES = [
     ("geodesic-collinear-pdf-points", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]], "density": [1.0, 1.0, 1.0]}), 422, ["triangulated"]),
     ("geodesic-singular-gaussian", "/v1/transport/geodesic", geo(source={**G2, "cov": [[1.0, 0.0], [0.0, 0.0]]}), 422, ["singular"]),
     ("geodesic-frames-range", "/v1/transport/geodesic", geo(frames=[0.0, 2.0]), 422, ["frames"]),
+    ("propagate-unsafe-expression", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x"], "rhs": ["__import__('os')"]}, "initial": {"kind": "uniform", "lower": [0.0], "upper": [1.0]}, "count": 3, "times": [1.0]}, 422, ["unknown function"]),
+    ("propagate-rhs-count", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x", "y"], "rhs": ["y"]}, "initial": {"kind": "uniform", "lower": [0.0, 0.0], "upper": [1.0, 1.0]}, "count": 3, "times": [1.0]}, 422, ["1 expressions for 2 states"]),
+    ("propagate-reserved-name", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["t"], "rhs": ["1"]}, "initial": {"kind": "uniform", "lower": [0.0], "upper": [1.0]}, "count": 3, "times": [1.0]}, 422, ["reserved"]),
+    ("propagate-no-count", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x"], "rhs": ["-x"]}, "initial": {"kind": "uniform", "lower": [0.0], "upper": [1.0]}, "times": [1.0]}, 422, ["count is required"]),
+    ("propagate-samples-without-pdf", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x"], "rhs": ["-x"]}, "initial": {"kind": "samples", "points": [[0.0]]}, "times": [1.0]}, 422, ["PDF values"]),
+    ("propagate-time-before-t0", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x"], "rhs": ["-x"]}, "initial": {"kind": "uniform", "lower": [0.0], "upper": [1.0]}, "count": 3, "t0": 1.0, "times": [0.5]}, 422, ["precede"]),
+    ("propagate-finite-escape", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x"], "rhs": ["x**2"]}, "initial": {"kind": "uniform", "lower": [1.0], "upper": [2.0]}, "count": 3, "times": [5.0]}, 422, ["integrating the characteristics failed"]),
+    ("identify-times-not-increasing", "/v1/models/identify", {"observations": [{"time": 1.0, "density": G2}, {"time": 1.0, "density": G2}], "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [8, 8]}}, 422, ["increase strictly"]),
+    ("identify-one-observation", "/v1/models/identify", {"observations": [{"time": 1.0, "density": G2}], "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [8, 8]}}, 422, ["observations"]),
+    ("identify-interpolate-without-pdf", "/v1/models/identify", {"observations": [{"time": 0.0, "density": S2}, {"time": 1.0, "density": S2}], "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [8, 8]}, "rasterise": "interpolate"}, 422, ["PDF values"]),
+    ("simulate-points-and-initial", "/v1/models/simulate", {"model": {"grid": GRID1, "horizons": [{"start": 0.0, "end": 1.0, "frames": [{"time": 0.0, "velocity": [[0.0] * 3]}, {"time": 1.0, "velocity": [[0.0] * 3]}]}]}, "times": [1.0]}, 422, ["either points or initial"]),
+    ("simulate-velocity-shape", "/v1/models/simulate", {"model": {"grid": GRID1, "horizons": [{"start": 0.0, "end": 1.0, "frames": [{"time": 0.0, "velocity": [[0.0] * 2]}, {"time": 1.0, "velocity": [[0.0] * 3]}]}]}, "points": [[0.5]], "times": [1.0]}, 422, ["shape [1, 3]"]),
+    ("simulate-time-outside", "/v1/models/simulate", {"model": {"grid": GRID1, "horizons": [{"start": 0.0, "end": 1.0, "frames": [{"time": 0.0, "velocity": [[0.0] * 3]}, {"time": 1.0, "velocity": [[0.0] * 3]}]}]}, "points": [[0.5]], "times": [2.0]}, 422, ["output times"]),
     ("huge-magnitudes", "/v1/wasserstein", w({"kind": "samples", "points": [[1e200, 0.0], [0.0, 1e200]]}, {"kind": "samples", "points": [[-1e200, 0.0], [0.0, 1.0]]}), 422, ["rescale"]),
 ]
 
@@ -128,7 +141,7 @@ def test_table_is_large_enough():
 def small_client():
     settings = Settings(
         workers=1, max_dimension=3, max_samples=10, max_grid_cells=50, max_path_steps=4, max_body_bytes=4096,
-        max_space_time_cells=200, max_ipopt_space_time_cells=80, max_frame_values=200,
+        max_space_time_cells=200, max_ipopt_space_time_cells=80, max_response_values=200,
     )
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
         yield c
@@ -143,7 +156,7 @@ def small_client():
         ({**w(G2), "steps": [0.0, 0.1, 0.2, 0.3, 0.4]}, "max_path_steps"),
         (geo(grid={**GRID2, "shape": [5, 5]}, time_steps=9, path="/v1/transport/geodesic"), "max_space_time_cells"),
         (geo(grid={**GRID2, "shape": [5, 5]}, time_steps=4, method="ipopt", path="/v1/transport/geodesic"), "max_ipopt_space_time_cells"),
-        (geo(grid={**GRID2, "shape": [5, 5]}, frames=[0.0, 0.5, 1.0], path="/v1/transport/geodesic"), "max_frame_values"),
+        (geo(grid={**GRID2, "shape": [5, 5]}, frames=[0.0, 0.5, 1.0], path="/v1/transport/geodesic"), "max_response_values"),
     ],
 )
 def test_over_limit_requests_get_413_naming_the_limit(small_client, body, limit):
