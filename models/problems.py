@@ -240,7 +240,9 @@ class GeodesicRequest(_Problem):
     tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(
         None, description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-7)"
     )
-    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = None
+    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = Field(
+        None, description="proximal: per level of the coarse-to-fine solve (default 5000); ipopt: IPOPT's (default 1000)"
+    )
     frames: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS), description="the s to return")
 
     @model_validator(mode="after")

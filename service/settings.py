@@ -42,7 +42,7 @@ class Settings(BaseSettings):
         1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
     )
     max_body_bytes: int = Field(
-        8 * 1024 * 1024, ge=1024, description="Largest request body accepted; larger ones get 413."
+        32 * 1024 * 1024, ge=1024, description="Largest request body accepted; larger ones get 413 (32 MiB: an identified model sent back to /v1/models/simulate is ~10 MB at 64², 9 horizons)."
     )
     max_dimension: int = Field(64, ge=1, description="Largest dimension d of a state, output or point.")
     max_samples: int = Field(5000, ge=1, description="Most sample points in one density.")
@@ -60,7 +60,7 @@ class Settings(BaseSettings):
         4_194_304, ge=1, description="Most numbers in the arrays of one response (geodesic frames × cells × (1 + d); propagated samples × times × (2n + p), and the like)."
     )
     solver_time_limit: float = Field(
-        60.0, gt=0, description="Wall-time limit of one IPOPT solve, seconds (then the best iterate, with its status)."
+        60.0, gt=0, description="Wall-time limit of one solve (IPOPT, or one geodesic / identify horizon), seconds; then the best iterate, with its status."
     )
     log_level: str = Field("info", description="Log level of the service (debug, info, warning, error).")
 

@@ -217,7 +217,6 @@ class Staggered:
         ``c = E_c [f₀; f_T]``). Returns a dict of scipy.sparse matrices."""
         T, n = self.time_steps, self.shape
         cells = self.cells
-        eye = sp.identity(cells, format="csr")
 
         def avg(k):  # (k cells × k+1 faces) averaging
             return sp.diags([0.5, 0.5], [0, 1], shape=(k, k + 1), format="csr")
@@ -254,7 +253,6 @@ class Staggered:
             D_m.append(along(dif(k, self.spacing[i]), i + 1)[:, inner])
         ops["I_m"] = sp.block_diag(I_m, format="csr")
         ops["D_m"] = sp.hstack(D_m, format="csr")
-        del eye
         return ops
 
 

@@ -1,0 +1,27 @@
+"""examples/duffing.py against the live service: it runs and writes its figures."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_duffing_example_runs_and_writes_its_figures(live_server, tmp_path):
+    spec = importlib.util.spec_from_file_location("duffing_example", ROOT / "examples" / "duffing.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    summary = module.main(["--url", live_server, "--grid", "32", "--time-steps", "16", "--out", str(tmp_path)])
+    for name in ("duffing_data.png", "duffing_t1_t2.png", "duffing_t8_t9.png", "duffing_transport_compare.png"):
+        path = tmp_path / name
+        assert path.stat().st_size > 10_000, name
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(summary["horizons"]) == 9 and summary["simulated"] == 9
+    along = np.array(summary["w_along_flow"])  # W(η1, η(t)) along the true flow, t in [t1, t2]
+    assert along[0] == 0 and np.all(np.isfinite(along)) and along[-1] > 0
