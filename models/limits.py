@@ -23,6 +23,7 @@ class Limits:
     max_space_time_cells: int = 2_097_152
     max_ipopt_space_time_cells: int = 16_384
     max_response_values: int = 4_194_304
+    max_simulation_steps: int = 1_000_000
 
 
 class LimitExceeded(Exception):

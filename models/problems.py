@@ -20,6 +20,12 @@ from .densities import Density, Gaussian, GaussianDensity, Grid, SamplesDensity
 from .systems import ContinuousSystemModel, LinearSystem
 
 DEFAULT_STEPS = [0.0, 0.25, 0.5, 0.75, 1.0]
+MAX_GRID_AXES = 3  # geodesics, identification and simulation are on 1-, 2- or 3-D grids
+
+
+def _grid_axes(grid, where: str) -> None:
+    if grid.dim > MAX_GRID_AXES:
+        raise ValueError(f"{where}: geodesics are computed on grids of 1 to {MAX_GRID_AXES} axes, not {grid.dim}")
 
 Steps = Annotated[
     list[Annotated[FiniteFloat, Field(ge=0.0, le=1.0)]],
@@ -251,6 +257,7 @@ class GeodesicRequest(_Problem):
 
         _same_dim(self.source, self.target, "source", "target")
         grid = self.resolved_grid()
+        _grid_axes(grid, "grid")
         if grid.dim != self.source.dim:
             raise ValueError(f"the grid is {grid.dim}-dimensional but the densities are {self.source.dim}-dimensional")
         cells = math.prod(grid.shape)
@@ -402,6 +409,7 @@ class IdentifyRequest(_Problem):
     def _consistent(self):
         from . import limits
 
+        _grid_axes(self.grid, "grid")
         times = [o.time for o in self.observations]
         bad = [j for j in range(1, len(times)) if not times[j] > times[j - 1]]
         if bad:
@@ -457,6 +465,7 @@ class IdentifiedModel(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self):
+        _grid_axes(self.grid, "model.grid")
         shape = (self.grid.dim, *self.grid.shape)
         previous_end = None
         for j, h in enumerate(self.horizons):
@@ -528,6 +537,8 @@ class SimulateRequest(_Problem):
             if len(q.point) != d:
                 raise ValueError(f"queries[{i}].point must be {d}-dimensional")
         limits.check("max_response_values", n * len(self.times) * d, "numbers in the response")
+        intervals = sum(len(h.frames) for h in self.model.horizons) + len(self.times)
+        limits.check("max_simulation_steps", n * intervals, "points × integration intervals")
         return self
 
     def start_points(self) -> np.ndarray:

@@ -10,12 +10,13 @@ between consecutive frame (or output) times, each step inside one horizon.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
-from .errors import DomainError
+from .errors import DomainError, SolverFailure
 from .grid import Grid
 
 
@@ -58,8 +59,11 @@ class PiecewiseField:
         at = lambda f: np.stack([g(xc) for g in self._interp[j][f]], axis=1)  # noqa: E731
         return (1 - w) * at(k) + w * at(k + 1)
 
-    def integrate(self, points: np.ndarray, t0: float, times: list[float], substeps: int = 4) -> list[np.ndarray]:
-        """The points (N, d) at each of ``times`` (≥ t0, within the span), by RK4."""
+    def integrate(self, points: np.ndarray, t0: float, times: list[float], substeps: int = 4,
+                  time_limit: float = float("inf")) -> list[np.ndarray]:
+        """The points (N, d) at each of ``times`` (≥ t0, within the span), by RK4; refused
+        when it takes longer than ``time_limit`` seconds."""
+        deadline = time.perf_counter() + time_limit
         lo, hi = self.span
         if not lo <= t0 <= hi or any(not t0 <= t <= hi for t in times):
             raise DomainError(f"output times must lie in [t0, {hi}] and t0 in [{lo}, {hi}]")
@@ -70,6 +74,8 @@ class PiecewiseField:
         x = np.array(points, dtype=float)
         at = {float(t0): x.copy()}
         for a, b in zip(knots[:-1], knots[1:]):
+            if time.perf_counter() > deadline:
+                raise SolverFailure(f"the simulation took longer than the time limit ({time_limit:g} s)")
             j = self.horizon_of(0.5 * (a + b))
             h = (b - a) / substeps
             for k in range(substeps):

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import time
+
 import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -50,11 +52,17 @@ class Snapshot:
     outputs: np.ndarray  # (N, p)
 
 
+class _OutOfTime(Exception):
+    pass
+
+
 def propagate(
     system: ContinuousSystem, points: np.ndarray, log_density: np.ndarray, t0: float, times: list[float],
-    rtol: float = 1e-10, atol: float = 1e-12,
+    rtol: float = 1e-10, atol: float = 1e-12, time_limit: float = float("inf"),
 ) -> list[Snapshot]:
-    """The samples, their log-PDF values and outputs at each of ``times`` (≥ t0)."""
+    """The samples, their log-PDF values and outputs at each of ``times`` (≥ t0); a solve
+    longer than ``time_limit`` seconds (a stiff or nearly singular system) is refused."""
+    deadline = time.perf_counter() + time_limit
     times = [float(t) for t in times]
     if any(t < t0 for t in times):
         raise DomainError(f"output times must not precede t0 = {t0}", ("times",))
@@ -65,6 +73,8 @@ def propagate(
     Fm, Hm = F.map(N), H.map(N)
 
     def rhs(t, y):
+        if time.perf_counter() > deadline:
+            raise _OutOfTime
         X = y[: n * N].reshape(n, N, order="F")
         dx, div = Fm(X, np.full((1, N), t))
         return np.r_[np.asarray(dx).ravel(order="F"), -np.asarray(div).ravel()]
@@ -79,6 +89,11 @@ def propagate(
                                 rtol=rtol, atol=atol)
             except FloatingPointError:
                 sol = None
+            except _OutOfTime:
+                raise SolverFailure(
+                    f"integrating the characteristics took longer than the time limit ({time_limit:g} s); "
+                    "the system may be stiff on this time span"
+                ) from None
         if sol is None or not sol.success or not np.all(np.isfinite(sol.y)):
             why = "the state overflows (finite escape time?)" if sol is None or sol.success else sol.message
             raise SolverFailure(f"integrating the characteristics failed: {why}")

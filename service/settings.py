@@ -59,6 +59,9 @@ class Settings(BaseSettings):
     max_response_values: int = Field(
         4_194_304, ge=1, description="Most numbers in the arrays of one response (geodesic frames × cells × (1 + d); propagated samples × times × (2n + p), and the like)."
     )
+    max_simulation_steps: int = Field(
+        1_000_000, ge=1, description="Most points × integration intervals (frame and output times) of one simulate request."
+    )
     solver_time_limit: float = Field(
         60.0, gt=0, description="Wall-time limit of one solve (IPOPT, or one geodesic / identify horizon), seconds; then the best iterate, with its status."
     )
@@ -76,4 +79,5 @@ class Settings(BaseSettings):
             max_space_time_cells=self.max_space_time_cells,
             max_ipopt_space_time_cells=self.max_ipopt_space_time_cells,
             max_response_values=self.max_response_values,
+            max_simulation_steps=self.max_simulation_steps,
         )

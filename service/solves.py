@@ -55,17 +55,17 @@ def identify_horizon_json(body: IdentifyRequest, j: int, time_limit: float) -> b
     return _checked(IdentifyHorizon.of(result, start, end, body.frames_per_horizon), result, body.method.value)
 
 
-def simulate_json(body: SimulateRequest) -> bytes:
+def simulate_json(body: SimulateRequest, time_limit: float) -> bytes:
     field = body.model.to_ocp()
     t0 = field.span[0] if body.t0 is None else body.t0
-    paths = field.integrate(body.start_points(), t0, body.times)
+    paths = field.integrate(body.start_points(), t0, body.times, time_limit=time_limit)
     velocities = [field.velocity(np.asarray([q.point], float), q.time)[0].tolist() for q in body.queries]
     return SimulateResponse(
         times=[SimulatedPoints(time=t, points=p.tolist()) for t, p in zip(body.times, paths)], velocities=velocities
     ).model_dump_json().encode()
 
 
-def propagate_json(body: PropagateRequest) -> bytes:
+def propagate_json(body: PropagateRequest, time_limit: float) -> bytes:
     points, log_pdf = body.initial_samples()
-    snapshots = liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times)
+    snapshots = liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit)
     return PropagateResponse.of(snapshots).model_dump_json().encode()

@@ -4,6 +4,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -52,38 +53,47 @@ def start_server(command: list[str], env: dict | None = None, cwd: str | None = 
     port = free_port()
     full_env = {**os.environ, **(env or {}), "DENSITRACK_WORKERS": "2"}
     command = [*command, "--host", "127.0.0.1", "--port", str(port)]
-    proc = subprocess.Popen(
-        command, env=full_env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **popen
-    )
+    # the log goes to a file, not a pipe: nobody reads a pipe while the server runs, and a
+    # full pipe (64 KiB of access log) would block the server's event loop on its next write
+    log = tempfile.TemporaryFile()
+    proc = subprocess.Popen(command, env=full_env, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, **popen)
+    proc.log = log
     url = f"http://127.0.0.1:{port}"
     try:
         wait_healthy(url, proc)
     except Exception:
         proc.kill()
-        out = proc.communicate()[0].decode(errors="replace")
-        raise RuntimeError(f"server did not start:\n{out}")
+        proc.wait()
+        raise RuntimeError(f"server did not start:\n{_read_log(proc)}")
     return proc, url
+
+
+def _read_log(proc: subprocess.Popen) -> str:
+    proc.log.seek(0)
+    return proc.log.read().decode(errors="replace")
 
 
 def stop_server(proc: subprocess.Popen) -> str:
     proc.terminate()
     try:
-        out = proc.communicate(timeout=20)[0]
+        proc.wait(timeout=20)
     except subprocess.TimeoutExpired:
         proc.kill()
-        out = proc.communicate()[0]
-    return out.decode(errors="replace")
+        proc.wait()
+    return _read_log(proc)
 
 
 @pytest.fixture(scope="session")
 def live_server():
     """The installed ``densitrack serve`` command on a free port; yields its base URL."""
     exe = Path(sys.executable).with_name("densitrack")
-    # geodesic limits small enough that generated requests stay quick (limits are settings)
+    # geodesic and simulation limits small enough that generated requests stay quick
+    # (limits are settings; the Duffing example at 32² fits in them)
     env = {
         "DENSITRACK_MAX_SPACE_TIME_CELLS": "20000",
         "DENSITRACK_MAX_IPOPT_SPACE_TIME_CELLS": "1000",
-        "DENSITRACK_SOLVER_TIME_LIMIT": "10",
+        "DENSITRACK_SOLVER_TIME_LIMIT": "5",
+        "DENSITRACK_MAX_SIMULATION_STEPS": "100000",
     }
     proc, url = start_server([str(exe), "serve"], env=env)
     yield url

@@ -97,6 +97,7 @@ CASES = [
     ("geodesic-no-mass-on-grid", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0], [0.0, 1.0]], "density": [1.0, 1.0, 1.0]}, grid={"lower": [2.0, 2.0], "upper": [3.0, 3.0], "shape": [4, 4]}), 422, ["no mass"]),
     ("geodesic-collinear-pdf-points", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]], "density": [1.0, 1.0, 1.0]}), 422, ["triangulated"]),
     ("geodesic-singular-gaussian", "/v1/transport/geodesic", geo(source={**G2, "cov": [[1.0, 0.0], [0.0, 0.0]]}), 422, ["singular"]),
+    ("geodesic-4d-grid", "/v1/transport/geodesic", {"source": {"kind": "grid", "grid": {"lower": [0.0] * 4, "upper": [1.0] * 4, "shape": [2] * 4}, "values": [[[[1.0] * 2] * 2] * 2] * 2}, "target": {"kind": "grid", "grid": {"lower": [0.0] * 4, "upper": [1.0] * 4, "shape": [2] * 4}, "values": [[[[1.0] * 2] * 2] * 2] * 2}}, 422, ["1 to 3 axes"]),
     ("geodesic-frames-range", "/v1/transport/geodesic", geo(frames=[0.0, 2.0]), 422, ["frames"]),
     ("propagate-unsafe-expression", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x"], "rhs": ["__import__('os')"]}, "initial": {"kind": "uniform", "lower": [0.0], "upper": [1.0]}, "count": 3, "times": [1.0]}, 422, ["unknown function"]),
     ("propagate-rhs-count", "/v1/models/propagate", {"system": {"kind": "ode", "states": ["x", "y"], "rhs": ["y"]}, "initial": {"kind": "uniform", "lower": [0.0, 0.0], "upper": [1.0, 1.0]}, "count": 3, "times": [1.0]}, 422, ["1 expressions for 2 states"]),
@@ -141,7 +142,7 @@ def test_table_is_large_enough():
 def small_client():
     settings = Settings(
         workers=1, max_dimension=3, max_samples=10, max_grid_cells=50, max_path_steps=4, max_body_bytes=4096,
-        max_space_time_cells=200, max_ipopt_space_time_cells=80, max_response_values=200,
+        max_space_time_cells=200, max_ipopt_space_time_cells=80, max_response_values=200, max_simulation_steps=100,
     )
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
         yield c
@@ -157,6 +158,8 @@ def small_client():
         (geo(grid={**GRID2, "shape": [5, 5]}, time_steps=9, path="/v1/transport/geodesic"), "max_space_time_cells"),
         (geo(grid={**GRID2, "shape": [5, 5]}, time_steps=4, method="ipopt", path="/v1/transport/geodesic"), "max_ipopt_space_time_cells"),
         (geo(grid={**GRID2, "shape": [5, 5]}, frames=[0.0, 0.5, 1.0], path="/v1/transport/geodesic"), "max_response_values"),
+        ({"model": {"grid": GRID1, "horizons": [{"start": 0.0, "end": 1.0, "frames": [{"time": k / 9, "velocity": [[0.0] * 3]} for k in range(10)]}]},
+          "points": [[0.5]] * 10, "times": [1.0], "path": "/v1/models/simulate"}, "max_simulation_steps"),
     ],
 )
 def test_over_limit_requests_get_413_naming_the_limit(small_client, body, limit):

@@ -24,4 +24,4 @@ def test_duffing_example_runs_and_writes_its_figures(live_server, tmp_path):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(summary["horizons"]) == 9 and summary["simulated"] == 9
     along = np.array(summary["w_along_flow"])  # W(η1, η(t)) along the true flow, t in [t1, t2]
-    assert along[0] == 0 and np.all(np.isfinite(along)) and along[-1] > 0
+    assert along[0] < 1e-6 and np.all(np.isfinite(along)) and along[-1] > 0.1

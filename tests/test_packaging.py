@@ -99,9 +99,9 @@ def test_the_wheel_serves_from_a_fresh_venv_as_a_non_root_user():
             "DENSITRACK_PORT": str(port),
             "DENSITRACK_WORKERS": "1",
         }
-        proc = subprocess.Popen(
-            final["CMD"], env=env, cwd=elsewhere, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **as_nobody
-        )
+        log_file = tempfile.TemporaryFile()  # a file, not a pipe nobody reads (see conftest.start_server)
+        proc = subprocess.Popen(final["CMD"], env=env, cwd=elsewhere, stdout=log_file, stderr=subprocess.STDOUT, **as_nobody)
+        proc.log = log_file
         url = f"http://127.0.0.1:{port}"
         try:
             wait_healthy(url, proc, timeout=90)

@@ -38,12 +38,14 @@ async def refine(
              response_model=PropagateResponse)
 async def propagate(
     body: Annotated[PropagateRequest, Body(openapi_examples=examples.PROPAGATE)],
+    request: Request,
     pool: SolverPool = Depends(solver_pool),
 ) -> Response:
     """Samples of the initial density and their PDF values carried along the characteristics of
     ẋ = f(x, t): d log ξ/dt = −∇·f (the divergence from CasADi's Jacobian), integrated by
     DOP853 (relative tolerance 1e-10); the outputs y = h(x, t) at every requested time."""
-    return Response(content=await pool.run(solves.propagate_json, body), media_type="application/json")
+    limit = request.app.state.settings.solver_time_limit
+    return Response(content=await pool.run(solves.propagate_json, body, limit), media_type="application/json")
 
 
 @router.post("/identify", summary="Per-horizon Benamou–Brenier models from observed densities (Problem 1.2)",
@@ -65,9 +67,11 @@ async def identify(
 @router.post("/simulate", summary="Push points through an identified model", response_model=SimulateResponse)
 async def simulate(
     body: Annotated[SimulateRequest, Body(openapi_examples=examples.SIMULATE)],
+    request: Request,
     pool: SolverPool = Depends(solver_pool),
 ) -> Response:
     """Trajectories of the points under the identified piecewise-in-time field (multilinear in
     x, linear in t between frames; classical Runge–Kutta), at each requested time; and v at
     each query (time, point)."""
-    return Response(content=await pool.run(solves.simulate_json, body), media_type="application/json")
+    limit = request.app.state.settings.solver_time_limit
+    return Response(content=await pool.run(solves.simulate_json, body, limit), media_type="application/json")
