@@ -239,8 +239,8 @@ class GeodesicRequest(_Problem):
     source: Density
     target: Density
     grid: Optional[Grid] = Field(None, description="required unless both densities are grid densities on one grid")
-    time_steps: Annotated[int, Field(strict=True, ge=1, le=4096)] = Field(
-        32, description="T, the number of steps of the synthetic time s ∈ [0, 1]"
+    time_steps: Annotated[int, Field(strict=True, ge=2, le=4096)] = Field(
+        32, description="T ≥ 2, the number of steps of the synthetic time s ∈ [0, 1] (T = 1 has no intermediate density)"
     )
     method: GeodesicMethod = GeodesicMethod.proximal
     tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(
@@ -395,7 +395,7 @@ class IdentifyRequest(_Problem):
 
     observations: Annotated[list[Observation], Field(min_length=2), _cap_length("max_horizons", "number of observations")]
     grid: Grid
-    time_steps: Annotated[int, Field(strict=True, ge=1, le=4096)] = 32
+    time_steps: Annotated[int, Field(strict=True, ge=2, le=4096)] = 32
     method: GeodesicMethod = GeodesicMethod.proximal
     tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = None
     max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = None

@@ -92,6 +92,7 @@ CASES = [
     ("geodesic-negative-values", "/v1/transport/geodesic", {"source": {**GD2, "values": [[1.0, -1.0, 1.0, 1.0]] + [[1.0] * 4] * 3}, "target": GD2}, 422, ["≥ 0"]),
     ("geodesic-zero-mass", "/v1/transport/geodesic", {"source": {**GD2, "values": [[0.0] * 4] * 4}, "target": GD2}, 422, ["all zero"]),
     ("geodesic-time-steps", "/v1/transport/geodesic", geo(time_steps=0), 422, ["time_steps"]),
+    ("geodesic-one-time-step", "/v1/transport/geodesic", geo(time_steps=1), 422, ["greater than or equal to 2"]),
     ("geodesic-method", "/v1/transport/geodesic", geo(method="sinkhorn"), 422, ["method"]),
     ("geodesic-samples-outside", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[5.0, 5.0], [0.0, 0.0]]}), 422, ["outside the grid"]),
     ("geodesic-no-mass-on-grid", "/v1/transport/geodesic", geo(source={"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0], [0.0, 1.0]], "density": [1.0, 1.0, 1.0]}, grid={"lower": [2.0, 2.0], "upper": [3.0, 3.0], "shape": [4, 4]}), 422, ["no mass"]),

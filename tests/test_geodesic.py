@@ -265,3 +265,13 @@ def test_progress_is_reported():
     seen = []
     IpoptSolver()(_problem("translate", 8, 4), progress=seen.append)
     assert len(seen) > 3
+
+
+def test_one_time_step_is_refused():
+    """T = 1 leaves no density free (the continuity equation alone fixes m): refused, not
+    solved wrongly."""
+    from ocp.errors import DomainError
+
+    grid, a, b = geodesic_case("translate", 8, 1)
+    with pytest.raises(DomainError, match="at least 2"):
+        BenamouBrenierProblem(grid, a, b, 1)

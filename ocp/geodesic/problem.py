@@ -60,8 +60,10 @@ class BenamouBrenierProblem:
             if not np.all(np.isfinite(density)):
                 raise DomainError(f"{name}: the density overflows on cells this small; rescale the grid", (name,))
             object.__setattr__(self, name, density)
-        if int(self.time_steps) < 1:
-            raise DomainError("time_steps must be at least 1", ("time_steps",))
+        if int(self.time_steps) < 2:
+            # with T = 1 no density is free: the continuity equation alone fixes m (and is
+            # overdetermined for IPOPT's formulation)
+            raise DomainError("time_steps must be at least 2", ("time_steps",))
         object.__setattr__(self, "time_steps", int(self.time_steps))
 
 
