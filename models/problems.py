@@ -353,24 +353,30 @@ class PropagateRequest(_Problem):
 
     def initial_samples(self) -> tuple[np.ndarray, np.ndarray]:
         """(points (N, n), log PDF values (N,)); −inf where the PDF is 0."""
-        init = self.initial
-        if init.kind == "samples":
-            with np.errstate(divide="ignore"):
-                return as_array(init.points), np.log(as_array(init.density))
-        r = np.random.default_rng(self.seed)
-        if init.kind == "uniform":
-            lo, hi = as_array(init.lower), as_array(init.upper)
-            return lo + (hi - lo) * r.random((self.count, len(lo))), np.full(self.count, -np.sum(np.log(hi - lo)))
-        from ocp.errors import DomainError
+        return initial_samples(self.initial, self.count, self.seed)
 
-        mean, cov = as_array(init.mean), symmetric_array(init.cov)
-        w, V = np.linalg.eigh(cov)
-        if w.min() <= 1e-12 * max(w.max(), 1e-300):
-            raise DomainError("a Gaussian with a singular covariance has no PDF to propagate", ("initial", "cov"))
-        z = r.standard_normal((self.count, len(mean)))
-        x = mean + (z * np.sqrt(w)) @ V.T
-        logpdf = -0.5 * np.sum(z**2, axis=1) - 0.5 * (len(mean) * np.log(2 * np.pi) + np.sum(np.log(w)))
-        return x, logpdf
+
+def initial_samples(init, count: Optional[int], seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The given samples with their log PDF values, or ``count`` draws (with ``seed``) of a
+    Gaussian or uniform box with theirs; −inf where the PDF is 0."""
+    if init.kind == "samples":
+        with np.errstate(divide="ignore"):
+            density = as_array(init.density) if init.density is not None else np.full(len(init.points), np.nan)
+            return as_array(init.points), np.log(density)
+    r = np.random.default_rng(seed)
+    if init.kind == "uniform":
+        lo, hi = as_array(init.lower), as_array(init.upper)
+        return lo + (hi - lo) * r.random((count, len(lo))), np.full(count, -np.sum(np.log(hi - lo)))
+    from ocp.errors import DomainError
+
+    mean, cov = as_array(init.mean), symmetric_array(init.cov)
+    w, V = np.linalg.eigh(cov)
+    if w.min() <= 1e-12 * max(w.max(), 1e-300):
+        raise DomainError("a Gaussian with a singular covariance has no PDF to propagate", ("initial", "cov"))
+    z = r.standard_normal((count, len(mean)))
+    x = mean + (z * np.sqrt(w)) @ V.T
+    logpdf = -0.5 * np.sum(z**2, axis=1) - 0.5 * (len(mean) * np.log(2 * np.pi) + np.sum(np.log(w)))
+    return x, logpdf
 
 
 class RasterMethod(str, Enum):
@@ -544,7 +550,4 @@ class SimulateRequest(_Problem):
     def start_points(self) -> np.ndarray:
         if self.points is not None:
             return as_array(self.points)
-        if self.initial.kind == "samples":
-            return as_array(self.initial.points)
-        probe = PropagateRequest.model_construct(initial=self.initial, count=self.count, seed=self.seed)
-        return PropagateRequest.initial_samples(probe)[0]
+        return initial_samples(self.initial, self.count, self.seed)[0]

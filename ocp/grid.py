@@ -7,6 +7,8 @@ from functools import cached_property
 
 import numpy as np
 
+from .errors import DomainError
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -63,8 +65,6 @@ class GridDensity:
 
 
 def _check_mass(values: np.ndarray, what: str) -> np.ndarray:
-    from .errors import DomainError
-
     if not values.sum() > 0:
         raise DomainError(f"{what} puts no mass on the grid; widen the grid's box")
     return values
@@ -73,8 +73,6 @@ def _check_mass(values: np.ndarray, what: str) -> np.ndarray:
 def samples_on_grid(points: np.ndarray, masses: np.ndarray, grid: Grid) -> GridDensity:
     """Binning: each point's mass goes to the cell that contains it (a histogram divided by
     the cell volume). Points outside the box are refused, not dropped."""
-    from .errors import DomainError
-
     lower, spacing = np.asarray(grid.lower), grid.spacing
     idx = np.floor((points - lower) / spacing).astype(np.int64)
     # a point on the upper face belongs to the last cell
@@ -97,8 +95,6 @@ def kernel_on_grid(points: np.ndarray, masses: np.ndarray, grid: Grid, bandwidth
     when None), renormalised on the box."""
     from scipy.stats import gaussian_kde
 
-    from .errors import DomainError
-
     try:
         kde = gaussian_kde(points.T, bw_method=bandwidth, weights=masses)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -112,8 +108,6 @@ def scattered_pdf_on_grid(points: np.ndarray, pdf: np.ndarray, grid: Grid) -> Gr
     as the paper does: piecewise linear on the Delaunay triangulation of the points (in 1-D
     linear between sorted points), 0 outside their convex hull, then renormalised."""
     from scipy.interpolate import LinearNDInterpolator
-
-    from .errors import DomainError
 
     if grid.dim == 1:
         order = np.argsort(points[:, 0])
@@ -136,8 +130,6 @@ def gaussian_on_grid(mean: np.ndarray, cov: np.ndarray, grid: Grid) -> GridDensi
     This is the Gaussian conditioned on (truncated to) the grid's box and discretised by
     the midpoint rule; a degenerate covariance has no PDF and is refused.
     """
-    from .errors import DomainError
-
     w = np.linalg.eigvalsh(cov)
     if w.min() <= 1e-12 * max(w.max(), 1e-300):
         raise DomainError("a Gaussian with a singular covariance has no density to put on a grid")

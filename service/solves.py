@@ -19,6 +19,9 @@ from .worker import report_progress
 
 
 def _solve_geodesic(problem, body, time_limit: float):
+    """The geodesic, refused if the solver ended with non-finite numbers (the frames are
+    interpolations of ``density`` and ``momentum``, and v is 0 where ρ is below the floor,
+    so finite arrays give finite frames)."""
     result = geodesic.solve(
         problem,
         body.method.value,
@@ -27,32 +30,25 @@ def _solve_geodesic(problem, body, time_limit: float):
         max_iterations=body.max_iterations,
         time_limit=time_limit,
     )
-    return result
-
-
-def _checked(response, result, method: str) -> bytes:
-    """The JSON of ``response``, refused if any number in it is not finite."""
-    finite = np.isfinite(response.squared_distance) and all(
-        np.all(np.isfinite(f.density)) and np.all(np.isfinite(f.velocity)) for f in response.frames
-    )
-    if not finite:
+    if not (np.isfinite(result.squared_distance) and np.all(np.isfinite(result.density))
+            and np.all(np.isfinite(result.momentum))):
         raise SolverFailure(
-            f"the {method} solver ended ({result.status}) with non-finite values; "
+            f"the {body.method.value} solver ended ({result.status}) with non-finite values; "
             "check the scales of the grid and the densities"
         )
-    return response.model_dump_json().encode()
+    return result
 
 
 def geodesic_json(body: GeodesicRequest, time_limit: float) -> bytes:
     result = _solve_geodesic(body.to_ocp(), body, time_limit)
-    return _checked(GeodesicResponse.of(result, body.resolved_grid(), body.frames), result, body.method.value)
+    return GeodesicResponse.of(result, body.resolved_grid(), body.frames).model_dump_json().encode()
 
 
 def identify_horizon_json(body: IdentifyRequest, j: int, time_limit: float) -> bytes:
     """Horizon j of an identify request: the geodesic η_j → η_{j+1} in physical time."""
     result = _solve_geodesic(body.horizon_problem(j), body, time_limit)
     start, end = body.observations[j].time, body.observations[j + 1].time
-    return _checked(IdentifyHorizon.of(result, start, end, body.frames_per_horizon), result, body.method.value)
+    return IdentifyHorizon.of(result, start, end, body.frames_per_horizon).model_dump_json().encode()
 
 
 def simulate_json(body: SimulateRequest, time_limit: float) -> bytes:

@@ -7,7 +7,7 @@ import numpy as np
 import ot
 
 from ocp import gaussian as og
-from ocp.grid import Grid, samples_on_grid, scattered_pdf_on_grid
+from ocp.grid import Grid, samples_on_grid
 
 from .factories import gaussian_json, rng
 
@@ -58,8 +58,12 @@ def test_samples_are_binned_and_pdf_values_interpolated(client):
     hist, *_ = np.histogram2d(points[:, 0], points[:, 1], bins=24, range=[[-2, 2], [-2, 2]], weights=weights)
     np.testing.assert_allclose(binned, hist / (hist.sum() * grid.cell_volume), rtol=1e-12)
     np.testing.assert_allclose(out["frames"][0]["density"], binned, rtol=1e-9, atol=1e-12)
-    interpolated = scattered_pdf_on_grid(scattered, pdf, grid).values
-    np.testing.assert_allclose(out["frames"][1]["density"], interpolated, rtol=1e-9, atol=1e-12)
+    # independent interpolation: scipy's griddata (linear on the Delaunay triangulation)
+    from scipy.interpolate import griddata
+
+    values = griddata(scattered, pdf, grid.centres, method="linear", fill_value=0.0).reshape(grid.shape)
+    np.testing.assert_allclose(out["frames"][1]["density"], values / (values.sum() * grid.cell_volume),
+                               rtol=1e-9, atol=1e-12)
 
 
 def test_ipopt_1d_geodesic_is_exact(client):

@@ -118,17 +118,17 @@ class GeodesicResult:
         and last."""
         T = self.problem.time_steps
         x = float(np.clip(s * T - 0.5, 0.0, T - 1))
-        k = min(int(np.floor(x)), max(T - 2, 0))
-        w = x - k if T > 1 else 0.0
-        upper = self.momentum[min(k + 1, T - 1)]
-        return (1 - w) * self.momentum[k] + w * upper
+        k = min(int(np.floor(x)), T - 2)
+        w = x - k
+        return (1 - w) * self.momentum[k] + w * self.momentum[k + 1]
 
     def velocity_at(self, s: float) -> np.ndarray:
         """v(·, s) = m/ρ at the cell centres, (d, *grid.shape); 0 where ρ is below the floor."""
-        rho = self.density_at(s)
-        m = self.momentum_at(s)
+        return self._velocity(self.density_at(s), s)
+
+    def _velocity(self, rho: np.ndarray, s: float) -> np.ndarray:
         dense = rho > DENSITY_FLOOR * float(rho.max())
-        return np.where(dense, m / np.where(dense, rho, 1.0), 0.0)
+        return np.where(dense, self.momentum_at(s) / np.where(dense, rho, 1.0), 0.0)
 
     def frame(self, s: float) -> "Frame":
         """ρ(·, s) made non-negative (values below 0, solver noise, set to 0 and the frame
@@ -137,7 +137,7 @@ class GeodesicResult:
         negative = float(-rho[rho < 0].sum() * self.problem.grid.cell_volume)
         clipped = np.maximum(rho, 0.0)
         clipped /= clipped.sum() * self.problem.grid.cell_volume
-        return Frame(float(s), clipped, self.velocity_at(s), negative)
+        return Frame(float(s), clipped, self._velocity(rho, s), negative)
 
     @property
     def negative_mass(self) -> float:

@@ -119,7 +119,7 @@ class ProximalSolver:
         return sol.result(problem, "proximal", time.perf_counter() - start)
 
     def staggered(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> StaggeredSolution:
-        """The solution in the staggered variables (for warm starts of other solvers)."""
+        """The solution in the staggered (normalised) variables, before conversion to the grid's units."""
         start = time.perf_counter()
         levels = _levels(problem, self.coarsest_cells)
         state = None

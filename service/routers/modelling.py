@@ -12,7 +12,7 @@ from ocp.refinement import refine as solve_refine
 from .. import examples, solves
 from ..schemas import IdentifyResponse, PropagateResponse, RefineResponse, SimulateResponse
 from ..workers import SolverPool
-from . import ERRORS, solver_pool
+from . import ERRORS, json_from_worker, solver_pool
 
 router = APIRouter(prefix="/v1/models", tags=["models"], responses=ERRORS)
 
@@ -44,8 +44,7 @@ async def propagate(
     """Samples of the initial density and their PDF values carried along the characteristics of
     ẋ = f(x, t): d log ξ/dt = −∇·f (the divergence from CasADi's Jacobian), integrated by
     DOP853 (relative tolerance 1e-10); the outputs y = h(x, t) at every requested time."""
-    limit = request.app.state.settings.solver_time_limit
-    return Response(content=await pool.run(solves.propagate_json, body, limit), media_type="application/json")
+    return await json_from_worker(request, pool, solves.propagate_json, body)
 
 
 @router.post("/identify", summary="Per-horizon Benamou–Brenier models from observed densities (Problem 1.2)",
@@ -73,5 +72,4 @@ async def simulate(
     """Trajectories of the points under the identified piecewise-in-time field (multilinear in
     x, linear in t between frames; classical Runge–Kutta), at each requested time; and v at
     each query (time, point)."""
-    limit = request.app.state.settings.solver_time_limit
-    return Response(content=await pool.run(solves.simulate_json, body, limit), media_type="application/json")
+    return await json_from_worker(request, pool, solves.simulate_json, body)

@@ -10,7 +10,7 @@ from ocp import distances
 from .. import examples, solves
 from ..schemas import BrenierMapResponse, GeodesicResponse, WassersteinResponse
 from ..workers import SolverPool
-from . import ERRORS, solver_pool
+from . import ERRORS, json_from_worker, solver_pool
 
 router = APIRouter(prefix="/v1", tags=["transport"], responses=ERRORS)
 
@@ -53,6 +53,4 @@ async def geodesic(
     (Gaussians by their PDF at the cell centres, samples with PDF values by linear
     interpolation, weighted samples by binning). A solve that stops at its iteration or time
     limit returns its last iterate with ``convergence.converged: false``."""
-    limit = request.app.state.settings.solver_time_limit
-    content = await pool.run(solves.geodesic_json, body, limit)
-    return Response(content=content, media_type="application/json")
+    return await json_from_worker(request, pool, solves.geodesic_json, body)
