@@ -6,17 +6,21 @@ import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
-from . import __version__, problems
+from . import __version__, auth, problems
+from .jobs import JobManager
+from .kinds import Lanes
+from .logs import RequestIds
 from .metrics import Metrics, RequestMetrics
 from .middleware import RequestLimits
 from .problems import PROBLEM_MEDIA_TYPE
-from .routers import control, modelling, ops, transport
+from .routers import control, jobs, modelling, ops, transport
 from .settings import Settings
+from .store import JobStore
 from .workers import SolverPool
 
 DESCRIPTION = """\
@@ -32,6 +36,7 @@ TAGS = [
     {"name": "transport", "description": "Wasserstein distances, Brenier maps, geodesics"},
     {"name": "control", "description": "Feedback that steers densities (Problem 1.1)"},
     {"name": "models", "description": "Data-driven modelling and model refinement (Problems 1.2, 1.3)"},
+    {"name": "jobs", "description": "Any solve in the background: durable, with progress, cancellable"},
     {"name": "operations", "description": "Health, readiness, metrics"},
 ]
 
@@ -66,17 +71,37 @@ def _openapi(app: FastAPI):
     return build
 
 
+def _lanes(settings: Settings) -> Lanes:
+    """The interactive lane is always local worker processes; the batch lane local ones or Ray."""
+    common = dict(blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves,
+                  max_tasks=settings.worker_max_tasks, cancel_grace=settings.cancel_grace)
+    interactive = SolverPool(settings.interactive_workers, name="interactive", **common)
+    if settings.executor == "ray":
+        from .ray_executor import RayExecutor
+
+        batch = RayExecutor(settings.ray_address, settings.ray_task_cpus, settings.workers,
+                            blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves)
+    else:
+        batch = SolverPool(settings.workers, name="batch", nice=settings.batch_nice, **common)
+    return Lanes(interactive=interactive, batch=batch)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    pool = SolverPool(settings.workers, settings.blas_threads)
+    lanes = _lanes(settings)
+    job_manager = JobManager(JobStore(settings.jobs_db), lanes, settings, concurrency=lanes.batch.workers)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        await pool.start()
+        await lanes.start()
         try:
-            yield
+            await job_manager.start()
+            try:
+                yield
+            finally:
+                await job_manager.close()
         finally:
-            await pool.close()
+            await lanes.close()
 
     app = FastAPI(
         title="densitrack",
@@ -89,14 +114,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         separate_input_output_schemas=False,
     )
     app.state.settings = settings
-    app.state.pool = pool
+    app.state.lanes = lanes
+    app.state.jobs = job_manager
     problems.install(app)
-    for router in (transport.router, control.router, modelling.router, ops.router):
-        app.include_router(router)
+    guarded = [] if settings.api_keys_file is None else [Depends(auth.require_key(auth.read_keys(settings.api_keys_file)))]
+    for router in (transport.router, control.router, modelling.router, jobs.router):
+        app.include_router(router, dependencies=guarded)
+    app.include_router(ops.router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
-    app.state.metrics = Metrics(pool)
+    app.state.metrics = Metrics(lanes, job_manager)
     app.add_middleware(RequestLimits, max_body_bytes=settings.max_body_bytes, limits=settings.limits)
-    app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # outermost: counts 413s too
+    app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # counts 413s too
+    app.add_middleware(RequestIds)  # outermost: every log line of a request carries its id
     app.openapi = _openapi(app)
     logging.getLogger("densitrack").setLevel(settings.log_level.upper())
     return app

@@ -36,6 +36,14 @@ def _all_finite(value: Any) -> bool:
     return True
 
 
+def finite(result: Any) -> Any:
+    """``result``, unless it holds NaN or ∞: then a :class:`DomainError`. Functions that
+    serialise their result in the worker check it with this first (JSON has no NaN)."""
+    if not _all_finite(result):
+        raise DomainError(OVERFLOW)
+    return result
+
+
 def run_checked(fn: Callable[..., Any], args: tuple) -> Any:
     """Run ``fn(*args)``; results with NaN or ∞ become a :class:`DomainError`.
 
@@ -47,9 +55,7 @@ def run_checked(fn: Callable[..., Any], args: tuple) -> Any:
             result = fn(*args)
     except np.linalg.LinAlgError as exc:  # eigen/SVD routines meet inf or NaN from an overflow
         raise DomainError(f"{OVERFLOW} ({exc})") from None
-    if not _all_finite(result):
-        raise DomainError(OVERFLOW)
-    return result
+    return finite(result)
 
 
 def solver_versions() -> dict[str, str]:

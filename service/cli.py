@@ -23,6 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from .app import create_app
+    from .logs import logging_config
     from .settings import Settings
 
     overrides = {k: v for k, v in vars(args).items() if k in ("host", "port", "workers") and v is not None}
@@ -32,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
+        log_config=logging_config(settings.log_level, settings.log_format),
         proxy_headers=True,
     )
     return 0

@@ -184,3 +184,18 @@ SIMULATE = {
         },
     ),
 }
+
+JOBS = {
+    "geodesic": Example(
+        summary="A geodesic between two Gaussians as a job",
+        value={"kind": "geodesic", "request": GEODESIC["gaussians_2d"]["value"], "time_limit": 600},
+    ),
+    "identify": Example(
+        summary="Identify a model from three observations as a job",
+        value={"kind": "identify", "request": IDENTIFY[next(iter(IDENTIFY))]["value"]},
+    ),
+    "wasserstein": Example(
+        summary="Even a closed form can run as a job",
+        value={"kind": "wasserstein", "request": WASSERSTEIN[next(iter(WASSERSTEIN))]["value"]},
+    ),
+}

@@ -1,4 +1,5 @@
-"""Prometheus metrics: requests by route and status, latency, solve time by kind, the pool.
+"""Prometheus metrics: requests by route and status, latency, solve time by kind, the
+worker lanes (queue depth, workers alive and busy, restarts), jobs by state.
 
 Each app has its own registry, so apps built side by side (tests) do not share counters.
 """
@@ -11,11 +12,13 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from .workers import SolverPool
 
+LANES = ("interactive", "batch")
+
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
 
 
 class Metrics:
-    def __init__(self, pool: SolverPool) -> None:
+    def __init__(self, lanes, jobs) -> None:
         self.registry = CollectorRegistry()
         self.requests = Counter(
             "densitrack_http_requests", "HTTP requests by route template, method and status",
@@ -29,20 +32,42 @@ class Metrics:
             "densitrack_solve_seconds", "Wall time of solves in worker processes, by kind and outcome",
             ["kind", "outcome"], buckets=LATENCY_BUCKETS, registry=self.registry,
         )
-        Gauge("densitrack_solver_queue_depth", "Solves waiting for a worker", registry=self.registry).set_function(
-            pool.queue_depth
-        )
-        Gauge("densitrack_solver_workers_alive", "Solver worker processes alive", registry=self.registry).set_function(
-            lambda: pool.alive
-        )
-        Gauge(
-            "densitrack_solver_worker_restarts", "Solver workers replaced after dying, since start",
+        self.jobs_finished = Counter(
+            "densitrack_jobs_finished", "Jobs finished, by kind and final state", ["kind", "state"],
             registry=self.registry,
-        ).set_function(lambda: pool.restarts)
-        pool.observers.append(self.observe_solve)
+        )
+        self.job_seconds = Histogram(
+            "densitrack_job_run_seconds", "Running time of finished jobs, by kind", ["kind"],
+            buckets=LATENCY_BUCKETS + (300, 900, 3600), registry=self.registry,
+        )
+        depth = Gauge("densitrack_solver_queue_depth", "Solves waiting for a worker, by lane", ["lane"],
+                      registry=self.registry)
+        alive = Gauge("densitrack_solver_workers_alive", "Solver worker processes alive, by lane", ["lane"],
+                      registry=self.registry)
+        busy = Gauge("densitrack_solver_workers_busy", "Solver workers running a task, by lane", ["lane"],
+                     registry=self.registry)
+        restarts = Gauge("densitrack_solver_worker_restarts",
+                         "Solver workers replaced after dying on their own, since start, by lane", ["lane"],
+                         registry=self.registry)
+        for lane in LANES:
+            executor = lanes[lane]
+            depth.labels(lane).set_function(lambda e=executor: e.queue_depth())
+            alive.labels(lane).set_function(lambda e=executor: e.alive)
+            busy.labels(lane).set_function(lambda e=executor: e.busy)
+            restarts.labels(lane).set_function(lambda e=executor: e.restarts)
+            if isinstance(executor, SolverPool):
+                executor.observers.append(self.observe_solve)
+        jobs_gauge = Gauge("densitrack_jobs", "Jobs queued or running", ["state"], registry=self.registry)
+        for state in ("queued", "running"):
+            jobs_gauge.labels(state).set_function(lambda s=state: jobs.counts()[s])
+        jobs.observers.append(self.observe_job)
 
     def observe_solve(self, kind: str, seconds: float, outcome: str) -> None:
-        self.solve.labels(kind, outcome).observe(seconds)
+        self.solve.labels(kind.removesuffix("_json"), outcome).observe(seconds)
+
+    def observe_job(self, kind: str, state: str, seconds: float) -> None:
+        self.jobs_finished.labels(kind, state).inc()
+        self.job_seconds.labels(kind).observe(seconds)
 
 
 class RequestMetrics:

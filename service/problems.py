@@ -57,7 +57,12 @@ class Problem(BaseModel):
 
 
 class ServiceUnavailable(Exception):
-    """The solver workers cannot take the request now (e.g. one crashed and is being replaced)."""
+    """The service cannot take the request now (a worker crashed and is being replaced, the
+    queue is full); the client should retry after ``retry_after`` seconds."""
+
+    def __init__(self, detail: str, retry_after: int = 1) -> None:
+        super().__init__(detail)
+        self.retry_after = retry_after
 
 
 def problem_response(
@@ -132,7 +137,8 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ServiceUnavailable)
     async def _unavailable(request: Request, exc: ServiceUnavailable):
         return problem_response(
-            503, str(exc), type_="urn:densitrack:problem:unavailable", headers={"Retry-After": "1"}
+            503, str(exc), type_="urn:densitrack:problem:unavailable",
+            headers={"Retry-After": str(getattr(exc, "retry_after", 1))}
         )
 
     @app.exception_handler(StarletteHTTPException)

@@ -187,7 +187,9 @@ class Health(BaseModel):
 class Readiness(BaseModel):
     status: Literal["ready"] = "ready"
     version: str
-    workers: int
+    workers: int = Field(description="batch-lane workers (with Ray: the most solves run at once)")
+    interactive_workers: int
+    executor: Literal["local", "ray"]
     solvers: dict[str, str] = Field(description="versions of the numerical back ends in the workers")
 
 
@@ -347,3 +349,55 @@ class SimulatedPoints(BaseModel):
 class SimulateResponse(BaseModel):
     times: list[SimulatedPoints]
     velocities: list[Vector] = Field(description="v at each query (time, point), in its order")
+
+
+class JobState(str, Enum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    cancelled = "cancelled"
+    timed_out = "timed_out"
+
+
+class JobProgress(BaseModel):
+    """The latest report of the job's solver (geodesics: the proximal loop or IPOPT's
+    iteration callback); ``part`` of ``parts`` for jobs of several solves (identify: one per
+    horizon). ``elapsed`` counts from the start of the run."""
+
+    elapsed: float = Field(description="seconds since the job started running")
+    iteration: Optional[int] = None
+    residual: Optional[float] = Field(None, description="the solver's convergence residual")
+    objective: Optional[float] = Field(None, description="the solver's objective (geodesics: W₂²)")
+    part: Optional[int] = None
+    parts: int = 1
+
+
+class JobError(BaseModel):
+    """Why a job failed, as the problem details the synchronous endpoint would have given."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    id: Optional[str] = Field(None, description="incident id of an unexpected error, also in the log")
+
+
+class JobStatus(BaseModel):
+    id: str
+    kind: str
+    state: JobState
+    created: float = Field(description="Unix time the job was accepted")
+    started: Optional[float] = None
+    finished: Optional[float] = None
+    time_limit: float = Field(description="wall-time limit of the run, seconds")
+    progress: Optional[JobProgress] = None
+    error: Optional[JobError] = None
+    result: Optional[dict] = Field(
+        None, description="the result, inline, only in the answer to a POST with `wait` that saw the job succeed"
+    )
+
+
+class JobList(BaseModel):
+    items: list[JobStatus]
+    next: Optional[str] = Field(None, description="cursor of the next page (`before=`), absent on the last page")

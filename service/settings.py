@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
+from typing import Literal, Optional
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -36,10 +38,50 @@ class Settings(BaseSettings):
     workers: int = Field(
         default_factory=available_cpus,
         ge=1,
-        description="Solver worker processes (default: the CPUs this process may use, cgroup quota included).",
+        description="Batch-lane worker processes, for solves that may take long (default: the CPUs this process may use, cgroup quota included).",
+    )
+    interactive_workers: int = Field(
+        1, ge=1, description="Interactive-lane worker processes, for closed forms (they never wait behind a batch solve)."
+    )
+    batch_nice: int = Field(
+        10, ge=0, le=19, description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane."
     )
     blas_threads: int = Field(
         1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
+    )
+    worker_max_tasks: int = Field(
+        1000, ge=0, description="A worker is replaced after this many tasks (0: never)."
+    )
+    max_pending_solves: int = Field(
+        256, ge=1, description="Most solves waiting for a worker, per lane; beyond it 503 with Retry-After."
+    )
+    cancel_grace: float = Field(
+        0.5, gt=0, description="Seconds a cancelled solve has to stop at its next progress report before its worker is killed."
+    )
+    executor: Literal["local", "ray"] = Field(
+        "local", description="Where batch solves and jobs run: `local` worker processes, or `ray` tasks (extra densitrack[ray])."
+    )
+    ray_address: Optional[str] = Field(
+        None, description="Ray cluster to join with executor=ray (e.g. `ray://head:10001` or `auto`); unset: a local Ray instance."
+    )
+    ray_task_cpus: float = Field(1.0, gt=0, description="num_cpus Ray reserves for each solve task.")
+    jobs_db: Path = Field(
+        default_factory=lambda: Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "densitrack" / "jobs.sqlite3",
+        description="SQLite file of the job store (requests, states, results); created if missing.",
+    )
+    max_queued_jobs: int = Field(100, ge=1, description="Most jobs queued or running; beyond it POST /v1/jobs gets 503 with Retry-After.")
+    job_time_limit: float = Field(
+        3600.0, gt=0, description="Wall-time limit of a running job, seconds (a job may ask for less); then `timed_out`."
+    )
+    job_retention: float = Field(
+        7 * 24 * 3600.0, gt=0, description="Seconds a finished job and its result are kept."
+    )
+    requeue_interrupted: bool = Field(
+        False, description="On restart, run again the jobs that were running when the service stopped (default: mark them failed)."
+    )
+    max_wait: float = Field(60.0, ge=0, description="Longest `wait` a job request may ask for, seconds.")
+    api_keys_file: Optional[Path] = Field(
+        None, description="File of bearer API keys, one per line (# comments); when set every /v1 route requires one."
     )
     max_body_bytes: int = Field(
         32 * 1024 * 1024, ge=1024, description="Largest request body accepted; larger ones get 413 (32 MiB: an identified model sent back to /v1/models/simulate is ~10 MB at 64², 9 horizons)."
@@ -66,6 +108,9 @@ class Settings(BaseSettings):
         60.0, gt=0, description="Wall-time limit of one solve (IPOPT, or one geodesic / identify horizon), seconds; then the best iterate, with its status."
     )
     log_level: str = Field("info", description="Log level of the service (debug, info, warning, error).")
+    log_format: Literal["json", "text"] = Field(
+        "json", description="`json`: one JSON object per line with request and job ids; `text`: for reading in a terminal."
+    )
 
     @property
     def limits(self) -> Limits:

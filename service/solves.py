@@ -1,7 +1,9 @@
 """Work done inside a worker process: from a validated request to a serialised response.
 
-Rasterising densities and writing large frames are as much work as a small solve, so they
-run here too, not on the event loop; the JSON is produced here and passed through.
+Every function takes ``(body, time_limit)`` and returns the response's JSON bytes: building
+the response and writing it (large frames, say) is as much work as a small solve, so it runs
+here too, not on the event loop, which passes the bytes through. :mod:`service.kinds` names
+them for the endpoints and the jobs.
 """
 
 from __future__ import annotations
@@ -10,12 +12,70 @@ from dataclasses import asdict
 
 import numpy as np
 
-from models.problems import GeodesicRequest, IdentifyRequest, PropagateRequest, SimulateRequest
-from ocp import geodesic, liouville
+from models.problems import (
+    BrenierMapRequest,
+    CovarianceSteeringRequest,
+    DensityFeedbackRequest,
+    GeodesicRequest,
+    IdentifyRequest,
+    PropagateRequest,
+    RefineRequest,
+    SimulateRequest,
+    WassersteinRequest,
+)
+from ocp import distances, geodesic, liouville
+from ocp.covariance_steering import steer
 from ocp.errors import SolverFailure
+from ocp.feedback import density_feedback
+from ocp.refinement import refine
 
-from .schemas import GeodesicResponse, IdentifyHorizon, PropagateResponse, SimulatedPoints, SimulateResponse
+from .calls import finite
+from .schemas import (
+    BrenierMapResponse,
+    CovarianceSteeringResponse,
+    DensityFeedbackResponse,
+    FeedbackHorizonResult,
+    GeodesicResponse,
+    IdentifyHorizon,
+    PropagateResponse,
+    RefineResponse,
+    SimulatedPoints,
+    SimulateResponse,
+    WassersteinResponse,
+)
 from .worker import report_progress
+
+
+def wasserstein_json(body: WassersteinRequest, time_limit: float) -> bytes:
+    result = finite(distances.wasserstein(body.source.to_ocp(), body.target.to_ocp()))
+    return WassersteinResponse.of(result).model_dump_json().encode()
+
+
+def brenier_map_json(body: BrenierMapRequest, time_limit: float) -> bytes:
+    result = finite(distances.brenier(body.source.to_ocp(), body.target.to_ocp(), body.steps))
+    return BrenierMapResponse.of(result).model_dump_json().encode()
+
+
+def density_feedback_json(body: DensityFeedbackRequest, time_limit: float) -> bytes:
+    horizons = finite(density_feedback(
+        [s.to_ocp() for s in body.systems], [t.to_ocp() for t in body.targets], body.objective.value
+    ))
+    return DensityFeedbackResponse(horizons=[FeedbackHorizonResult.of(h) for h in horizons]).model_dump_json().encode()
+
+
+def refine_json(body: RefineRequest, time_limit: float) -> bytes:
+    result = finite(refine(
+        body.prediction.to_ocp(),
+        body.measurement.to_ocp(),
+        None if body.output_map is None else body.output_map.to_ocp(),
+        body.steps,
+    ))
+    return RefineResponse.of(result).model_dump_json().encode()
+
+
+def covariance_steering_json(body: CovarianceSteeringRequest, time_limit: float) -> bytes:
+    result = finite(steer(body.to_ocp(), time_limit, body.method.value))
+    return CovarianceSteeringResponse.of(result).model_dump_json().encode()
 
 
 def _solve_geodesic(problem, body, time_limit: float):
@@ -54,8 +114,8 @@ def identify_horizon_json(body: IdentifyRequest, j: int, time_limit: float) -> b
 def simulate_json(body: SimulateRequest, time_limit: float) -> bytes:
     field = body.model.to_ocp()
     t0 = field.span[0] if body.t0 is None else body.t0
-    paths = field.integrate(body.start_points(), t0, body.times, time_limit=time_limit)
-    velocities = [field.velocity(np.asarray([q.point], float), q.time)[0].tolist() for q in body.queries]
+    paths = finite(field.integrate(body.start_points(), t0, body.times, time_limit=time_limit))
+    velocities = [finite(field.velocity(np.asarray([q.point], float), q.time)[0]).tolist() for q in body.queries]
     return SimulateResponse(
         times=[SimulatedPoints(time=t, points=p.tolist()) for t, p in zip(body.times, paths)], velocities=velocities
     ).model_dump_json().encode()
@@ -63,5 +123,5 @@ def simulate_json(body: SimulateRequest, time_limit: float) -> bytes:
 
 def propagate_json(body: PropagateRequest, time_limit: float) -> bytes:
     points, log_pdf = body.initial_samples()
-    snapshots = liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit)
+    snapshots = finite(liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit))
     return PropagateResponse.of(snapshots).model_dump_json().encode()

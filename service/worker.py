@@ -1,26 +1,44 @@
-"""The solver worker process: ``python -P -m service.worker FD``.
+"""The solver worker process: ``python -P -m service.worker FD [NICE]``.
 
 Reads calls from the socket ``FD`` and answers each with its result or its exception,
 as length-prefixed pickle frames (see :mod:`service.workers` for the other side). The
 worker's standard output is /dev/null at the file-descriptor level, so nothing a solver
 prints (IPOPT's banner, say) can reach the service's output; its standard error is the
-service's, for tracebacks.
+service's, for tracebacks. On Linux the worker dies with the service (``PR_SET_PDEATHSIG``),
+so a service killed with SIGKILL leaves no solver running; ``NICE`` lowers its CPU priority
+(batch workers yield the CPU to the service and the interactive lane).
 
-Frames to the worker: ``(task_id, fn, args)``. Frames from it: ``("ready", pid)`` once,
-then per task ``("progress", task_id, data)`` any number of times and one of
-``("ok", task_id, result)`` or ``("error", task_id, exception, traceback_text)``.
+Frames to the worker: ``("call", task_id, fn, args)`` and ``("cancel", task_id)``. Frames
+from it: ``("ready", pid)`` once, then per task ``("progress", task_id, data)`` any number
+of times and one of ``("ok", task_id, result)`` or ``("error", task_id, exception,
+traceback_text)``.
+
+Cancellation is cooperative first: a solver that reports progress calls
+:func:`report_progress`, which also looks for a cancel frame and raises
+:class:`TaskCancelled` (a ``BaseException``, so no ``except Exception`` in a solver swallows
+it); the worker then answers and takes the next call at once. The pool kills a worker whose
+task does not stop within its grace time.
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import select
+import signal
 import socket
 import struct
 import sys
+import time
 import traceback
 
 HEADER = struct.Struct("!I")
+#: least seconds between two progress frames of one task (the cancel check runs every call)
+PROGRESS_INTERVAL = 0.2
+
+
+class TaskCancelled(BaseException):
+    """The service cancelled the running task (raised at a progress report)."""
 
 
 def send_frame(sock: socket.socket, obj) -> None:
@@ -46,12 +64,33 @@ def recv_frame(sock: socket.socket) -> bytes:
 
 _channel: socket.socket | None = None
 _task: int | None = None
+_last_progress = 0.0
+_cancelled: set[int] = set()
+
+
+def _poll_cancel() -> None:
+    """Read every frame waiting on the channel (only cancels arrive while a task runs)."""
+    assert _channel is not None
+    while select.select([_channel], [], [], 0)[0]:
+        frame = pickle.loads(recv_frame(_channel))
+        if frame[0] == "cancel":
+            _cancelled.add(frame[1])
+    if _task in _cancelled:
+        raise TaskCancelled(f"task {_task} cancelled")
 
 
 def report_progress(data: dict) -> None:
-    """Send progress of the running task to the service (no-op outside a worker)."""
-    if _channel is not None and _task is not None:
+    """Send progress of the running task to the service (at most every
+    ``PROGRESS_INTERVAL`` seconds) and raise :class:`TaskCancelled` if the service has
+    cancelled it. A no-op outside a worker."""
+    global _last_progress
+    if _channel is None or _task is None:
+        return
+    now = time.monotonic()
+    if now - _last_progress >= PROGRESS_INTERVAL:
         send_frame(_channel, ("progress", _task, data))
+        _last_progress = now
+    _poll_cancel()
 
 
 def _silence_stdout() -> None:
@@ -61,8 +100,24 @@ def _silence_stdout() -> None:
     sys.stdout = open(os.devnull, "w")
 
 
-def main(fd: int) -> None:
-    global _channel, _task
+def _die_with_parent() -> None:
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() == 1:  # the parent already died while we started
+        os._exit(1)
+
+
+def main(fd: int, nice: int = 0) -> None:
+    global _channel, _task, _last_progress
+    _die_with_parent()
+    if nice:
+        os.nice(nice)
     _silence_stdout()
     sock = socket.socket(fileno=fd)
     _channel = sock
@@ -71,19 +126,24 @@ def main(fd: int) -> None:
     send_frame(sock, ("ready", os.getpid()))
     while True:
         try:
-            frame = recv_frame(sock)
+            data = recv_frame(sock)
         except (EOFError, ConnectionError):
             return
         task_id = None
         try:
-            task_id, fn, args = pickle.loads(frame)
-            _task = task_id
+            frame = pickle.loads(data)
+            if frame[0] == "cancel":  # for a task that has already ended
+                _cancelled.discard(frame[1])
+                continue
+            _, task_id, fn, args = frame
+            _task, _last_progress = task_id, 0.0
             result = run_checked(fn, args)
             reply = ("ok", task_id, result)
         except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller
             reply = ("error", task_id, exc, traceback.format_exc())
         finally:
             _task = None
+            _cancelled.discard(task_id)
         try:
             send_frame(sock, reply)
         except (pickle.PicklingError, TypeError, AttributeError) as exc:
@@ -91,4 +151,8 @@ def main(fd: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]))
+    # run as ``service.worker``, not ``__main__``: the solvers' report_progress is that
+    # module's, and its globals must be the ones main() sets
+    from service.worker import main as _main
+
+    _main(int(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 0)

@@ -1,11 +1,16 @@
 """Solver worker processes: every solve runs in one, never on the event loop.
 
-Each worker is ``python -P -m service.worker FD`` (see :mod:`service.worker`), started as a
-fresh interpreter — no fork of the service's state, no re-import of its ``__main__`` — and
-connected by a socket pair carrying pickle frames. A worker runs one task at a time, so a
-task can be stopped by killing its process. BLAS/OpenMP threads per worker are bounded by
-environment variables given to the child. A worker that dies is replaced; the task it was
-running fails with :class:`WorkerLost` (the service answers 503 with ``Retry-After``).
+Each worker is ``python -P -m service.worker FD NICE`` (see :mod:`service.worker`), started
+as a fresh interpreter — no fork of the service's state, no re-import of its ``__main__`` —
+and connected by a socket pair carrying pickle frames. A worker runs one task at a time.
+BLAS/OpenMP threads per worker are bounded by environment variables given to the child. A
+worker that dies is replaced; the task it was running fails with :class:`WorkerLost` (the
+service answers 503 with ``Retry-After``). Workers are recycled after ``max_tasks`` tasks.
+
+Cancelling the coroutine awaiting :meth:`SolverPool.run` cancels the task: a queued one is
+dropped at once; a running one is asked to stop (solvers check at each progress report, see
+:func:`service.worker.report_progress`) and its worker is killed and replaced if it has not
+stopped after ``cancel_grace`` seconds.
 
 The event loop only pickles, writes and reads frames: the handshake costs tens of
 microseconds, so even closed forms that take 50 µs are worth sending to a worker.
@@ -35,6 +40,10 @@ class WorkerLost(ServiceUnavailable):
     """The worker running the task died (killed, out of memory, crashed in native code)."""
 
 
+class QueueFull(ServiceUnavailable):
+    """More solves are waiting than the pool's ``max_pending``."""
+
+
 class RemoteError(Exception):
     """An unexpected exception in a worker; carries the worker's traceback for the log."""
 
@@ -49,6 +58,8 @@ class _Task:
     args: tuple
     future: asyncio.Future
     on_progress: Callable[[dict], None] | None = None
+    on_start: Callable[[], None] | None = None
+    worker: "_Worker | None" = field(default=None, repr=False)
 
 
 @dataclass
@@ -59,6 +70,7 @@ class _Worker:
     pid: int
     tasks_done: int = 0
     current: _Task | None = field(default=None, repr=False)
+    killed_by_pool: bool = False
 
     async def read(self):
         header = await self.reader.readexactly(HEADER.size)
@@ -70,21 +82,46 @@ class _Worker:
         self.writer.write(HEADER.pack(len(data)) + data)
         await self.writer.drain()
 
+    def send_nowait(self, obj) -> None:
+        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        self.writer.write(HEADER.pack(len(data)) + data)
+
     def kill(self) -> None:
         if self.process.returncode is None:
             self.process.kill()
 
 
 class SolverPool:
-    """``workers`` solver processes fed from one queue; ``await pool.run(fn, *args)``."""
+    """``workers`` solver processes fed from one queue; ``await pool.run(fn, *args)``.
 
-    def __init__(self, workers: int, blas_threads: int = 1, start_timeout: float = 120.0) -> None:
+    ``nice`` lowers the workers' CPU priority; ``max_pending`` (0: unbounded) bounds the
+    solves waiting for a worker — beyond it :meth:`run` raises :class:`QueueFull`;
+    ``max_tasks`` (0: never) recycles a worker after that many tasks.
+    """
+
+    def __init__(
+        self,
+        workers: int,
+        blas_threads: int = 1,
+        start_timeout: float = 120.0,
+        *,
+        name: str = "solver",
+        nice: int = 0,
+        max_pending: int = 0,
+        max_tasks: int = 0,
+        cancel_grace: float = 0.5,
+    ) -> None:
         self.workers, self.blas_threads, self.start_timeout = workers, blas_threads, start_timeout
+        self.name, self.nice, self.max_pending, self.max_tasks = name, nice, max_pending, max_tasks
+        self.cancel_grace = cancel_grace
         self._queue: asyncio.Queue[_Task] | None = None
         self._slots: list[asyncio.Task] = []
         self._live: dict[int, _Worker] = {}
         self._starting: asyncio.Future | None = None
+        #: workers replaced after dying on their own; ``kills``: stopped by the pool (cancel)
         self.restarts = 0
+        self.kills = 0
+        self.recycled = 0
         #: called with (kind, seconds, outcome) after every task: "ok", "error" or "lost"
         self.observers: list[Callable[[str, float, str], None]] = []
 
@@ -131,6 +168,10 @@ class SolverPool:
     def alive(self) -> int:
         return sum(1 for w in self._live.values() if w.process.returncode is None)
 
+    @property
+    def busy(self) -> int:
+        return sum(1 for w in self._live.values() if w.current is not None)
+
     def _child_env(self) -> dict[str, str]:
         env = dict(os.environ)
         env.update({name: str(self.blas_threads) for name in BLAS_ENV})
@@ -140,7 +181,7 @@ class SolverPool:
         parent, child = socket.socketpair()
         try:
             process = await asyncio.create_subprocess_exec(
-                sys.executable, "-P", "-m", "service.worker", str(child.fileno()),
+                sys.executable, "-P", "-m", "service.worker", str(child.fileno()), str(self.nice),
                 pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
                 stdout=asyncio.subprocess.DEVNULL, env=self._child_env(),
             )
@@ -168,18 +209,24 @@ class SolverPool:
             try:
                 await self._run_on(worker, task)
                 worker.tasks_done += 1
+                if self.max_tasks and worker.tasks_done >= self.max_tasks:
+                    worker = await self._recycle(worker)
             except (pickle.PicklingError, TypeError, AttributeError) as exc:  # the call would not pickle
                 if not task.future.done():
                     task.future.set_exception(RemoteError(exc, "(while sending the call to a worker)"))
             except (asyncio.IncompleteReadError, ConnectionError, BrokenPipeError):
                 code = await worker.process.wait()
-                log.warning("solver worker %s died (exit %s); starting a new one", worker.pid, code)
                 self._live.pop(worker.pid, None)
+                if worker.killed_by_pool:
+                    log.info("%s worker %s stopped for a cancelled task; starting a new one", self.name, worker.pid)
+                    self.kills += 1
+                else:
+                    log.warning("%s worker %s died (exit %s); starting a new one", self.name, worker.pid, code)
+                    self.restarts += 1
                 if not task.future.done():
                     task.future.set_exception(
                         WorkerLost(f"the solver worker stopped unexpectedly (exit code {code}); retry")
                     )
-                self.restarts += 1
                 worker = await self._respawn()
             except Exception as exc:  # a fault of the pool itself: fail the task, renew the worker
                 log.exception("solver pool fault on worker %s", worker.pid)
@@ -189,6 +236,18 @@ class SolverPool:
                 await worker.process.wait()
                 self._live.pop(worker.pid, None)
                 worker = await self._respawn()
+
+    async def _recycle(self, worker: _Worker) -> _Worker:
+        """Replace a worker that has done ``max_tasks`` tasks (bounds leaks in native code)."""
+        fresh = await self._respawn()
+        self._live.pop(worker.pid, None)
+        worker.writer.close()  # the worker exits on EOF
+        try:
+            await asyncio.wait_for(worker.process.wait(), 5)
+        except asyncio.TimeoutError:
+            worker.kill()
+        self.recycled += 1
+        return fresh
 
     async def _respawn(self) -> _Worker:
         delay = 0.1
@@ -201,9 +260,11 @@ class SolverPool:
                 delay = min(delay * 2, 10.0)
 
     async def _run_on(self, worker: _Worker, task: _Task) -> None:
-        worker.current = task
+        worker.current, task.worker = task, worker
+        if task.on_start is not None:
+            task.on_start()
         try:
-            await worker.send((id(task), task.fn, task.args))
+            await worker.send(("call", id(task), task.fn, task.args))
             while True:
                 message = await worker.read()
                 kind = message[0]
@@ -220,14 +281,46 @@ class SolverPool:
                     task.future.set_exception(exc if _is_expected(exc) else RemoteError(exc, tb))
                 return
         finally:
-            worker.current = None
+            worker.current, task.worker = None, None
 
-    async def run(self, fn: Callable[..., Any], *args: Any, on_progress: Callable[[dict], None] | None = None) -> Any:
-        """Run ``fn(*args)`` in a worker and return its result (or raise its exception)."""
+    def _abandon(self, task: _Task) -> None:
+        """The caller stopped waiting: stop the task if a worker is running it."""
+        worker = task.worker
+        if worker is None:
+            return  # still queued: ``_serve`` skips tasks whose future is done
+        try:
+            worker.send_nowait(("cancel", id(task)))
+        except (ConnectionError, RuntimeError):
+            pass
+
+        def kill_if_still_running() -> None:
+            if worker.current is task:
+                log.info("%s worker %s did not stop within %.1fs of a cancel; killing it",
+                         self.name, worker.pid, self.cancel_grace)
+                worker.killed_by_pool = True
+                worker.kill()
+
+        asyncio.get_running_loop().call_later(self.cancel_grace, kill_if_still_running)
+
+    async def run(
+        self,
+        fn: Callable[..., Any],
+        *args: Any,
+        on_progress: Callable[[dict], None] | None = None,
+        on_start: Callable[[], None] | None = None,
+        bounded: bool = True,
+    ) -> Any:
+        """Run ``fn(*args)`` in a worker and return its result (or raise its exception);
+        ``on_start()`` when a worker takes it, ``on_progress(data)`` as the solver reports.
+        ``bounded=False`` skips the ``max_pending`` check (for work already accepted: jobs)."""
         await self.start()
         assert self._queue is not None
+        if bounded and self.max_pending and self._queue.qsize() >= self.max_pending:
+            raise QueueFull(f"{self._queue.qsize()} solves are waiting for a {self.name} worker (limit "
+                            f"{self.max_pending}); retry later")
         future = asyncio.get_running_loop().create_future()
-        self._queue.put_nowait(_Task(fn, args, future, on_progress))
+        task = _Task(fn, args, future, on_progress, on_start)
+        self._queue.put_nowait(task)
         t0, outcome = time.perf_counter(), "error"
         try:
             result = await future
@@ -235,6 +328,10 @@ class SolverPool:
             return result
         except WorkerLost:
             outcome = "lost"
+            raise
+        except asyncio.CancelledError:
+            outcome = "cancelled"
+            self._abandon(task)
             raise
         finally:
             for observe in self.observers:

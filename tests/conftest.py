@@ -16,6 +16,14 @@ from service.app import create_app
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
+#: job stores of the tests' apps and servers live here, never in the user's state directory
+TEST_STATE = Path(tempfile.mkdtemp(prefix="densitrack-tests-"))
+os.environ["XDG_STATE_HOME"] = str(TEST_STATE)
+
+
+def job_db() -> Path:
+    """A fresh job store path (each server recovers its store's jobs at start: no sharing)."""
+    return TEST_STATE / f"jobs-{os.urandom(6).hex()}.sqlite3"
 
 
 @pytest.fixture(scope="session")
@@ -51,7 +59,7 @@ def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 60.0) -> Non
 
 def start_server(command: list[str], env: dict | None = None, cwd: str | None = None, **popen):
     port = free_port()
-    full_env = {**os.environ, **(env or {}), "DENSITRACK_WORKERS": "2"}
+    full_env = {**os.environ, "DENSITRACK_JOBS_DB": str(job_db()), "DENSITRACK_WORKERS": "2", **(env or {})}
     command = [*command, "--host", "127.0.0.1", "--port", str(port)]
     # the log goes to a file, not a pipe: nobody reads a pipe while the server runs, and a
     # full pipe (64 KiB of access log) would block the server's event loop on its next write

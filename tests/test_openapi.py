@@ -27,11 +27,11 @@ def operations(spec):
 
 
 def test_every_operation_has_a_snake_case_id_a_tag_and_a_summary(spec):
-    from service.routers import control, modelling, ops, transport
+    from service.routers import control, jobs, modelling, ops, transport
 
     route_names = {
         r.name
-        for m in (control, modelling, ops, transport)
+        for m in (control, jobs, modelling, ops, transport)
         for r in m.router.routes
         if getattr(r, "include_in_schema", False)
     }
@@ -53,7 +53,7 @@ def test_every_request_body_has_examples_that_the_service_accepts(spec, client):
         assert examples
         for name, ex in examples.items():
             r = client.request(method, path, json=ex["value"])
-            assert r.status_code == 200, (path, name, r.text)
+            assert r.status_code == (202 if path == "/v1/jobs" else 200), (path, name, r.text)
 
 
 def test_schemas_are_shared_and_enums_named(spec):

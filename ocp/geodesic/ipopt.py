@@ -67,6 +67,8 @@ class _Relay(ca.Callback):
         ca.Callback.__init__(self)
         self._n = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "lam_p": np_}
         self.target = None
+        #: an exception the target raised (a cancellation, say), re-raised after the solve
+        self.raised: BaseException | None = None
         self.construct("bb_progress", {"enable_fd": False})
 
     def get_n_in(self):
@@ -85,11 +87,15 @@ class _Relay(ca.Callback):
         return ca.Sparsity.dense(self._n.get(ca.nlpsol_out(i), 1))
 
     def eval(self, arg):
-        if self.target is not None:
+        """Returns 1 (IPOPT stops: "user requested stop") once the target has raised."""
+        if self.target is not None and self.raised is None:
             names = ca.nlpsol_out()
             g = np.asarray(arg[names.index("g")]).ravel()
-            self.target(float(arg[names.index("f")]), float(np.abs(g).max()) if g.size else 0.0)
-        return [0]
+            try:
+                self.target(float(arg[names.index("f")]), float(np.abs(g).max()) if g.size else 0.0)
+            except BaseException as exc:  # noqa: BLE001 - carried over CasADi's C++ frames
+                self.raised = exc
+        return [0 if self.raised is None else 1]
 
 
 @lru_cache(maxsize=8)
@@ -142,7 +148,7 @@ class IpoptSolver:
 
         f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
         U0 = disc.linear_path(f0, f1)
-        relay.target = report
+        relay.target, relay.raised = report, None
         try:
             sol = solver(
                 x0=np.r_[U0[0][1:-1].ravel(), np.zeros(nm)],
@@ -150,7 +156,9 @@ class IpoptSolver:
                 lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)], ubx=np.inf, lbg=0.0, ubg=0.0,
             )
         finally:
-            relay.target = None
+            relay.target, raised, relay.raised = None, relay.raised, None
+        if raised is not None:
+            raise raised
         stats = solver.stats()
         x = np.asarray(sol["x"]).ravel()
         status = stats.get("return_status", "unknown")

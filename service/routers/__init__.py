@@ -1,25 +1,21 @@
-"""HTTP routes, one module per area; each only translates between JSON and ``ocp`` calls."""
+"""HTTP routes, one module per area; each only translates between JSON and a solve kind."""
 
 from fastapi import Request, Response
 
-from ..workers import SolverPool
+from ..kinds import KINDS
+from ..problems import Problem
 
 
-async def solver_pool(request: Request) -> SolverPool:
-    return request.app.state.pool
-
-
-async def json_from_worker(request: Request, pool: SolverPool, fn, *args) -> Response:
-    """``fn(*args, time_limit)`` in a worker, its JSON bytes passed through as the response."""
-    content = await pool.run(fn, *args, request.app.state.settings.solver_time_limit)
+async def solve(request: Request, kind: str, body) -> Response:
+    """The solve ``kind`` for ``body`` in its lane's worker, its JSON passed through."""
+    app = request.app
+    content = await KINDS[kind].run(body, app.state.lanes, app.state.settings.solver_time_limit)
     return Response(content=content, media_type="application/json")
 
 
 #: Error responses every solve route can give (problem+json; see ``service.app.openapi``).
-from ..problems import Problem  # noqa: E402
-
 ERRORS = {
     413: {"model": Problem, "description": "Request over a server limit"},
     422: {"model": Problem, "description": "Invalid input, or input for which no solution exists"},
-    503: {"model": Problem, "description": "Solver workers unavailable; retry after the given delay"},
+    503: {"model": Problem, "description": "Solver workers unavailable or busy; retry after the given delay"},
 }

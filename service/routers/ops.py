@@ -1,6 +1,6 @@
 """Operations: liveness, readiness, offline API docs."""
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -9,8 +9,6 @@ from .. import __version__
 from ..problems import Problem, ServiceUnavailable
 from ..schemas import Health, Readiness
 from ..calls import solver_versions
-from ..workers import SolverPool
-from . import solver_pool
 
 router = APIRouter(tags=["operations"])
 
@@ -27,12 +25,16 @@ async def healthz() -> Health:
     summary="Readiness: solver workers answer; versions of the solvers",
     responses={503: {"model": Problem, "description": "No solver worker available"}},
 )
-async def readyz(pool: SolverPool = Depends(solver_pool)) -> Readiness:
-    """Runs a call in a worker process, so it fails (503) while none can take work."""
-    if pool.started and pool.alive == 0:
-        raise ServiceUnavailable("no solver worker is alive; they are being restarted")
-    versions = await pool.run(solver_versions)
-    return Readiness(version=__version__, workers=pool.workers, solvers=versions)
+async def readyz(request: Request) -> Readiness:
+    """Runs a call in an interactive worker, and fails (503) while either lane has no worker."""
+    lanes = request.app.state.lanes
+    for lane in ("interactive", "batch"):
+        if lanes[lane].started and lanes[lane].alive == 0:
+            raise ServiceUnavailable(f"no {lane} solver worker is alive; they are being restarted")
+    versions = await lanes.interactive.run(solver_versions)
+    return Readiness(version=__version__, workers=lanes.batch.workers,
+                     interactive_workers=lanes.interactive.workers, executor=request.app.state.settings.executor,
+                     solvers=versions)
 
 
 @router.get(
@@ -42,8 +44,8 @@ async def readyz(pool: SolverPool = Depends(solver_pool)) -> Readiness:
     responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}}, "description": "Prometheus text format"}},
 )
 async def metrics(request: Request) -> Response:
-    """Requests by route and status, latency histograms, solve seconds by kind, solver queue
-    depth, workers alive and worker restarts."""
+    """Requests by route and status, latency histograms, solve seconds by kind, per lane the
+    queue depth and the workers alive, busy and restarted, jobs by state."""
     return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 

@@ -2,39 +2,34 @@
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Depends, Request, Response
+from fastapi import APIRouter, Body, Request, Response
 
 from models.problems import BrenierMapRequest, GeodesicRequest, WassersteinRequest
-from ocp import distances
 
-from .. import examples, solves
+from .. import examples
 from ..schemas import BrenierMapResponse, GeodesicResponse, WassersteinResponse
-from ..workers import SolverPool
-from . import ERRORS, json_from_worker, solver_pool
+from . import ERRORS, solve
 
 router = APIRouter(prefix="/v1", tags=["transport"], responses=ERRORS)
 
 
-@router.post("/wasserstein", summary="2-Wasserstein distance between two densities")
+@router.post("/wasserstein", summary="2-Wasserstein distance between two densities",
+             response_model=WassersteinResponse)
 async def wasserstein(
-    body: Annotated[WassersteinRequest, Body(openapi_examples=examples.WASSERSTEIN)],
-    pool: SolverPool = Depends(solver_pool),
-) -> WassersteinResponse:
+    body: Annotated[WassersteinRequest, Body(openapi_examples=examples.WASSERSTEIN)], request: Request
+) -> Response:
     """W₂ by the Bures closed form (two Gaussians), the exact network-simplex LP (weighted
     samples, any d), the quantile formula (1-D) or on cell centres (grids); ``method`` says which."""
-    result = await pool.run(distances.wasserstein, body.source.to_ocp(), body.target.to_ocp())
-    return WassersteinResponse.of(result)
+    return await solve(request, "wasserstein", body)
 
 
-@router.post("/brenier-map", summary="Brenier map and displacement interpolation")
+@router.post("/brenier-map", summary="Brenier map and displacement interpolation", response_model=BrenierMapResponse)
 async def brenier_map(
-    body: Annotated[BrenierMapRequest, Body(openapi_examples=examples.BRENIER)],
-    pool: SolverPool = Depends(solver_pool),
-) -> BrenierMapResponse:
+    body: Annotated[BrenierMapRequest, Body(openapi_examples=examples.BRENIER)], request: Request
+) -> Response:
     """For Gaussians the affine map ``x ↦ μ1 + Γ(x − μ0)`` and McCann's interpolants (mean,
     cov) at each ``s``; for samples the barycentric projection of the optimal plan."""
-    result = await pool.run(distances.brenier, body.source.to_ocp(), body.target.to_ocp(), body.steps)
-    return BrenierMapResponse.of(result)
+    return await solve(request, "brenier_map", body)
 
 
 @router.post(
@@ -43,9 +38,7 @@ async def brenier_map(
     response_model=GeodesicResponse,
 )
 async def geodesic(
-    body: Annotated[GeodesicRequest, Body(openapi_examples=examples.GEODESIC)],
-    request: Request,
-    pool: SolverPool = Depends(solver_pool),
+    body: Annotated[GeodesicRequest, Body(openapi_examples=examples.GEODESIC)], request: Request
 ) -> Response:
     """The curve ρ(·, s), s ∈ [0, 1], of least kinetic energy from ``source`` to ``target``,
     with its velocity v(·, s) and W₂², on the staggered space-time grid of Papadakis, Peyré &
@@ -53,4 +46,4 @@ async def geodesic(
     (Gaussians by their PDF at the cell centres, samples with PDF values by linear
     interpolation, weighted samples by binning). A solve that stops at its iteration or time
     limit returns its last iterate with ``convergence.converged: false``."""
-    return await json_from_worker(request, pool, solves.geodesic_json, body)
+    return await solve(request, "geodesic", body)

@@ -1,0 +1,306 @@
+"""Jobs: any solve kind, accepted durably, run in the background, cancellable.
+
+:class:`JobManager` keeps the live part of each unfinished job in memory (its asyncio task,
+latest progress) and everything else in the :class:`~service.store.JobStore`. At most
+``concurrency`` jobs hand their solves to the batch lane at a time, so synchronous requests
+are not queued behind a backlog of jobs. A running job has a wall-time limit (→ ``timed_out``);
+cancelling its task cancels its solves (see :class:`service.workers.SolverPool`).
+
+On start, jobs the store has as ``queued`` are queued again; ``running`` ones (the service
+died under them) are marked ``failed`` — or queued again with ``requeue_interrupted``. A
+graceful shutdown puts the jobs it interrupts back to ``queued``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import logging
+import time
+import uuid
+from contextvars import ContextVar
+from dataclasses import dataclass, field
+from typing import Annotated, Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+from models.limits import LimitExceeded, current_limits
+from ocp.errors import DomainError
+
+from . import store as st
+from .kinds import KINDS, Kind, Lanes
+from .problems import ServiceUnavailable
+from .schemas import JobError, JobProgress, JobStatus
+from .workers import RemoteError, WorkerLost
+
+log = logging.getLogger("densitrack")
+#: the job a log line belongs to (see :mod:`service.logs`)
+current_job: ContextVar[Optional[str]] = ContextVar("densitrack_job", default=None)
+#: a solver's own time limit inside a job: past the job's wall limit, as a backstop only
+SOLVER_BACKSTOP = 5.0
+
+
+def _job_model(kind: Kind) -> type[BaseModel]:
+    pascal = "".join(w.capitalize() for w in kind.name.split("_"))
+    return create_model(
+        f"{pascal}Job",
+        __config__=ConfigDict(extra="forbid"),
+        __doc__=f"A {kind.summary} job: `request` is the body of its endpoint.",
+        kind=(Literal[kind.name], ...),
+        request=(kind.request, ...),
+        time_limit=(Optional[Annotated[float, Field(gt=0, allow_inf_nan=False)]],
+                    Field(None, description="wall-time limit of the run, seconds (at most the server's job_time_limit)")),
+    )
+
+
+JOB_MODELS = {name: _job_model(k) for name, k in KINDS.items()}
+JobSubmission = Annotated[Union[tuple(JOB_MODELS.values())], Field(discriminator="kind")]
+
+
+class JobsFull(ServiceUnavailable):
+    pass
+
+
+class KeyConflict(Exception):
+    """An Idempotency-Key reused with a different request."""
+
+
+@dataclass
+class _Live:
+    kind: str
+    task: Optional[asyncio.Task] = None
+    started: Optional[float] = None
+    progress: Optional[dict] = None
+    timed_out: bool = False
+    shutting_down: bool = False
+    done: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+def _hash(kind: str, request: bytes, time_limit: float) -> str:
+    return hashlib.sha256(json.dumps([kind, time_limit]).encode() + b"\0" + request).hexdigest()
+
+
+def _error(exc: BaseException) -> dict:
+    """The problem details a job's failure is reported with."""
+    if isinstance(exc, DomainError):
+        return {"type": "urn:densitrack:problem:no-solution", "title": exc.title, "status": 422, "detail": exc.detail}
+    if isinstance(exc, LimitExceeded):
+        return {"type": "urn:densitrack:problem:limit-exceeded", "title": "Request over a server limit",
+                "status": 413, "detail": str(exc)}
+    if isinstance(exc, WorkerLost):
+        return {"type": "urn:densitrack:problem:worker-lost", "title": "Solver worker lost", "status": 503,
+                "detail": str(exc)}
+    incident = uuid.uuid4().hex
+    log.error("unexpected error %s in job %s: %s%s", incident, current_job.get(), exc,
+              f"\nin the worker:\n{exc.remote_traceback}" if isinstance(exc, RemoteError) else "", exc_info=exc)
+    return {"type": "urn:densitrack:problem:internal", "title": "Internal Server Error", "status": 500,
+            "detail": f"an unexpected error occurred; quote incident {incident} when reporting it", "id": incident}
+
+
+class JobManager:
+    def __init__(self, store: st.JobStore, lanes: Lanes, settings, concurrency: int) -> None:
+        self.store, self.lanes, self.settings = store, lanes, settings
+        self._gate = asyncio.Semaphore(concurrency)
+        self._live: dict[str, _Live] = {}
+        self._background: set[asyncio.Task] = set()
+        self._purger: Optional[asyncio.Task] = None
+        #: observers called with (kind, final state, seconds running) for metrics
+        self.observers: list = []
+
+    # -- lifecycle -------------------------------------------------------------------------
+    async def start(self) -> None:
+        await self.store.open()
+        await self.store.purge_expired()
+        token = current_limits.set(self.settings.limits)
+        try:
+            for rec in await self.store.unfinished():
+                if rec.state == st.RUNNING and not self.settings.requeue_interrupted:
+                    await self.store.finish(rec.id, st.FAILED, self.settings.job_retention, error={
+                        "type": "urn:densitrack:problem:interrupted", "title": "Interrupted", "status": 503,
+                        "detail": "the service stopped while the job was running; submit it again"})
+                    log.warning("job %s was running when the service stopped: marked failed", rec.id)
+                    continue
+                await self._resume(rec)
+        finally:
+            current_limits.reset(token)
+        self._purger = asyncio.create_task(self._purge_periodically())
+
+    async def _resume(self, rec: st.JobRecord) -> None:
+        raw = await self.store.request(rec.id)
+        try:
+            body = KINDS[rec.kind].request.model_validate_json(raw)
+        except Exception as exc:  # noqa: BLE001 - e.g. limits lowered since it was accepted
+            await self.store.finish(rec.id, st.FAILED, self.settings.job_retention, error={
+                "type": "urn:densitrack:problem:validation-error", "title": "Invalid request", "status": 422,
+                "detail": f"the stored request no longer validates: {exc}"})
+            return
+        if rec.state == st.RUNNING:
+            await self.store.requeue(rec.id)
+        log.info("job %s queued again after a restart", rec.id)
+        self._launch(rec.id, rec.kind, body, rec.time_limit)
+
+    async def close(self) -> None:
+        if self._purger is not None:
+            self._purger.cancel()
+        for live in self._live.values():
+            live.shutting_down = True
+            if live.task is not None:
+                live.task.cancel()
+        tasks = [live.task for live in self._live.values() if live.task is not None]
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await asyncio.gather(*self._background, return_exceptions=True)
+        await self.store.close()
+
+    async def _purge_periodically(self) -> None:
+        while True:
+            await asyncio.sleep(min(60.0, self.settings.job_retention))
+            try:
+                n = await self.store.purge_expired()
+                if n:
+                    log.info("purged %d expired jobs", n)
+            except Exception:  # noqa: BLE001
+                log.exception("could not purge expired jobs")
+
+    # -- submission ------------------------------------------------------------------------
+    async def submit(self, kind: str, body: BaseModel, time_limit: float | None,
+                     idempotency_key: str | None) -> tuple[st.JobRecord, bool]:
+        """The job (new, or the one ``idempotency_key`` names) and whether it is new."""
+        limit = min(time_limit or self.settings.job_time_limit, self.settings.job_time_limit)
+        request = body.model_dump_json().encode()
+        digest = _hash(kind, request, limit)
+        if idempotency_key is not None:
+            existing = await self.store.by_key(idempotency_key)
+            if existing is not None:
+                return self._same(existing, digest), False
+        if len(self._live) >= self.settings.max_queued_jobs:
+            raise JobsFull(f"{len(self._live)} jobs are queued or running (limit max_queued_jobs = "
+                           f"{self.settings.max_queued_jobs}); retry later", retry_after=5)
+        job_id = uuid.uuid4().hex
+        try:
+            rec = await self.store.insert(job_id, kind, request, limit, idempotency_key, digest)
+        except st.DuplicateKey:  # a concurrent request with the same key won
+            return self._same(await self.store.by_key(idempotency_key), digest), False
+        self._launch(job_id, kind, body, limit)
+        log.info("job %s accepted (%s)", job_id, kind)
+        return rec, True
+
+    @staticmethod
+    def _same(rec: st.JobRecord, digest: str) -> st.JobRecord:
+        if rec.request_hash != digest:
+            raise KeyConflict(f"the Idempotency-Key already names job {rec.id}, submitted with a different request")
+        return rec
+
+    def _launch(self, job_id: str, kind: str, body: BaseModel, time_limit: float) -> None:
+        live = _Live(kind)
+        self._live[job_id] = live
+        current_job.set(job_id)  # the task copies the context: its log lines carry the job id
+        try:
+            live.task = asyncio.create_task(self._run(job_id, kind, body, time_limit, live))
+        finally:
+            current_job.set(None)
+
+    # -- running ---------------------------------------------------------------------------
+    async def _run(self, job_id: str, kind: str, body: BaseModel, time_limit: float, live: _Live) -> None:
+        loop = asyncio.get_running_loop()
+        timer: Optional[asyncio.TimerHandle] = None
+        parts = len(KINDS[kind].parts(body))
+
+        def on_start() -> None:
+            nonlocal timer
+            if live.started is None:
+                live.started = time.time()
+                self._spawn(self.store.started(job_id, live.started))
+                timer = loop.call_later(time_limit, self._time_out, live)
+
+        def on_progress(part: int, data: dict) -> None:
+            live.progress = {
+                "iteration": data.get("iteration"), "residual": data.get("residual"),
+                "objective": data.get("objective", data.get("squared_distance")),
+                "part": part if parts > 1 else None, "parts": parts,
+            }
+
+        state, result, error = st.FAILED, None, None
+        try:
+            async with self._gate:
+                result = await KINDS[kind].run(body, self.lanes, time_limit + SOLVER_BACKSTOP, on_progress, on_start,
+                                              bounded=False)
+            state = st.SUCCEEDED
+        except asyncio.CancelledError:
+            state = st.TIMED_OUT if live.timed_out else st.CANCELLED
+            if state == st.TIMED_OUT:
+                error = {"type": "urn:densitrack:problem:timed-out", "title": "Timed out", "status": 504,
+                         "detail": f"the job ran past its wall-time limit of {time_limit:g} s and was stopped"}
+        except Exception as exc:  # noqa: BLE001 - every failure is the job's state
+            error = _error(exc)
+        finally:
+            if timer is not None:
+                timer.cancel()
+        if live.shutting_down and state == st.CANCELLED:
+            await self.store.requeue(job_id)  # not the job's fault: run it after the restart
+            log.info("job %s interrupted by the shutdown; queued again", job_id)
+        else:
+            await self.store.finish(job_id, state, self.settings.job_retention, result=result, error=error,
+                                    progress=self._progress(live))
+            log.info("job %s %s", job_id, state)
+            for observe in self.observers:
+                observe(kind, state, 0.0 if live.started is None else time.time() - live.started)
+        self._live.pop(job_id, None)
+        live.done.set()
+
+    def _time_out(self, live: _Live) -> None:
+        live.timed_out = True
+        if live.task is not None:
+            live.task.cancel()
+
+    def _spawn(self, coro) -> None:
+        task = asyncio.ensure_future(coro)
+        self._background.add(task)
+        task.add_done_callback(self._background.discard)
+
+    @staticmethod
+    def _progress(live: _Live) -> dict | None:
+        if live.started is None:
+            return None
+        return {**(live.progress or {}), "elapsed": time.time() - live.started}
+
+    # -- queries ---------------------------------------------------------------------------
+    def status(self, rec: st.JobRecord) -> JobStatus:
+        """The stored record, with the live state and progress of a job still running."""
+        live = self._live.get(rec.id)
+        state, started, progress = rec.state, rec.started, rec.progress
+        if live is not None:
+            if live.started is not None:
+                state, started = st.RUNNING, live.started
+            progress = self._progress(live)
+        if progress is not None and progress.get("parts") is None:
+            progress["parts"] = 1
+        return JobStatus(
+            id=rec.id, kind=rec.kind, state=state, created=rec.created, started=started, finished=rec.finished,
+            time_limit=rec.time_limit, progress=None if progress is None else JobProgress(**progress),
+            error=None if rec.error is None else JobError(**rec.error),
+        )
+
+    async def get(self, job_id: str) -> st.JobRecord | None:
+        return await self.store.get(job_id)
+
+    async def wait(self, job_id: str, timeout: float) -> None:
+        live = self._live.get(job_id)
+        if live is not None and timeout > 0:
+            try:
+                await asyncio.wait_for(asyncio.shield(live.done.wait()), timeout)
+            except asyncio.TimeoutError:
+                pass
+
+    async def cancel(self, job_id: str) -> bool:
+        """Cancel an unfinished job; False if it has already finished."""
+        live = self._live.get(job_id)
+        if live is None or live.task is None:
+            return False
+        live.task.cancel()
+        await asyncio.shield(live.done.wait())
+        return True
+
+    def counts(self) -> dict[str, int]:
+        running = sum(1 for live in self._live.values() if live.started is not None)
+        return {st.QUEUED: len(self._live) - running, st.RUNNING: running}

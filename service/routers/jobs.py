@@ -1,0 +1,153 @@
+"""Jobs: any solve in the background, durable, cancellable (``POST /v1/jobs`` and friends)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+from fastapi import APIRouter, Body, Header, Query, Request, Response
+from fastapi.responses import JSONResponse
+
+from .. import examples
+from ..jobs import JobManager, JobSubmission, KeyConflict
+from ..problems import Problem, problem_response
+from ..schemas import JobList, JobState, JobStatus
+from ..store import FINAL, SUCCEEDED
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+NOT_FOUND = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
+
+
+def _manager(request: Request) -> JobManager:
+    return request.app.state.jobs
+
+
+def _status_response(status: JobStatus, code: int, result: bytes | None = None) -> Response:
+    body = status.model_dump_json(exclude_none=True).encode()
+    if result is not None:
+        body = body[:-1] + b',"result":' + result + b"}"
+    headers = {"Location": f"/v1/jobs/{status.id}"}
+    if status.state.value not in FINAL:
+        headers["Retry-After"] = "1"
+    return Response(body, status_code=code, media_type="application/json", headers=headers)
+
+
+def _missing(job_id: str) -> JSONResponse:
+    return problem_response(404, f"no job {job_id} (unknown, or expired after the retention time)",
+                            type_="urn:densitrack:problem:no-such-job")
+
+
+@router.post(
+    "",
+    summary="Submit a solve of any kind as a job",
+    status_code=202,
+    response_model=JobStatus,
+    responses={
+        200: {"model": JobStatus, "description": "Finished within `wait` (the result inline), or the job an "
+                                                  "Idempotency-Key already names"},
+        409: {"model": Problem, "description": "The Idempotency-Key names a job with a different request"},
+        413: {"model": Problem, "description": "Request over a server limit"},
+        422: {"model": Problem, "description": "Invalid request"},
+        503: {"model": Problem, "description": "Too many jobs queued; retry after the given delay"},
+    },
+)
+async def submit_job(
+    body: Annotated[JobSubmission, Body(openapi_examples=examples.JOBS)],
+    request: Request,
+    wait: Annotated[Optional[float], Query(ge=0, description="seconds to wait for the job to finish (capped by "
+                                                          "the server's max_wait); a finished job answers 200 with "
+                                                          "its result")] = None,
+    idempotency_key: Annotated[Optional[str], Header(max_length=200, description="a retried submission with the "
+                                                                                  "same key returns the same job")] = None,
+) -> Response:
+    """``{"kind", "request", "time_limit"?}`` with ``request`` the body of that kind's endpoint
+    → 202, ``Location: /v1/jobs/{id}``. States: queued, running, then succeeded, failed,
+    cancelled or timed_out."""
+    jobs = _manager(request)
+    try:
+        rec, new = await jobs.submit(body.kind, body.request, body.time_limit, idempotency_key)
+    except KeyConflict as exc:
+        return problem_response(409, str(exc), type_="urn:densitrack:problem:idempotency-conflict")
+    code = 202 if new else 200
+    if wait:
+        await jobs.wait(rec.id, min(wait, request.app.state.settings.max_wait))
+        rec = await jobs.get(rec.id) or rec
+    status = jobs.status(rec)
+    if status.state.value in FINAL:
+        result = await jobs.store.result(rec.id) if status.state.value == SUCCEEDED and wait else None
+        return _status_response(status, 200, result)
+    return _status_response(status, code)
+
+
+@router.get("", summary="List jobs, newest first", response_model_exclude_none=True)
+async def list_jobs(
+    request: Request,
+    state: Optional[JobState] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    before: Annotated[Optional[str], Query(pattern=r"^[0-9]{1,18}$", description="the `next` cursor of the previous page")] = None,
+) -> JobList:
+    jobs = _manager(request)
+    records = await jobs.store.list(None if state is None else state.value, None if before is None else int(before), limit + 1)
+    more = len(records) > limit
+    records = records[:limit]
+    return JobList(items=[jobs.status(r) for r in records], next=str(records[-1].seq) if more else None)
+
+
+@router.get("/{job_id}", summary="A job's state and progress", response_model=JobStatus, responses=NOT_FOUND)
+async def get_job(
+    job_id: str,
+    request: Request,
+    wait: Annotated[Optional[float], Query(ge=0, description="seconds to wait for the job to finish before "
+                                                          "answering (long polling; capped by max_wait)")] = None,
+) -> Response:
+    jobs = _manager(request)
+    if wait:
+        await jobs.wait(job_id, min(wait, request.app.state.settings.max_wait))
+    rec = await jobs.get(job_id)
+    if rec is None:
+        return _missing(job_id)
+    return _status_response(jobs.status(rec), 200)
+
+
+@router.get(
+    "/{job_id}/result",
+    summary="The result of a succeeded job",
+    responses={
+        200: {"content": {"application/json": {"schema": {"type": "object"}}},
+              "description": "The response body the kind's endpoint would have given"},
+        409: {"model": Problem, "description": "The job has not succeeded (yet)"},
+        **NOT_FOUND,
+    },
+    response_class=Response,
+)
+async def get_job_result(job_id: str, request: Request) -> Response:
+    jobs = _manager(request)
+    rec = await jobs.get(job_id)
+    if rec is None:
+        return _missing(job_id)
+    status = jobs.status(rec)
+    if status.state.value != SUCCEEDED:
+        why = f": {status.error.detail}" if status.error is not None else ""
+        return problem_response(409, f"job {job_id} is {status.state.value}, it has no result{why}",
+                                type_="urn:densitrack:problem:no-result",
+                                headers={"Retry-After": "1"} if status.state.value not in FINAL else None)
+    return Response(await jobs.store.result(job_id), media_type="application/json")
+
+
+@router.delete(
+    "/{job_id}",
+    summary="Cancel a job",
+    response_model=JobStatus,
+    responses={409: {"model": Problem, "description": "The job has already finished"}, **NOT_FOUND},
+)
+async def cancel_job(job_id: str, request: Request) -> Response:
+    """A queued job is cancelled at once; a running one is stopped within a second (its
+    worker is killed if the solver does not stop by itself)."""
+    jobs = _manager(request)
+    rec = await jobs.get(job_id)
+    if rec is None:
+        return _missing(job_id)
+    if not await jobs.cancel(job_id):
+        return problem_response(409, f"job {job_id} has already finished ({rec.state})",
+                                type_="urn:densitrack:problem:job-finished")
+    return _status_response(jobs.status(await jobs.get(job_id)), 200)
