@@ -117,9 +117,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.lanes = lanes
     app.state.jobs = job_manager
     problems.install(app)
-    guarded = [] if settings.api_keys_file is None else [Depends(auth.require_key(auth.read_keys(settings.api_keys_file)))]
+    guarded, auth_errors = [], {}
+    if settings.api_keys_file is not None:
+        guarded, auth_errors = [Depends(auth.require_key(auth.read_keys(settings.api_keys_file)))], auth.ERRORS
     for router in (transport.router, control.router, modelling.router, jobs.router):
-        app.include_router(router, dependencies=guarded)
+        app.include_router(router, dependencies=guarded, responses=auth_errors)
     app.include_router(ops.router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
     app.state.metrics = Metrics(lanes, job_manager)

@@ -15,7 +15,13 @@ from typing import Optional
 from fastapi import Depends, HTTPException
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from .problems import Problem
+
 bearer = HTTPBearer(auto_error=False, description="An API key from the server's api_keys_file")
+ERRORS = {
+    401: {"model": Problem, "description": "No API key (send Authorization: Bearer <key>)"},
+    403: {"model": Problem, "description": "The API key is not valid"},
+}
 
 
 def read_keys(path: Path) -> tuple[bytes, ...]:

@@ -137,8 +137,7 @@ class JobManager:
             return
         if rec.state == st.RUNNING:
             await self.store.requeue(rec.id)
-        log.info("job %s queued again after a restart", rec.id)
-        self._launch(rec.id, rec.kind, body, rec.time_limit)
+        self._launch(rec.id, rec.kind, body, rec.time_limit, f"job {rec.id} queued again after a restart")
 
     async def close(self) -> None:
         if self._purger is not None:
@@ -181,8 +180,7 @@ class JobManager:
             rec = await self.store.insert(job_id, kind, request, limit, idempotency_key, digest)
         except st.DuplicateKey:  # a concurrent request with the same key won
             return self._same(await self.store.by_key(idempotency_key), digest), False
-        self._launch(job_id, kind, body, limit)
-        log.info("job %s accepted (%s)", job_id, kind)
+        self._launch(job_id, kind, body, limit, f"job {job_id} accepted ({kind})")
         return rec, True
 
     @staticmethod
@@ -191,14 +189,15 @@ class JobManager:
             raise KeyConflict(f"the Idempotency-Key already names job {rec.id}, submitted with a different request")
         return rec
 
-    def _launch(self, job_id: str, kind: str, body: BaseModel, time_limit: float) -> None:
+    def _launch(self, job_id: str, kind: str, body: BaseModel, time_limit: float, message: str) -> None:
         live = _Live(kind)
         self._live[job_id] = live
-        current_job.set(job_id)  # the task copies the context: its log lines carry the job id
+        token = current_job.set(job_id)  # the task copies the context: its log lines carry the job id
         try:
             live.task = asyncio.create_task(self._run(job_id, kind, body, time_limit, live))
+            log.info(message)
         finally:
-            current_job.set(None)
+            current_job.reset(token)
 
     # -- running ---------------------------------------------------------------------------
     async def _run(self, job_id: str, kind: str, body: BaseModel, time_limit: float, live: _Live) -> None:

@@ -88,18 +88,23 @@ def test_docs_are_served_with_no_internet(client, page):
     )
 
 
-@pytest.mark.slow
-def test_a_generated_python_client_calls_the_live_service(live_server, tmp_path):
-    spec_file = tmp_path / "openapi.json"
-    spec_file.write_text(httpx.get(f"{live_server}/openapi.json").text)
-    config = tmp_path / "config.json"
-    config.write_text(json.dumps({"post_hooks": [], "package_name_override": "densitrack_client"}))
+def generate_client(url: str, where: Path, package: str) -> None:
+    """``openapi-python-client`` on the live ``/openapi.json``: package ``package`` in ``where``."""
+    spec_file = where / "openapi.json"
+    spec_file.write_text(httpx.get(f"{url}/openapi.json").text)
+    config = where / "config.json"
+    config.write_text(json.dumps({"post_hooks": [], "package_name_override": package}))
     exe = Path(sys.executable).with_name("openapi-python-client")
     subprocess.run(
         [str(exe), "generate", "--path", str(spec_file), "--meta", "none", "--config", str(config),
-         "--output-path", str(tmp_path / "densitrack_client")],
+         "--output-path", str(where / package)],
         check=True, capture_output=True,
     )
+
+
+@pytest.mark.slow
+def test_a_generated_python_client_calls_the_live_service(live_server, tmp_path):
+    generate_client(live_server, tmp_path, "densitrack_client")
     sys.path.insert(0, str(tmp_path))
     try:
         pkg = importlib.import_module("densitrack_client")

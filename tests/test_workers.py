@@ -83,3 +83,49 @@ def test_blas_threads_are_bounded_in_workers():
             await pool.close()
 
     assert run(scenario()) == "1"
+
+
+def test_workers_are_recycled_after_max_tasks_and_the_queue_is_bounded():
+    from service.workers import QueueFull
+
+    async def scenario():
+        pool = SolverPool(1, max_tasks=2, max_pending=1)
+        try:
+            await pool.start()
+            pids = [await pool.run(os.getpid) for _ in range(5)]
+            assert pids[0] == pids[1] != pids[2] == pids[3] != pids[4]
+            assert pool.recycled == 2 and pool.restarts == 0 and pool.alive == 1
+            running = asyncio.create_task(pool.run(time.sleep, 0.5))
+            await asyncio.sleep(0.1)  # the worker has taken it
+            waiting = asyncio.create_task(pool.run(operator.add, 1, 2))
+            await asyncio.sleep(0)
+            with pytest.raises(QueueFull, match="limit 1"):
+                await pool.run(operator.add, 2, 2)
+            assert await pool.run(operator.add, 3, 3, bounded=False) == 6  # accepted work is not refused
+            assert await waiting == 3 and await running is None
+        finally:
+            await pool.close()
+
+    run(scenario())
+
+
+def test_a_cancelled_queued_task_never_runs():
+    async def scenario():
+        pool = SolverPool(1)
+        try:
+            await pool.start()
+            first = asyncio.create_task(pool.run(time.sleep, 0.5))
+            await asyncio.sleep(0.1)
+            second = asyncio.create_task(pool.run(os.getpid))
+            started = []
+            third = asyncio.create_task(pool.run(operator.add, 1, 1, on_start=lambda: started.append(1)))
+            await asyncio.sleep(0)
+            third.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await third
+            await first, await second
+            assert started == [] and pool.kills == 0
+        finally:
+            await pool.close()
+
+    run(scenario())

@@ -1,0 +1,298 @@
+"""Jobs: submission, progress, results, paging, idempotency, cancellation, time limits,
+back-pressure, a worker killed under a job, and a service killed under twenty."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+
+from .conftest import job_db, start_server, stop_server
+
+GAUSS = {
+    "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.2], [0.2, 1.0]]},
+    "target": {"kind": "gaussian", "mean": [1.0, 0.0], "cov": [[2.0, 0.0], [0.0, 1.0]]},
+}
+
+
+def geodesic(n: int, long: bool = False) -> dict:
+    """A geodesic between Gaussians on an n² grid; ``long``: a tolerance it takes minutes to reach."""
+    body = {
+        "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.05, 0.0], [0.0, 0.05]]},
+        "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+        "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]},
+        "time_steps": 16,
+        "frames": [0.5],
+    }
+    if long:
+        body.update(tolerance=1e-9, max_iterations=100_000)
+    return body
+
+
+@contextmanager
+def jobs_client(**settings):
+    app = create_app(Settings(jobs_db=job_db(), **{"workers": 1, **settings}))
+    with TestClient(app, raise_server_exceptions=False) as c:
+        yield c
+
+
+def submit(c, kind: str, request: dict, **extra) -> dict:
+    r = c.post("/v1/jobs", json={"kind": kind, "request": request, **extra})
+    assert r.status_code == 202, r.text
+    assert r.headers["location"] == f"/v1/jobs/{r.json()['id']}" and r.headers["retry-after"]
+    return r.json()
+
+
+def wait_for(c, job_id: str, predicate, timeout: float = 60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        status = c.get(f"/v1/jobs/{job_id}").json()
+        if predicate(status):
+            return status
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} never got there: {status}")
+
+
+def finished(status: dict) -> bool:
+    return status["state"] in ("succeeded", "failed", "cancelled", "timed_out")
+
+
+def test_a_job_gives_the_endpoints_result_and_is_listed_in_pages():
+    with jobs_client() as c:
+        direct = c.post("/v1/wasserstein", json=GAUSS).json()
+        waited = c.post("/v1/jobs?wait=10", json={"kind": "wasserstein", "request": GAUSS})
+        assert waited.status_code == 200 and waited.json()["state"] == "succeeded"
+        assert waited.json()["result"] == direct
+
+        ids = [submit(c, "geodesic", geodesic(16))["id"] for _ in range(4)] + [waited.json()["id"]]
+        for job_id in ids[:4]:
+            status = wait_for(c, job_id, finished)
+            assert status["state"] == "succeeded", status
+            assert status["progress"]["iteration"] > 0 and status["progress"]["objective"] > 0
+            result = c.get(f"/v1/jobs/{job_id}/result")
+            assert result.status_code == 200 and result.json()["convergence"]["converged"]
+        # one reference geodesic through the endpoint: the job ran the same solve
+        np.testing.assert_allclose(
+            c.get(f"/v1/jobs/{ids[0]}/result").json()["squared_distance"],
+            c.post("/v1/transport/geodesic", json=geodesic(16)).json()["squared_distance"], rtol=1e-12)
+
+        seen, cursor = [], None
+        while True:
+            page = c.get("/v1/jobs", params={"limit": 2, **({"before": cursor} if cursor else {})}).json()
+            assert len(page["items"]) <= 2
+            seen += [j["id"] for j in page["items"]]
+            cursor = page.get("next")
+            if cursor is None:
+                break
+        created_order = [ids[4]] + ids[:4]  # the waited job was submitted first
+        assert seen == created_order[::-1]  # newest first, each once
+        only = c.get("/v1/jobs", params={"state": "succeeded"}).json()["items"]
+        assert {j["id"] for j in only} == set(ids)
+        assert c.get("/v1/jobs", params={"state": "running"}).json()["items"] == []
+
+
+def test_results_before_success_unknown_jobs_and_bad_submissions():
+    with jobs_client() as c:
+        job = submit(c, "geodesic", geodesic(128, long=True))
+        r = c.get(f"/v1/jobs/{job['id']}/result")
+        assert r.status_code == 409 and r.headers["content-type"] == "application/problem+json"
+        assert "has no result" in r.json()["detail"]
+        assert c.delete(f"/v1/jobs/{job['id']}").json()["state"] == "cancelled"
+        r = c.delete(f"/v1/jobs/{job['id']}")
+        assert r.status_code == 409 and "already finished" in r.json()["detail"]
+        assert "cancelled" in c.get(f"/v1/jobs/{job['id']}/result").json()["detail"]
+        for path in ("/v1/jobs/nope", "/v1/jobs/nope/result"):
+            r = c.get(path)
+            assert r.status_code == 404 and r.json()["type"] == "urn:densitrack:problem:no-such-job"
+        assert c.delete("/v1/jobs/nope").status_code == 404
+        bad = [
+            {"kind": "no_such_kind", "request": {}},
+            {"kind": "wasserstein", "request": {"source": GAUSS["source"]}},
+            {"kind": "wasserstein", "request": GAUSS, "time_limit": -1},
+            {"kind": "geodesic", "request": {**geodesic(16), "time_steps": 1}},
+        ]
+        for body in bad:
+            r = c.post("/v1/jobs", json=body)
+            assert r.status_code == 422 and r.json()["errors"], (body, r.text)
+        assert c.get("/v1/jobs", params={"limit": 0}).status_code == 422
+        assert c.get("/v1/jobs", params={"before": "x"}).status_code == 422
+
+
+def test_an_idempotency_key_returns_the_existing_job():
+    with jobs_client() as c:
+        body = {"kind": "wasserstein", "request": GAUSS}
+        first = c.post("/v1/jobs", json=body, headers={"Idempotency-Key": "k-1"})
+        again = c.post("/v1/jobs", json=body, headers={"Idempotency-Key": "k-1"})
+        assert first.status_code == 202 and again.status_code == 200
+        assert again.json()["id"] == first.json()["id"]
+        other = c.post("/v1/jobs", json={**body, "time_limit": 5}, headers={"Idempotency-Key": "k-1"})
+        assert other.status_code == 409 and first.json()["id"] in other.json()["detail"]
+        fresh = c.post("/v1/jobs", json=body, headers={"Idempotency-Key": "k-2"})
+        assert fresh.status_code == 202 and fresh.json()["id"] != first.json()["id"]
+        assert len(c.get("/v1/jobs").json()["items"]) == 2
+
+
+def test_cancelling_a_running_solve_frees_its_worker_within_a_second():
+    with jobs_client() as c:
+        long = submit(c, "geodesic", geodesic(128, long=True))
+        queued = submit(c, "geodesic", geodesic(128, long=True))
+        running = wait_for(c, long["id"], lambda s: (s.get("progress") or {}).get("iteration"))
+        assert running["state"] == "running" and running["progress"]["residual"] > 0
+        assert c.get(f"/v1/jobs/{queued['id']}").json()["state"] == "queued"
+
+        t0, wall0 = time.monotonic(), time.time()
+        r = c.delete(f"/v1/jobs/{queued['id']}")  # queued: at once, never started
+        assert r.status_code == 200 and r.json()["state"] == "cancelled" and "started" not in r.json()
+        r = c.delete(f"/v1/jobs/{long['id']}")
+        assert r.status_code == 200 and r.json()["state"] == "cancelled"
+        assert time.monotonic() - t0 < 1.0
+        after = submit(c, "wasserstein", GAUSS)
+        done = wait_for(c, after["id"], finished, timeout=5)
+        assert done["state"] == "succeeded"
+        assert done["started"] - wall0 < 1.0  # the batch worker took it within a second
+        assert c.app.state.lanes.batch.kills == 0  # it stopped at its next progress report
+
+
+def test_a_solve_that_ignores_cancellation_loses_its_worker_which_is_replaced():
+    with jobs_client(cancel_grace=0.3) as c:
+        pool = c.app.state.lanes.batch
+        (pid,) = pool._live
+        # a 1-D IPOPT solve reports per iteration, but a 16-mass covariance-steering build
+        # does not report at all: the pool must kill it
+        n = 24
+        steering = {
+            "system": {"A": np.eye(n).tolist(), "B": np.eye(n).tolist()}, "steps": 128,
+            "initial": {"mean": [1.0] * n, "cov": np.eye(n).tolist()},
+            "target": {"mean": [0.0] * n, "cov": (0.5 * np.eye(n)).tolist()},
+        }
+        job = submit(c, "covariance_steering", steering)
+        wait_for(c, job["id"], lambda s: s["state"] == "running")
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        assert c.delete(f"/v1/jobs/{job['id']}").json()["state"] == "cancelled"
+        assert time.monotonic() - t0 < 1.0
+        deadline = time.monotonic() + 10
+        while pid in pool._live and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pid not in pool._live and pool.kills == 1 and pool.restarts == 0
+        assert wait_for(c, submit(c, "wasserstein", GAUSS)["id"], finished)["state"] == "succeeded"
+
+
+def test_a_job_over_its_wall_time_limit_ends_timed_out():
+    with jobs_client() as c:
+        job = submit(c, "geodesic", geodesic(128, long=True), time_limit=1.0)
+        status = wait_for(c, job["id"], finished, timeout=10)
+        assert status["state"] == "timed_out", status
+        assert 1.0 <= status["finished"] - status["started"] < 2.0
+        assert "wall-time limit of 1 s" in status["error"]["detail"]
+        assert wait_for(c, submit(c, "wasserstein", GAUSS)["id"], finished)["state"] == "succeeded"
+
+
+def test_a_worker_killed_mid_job_fails_the_job_clearly_and_the_pool_recovers():
+    with jobs_client() as c:
+        pool = c.app.state.lanes.batch
+        job = submit(c, "geodesic", geodesic(128, long=True))
+        wait_for(c, job["id"], lambda s: s["state"] == "running")
+        (pid,) = pool._live
+        os.kill(pid, signal.SIGKILL)
+        status = wait_for(c, job["id"], finished)
+        assert status["state"] == "failed"
+        assert status["error"]["type"] == "urn:densitrack:problem:worker-lost"
+        assert "exit code -9" in status["error"]["detail"]
+        later = wait_for(c, submit(c, "geodesic", geodesic(16))["id"], finished)
+        assert later["state"] == "succeeded" and pool.restarts == 1
+
+
+def test_a_full_queue_answers_503_with_retry_after():
+    with jobs_client(max_queued_jobs=2) as c:
+        jobs = [submit(c, "geodesic", geodesic(128, long=True)) for _ in range(2)]
+        r = c.post("/v1/jobs", json={"kind": "wasserstein", "request": GAUSS})
+        assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+        assert int(r.headers["retry-after"]) >= 1 and "max_queued_jobs" in r.json()["detail"]
+        assert c.post("/v1/wasserstein", json=GAUSS).status_code == 200  # the service still serves
+        c.delete(f"/v1/jobs/{jobs[1]['id']}")
+        assert c.post("/v1/jobs", json={"kind": "wasserstein", "request": GAUSS}).status_code == 202
+        c.delete(f"/v1/jobs/{jobs[0]['id']}")
+
+
+@pytest.mark.slow
+def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path):
+    exe = Path(sys.executable).with_name("densitrack")
+    env = {"DENSITRACK_JOBS_DB": str(tmp_path / "jobs.sqlite3"), "DENSITRACK_WORKERS": "1"}
+    proc, url = start_server([str(exe), "serve"], env=env)
+    ids = []
+    try:
+        with httpx.Client(base_url=url, timeout=30) as c:
+            for i in range(20):
+                body = ({"kind": "wasserstein", "request": GAUSS} if i % 2 == 0
+                        else {"kind": "geodesic", "request": geodesic(48)})
+                r = c.post("/v1/jobs", json=body)
+                assert r.status_code == 202
+                ids.append(r.json()["id"])
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                states = [c.get(f"/v1/jobs/{i}").json()["state"] for i in ids]
+                if states.count("succeeded") >= 4 and "running" in states and "queued" in states:
+                    break
+                time.sleep(0.05)
+            children = _children(proc.pid)
+            assert children
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in children) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in children), "solver workers outlived the killed service"
+
+    proc, url = start_server([str(exe), "serve"], env=env)
+    try:
+        with httpx.Client(base_url=url, timeout=30) as c:
+            before = {i: s for i, s in zip(ids, states)}
+            listed = {j["id"]: j for j in c.get("/v1/jobs", params={"limit": 100}).json()["items"]}
+            assert set(listed) == set(ids)  # every accepted job is still there
+            for i in ids:
+                if before[i] == "succeeded":  # finished before the kill: result still served
+                    assert listed[i]["state"] == "succeeded"
+                    assert c.get(f"/v1/jobs/{i}/result").status_code == 200
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                final = {i: c.get(f"/v1/jobs/{i}").json() for i in ids}
+                if all(finished(s) for s in final.values()):
+                    break
+                time.sleep(0.2)
+            for i, s in final.items():
+                if s["state"] == "failed":  # only the one that was running when the service died
+                    assert before[i] == "running" and s["error"]["type"] == "urn:densitrack:problem:interrupted"
+                else:
+                    assert s["state"] == "succeeded", s
+                    assert c.get(f"/v1/jobs/{i}/result").status_code == 200
+            assert sum(s["state"] == "failed" for s in final.values()) <= 1
+    finally:
+        stop_server(proc)
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids += [int(k) for k in (task / "children").read_text().split()]
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
