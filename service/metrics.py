@@ -10,8 +10,6 @@ import time
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from .workers import SolverPool
-
 LANES = ("interactive", "batch")
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
@@ -55,8 +53,7 @@ class Metrics:
             alive.labels(lane).set_function(lambda e=executor: e.alive)
             busy.labels(lane).set_function(lambda e=executor: e.busy)
             restarts.labels(lane).set_function(lambda e=executor: e.restarts)
-            if isinstance(executor, SolverPool):
-                executor.observers.append(self.observe_solve)
+            executor.observers.append(self.observe_solve)
         jobs_gauge = Gauge("densitrack_jobs", "Jobs queued or running", ["state"], registry=self.registry)
         for state in ("queued", "running"):
             jobs_gauge.labels(state).set_function(lambda s=state: jobs.counts()[s])

@@ -66,6 +66,8 @@ _channel: socket.socket | None = None
 _task: int | None = None
 _last_progress = 0.0
 _cancelled: set[int] = set()
+#: where progress goes when the task runs elsewhere than in a pool worker (a Ray task)
+_sink = None
 
 
 def _poll_cancel() -> None:
@@ -84,9 +86,14 @@ def report_progress(data: dict) -> None:
     ``PROGRESS_INTERVAL`` seconds) and raise :class:`TaskCancelled` if the service has
     cancelled it. A no-op outside a worker."""
     global _last_progress
+    now = time.monotonic()
+    if _sink is not None:
+        if now - _last_progress >= PROGRESS_INTERVAL:
+            _sink(data)
+            _last_progress = now
+        return
     if _channel is None or _task is None:
         return
-    now = time.monotonic()
     if now - _last_progress >= PROGRESS_INTERVAL:
         send_frame(_channel, ("progress", _task, data))
         _last_progress = now
