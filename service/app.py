@@ -75,7 +75,7 @@ def _lanes(settings: Settings) -> Lanes:
     """The interactive lane is always local worker processes; the batch lane local ones or Ray."""
     common = dict(blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves,
                   max_tasks=settings.worker_max_tasks, cancel_grace=settings.cancel_grace)
-    interactive = SolverPool(settings.interactive_workers, name="interactive", **common)
+    interactive = SolverPool(settings.interactive_workers, name="interactive", pipeline=32, **common)
     if settings.executor == "ray":
         from .ray_executor import RayExecutor
 

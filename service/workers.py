@@ -71,6 +71,8 @@ class _Worker:
     tasks_done: int = 0
     current: _Task | None = field(default=None, repr=False)
     killed_by_pool: bool = False
+    #: the worker starting to take this one's place once it has done ``max_tasks``
+    successor: "asyncio.Task | None" = field(default=None, repr=False)
 
     async def read(self):
         header = await self.reader.readexactly(HEADER.size)
@@ -96,7 +98,9 @@ class SolverPool:
 
     ``nice`` lowers the workers' CPU priority; ``max_pending`` (0: unbounded) bounds the
     solves waiting for a worker — beyond it :meth:`run` raises :class:`QueueFull`;
-    ``max_tasks`` (0: never) recycles a worker after that many tasks.
+    ``max_tasks`` (0: never) recycles a worker after that many tasks; ``pipeline`` > 1 sends
+    up to that many waiting tasks to a worker at once (for short tasks: the worker need not
+    wait for the loop between two of them).
     """
 
     def __init__(
@@ -110,10 +114,11 @@ class SolverPool:
         max_pending: int = 0,
         max_tasks: int = 0,
         cancel_grace: float = 0.5,
+        pipeline: int = 1,
     ) -> None:
         self.workers, self.blas_threads, self.start_timeout = workers, blas_threads, start_timeout
         self.name, self.nice, self.max_pending, self.max_tasks = name, nice, max_pending, max_tasks
-        self.cancel_grace = cancel_grace
+        self.cancel_grace, self.pipeline = cancel_grace, pipeline
         self._queue: asyncio.Queue[_Task] | None = None
         self._slots: list[asyncio.Task] = []
         self._live: dict[int, _Worker] = {}
@@ -147,6 +152,10 @@ class SolverPool:
         for slot in self._slots:
             slot.cancel()
         await asyncio.gather(*self._slots, return_exceptions=True)
+        successors = [w.successor for w in self._live.values() if w.successor is not None]
+        for w in await asyncio.gather(*successors, return_exceptions=True):
+            if isinstance(w, _Worker):
+                self._live[w.pid] = w
         for w in list(self._live.values()):
             w.writer.close()
             try:
@@ -199,21 +208,27 @@ class SolverPool:
         return worker
 
     # -- scheduling ------------------------------------------------------------------------
+    def _take_batch(self, first: _Task) -> list[_Task]:
+        """``first`` and up to ``pipeline − 1`` more tasks waiting now, minus abandoned ones."""
+        assert self._queue is not None
+        batch = [first]
+        while len(batch) < self.pipeline and not self._queue.empty():
+            batch.append(self._queue.get_nowait())
+        return [t for t in batch if not t.future.done()]
+
     async def _serve(self, worker: _Worker) -> None:
-        """One slot: feed tasks to its worker one at a time; replace the worker if it dies."""
+        """One slot: feed tasks to its worker (``pipeline`` at a time, in one write: the
+        worker runs them in order while the loop serves HTTP); replace it if it dies."""
         assert self._queue is not None
         while True:
-            task = await self._queue.get()
-            if task.future.done():  # the caller gave up while it was queued
+            batch = self._take_batch(await self._queue.get())
+            if not batch:  # the callers gave up while they were queued
                 continue
             try:
-                await self._run_on(worker, task)
-                worker.tasks_done += 1
+                await self._run_on(worker, batch)
+                worker.tasks_done += len(batch)
                 if self.max_tasks and worker.tasks_done >= self.max_tasks:
                     worker = await self._recycle(worker)
-            except (pickle.PicklingError, TypeError, AttributeError) as exc:  # the call would not pickle
-                if not task.future.done():
-                    task.future.set_exception(RemoteError(exc, "(while sending the call to a worker)"))
             except (asyncio.IncompleteReadError, ConnectionError, BrokenPipeError):
                 code = await worker.process.wait()
                 self._live.pop(worker.pid, None)
@@ -223,23 +238,31 @@ class SolverPool:
                 else:
                     log.warning("%s worker %s died (exit %s); starting a new one", self.name, worker.pid, code)
                     self.restarts += 1
-                if not task.future.done():
-                    task.future.set_exception(
-                        WorkerLost(f"the solver worker stopped unexpectedly (exit code {code}); retry")
-                    )
-                worker = await self._respawn()
-            except Exception as exc:  # a fault of the pool itself: fail the task, renew the worker
+                for task in batch:
+                    if not task.future.done():
+                        task.future.set_exception(
+                            WorkerLost(f"the solver worker stopped unexpectedly (exit code {code}); retry")
+                        )
+                worker = await (worker.successor or self._respawn())
+            except Exception as exc:  # a fault of the pool itself: fail the tasks, renew the worker
                 log.exception("solver pool fault on worker %s", worker.pid)
-                if not task.future.done():
-                    task.future.set_exception(exc)
+                for task in batch:
+                    if not task.future.done():
+                        task.future.set_exception(exc)
                 worker.kill()
                 await worker.process.wait()
                 self._live.pop(worker.pid, None)
                 worker = await self._respawn()
 
     async def _recycle(self, worker: _Worker) -> _Worker:
-        """Replace a worker that has done ``max_tasks`` tasks (bounds leaks in native code)."""
-        fresh = await self._respawn()
+        """Replace a worker that has done ``max_tasks`` tasks (bounds leaks in native code).
+        The successor starts in the background while the old worker goes on serving; the
+        swap happens once it is ready, so the slot never waits for a start."""
+        if worker.successor is None:
+            worker.successor = asyncio.create_task(self._respawn())
+        if not worker.successor.done():
+            return worker
+        fresh = worker.successor.result()
         self._live.pop(worker.pid, None)
         worker.writer.close()  # the worker exits on EOF
         try:
@@ -259,29 +282,43 @@ class SolverPool:
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, 10.0)
 
-    async def _run_on(self, worker: _Worker, task: _Task) -> None:
-        worker.current, task.worker = task, worker
-        if task.on_start is not None:
-            task.on_start()
-        try:
-            await worker.send(("call", id(task), task.fn, task.args))
-            while True:
-                message = await worker.read()
-                kind = message[0]
-                if kind == "progress":
-                    if task.on_progress is not None:
-                        task.on_progress(message[2])
-                    continue
-                if task.future.done():
-                    return
-                if kind == "ok":
-                    task.future.set_result(message[2])
-                else:
-                    _, _, exc, tb = message
-                    task.future.set_exception(exc if _is_expected(exc) else RemoteError(exc, tb))
-                return
-        finally:
-            worker.current, task.worker = None, None
+    async def _run_on(self, worker: _Worker, batch: list[_Task]) -> None:
+        """Send the calls of ``batch`` in one write, then read their answers: the worker
+        answers in order, each call's progress frames before its result."""
+        frames, sent = [], []
+        for task in batch:
+            try:
+                data = pickle.dumps(("call", id(task), task.fn, task.args), protocol=pickle.HIGHEST_PROTOCOL)
+            except (pickle.PicklingError, TypeError, AttributeError) as exc:  # the call would not pickle
+                task.future.set_exception(RemoteError(exc, "(while sending the call to a worker)"))
+                continue
+            frames.append(HEADER.pack(len(data)) + data)
+            sent.append(task)
+        if not sent:
+            return
+        worker.writer.write(b"".join(frames))
+        await worker.writer.drain()
+        for task in sent:
+            worker.current, task.worker = task, worker
+            if task.on_start is not None and not task.future.done():
+                task.on_start()
+            try:
+                while True:
+                    message = await worker.read()
+                    if message[0] == "progress":
+                        if task.on_progress is not None and not task.future.done():
+                            task.on_progress(message[2])
+                        continue
+                    if task.future.done():
+                        break
+                    if message[0] == "ok":
+                        task.future.set_result(message[2])
+                    else:
+                        _, _, exc, tb = message
+                        task.future.set_exception(exc if _is_expected(exc) else RemoteError(exc, tb))
+                    break
+            finally:
+                worker.current, task.worker = None, None
 
     def _abandon(self, task: _Task) -> None:
         """The caller stopped waiting: stop the task if a worker is running it."""

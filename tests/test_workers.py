@@ -92,9 +92,17 @@ def test_workers_are_recycled_after_max_tasks_and_the_queue_is_bounded():
         pool = SolverPool(1, max_tasks=2, max_pending=1)
         try:
             await pool.start()
-            pids = [await pool.run(os.getpid) for _ in range(5)]
-            assert pids[0] == pids[1] != pids[2] == pids[3] != pids[4]
-            assert pool.recycled == 2 and pool.restarts == 0 and pool.alive == 1
+            (first,) = pool._live
+            pids, slowest = [], 0.0
+            deadline = time.monotonic() + 30
+            while pool.recycled < 2 and time.monotonic() < deadline:
+                t0 = time.perf_counter()
+                pids.append(await pool.run(os.getpid))
+                slowest = max(slowest, time.perf_counter() - t0)
+                await asyncio.sleep(0.01)
+            # the old worker serves on while its successor starts (≈ 1.4 s): no task waits for it
+            assert pool.recycled == 2 and len(set(pids)) == 3 and pids[:2] == [first, first]
+            assert slowest < 0.5 and pool.restarts == 0 and pool.alive >= 1
             running = asyncio.create_task(pool.run(time.sleep, 0.5))
             await asyncio.sleep(0.1)  # the worker has taken it
             waiting = asyncio.create_task(pool.run(operator.add, 1, 2))

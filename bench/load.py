@@ -1,0 +1,136 @@
+"""Closed-form latency while long solves run: the service stays responsive.
+
+    python bench/load.py [--concurrent 200] [--bursts 10] [--long 2] [--grid 128]
+
+One run, one served densitrack (``--long`` batch workers, one interactive worker):
+
+1. idle: ``--bursts`` bursts of ``--concurrent`` Gaussian W₂ requests, each burst sent at
+   the same instant on as many open keep-alive connections (a raw asyncio HTTP/1.1 client,
+   so the load generator's own overhead stays small); latency from the write of a request
+   to the end of its response;
+2. the same while ``--long`` long geodesic jobs (``--grid``², tolerance they do not reach
+   before the end) run on the batch workers — their progress is checked before and after
+   the bursts, so they ran throughout.
+
+Prints the p50/p99/max latency and the status counts of both phases, for ``/healthz`` (the
+floor: the HTTP stack alone) and Gaussian W₂. Goal: every request succeeds and p99 < 100 ms
+while the long solves run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import time
+from urllib.parse import urlsplit
+
+import httpx
+import numpy as np
+
+from _harness import machine, served, table
+
+W2 = {
+    "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.2], [0.2, 1.0]]},
+    "target": {"kind": "gaussian", "mean": [1.0, 0.5], "cov": [[2.0, 0.3], [0.3, 1.0]]},
+}
+
+
+def long_geodesic(n: int) -> dict:
+    return {"kind": "geodesic", "request": {
+        "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.05, 0.0], [0.0, 0.05]]},
+        "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+        "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]},
+        "time_steps": 32, "tolerance": 1e-9, "max_iterations": 100000, "frames": [0.5]}}
+
+
+async def _read_response(reader: asyncio.StreamReader) -> int:
+    head = await reader.readuntil(b"\r\n\r\n")
+    status = int(head.split(b" ", 2)[1])
+    length = 0
+    for line in head.split(b"\r\n")[1:]:
+        if line[:15].lower() == b"content-length:":
+            length = int(line[15:])
+    await reader.readexactly(length)
+    return status
+
+
+async def bursts(url: str, path: str, body: dict | None, concurrent: int, count: int) -> tuple[list[float], dict]:
+    """``count`` bursts of ``concurrent`` simultaneous requests (POST with ``body``, else
+    GET) on pre-opened keep-alive connections."""
+    parts = urlsplit(url)
+    if body is None:
+        request = f"GET {path} HTTP/1.1\r\nHost: {parts.netloc}\r\n\r\n".encode()
+    else:
+        payload = json.dumps(body).encode()
+        request = (f"POST {path} HTTP/1.1\r\nHost: {parts.netloc}\r\nContent-Type: application/json\r\n"
+                   f"Content-Length: {len(payload)}\r\n\r\n").encode() + payload
+    conns = [await asyncio.open_connection(parts.hostname, parts.port) for _ in range(concurrent)]
+    latencies, statuses = [], {}
+
+    async def one(reader, writer):
+        t0 = time.perf_counter()
+        writer.write(request)
+        status = await _read_response(reader)
+        latencies.append(time.perf_counter() - t0)
+        statuses[status] = statuses.get(status, 0) + 1
+
+    try:
+        await asyncio.gather(*(one(r, w) for r, w in conns))  # warm: every connection used once
+        latencies.clear()
+        statuses.clear()
+        for _ in range(count):
+            await asyncio.gather(*(one(r, w) for r, w in conns))
+            await asyncio.sleep(0.05)
+    finally:
+        for _, w in conns:
+            w.close()
+    return latencies, statuses
+
+
+def row(latencies: list[float], statuses: dict) -> list:
+    ms = np.asarray(latencies) * 1e3
+    return [len(ms), " ".join(f"{k}×{v}" for k, v in sorted(statuses.items())),
+            float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), float(ms.max())]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--concurrent", type=int, default=200)
+    ap.add_argument("--bursts", type=int, default=10)
+    ap.add_argument("--long", type=int, default=2, help="long solves (and batch workers)")
+    ap.add_argument("--grid", type=int, default=128)
+    args = ap.parse_args()
+    print(f"machine: {machine()}")
+    rows = []
+    cases = (("GET /healthz", "/healthz", None), ("POST /v1/wasserstein", "/v1/wasserstein", W2))
+    with served(workers=args.long) as url:
+        for name, path, body in cases:
+            lat, st = asyncio.run(bursts(url, path, body, args.concurrent, args.bursts))
+            rows.append([f"{name}, idle", *row(lat, st)])
+        with httpx.Client(base_url=url, timeout=30) as c:
+            jobs = [c.post("/v1/jobs", json=long_geodesic(args.grid)).json()["id"] for _ in range(args.long)]
+
+            def iterations() -> list[int]:
+                return [(c.get(f"/v1/jobs/{j}").json().get("progress") or {}).get("iteration") or 0 for j in jobs]
+
+            deadline = time.monotonic() + 60
+            while min(iterations()) == 0 and time.monotonic() < deadline:
+                time.sleep(0.2)
+            before = iterations()
+            for name, path, body in cases:
+                lat, st = asyncio.run(bursts(url, path, body, args.concurrent, args.bursts))
+                rows.append([f"{name}, {args.long} long {args.grid}² geodesics running", *row(lat, st)])
+            after = iterations()
+            states = [c.get(f"/v1/jobs/{j}").json()["state"] for j in jobs]
+            for j in jobs:
+                c.delete(f"/v1/jobs/{j}")
+        assert all(s == "running" for s in states) and all(b < a for b, a in zip(before, after)), (states, before, after)
+    print(f"\n{args.bursts} bursts of {args.concurrent} simultaneous requests (W₂ of Gaussians, d = 2; /healthz: "
+          f"the floor of the HTTP stack), {args.long} batch workers + 1 interactive worker; the long solves "
+          f"advanced {[a - b for a, b in zip(after, before)]} iterations during their bursts")
+    print(table(["requests", "count", "statuses", "p50 ms", "p99 ms", "max ms"], rows))
+
+
+if __name__ == "__main__":
+    main()
