@@ -508,10 +508,14 @@ class VelocityQuery(_Problem):
 
 class SimulateRequest(_Problem):
     """Points (given, or ``count`` draws of ``initial`` with ``seed``) pushed through an
-    identified model from ``t0`` (default: its start) to each of ``times``; and the model's
-    velocity at ``queries``."""
+    identified model — given as ``model`` (an identify response) or as ``model_job`` (the id
+    of a succeeded identify job) — from ``t0`` (default: its start) to each of ``times``; and
+    the model's velocity at ``queries``."""
 
-    model: IdentifiedModel
+    model: Optional[IdentifiedModel] = None
+    model_job: Optional[Annotated[str, Field(pattern=r"^[0-9a-f]{32}$")]] = Field(
+        None, description="id of a succeeded identify job whose result is the model (instead of `model`)"
+    )
     points: Optional[Annotated[list[Annotated[list[FiniteFloat], Field(min_length=1)]], Field(min_length=1),
                                _cap_length("max_samples", "number of points")]] = None
     initial: Optional[InitialDensity] = None
@@ -523,11 +527,29 @@ class SimulateRequest(_Problem):
 
     @model_validator(mode="after")
     def _consistent(self):
+        if (self.model is None) == (self.model_job is None):
+            raise ValueError("give either model or model_job")
+        if (self.points is None) == (self.initial is None):
+            raise ValueError("give either points or initial (with count)")
+        if self.model is not None:
+            self._check_against_model()
+        return self
+
+    def with_model(self, model: IdentifiedModel) -> "SimulateRequest":
+        """This request with the model of ``model_job`` resolved, checked against it."""
+        resolved = self.model_copy(update={"model": model, "model_job": None})
+        try:
+            resolved._check_against_model()
+        except ValueError as exc:
+            from ocp.errors import DomainError
+
+            raise DomainError(f"against the model of job {self.model_job}: {exc}") from None
+        return resolved
+
+    def _check_against_model(self) -> None:
         from . import limits
 
         d = self.model.grid.dim
-        if (self.points is None) == (self.initial is None):
-            raise ValueError("give either points or initial (with count)")
         if self.points is not None:
             if any(len(p) != d for p in self.points):
                 raise ValueError(f"points must be {d}-dimensional, like the model's grid")
@@ -545,7 +567,6 @@ class SimulateRequest(_Problem):
         limits.check("max_response_values", n * len(self.times) * d, "numbers in the response")
         intervals = sum(len(h.frames) for h in self.model.horizons) + len(self.times)
         limits.check("max_simulation_steps", n * intervals, "points × integration intervals")
-        return self
 
     def start_points(self) -> np.ndarray:
         if self.points is not None:

@@ -223,7 +223,7 @@ class JobManager:
         try:
             async with self._gate:
                 result = await KINDS[kind].run(body, self.lanes, time_limit + SOLVER_BACKSTOP, on_progress, on_start,
-                                              bounded=False)
+                                              bounded=False, store=self.store, limits=self.settings.limits)
             state = st.SUCCEEDED
         except asyncio.CancelledError:
             state = st.TIMED_OUT if live.timed_out else st.CANCELLED

@@ -87,6 +87,9 @@ class Kind:
     parts: Callable[[Any], list[tuple]] = lambda body: [(body,)]
     join: Callable[[Any, list[bytes]], bytes] = lambda body, parts: parts[0]
     summary: str = ""
+    #: ``await inputs(body, store, limits)``: more arguments for ``fn``, fetched on the loop
+    #: (simulate: the stored result its ``model_job`` names)
+    inputs: Optional[Callable[[Any, Any, Any], Awaitable[tuple]]] = None
 
     async def run(
         self,
@@ -96,16 +99,19 @@ class Kind:
         on_progress: Optional[Progress] = None,
         on_start: Optional[Callable[[], None]] = None,
         bounded: bool = True,
+        store: Any = None,
+        limits: Any = None,
     ) -> bytes:
         """The response JSON; ``bounded=False`` for accepted work (jobs), which the lane's
         queue bound must not refuse."""
         executor = lanes[self.lane(body)]
+        extra = () if self.inputs is None else await self.inputs(body, store, limits)
 
         def relay(i: int):
             return None if on_progress is None else (lambda data: on_progress(i, data))
 
         calls = [
-            executor.run(self.fn, *args, time_limit, on_progress=relay(i), on_start=on_start, bounded=bounded)
+            executor.run(self.fn, *args, *extra, time_limit, on_progress=relay(i), on_start=on_start, bounded=bounded)
             for i, args in enumerate(self.parts(body))
         ]
         if len(calls) == 1:
@@ -118,6 +124,22 @@ class Kind:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             raise
+
+
+async def _simulate_inputs(body: SimulateRequest, store, limits) -> tuple:
+    """The identify result ``model_job`` names (parsed in the worker), and the limits to
+    check the request against it with; ``(None, None)`` for a request carrying its model."""
+    from ocp.errors import DomainError
+
+    if body.model_job is None:
+        return None, None
+    rec = await store.get(body.model_job)
+    if rec is None or rec.kind != "identify":
+        raise DomainError(f"no identify job {body.model_job} (unknown, expired, or of another kind)", ("model_job",))
+    if rec.state != "succeeded":
+        raise DomainError(f"identify job {body.model_job} is {rec.state}: it has no model to simulate"
+                          + (" yet" if rec.state in ("queued", "running") else ""), ("model_job",))
+    return await store.result(body.model_job), limits
 
 
 def _identify_join(body: IdentifyRequest, parts: list[bytes]) -> bytes:
@@ -143,6 +165,7 @@ KINDS: dict[str, Kind] = {
              parts=lambda b: [(b, j) for j in range(b.horizons)], join=_identify_join,
              summary="Problem 1.2 identification"),
         Kind("propagate", PropagateRequest, solves.propagate_json, summary="Liouville propagation"),
-        Kind("simulate", SimulateRequest, solves.simulate_json, summary="simulation of an identified model"),
+        Kind("simulate", SimulateRequest, solves.simulate_json, inputs=_simulate_inputs,
+             summary="simulation of an identified model"),
     )
 }

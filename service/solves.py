@@ -111,7 +111,23 @@ def identify_horizon_json(body: IdentifyRequest, j: int, time_limit: float) -> b
     return IdentifyHorizon.of(result, start, end, body.frames_per_horizon).model_dump_json().encode()
 
 
-def simulate_json(body: SimulateRequest, time_limit: float) -> bytes:
+def simulate_json(body: SimulateRequest, model_json: bytes | None, limits, time_limit: float) -> bytes:
+    """``model_json``: the stored result of the identify job ``body.model_job`` names."""
+    if model_json is not None:
+        from models.limits import current_limits
+        from models.problems import IdentifiedModel
+
+        from pydantic import ValidationError
+
+        token = current_limits.set(limits)
+        try:
+            model = IdentifiedModel.model_validate_json(model_json)
+        except ValidationError as exc:  # the limits changed since the job ran, say
+            raise SolverFailure(f"the model of job {body.model_job} no longer validates: {exc}") from None
+        try:
+            body = body.with_model(model)
+        finally:
+            current_limits.reset(token)
     field = body.model.to_ocp()
     t0 = field.span[0] if body.t0 is None else body.t0
     paths = finite(field.integrate(body.start_points(), t0, body.times, time_limit=time_limit))

@@ -94,10 +94,13 @@ def report_progress(data: dict) -> None:
         return
     if _channel is None or _task is None:
         return
-    if now - _last_progress >= PROGRESS_INTERVAL:
-        send_frame(_channel, ("progress", _task, data))
-        _last_progress = now
-    _poll_cancel()
+    try:
+        if now - _last_progress >= PROGRESS_INTERVAL:
+            send_frame(_channel, ("progress", _task, data))
+            _last_progress = now
+        _poll_cancel()
+    except (BrokenPipeError, ConnectionError, EOFError):
+        os._exit(0)  # the service closed the channel (shut down): nobody waits for the result
 
 
 def _silence_stdout() -> None:

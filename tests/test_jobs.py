@@ -296,3 +296,36 @@ def _alive(pid: int) -> bool:
     except FileNotFoundError:
         return False
     return state != "Z"
+
+
+def test_simulate_takes_the_model_of_an_identify_job():
+    from service.examples import IDENTIFY
+
+    identify = IDENTIFY["gaussians"]["value"]
+    with jobs_client() as c:
+        job = c.post("/v1/jobs?wait=30", json={"kind": "identify", "request": identify}).json()
+        assert job["state"] == "succeeded", job
+        model = job["result"]
+        request = {"points": [[-0.8, 0.0], [-0.6, 0.1]], "times": [0.25, 0.5, 1.5],
+                   "queries": [{"time": 0.7, "point": [0.1, 0.2]}]}
+        inline = c.post("/v1/models/simulate", json={**request, "model": model})
+        by_id = c.post("/v1/models/simulate", json={**request, "model_job": job["id"]})
+        assert inline.status_code == 200 and by_id.status_code == 200, by_id.text
+        assert by_id.json() == inline.json()
+        as_job = c.post("/v1/jobs?wait=30", json={"kind": "simulate", "request": {**request, "model_job": job["id"]}})
+        assert as_job.json()["result"] == inline.json()
+
+        other = c.post("/v1/jobs?wait=10", json={"kind": "wasserstein", "request": GAUSS}).json()["id"]
+        slow = {**identify, "grid": {**identify["grid"], "shape": [128, 128]}, "tolerance": 1e-9,
+                "max_iterations": 100_000}
+        running = submit(c, "identify", slow)["id"]
+        for job_id, says in ((other, "of another kind"), ("0" * 32, "unknown"), (running, "it has no model")):
+            r = c.post("/v1/models/simulate", json={**request, "model_job": job_id})
+            assert r.status_code == 422 and says in r.json()["detail"], r.text
+            assert r.json()["errors"][0]["loc"] == ["body", "model_job"]
+        c.delete(f"/v1/jobs/{running}")
+        for bad in ({**request}, {**request, "model": model, "model_job": job["id"]}):
+            r = c.post("/v1/models/simulate", json=bad)
+            assert r.status_code == 422 and "either model or model_job" in r.text
+        r = c.post("/v1/models/simulate", json={**request, "points": [[0.0]], "model_job": job["id"]})
+        assert r.status_code == 422 and "2-dimensional" in r.json()["detail"]

@@ -9,7 +9,9 @@ from ..problems import Problem
 async def solve(request: Request, kind: str, body) -> Response:
     """The solve ``kind`` for ``body`` in its lane's worker, its JSON passed through."""
     app = request.app
-    content = await KINDS[kind].run(body, app.state.lanes, app.state.settings.solver_time_limit)
+    settings = app.state.settings
+    content = await KINDS[kind].run(body, app.state.lanes, settings.solver_time_limit,
+                                    store=app.state.jobs.store, limits=settings.limits)
     return Response(content=content, media_type="application/json")
 
 
