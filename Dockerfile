@@ -1,5 +1,5 @@
 # densitrack service image: a wheel built in one stage, installed into a venv, run as non-root.
-# Build: docker build -t densitrack .      Run: docker run -p 8000:8000 densitrack
+# Build: docker build -t densitrack .      Run: docker run -p 8000:8000 -v densitrack:/data densitrack
 FROM python:3.11-slim AS build
 WORKDIR /src
 RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir --upgrade pip build
@@ -19,9 +19,13 @@ ENV PATH=/opt/venv/bin:$PATH \
     OPENBLAS_NUM_THREADS=1 \
     MKL_NUM_THREADS=1 \
     DENSITRACK_HOST=0.0.0.0 \
-    DENSITRACK_PORT=8000
+    DENSITRACK_PORT=8000 \
+    DENSITRACK_JOBS_DB=/data/jobs.sqlite3
 COPY --from=build /opt/venv /opt/venv
-RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin densitrack
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin densitrack \
+ && mkdir /data && chown densitrack:densitrack /data
+# the job store (SQLite, WAL): a local volume, never a network file system
+VOLUME /data
 USER densitrack
 WORKDIR /home/densitrack
 EXPOSE 8000

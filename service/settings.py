@@ -126,3 +126,19 @@ class Settings(BaseSettings):
             max_response_values=self.max_response_values,
             max_simulation_steps=self.max_simulation_steps,
         )
+
+
+def markdown_table() -> str:
+    """The README's configuration table: every setting, its default and meaning."""
+    rows = ["| variable | default | meaning |", "|---|---|---|"]
+    for name, field in Settings.model_fields.items():
+        if field.default_factory is not None:
+            default = {"workers": "CPUs available", "jobs_db": "`$XDG_STATE_HOME/densitrack/jobs.sqlite3` (`~/.local/state/…` if unset)"}[name]
+        else:
+            default = "unset" if field.default is None else str(field.default)
+        rows.append(f"| `DENSITRACK_{name.upper()}` | {default} | {field.description} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(markdown_table())

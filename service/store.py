@@ -110,7 +110,10 @@ class JobStore:
             raise
 
     async def open(self) -> None:
-        await self._call(self._open)
+        try:
+            await self._call(self._open)
+        except (OSError, sqlite3.Error) as exc:
+            raise RuntimeError(f"cannot open the job store {self.path}: {exc} (setting DENSITRACK_JOBS_DB)") from None
 
     async def close(self) -> None:
         def close():

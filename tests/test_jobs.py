@@ -329,3 +329,15 @@ def test_simulate_takes_the_model_of_an_identify_job():
             assert r.status_code == 422 and "either model or model_job" in r.text
         r = c.post("/v1/models/simulate", json={**request, "points": [[0.0]], "model_job": job["id"]})
         assert r.status_code == 422 and "2-dimensional" in r.json()["detail"]
+
+
+def test_finished_jobs_expire_after_the_retention_time():
+    with jobs_client(job_retention=0.5) as c:
+        job = c.post("/v1/jobs?wait=10", json={"kind": "wasserstein", "request": GAUSS}).json()
+        assert job["state"] == "succeeded"
+        running = submit(c, "geodesic", geodesic(128, long=True))["id"]
+        time.sleep(1.6)  # the purge runs every min(60 s, retention)
+        assert c.get(f"/v1/jobs/{job['id']}").status_code == 404
+        assert c.get(f"/v1/jobs/{job['id']}/result").status_code == 404
+        assert c.get(f"/v1/jobs/{running}").json()["state"] == "running"  # unfinished jobs never expire
+        c.delete(f"/v1/jobs/{running}")

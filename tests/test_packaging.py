@@ -47,6 +47,8 @@ def test_dockerfile_is_multi_stage_non_root_and_exec_form():
     assert final["CMD"][:2] == ["densitrack", "serve"]
     assert final["ENV"]["OMP_NUM_THREADS"] == "1" and final["ENV"]["OPENBLAS_NUM_THREADS"] == "1"
     assert "curl" not in text and "wget" not in text
+    assert final["ENV"]["DENSITRACK_JOBS_DB"].startswith("/data/")  # the job store on the volume
+    assert re.search(r"^VOLUME /data$", text, re.M) and re.search(r"chown densitrack:densitrack /data", text)
 
 
 def world_usable(path: str) -> bool:
@@ -98,7 +100,11 @@ def test_the_wheel_serves_from_a_fresh_venv_as_a_non_root_user():
             "DENSITRACK_HOST": "127.0.0.1",  # the image binds 0.0.0.0; here loopback is enough
             "DENSITRACK_PORT": str(port),
             "DENSITRACK_WORKERS": "1",
+            # the image's volume /data, here a directory the non-root user may write
+            "DENSITRACK_JOBS_DB": final["ENV"]["DENSITRACK_JOBS_DB"].replace("/data", str(elsewhere / "data")),
         }
+        (elsewhere / "data").mkdir()
+        os.chmod(elsewhere / "data", 0o777)
         log_file = tempfile.TemporaryFile()  # a file, not a pipe nobody reads (see conftest.start_server)
         proc = subprocess.Popen(final["CMD"], env=env, cwd=elsewhere, stdout=log_file, stderr=subprocess.STDOUT, **as_nobody)
         proc.log = log_file
@@ -119,6 +125,11 @@ def test_the_wheel_serves_from_a_fresh_venv_as_a_non_root_user():
                 },
             )
             assert r.status_code == 200 and abs(r.json()["squared_distance"] - 4.0) < 1e-12
+            job = httpx.post(f"{url}/v1/jobs?wait=30", json={"kind": "wasserstein", "request": {
+                "source": {"kind": "samples", "points": [[0.0], [1.0]]},
+                "target": {"kind": "samples", "points": [[2.0], [3.0]]}}})
+            assert job.status_code == 200 and job.json()["result"]["squared_distance"] == r.json()["squared_distance"]
+            assert (elsewhere / "data" / "jobs.sqlite3").stat().st_size > 0
         finally:
             log = stop_server(proc)
         assert "Traceback" not in log, log
