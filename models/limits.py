@@ -34,6 +34,9 @@ class LimitExceeded(Exception):
             f"(setting DENSITRACK_{limit.upper()})"
         )
 
+    def __reduce__(self):  # requests are validated in worker processes: keep the fields
+        return (type(self), (self.limit, self.value, self.maximum, self.what))
+
 
 current_limits: ContextVar[Limits] = ContextVar("densitrack_limits", default=Limits())
 

@@ -18,7 +18,7 @@ from .logs import RequestIds
 from .metrics import Metrics, RequestMetrics
 from .middleware import RequestLimits
 from .problems import PROBLEM_MEDIA_TYPE
-from .routers import control, jobs, modelling, ops, transport
+from .routers import add_body_schemas, control, jobs, modelling, ops, transport
 from .settings import Settings
 from .store import JobStore
 from .workers import SolverPool
@@ -59,6 +59,7 @@ def _openapi(app: FastAPI):
             tags=TAGS,
             separate_input_output_schemas=False,
         )
+        add_body_schemas(schema)
         for path in schema["paths"].values():
             for op in path.values():
                 for status, response in op.get("responses", {}).items():

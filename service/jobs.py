@@ -21,16 +21,15 @@ import time
 import uuid
 from contextvars import ContextVar
 from dataclasses import dataclass, field
-from typing import Annotated, Literal, Optional, Union
+from typing import Optional
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
-
-from models.limits import LimitExceeded, current_limits
+from models.limits import LimitExceeded
 from ocp.errors import DomainError
 
 from . import store as st
-from .kinds import KINDS, Kind, Lanes
+from .kinds import KINDS, Lanes
 from .problems import ServiceUnavailable
+from .requests import InvalidRequest
 from .schemas import JobError, JobProgress, JobStatus
 from .workers import RemoteError, WorkerLost
 
@@ -39,23 +38,6 @@ log = logging.getLogger("densitrack")
 current_job: ContextVar[Optional[str]] = ContextVar("densitrack_job", default=None)
 #: a solver's own time limit inside a job: past the job's wall limit, as a backstop only
 SOLVER_BACKSTOP = 5.0
-
-
-def _job_model(kind: Kind) -> type[BaseModel]:
-    pascal = "".join(w.capitalize() for w in kind.name.split("_"))
-    return create_model(
-        f"{pascal}Job",
-        __config__=ConfigDict(extra="forbid"),
-        __doc__=f"A {kind.summary} job: `request` is the body of its endpoint.",
-        kind=(Literal[kind.name], ...),
-        request=(kind.request, ...),
-        time_limit=(Optional[Annotated[float, Field(gt=0, allow_inf_nan=False)]],
-                    Field(None, description="wall-time limit of the run, seconds (at most the server's job_time_limit)")),
-    )
-
-
-JOB_MODELS = {name: _job_model(k) for name, k in KINDS.items()}
-JobSubmission = Annotated[Union[tuple(JOB_MODELS.values())], Field(discriminator="kind")]
 
 
 class JobsFull(ServiceUnavailable):
@@ -83,6 +65,9 @@ def _hash(kind: str, request: bytes, time_limit: float) -> str:
 
 def _error(exc: BaseException) -> dict:
     """The problem details a job's failure is reported with."""
+    if isinstance(exc, InvalidRequest):  # a stored request that no longer validates (limits lowered)
+        return {"type": "urn:densitrack:problem:validation-error", "title": "Invalid request", "status": 422,
+                "detail": "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors[:5])}
     if isinstance(exc, DomainError):
         return {"type": "urn:densitrack:problem:no-solution", "title": exc.title, "status": 422, "detail": exc.detail}
     if isinstance(exc, LimitExceeded):
@@ -112,32 +97,19 @@ class JobManager:
     async def start(self) -> None:
         await self.store.open()
         await self.store.purge_expired()
-        token = current_limits.set(self.settings.limits)
-        try:
-            for rec in await self.store.unfinished():
-                if rec.state == st.RUNNING and not self.settings.requeue_interrupted:
-                    await self.store.finish(rec.id, st.FAILED, self.settings.job_retention, error={
-                        "type": "urn:densitrack:problem:interrupted", "title": "Interrupted", "status": 503,
-                        "detail": "the service stopped while the job was running; submit it again"})
-                    log.warning("job %s was running when the service stopped: marked failed", rec.id)
-                    continue
-                await self._resume(rec)
-        finally:
-            current_limits.reset(token)
+        for rec in await self.store.unfinished():
+            if rec.state == st.RUNNING and not self.settings.requeue_interrupted:
+                await self.store.finish(rec.id, st.FAILED, self.settings.job_retention, error={
+                    "type": "urn:densitrack:problem:interrupted", "title": "Interrupted", "status": 503,
+                    "detail": "the service stopped while the job was running; submit it again"})
+                log.warning("job %s was running when the service stopped: marked failed", rec.id)
+                continue
+            if rec.state == st.RUNNING:
+                await self.store.requeue(rec.id)
+            # the stored request is validated again in the worker when the job runs
+            raw = await self.store.request(rec.id)
+            self._launch(rec.id, rec.kind, raw, rec.time_limit, f"job {rec.id} queued again after a restart")
         self._purger = asyncio.create_task(self._purge_periodically())
-
-    async def _resume(self, rec: st.JobRecord) -> None:
-        raw = await self.store.request(rec.id)
-        try:
-            body = KINDS[rec.kind].request.model_validate_json(raw)
-        except Exception as exc:  # noqa: BLE001 - e.g. limits lowered since it was accepted
-            await self.store.finish(rec.id, st.FAILED, self.settings.job_retention, error={
-                "type": "urn:densitrack:problem:validation-error", "title": "Invalid request", "status": 422,
-                "detail": f"the stored request no longer validates: {exc}"})
-            return
-        if rec.state == st.RUNNING:
-            await self.store.requeue(rec.id)
-        self._launch(rec.id, rec.kind, body, rec.time_limit, f"job {rec.id} queued again after a restart")
 
     async def close(self) -> None:
         if self._purger is not None:
@@ -162,11 +134,11 @@ class JobManager:
                 log.exception("could not purge expired jobs")
 
     # -- submission ------------------------------------------------------------------------
-    async def submit(self, kind: str, body: BaseModel, time_limit: float | None,
+    async def submit(self, kind: str, request: bytes, time_limit: float | None,
                      idempotency_key: str | None) -> tuple[st.JobRecord, bool]:
-        """The job (new, or the one ``idempotency_key`` names) and whether it is new."""
+        """The job (new, or the one ``idempotency_key`` names) and whether it is new;
+        ``request``: the validated request as normalised JSON."""
         limit = min(time_limit or self.settings.job_time_limit, self.settings.job_time_limit)
-        request = body.model_dump_json().encode()
         digest = _hash(kind, request, limit)
         if idempotency_key is not None:
             existing = await self.store.by_key(idempotency_key)
@@ -180,7 +152,7 @@ class JobManager:
             rec = await self.store.insert(job_id, kind, request, limit, idempotency_key, digest)
         except st.DuplicateKey:  # a concurrent request with the same key won
             return self._same(await self.store.by_key(idempotency_key), digest), False
-        self._launch(job_id, kind, body, limit, f"job {job_id} accepted ({kind})")
+        self._launch(job_id, kind, request, limit, f"job {job_id} accepted ({kind})")
         return rec, True
 
     @staticmethod
@@ -189,21 +161,20 @@ class JobManager:
             raise KeyConflict(f"the Idempotency-Key already names job {rec.id}, submitted with a different request")
         return rec
 
-    def _launch(self, job_id: str, kind: str, body: BaseModel, time_limit: float, message: str) -> None:
+    def _launch(self, job_id: str, kind: str, request: bytes, time_limit: float, message: str) -> None:
         live = _Live(kind)
         self._live[job_id] = live
         token = current_job.set(job_id)  # the task copies the context: its log lines carry the job id
         try:
-            live.task = asyncio.create_task(self._run(job_id, kind, body, time_limit, live))
+            live.task = asyncio.create_task(self._run(job_id, kind, request, time_limit, live))
             log.info(message)
         finally:
             current_job.reset(token)
 
     # -- running ---------------------------------------------------------------------------
-    async def _run(self, job_id: str, kind: str, body: BaseModel, time_limit: float, live: _Live) -> None:
+    async def _run(self, job_id: str, kind: str, request: bytes, time_limit: float, live: _Live) -> None:
         loop = asyncio.get_running_loop()
         timer: Optional[asyncio.TimerHandle] = None
-        parts = len(KINDS[kind].parts(body))
 
         def on_start() -> None:
             nonlocal timer
@@ -216,14 +187,14 @@ class JobManager:
             live.progress = {
                 "iteration": data.get("iteration"), "residual": data.get("residual"),
                 "objective": data.get("objective", data.get("squared_distance")),
-                "part": part if parts > 1 else None, "parts": parts,
+                "part": part if KINDS[kind].split else None,
             }
 
         state, result, error = st.FAILED, None, None
         try:
             async with self._gate:
-                result = await KINDS[kind].run(body, self.lanes, time_limit + SOLVER_BACKSTOP, on_progress, on_start,
-                                              bounded=False, store=self.store, limits=self.settings.limits)
+                result = await KINDS[kind].run(request, self.lanes, time_limit + SOLVER_BACKSTOP, self.settings.limits,
+                                              on_progress, on_start, bounded=False, store=self.store)
             state = st.SUCCEEDED
         except asyncio.CancelledError:
             state = st.TIMED_OUT if live.timed_out else st.CANCELLED
@@ -272,8 +243,6 @@ class JobManager:
             if live.started is not None:
                 state, started = st.RUNNING, live.started
             progress = self._progress(live)
-        if progress is not None and progress.get("parts") is None:
-            progress["parts"] = 1
         return JobStatus(
             id=rec.id, kind=rec.kind, state=state, created=rec.created, started=started, finished=rec.finished,
             time_limit=rec.time_limit, progress=None if progress is None else JobProgress(**progress),

@@ -60,7 +60,7 @@ class Metrics:
         jobs.observers.append(self.observe_job)
 
     def observe_solve(self, kind: str, seconds: float, outcome: str) -> None:
-        self.solve.labels(kind.removesuffix("_json"), outcome).observe(seconds)
+        self.solve.labels(kind, outcome).observe(seconds)
 
     def observe_job(self, kind: str, state: str, seconds: float) -> None:
         self.jobs_finished.labels(kind, state).inc()

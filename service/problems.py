@@ -22,6 +22,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from models.limits import LimitExceeded
 from ocp.errors import DomainError
 
+from .requests import InvalidRequest, error_items
+
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 log = logging.getLogger("densitrack")
 
@@ -93,33 +95,23 @@ def problem_bytes(status: int, detail: str, type_: str) -> bytes:
     ).encode()
 
 
-def _clean_msg(msg: str) -> str:
-    return msg.removeprefix("Value error, ")
-
-
-def _validation_items(exc: RequestValidationError) -> list[dict[str, Any]]:
-    items = []
-    for err in exc.errors():
-        loc = [p for p in err.get("loc", ()) if isinstance(p, (str, int))]
-        msg = _clean_msg(str(err.get("msg", "invalid")))
-        if err.get("type") == "json_invalid":
-            msg = f"request body is not valid JSON: {err.get('ctx', {}).get('error', msg)}"
-        items.append({"loc": loc, "msg": msg})
-    return items
+def _invalid(items: list[dict[str, Any]]) -> JSONResponse:
+    summary = "; ".join(f"{'.'.join(map(str, i['loc']))}: {i['msg']}" if i["loc"] else i["msg"] for i in items[:5])
+    if len(items) > 5:
+        summary += f"; and {len(items) - 5} more"
+    return problem_response(
+        422, summary, title="Invalid request", type_="urn:densitrack:problem:validation-error", errors=items
+    )
 
 
 def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
-        items = _validation_items(exc)
-        summary = "; ".join(
-            f"{'.'.join(map(str, i['loc']))}: {i['msg']}" if i["loc"] else i["msg"] for i in items[:5]
-        )
-        if len(items) > 5:
-            summary += f"; and {len(items) - 5} more"
-        return problem_response(
-            422, summary, title="Invalid request", type_="urn:densitrack:problem:validation-error", errors=items
-        )
+        return _invalid(error_items(exc.errors()))
+
+    @app.exception_handler(InvalidRequest)  # a body the worker validated
+    async def _invalid_body(request: Request, exc: InvalidRequest):
+        return _invalid(exc.errors)
 
     @app.exception_handler(LimitExceeded)
     async def _limit(request: Request, exc: LimitExceeded):

@@ -66,7 +66,7 @@ class RayExecutor:
         self.workers = local_cpus
         self.restarts = 0
         self.observers: list[Callable[[str, float, str], None]] = []
-        #: (function, pid, start, end) of the latest tasks, newest last
+        #: (label, pid, start, end) of the latest tasks, newest last
         self.recent: collections.deque = collections.deque(maxlen=256)
         self._ray = None
         self._remote = None
@@ -147,7 +147,8 @@ class RayExecutor:
                     callback(data)
 
     # -- calls -----------------------------------------------------------------------------
-    async def run(self, fn: Callable[..., Any], *args: Any, on_progress=None, on_start=None, bounded=True) -> Any:
+    async def run(self, fn: Callable[..., Any], *args: Any, on_progress=None, on_start=None, bounded=True,
+                  label: str | None = None) -> Any:
         await self.start()
         if bounded and self.max_pending and self.queue_depth() >= self.max_pending:
             raise QueueFull(f"{self.queue_depth()} solves are waiting for a Ray task slot (limit "
@@ -160,7 +161,7 @@ class RayExecutor:
         t0, outcome = time.perf_counter(), "error"
         try:
             status, value, pid, started, ended = await ref
-            self.recent.append((getattr(fn, "__name__", "call"), pid, started, ended))
+            self.recent.append((label or getattr(fn, "__name__", "call"), pid, started, ended))
             if status == "error":
                 exc, tb = value
                 raise exc if _is_expected(exc) else RemoteError(exc, tb)
@@ -178,4 +179,4 @@ class RayExecutor:
         finally:
             self._inflight.pop(key, None)
             for observe in self.observers:
-                observe(getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
+                observe(label or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)

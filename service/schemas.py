@@ -362,15 +362,14 @@ class JobState(str, Enum):
 
 class JobProgress(BaseModel):
     """The latest report of the job's solver (geodesics: the proximal loop or IPOPT's
-    iteration callback); ``part`` of ``parts`` for jobs of several solves (identify: one per
-    horizon). ``elapsed`` counts from the start of the run."""
+    iteration callback); ``part``: which of the solves of a job that has several (identify: the
+    horizon) sent it. ``elapsed`` counts from the start of the run."""
 
     elapsed: float = Field(description="seconds since the job started running")
     iteration: Optional[int] = None
     residual: Optional[float] = Field(None, description="the solver's convergence residual")
     objective: Optional[float] = Field(None, description="the solver's objective (geodesics: W₂²)")
     part: Optional[int] = None
-    parts: int = 1
 
 
 class JobError(BaseModel):

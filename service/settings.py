@@ -41,7 +41,7 @@ class Settings(BaseSettings):
         description="Batch-lane worker processes, for solves that may take long (default: the CPUs this process may use, cgroup quota included).",
     )
     interactive_workers: int = Field(
-        1, ge=1, description="Interactive-lane worker processes, for closed forms (they never wait behind a batch solve)."
+        2, ge=1, description="Interactive-lane worker processes: closed forms, and the validation of every request (they never wait behind a batch solve)."
     )
     batch_nice: int = Field(
         10, ge=0, le=19, description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane."

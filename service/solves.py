@@ -1,9 +1,9 @@
-"""Work done inside a worker process: from a validated request to a serialised response.
+"""Work done inside a worker process: from the raw request to a serialised response.
 
-Every function takes ``(body, time_limit)`` and returns the response's JSON bytes: building
-the response and writing it (large frames, say) is as much work as a small solve, so it runs
-here too, not on the event loop, which passes the bytes through. :mod:`service.kinds` names
-them for the endpoints and the jobs.
+:func:`run` validates the request bytes (:mod:`service.requests`) and calls the kind's
+function, which takes ``(body, …, time_limit)`` and returns the response's JSON bytes:
+parsing the request and writing the response (large frames, say) are as much work as a
+small solve, so they run here too, never on the event loop, which passes bytes through.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from ocp.errors import SolverFailure
 from ocp.feedback import density_feedback
 from ocp.refinement import refine
 
+from . import requests
 from .calls import finite
 from .schemas import (
     BrenierMapResponse,
@@ -141,3 +142,38 @@ def propagate_json(body: PropagateRequest, time_limit: float) -> bytes:
     points, log_pdf = body.initial_samples()
     snapshots = finite(liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit))
     return PropagateResponse.of(snapshots).model_dump_json().encode()
+
+
+FUNCTIONS = {
+    "wasserstein": wasserstein_json,
+    "brenier_map": brenier_map_json,
+    "density_feedback": density_feedback_json,
+    "refine": refine_json,
+    "covariance_steering": covariance_steering_json,
+    "geodesic": geodesic_json,
+    "identify": identify_horizon_json,
+    "propagate": propagate_json,
+    "simulate": simulate_json,
+}
+
+
+def run(kind: str, raw: bytes, limits, *args):
+    """The response JSON of a ``kind`` request given as ``raw`` bytes; ``args`` as the kind's
+    function takes them after the body (the time limit last)."""
+    return FUNCTIONS[kind](requests.parse(requests.REQUESTS[kind][0], raw, limits), *args)
+
+
+def inspect(kind: str, raw: bytes, limits) -> dict:
+    """What the loop needs to know of a request before it dispatches it: how many parts
+    (identify: one per horizon), the grid JSON (to join the parts), a ``model_job``."""
+    body = requests.parse(requests.REQUESTS[kind][0], raw, limits)
+    info = {"parts": 1, "model_job": getattr(body, "model_job", None)}
+    if kind == "identify":
+        info.update(parts=body.horizons, grid=body.grid.model_dump_json().encode())
+    return info
+
+
+def parse_job(raw: bytes, limits) -> tuple[str, bytes, float | None]:
+    """A ``POST /v1/jobs`` body: its kind, its request as normalised JSON, its time limit."""
+    job = requests.parse(requests.JobSubmission, raw, limits)
+    return job.kind, job.request.model_dump_json().encode(), job.time_limit

@@ -346,10 +346,12 @@ class SolverPool:
         on_progress: Callable[[dict], None] | None = None,
         on_start: Callable[[], None] | None = None,
         bounded: bool = True,
+        label: str | None = None,
     ) -> Any:
         """Run ``fn(*args)`` in a worker and return its result (or raise its exception);
         ``on_start()`` when a worker takes it, ``on_progress(data)`` as the solver reports.
-        ``bounded=False`` skips the ``max_pending`` check (for work already accepted: jobs)."""
+        ``bounded=False`` skips the ``max_pending`` check (for work already accepted: jobs);
+        ``label`` names the call in the metrics (default: the function's name)."""
         await self.start()
         assert self._queue is not None
         if bounded and self.max_pending and self._queue.qsize() >= self.max_pending:
@@ -372,11 +374,14 @@ class SolverPool:
             raise
         finally:
             for observe in self.observers:
-                observe(getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
+                observe(label or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
 
 
 def _is_expected(exc: BaseException) -> bool:
+    """Errors that are answers (422, 413), not faults: passed on as they are."""
     from models.limits import LimitExceeded
     from ocp.errors import DomainError
 
-    return isinstance(exc, (DomainError, LimitExceeded))
+    from .requests import InvalidRequest
+
+    return isinstance(exc, (DomainError, LimitExceeded, InvalidRequest))

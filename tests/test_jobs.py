@@ -341,3 +341,17 @@ def test_finished_jobs_expire_after_the_retention_time():
         assert c.get(f"/v1/jobs/{job['id']}/result").status_code == 404
         assert c.get(f"/v1/jobs/{running}").json()["state"] == "running"  # unfinished jobs never expire
         c.delete(f"/v1/jobs/{running}")
+
+
+def test_a_bad_request_is_refused_at_once_while_the_batch_lane_is_busy():
+    with jobs_client() as c:
+        long = submit(c, "geodesic", geodesic(128, long=True))["id"]
+        wait_for(c, long, lambda s: s["state"] == "running")
+        t0 = time.monotonic()
+        r = c.post("/v1/transport/geodesic", json={**geodesic(16), "time_steps": 1})
+        assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "time_steps"]
+        r = c.post("/v1/transport/geodesic", content=b'{"source": ')
+        assert r.status_code == 422 and "not valid JSON" in r.json()["detail"]
+        assert c.post("/v1/wasserstein", json=GAUSS).status_code == 200
+        assert time.monotonic() - t0 < 1.0  # none of them waited for the batch worker
+        c.delete(f"/v1/jobs/{long}")

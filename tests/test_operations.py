@@ -40,7 +40,7 @@ def test_metrics_count_requests_by_route_template_and_solves_by_kind(client):
     assert d("densitrack_solve_seconds_count", kind="wasserstein", outcome="ok") == 3
     assert d("densitrack_http_request_duration_seconds_count", route="/v1/wasserstein", method="POST") == 4
     assert metric(after, "densitrack_solver_workers_alive", lane="batch") == 2
-    assert metric(after, "densitrack_solver_workers_alive", lane="interactive") == 1
+    assert metric(after, "densitrack_solver_workers_alive", lane="interactive") == 2
     for name in ("densitrack_solver_queue_depth", "densitrack_solver_worker_restarts", "densitrack_solver_workers_busy"):
         assert f'{name}{{lane="interactive"}}' in after and f'{name}{{lane="batch"}}' in after
     assert 'densitrack_jobs{state="queued"}' in after and 'densitrack_jobs{state="running"}' in after

@@ -56,7 +56,7 @@ def test_the_duffing_horizons_run_as_parallel_ray_tasks_with_the_local_pools_res
     for a, b in zip(local.json()["horizons"], on_ray.json()["horizons"], strict=True):
         np.testing.assert_allclose(b["squared_distance"], a["squared_distance"], rtol=1e-12)
         np.testing.assert_allclose(b["frames"][1]["velocity"], a["frames"][1]["velocity"], rtol=1e-9, atol=1e-12)
-    tasks = [t for t in executor.recent if t[0] == "identify_horizon_json"]
+    tasks = [t for t in executor.recent if t[0] == "identify"]
     assert len(tasks) == 9
     assert len({pid for _, pid, _, _ in tasks}) >= 2  # more than one Ray worker process
     spans = sorted((start, end) for _, _, start, end in tasks)

@@ -1,17 +1,52 @@
-"""HTTP routes, one module per area; each only translates between JSON and a solve kind."""
+"""HTTP routes, one module per area; each only passes a request's bytes to its solve kind.
+
+Solve routes do not let FastAPI parse their bodies: the worker does (see
+:mod:`service.requests`). The body each route takes is declared for the OpenAPI document
+with :func:`request_body`, and its schemas are added to the components by
+:func:`add_body_schemas`.
+"""
+
+from typing import Any
 
 from fastapi import Request, Response
+from pydantic import BaseModel, TypeAdapter
 
 from ..kinds import KINDS
 from ..problems import Problem
 
+_REF = "#/components/schemas/{model}"
+_BODIES: list[Any] = []
 
-async def solve(request: Request, kind: str, body) -> Response:
-    """The solve ``kind`` for ``body`` in its lane's worker, its JSON passed through."""
+
+def request_body(tp: Any, examples: dict) -> dict:
+    """``openapi_extra`` declaring a required JSON body of type ``tp`` with ``examples``."""
+    _BODIES.append(tp)
+    schema = {"$ref": _REF.format(model=tp.__name__)} if isinstance(tp, type) and issubclass(tp, BaseModel) \
+        else _schema(tp)[0]
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": schema, "examples": examples}}}}
+
+
+def _schema(tp: Any) -> tuple[dict, dict]:
+    schema = TypeAdapter(tp).json_schema(ref_template=_REF, mode="validation")
+    return {k: v for k, v in schema.items() if k != "$defs"}, schema.get("$defs", {})
+
+
+def add_body_schemas(openapi: dict) -> None:
+    components = openapi.setdefault("components", {}).setdefault("schemas", {})
+    for tp in _BODIES:
+        top, defs = _schema(tp)
+        for name, schema in defs.items():
+            components.setdefault(name, schema)
+        if isinstance(tp, type) and issubclass(tp, BaseModel):
+            components.setdefault(tp.__name__, top)
+
+
+async def solve(request: Request, kind: str) -> Response:
+    """The solve ``kind`` of this request's body in its lane's worker, its JSON passed through."""
     app = request.app
     settings = app.state.settings
-    content = await KINDS[kind].run(body, app.state.lanes, settings.solver_time_limit,
-                                    store=app.state.jobs.store, limits=settings.limits)
+    content = await KINDS[kind].run(await request.body(), app.state.lanes, settings.solver_time_limit,
+                                    settings.limits, store=app.state.jobs.store)
     return Response(content=content, media_type="application/json")
 
 

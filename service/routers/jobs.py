@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from typing import Annotated, Optional
 
-from fastapi import APIRouter, Body, Header, Query, Request, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import JSONResponse
 
-from .. import examples
-from ..jobs import JobManager, JobSubmission, KeyConflict
+from .. import examples, solves
+from ..jobs import JobManager, KeyConflict
 from ..problems import Problem, problem_response
+from ..requests import JobSubmission
 from ..schemas import JobList, JobState, JobStatus
 from ..store import FINAL, SUCCEEDED
+from . import request_body
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -50,9 +52,9 @@ def _missing(job_id: str) -> JSONResponse:
         422: {"model": Problem, "description": "Invalid request"},
         503: {"model": Problem, "description": "Too many jobs queued; retry after the given delay"},
     },
+    openapi_extra=request_body(JobSubmission, examples.JOBS),
 )
 async def submit_job(
-    body: Annotated[JobSubmission, Body(openapi_examples=examples.JOBS)],
     request: Request,
     wait: Annotated[Optional[float], Query(ge=0, description="seconds to wait for the job to finish (capped by "
                                                           "the server's max_wait); a finished job answers 200 with "
@@ -64,8 +66,12 @@ async def submit_job(
     → 202, ``Location: /v1/jobs/{id}``. States: queued, running, then succeeded, failed,
     cancelled or timed_out."""
     jobs = _manager(request)
+    settings = request.app.state.settings
+    # validated in an interactive worker, like every request body
+    kind, body, time_limit = await request.app.state.lanes.interactive.run(
+        solves.parse_job, await request.body(), settings.limits, label="job_validation")
     try:
-        rec, new = await jobs.submit(body.kind, body.request, body.time_limit, idempotency_key)
+        rec, new = await jobs.submit(kind, body, time_limit, idempotency_key)
     except KeyConflict as exc:
         return problem_response(409, str(exc), type_="urn:densitrack:problem:idempotency-conflict")
     code = 202 if new else 200
