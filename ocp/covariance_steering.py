@@ -452,7 +452,7 @@ def _dual_ascent(
     ``bounded``: the dual of Σ_N ⪯ Σ_f has Λ ⪰ 0; it is kept by a log-det barrier,
     maximising g(Λ) + μ log det Λ for μ shrinking tenfold from a scale of g to 1e-12 of it
     (Λ ≻ 0 keeps every G_k ≻ 0, and Σ_N = Σ_f − μΛ⁻¹ ⪯ Σ_f: every iterate is feasible)."""
-    n, N, m = problem.n, problem.steps, problem.m
+    n, N = problem.n, problem.steps
     rows, cols = _tril_index(n)
     t = len(rows)
     basis = np.zeros((t, n, n))

@@ -87,7 +87,7 @@ def test_identify_at_unequal_times(client):
         a, b = gaussian_on_grid(g0.mean, g0.cov, grid).values, gaussian_on_grid(g1.mean, g1.cov, grid).values
         np.testing.assert_allclose(h["squared_distance"], grid_lp(grid, a, b), rtol=1e-2)
         # velocity in physical time: the mean moves at (μ1 − μ0)/Δt
-        x, vol = grid.centres, grid.cell_volume
+        vol = grid.cell_volume
         mid = h["frames"][2]
         rho, v = np.array(mid["density"]).ravel(), np.array(mid["velocity"]).reshape(2, -1)
         np.testing.assert_allclose((rho * v).sum(axis=1) * vol, (g1.mean - g0.mean) / (t1 - t0), rtol=2e-2, atol=2e-2)

@@ -18,7 +18,7 @@ return a :class:`GeodesicResult`; both use the staggered discretisation of
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Callable
 
 import numpy as np
 
