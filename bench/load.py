@@ -2,7 +2,7 @@
 
     python bench/load.py [--concurrent 200] [--bursts 10] [--long 2] [--grid 128]
 
-One run, one served densitrack (``--long`` batch workers, one interactive worker):
+One run, one served densitrack (``--long`` batch workers, the default interactive ones):
 
 1. idle: ``--bursts`` bursts of ``--concurrent`` Gaussian W₂ requests, each burst sent at
    the same instant on as many open keep-alive connections (a raw asyncio HTTP/1.1 client,
@@ -105,6 +105,7 @@ def main() -> None:
     rows = []
     cases = (("GET /healthz", "/healthz", None), ("POST /v1/wasserstein", "/v1/wasserstein", W2))
     with served(workers=args.long) as url:
+        interactive = httpx.get(f"{url}/readyz").json()["interactive_workers"]
         for name, path, body in cases:
             lat, st = asyncio.run(bursts(url, path, body, args.concurrent, args.bursts))
             rows.append([f"{name}, idle", *row(lat, st)])
@@ -127,7 +128,7 @@ def main() -> None:
                 c.delete(f"/v1/jobs/{j}")
         assert all(s == "running" for s in states) and all(b < a for b, a in zip(before, after)), (states, before, after)
     print(f"\n{args.bursts} bursts of {args.concurrent} simultaneous requests (W₂ of Gaussians, d = 2; /healthz: "
-          f"the floor of the HTTP stack), {args.long} batch workers + 1 interactive worker; the long solves "
+          f"the floor of the HTTP stack), {args.long} batch workers + {interactive} interactive workers; the long solves "
           f"advanced {[a - b for a, b in zip(after, before)]} iterations during their bursts")
     print(table(["requests", "count", "statuses", "p50 ms", "p99 ms", "max ms"], rows))
 

@@ -75,7 +75,9 @@ def _openapi(app: FastAPI):
 def _lanes(settings: Settings) -> Lanes:
     """The interactive lane is always local worker processes; the batch lane local ones or Ray."""
     common = dict(blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves,
-                  max_tasks=settings.worker_max_tasks, cancel_grace=settings.cancel_grace)
+                  cancel_grace=settings.cancel_grace)
+    # interactive calls are short closed forms: recycling (a 1.4 s start on a busy CPU every
+    # few seconds under load) would cost more than any leak it bounds
     interactive = SolverPool(settings.interactive_workers, name="interactive", pipeline=32, **common)
     if settings.executor == "ray":
         from .ray_executor import RayExecutor
@@ -83,7 +85,8 @@ def _lanes(settings: Settings) -> Lanes:
         batch = RayExecutor(settings.ray_address, settings.ray_task_cpus, settings.workers,
                             blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves)
     else:
-        batch = SolverPool(settings.workers, name="batch", nice=settings.batch_nice, **common)
+        batch = SolverPool(settings.workers, name="batch", nice=settings.batch_nice,
+                           max_tasks=settings.worker_max_tasks, **common)
     return Lanes(interactive=interactive, batch=batch)
 
 

@@ -50,7 +50,7 @@ class Settings(BaseSettings):
         1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
     )
     worker_max_tasks: int = Field(
-        10_000, ge=0, description="A worker is replaced after this many tasks (0: never); its successor starts while it serves on."
+        1000, ge=0, description="A batch worker is replaced after this many tasks (0: never); its successor starts while it serves on. Interactive workers (closed forms) are not recycled."
     )
     max_pending_solves: int = Field(
         256, ge=1, description="Most solves waiting for a worker, per lane; beyond it 503 with Retry-After."
