@@ -73,6 +73,8 @@ class _Worker:
     killed_by_pool: bool = False
     #: the worker starting to take this one's place once it has done ``max_tasks``
     successor: "asyncio.Task | None" = field(default=None, repr=False)
+    #: done when the process has exited
+    exited: "asyncio.Future | None" = field(default=None, repr=False)
 
     async def read(self):
         header = await self.reader.readexactly(HEADER.size)
@@ -198,6 +200,7 @@ class SolverPool:
             child.close()
         reader, writer = await asyncio.open_connection(sock=parent, limit=1 << 20)
         worker = _Worker(process, reader, writer, process.pid)
+        worker.exited = asyncio.ensure_future(process.wait())
         try:
             hello = await asyncio.wait_for(worker.read(), self.start_timeout)
         except (asyncio.TimeoutError, asyncio.IncompleteReadError, ConnectionError) as exc:
@@ -216,12 +219,42 @@ class SolverPool:
             batch.append(self._queue.get_nowait())
         return [t for t in batch if not t.future.done()]
 
+    async def _next_batch(self, worker: _Worker) -> list[_Task] | None:
+        """The next batch of tasks, or None if the idle worker died while we waited."""
+        assert self._queue is not None
+        if self._queue.empty():
+            getting = asyncio.ensure_future(self._queue.get())
+            await asyncio.wait({getting, worker.exited}, return_when=asyncio.FIRST_COMPLETED)
+            if not getting.done():
+                getting.cancel()
+                return None
+            first = getting.result()
+        else:
+            first = self._queue.get_nowait()
+        return self._take_batch(first)
+
+    async def _replace(self, worker: _Worker) -> _Worker:
+        """The worker died (or was killed by the pool): log it, count it, start another."""
+        code = await worker.process.wait()
+        self._live.pop(worker.pid, None)
+        if worker.killed_by_pool:
+            log.info("%s worker %s stopped for a cancelled task; starting a new one", self.name, worker.pid)
+            self.kills += 1
+        else:
+            log.warning("%s worker %s died (exit %s); starting a new one", self.name, worker.pid, code)
+            self.restarts += 1
+        return await (worker.successor or self._respawn())
+
     async def _serve(self, worker: _Worker) -> None:
         """One slot: feed tasks to its worker (``pipeline`` at a time, in one write: the
-        worker runs them in order while the loop serves HTTP); replace it if it dies."""
-        assert self._queue is not None
+        worker runs them in order while the loop serves HTTP); replace it if it dies, busy
+        or idle."""
         while True:
-            batch = self._take_batch(await self._queue.get())
+            batch = await self._next_batch(worker)
+            if batch is None or worker.exited.done():  # died idle: the batch goes to its replacement
+                worker = await self._replace(worker)
+                if batch is None:
+                    continue
             if not batch:  # the callers gave up while they were queued
                 continue
             try:
@@ -231,19 +264,12 @@ class SolverPool:
                     worker = await self._recycle(worker)
             except (asyncio.IncompleteReadError, ConnectionError, BrokenPipeError):
                 code = await worker.process.wait()
-                self._live.pop(worker.pid, None)
-                if worker.killed_by_pool:
-                    log.info("%s worker %s stopped for a cancelled task; starting a new one", self.name, worker.pid)
-                    self.kills += 1
-                else:
-                    log.warning("%s worker %s died (exit %s); starting a new one", self.name, worker.pid, code)
-                    self.restarts += 1
                 for task in batch:
                     if not task.future.done():
                         task.future.set_exception(
                             WorkerLost(f"the solver worker stopped unexpectedly (exit code {code}); retry")
                         )
-                worker = await (worker.successor or self._respawn())
+                worker = await self._replace(worker)
             except Exception as exc:  # a fault of the pool itself: fail the tasks, renew the worker
                 log.exception("solver pool fault on worker %s", worker.pid)
                 for task in batch:

@@ -355,3 +355,23 @@ def test_a_bad_request_is_refused_at_once_while_the_batch_lane_is_busy():
         assert c.post("/v1/wasserstein", json=GAUSS).status_code == 200
         assert time.monotonic() - t0 < 1.0  # none of them waited for the batch worker
         c.delete(f"/v1/jobs/{long}")
+
+
+def test_readiness_fails_while_a_lane_has_no_worker():
+    with jobs_client() as c:
+        assert c.get("/readyz").status_code == 200
+        (pid,) = c.app.state.lanes.batch._live
+        os.kill(pid, signal.SIGKILL)
+        codes, deadline = [], time.monotonic() + 30
+        while time.monotonic() < deadline:
+            r = c.get("/readyz")
+            codes.append(r.status_code)
+            if r.status_code == 503:
+                assert r.headers["retry-after"] and "no batch solver worker" in r.json()["detail"]
+            if 503 in codes and r.status_code == 200:
+                break
+            time.sleep(0.02)
+        assert 503 in codes and codes[-1] == 200  # unready while the worker was replaced, then ready
+        # the idle worker's death was noticed and repaired before any request needed it
+        assert c.app.state.lanes.batch.restarts == 1
+        assert c.post("/v1/transport/geodesic", json=geodesic(16)).status_code == 200
