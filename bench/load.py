@@ -5,9 +5,9 @@
 One run, one served densitrack (``--long`` batch workers, the default interactive ones):
 
 1. idle: ``--bursts`` bursts of ``--concurrent`` Gaussian W₂ requests, each burst sent at
-   the same instant on as many open keep-alive connections (a raw asyncio HTTP/1.1 client,
-   so the load generator's own overhead stays small); latency from the write of a request
-   to the end of its response;
+   the same instant on as many open keep-alive connections (a raw asyncio HTTP/1.1 client on
+   uvloop, so the load generator — on the same cores — takes little CPU from the service);
+   latency from the write of a request to the end of its response;
 2. the same while ``--long`` long geodesic jobs (``--grid``², tolerance they do not reach
    before the end) run on the batch workers — their progress is checked before and after
    the bursts, so they ran throughout.
@@ -95,6 +95,12 @@ def row(latencies: list[float], statuses: dict) -> list:
 
 
 def main() -> None:
+    try:
+        import uvloop  # uvicorn's own event loop: the load generator's overhead stays small
+
+        uvloop.install()
+    except ImportError:
+        pass
     ap = argparse.ArgumentParser()
     ap.add_argument("--concurrent", type=int, default=200)
     ap.add_argument("--bursts", type=int, default=10)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -100,6 +101,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await lanes.start()
         try:
             await job_manager.start()
+            # what exists now (routes, schemas, models) lives as long as the service: keep it
+            # out of the cyclic collector's sweeps, which otherwise pause a busy loop
+            gc.collect()
+            gc.freeze()
+            # and collect young objects less often: a request's garbage is freed by reference
+            # counting; cycles (exceptions and their tracebacks) are rare
+            gc.set_threshold(20_000, 20, 20)
             try:
                 yield
             finally:

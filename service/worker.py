@@ -22,6 +22,7 @@ task does not stop within its grace time.
 
 from __future__ import annotations
 
+import gc
 import os
 import pickle
 import select
@@ -133,6 +134,10 @@ def main(fd: int, nice: int = 0) -> None:
     _channel = sock
     from service.calls import run_checked  # imports the solvers once, before "ready"
 
+    # the imported solvers (casadi, scipy, POT: ~10⁶ objects) live as long as the worker: keep
+    # them out of the cyclic collector's full sweeps, which otherwise pause a call for 10s of ms
+    gc.collect()
+    gc.freeze()
     send_frame(sock, ("ready", os.getpid()))
     while True:
         try:
