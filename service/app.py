@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import inspect
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -115,7 +116,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             await lanes.close()
 
+    extra = {}
+    if "telemetry" in inspect.signature(FastAPI).parameters:  # FastAPI ≥ 0.16x: native OpenTelemetry
+        on = settings.opentelemetry
+        extra["telemetry"] = {"tracing": on, "metrics": on, "logs": on}
     app = FastAPI(
+        **extra,
         title="densitrack",
         version=__version__,
         description=DESCRIPTION,

@@ -9,16 +9,20 @@ use the same format.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import os
 import re
 import time
-import uuid
 from contextvars import ContextVar
 from typing import Optional
 
 current_request: ContextVar[Optional[str]] = ContextVar("densitrack_request", default=None)
 _SANE_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
+#: fresh request ids: random per process, then a counter (unique without a syscall per request)
+_PREFIX = os.urandom(10).hex()
+_SEQUENCE = itertools.count()
 
 
 class JsonFormatter(logging.Formatter):
@@ -62,7 +66,7 @@ class RequestIds:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         given = dict(scope.get("headers") or []).get(b"x-request-id", b"").decode("latin-1")
-        request_id = given if _SANE_ID.match(given) else uuid.uuid4().hex
+        request_id = given if _SANE_ID.match(given) else f"{_PREFIX}{next(_SEQUENCE):012x}"
         token = current_request.set(request_id)
 
         async def sending(message):

@@ -44,7 +44,7 @@ class Settings(BaseSettings):
         2, ge=1, description="Interactive-lane worker processes: closed forms, and the validation of every request (they never wait behind a batch solve)."
     )
     batch_nice: int = Field(
-        10, ge=0, le=19, description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane."
+        19, ge=0, le=19, description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane (they run at full speed when the CPU is otherwise idle)."
     )
     blas_threads: int = Field(
         1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
@@ -108,6 +108,9 @@ class Settings(BaseSettings):
         60.0, gt=0, description="Wall-time limit of one solve (IPOPT, or one geodesic / identify horizon), seconds; then the best iterate, with its status."
     )
     log_level: str = Field("info", description="Log level of the service (debug, info, warning, error).")
+    opentelemetry: bool = Field(
+        False, description="FastAPI's native OpenTelemetry spans, metrics and logs (global OTel providers); off: the service's metrics are Prometheus (/metrics), and the check costs every request."
+    )
     log_format: Literal["json", "text"] = Field(
         "json", description="`json`: one JSON object per line with request and job ids; `text`: for reading in a terminal."
     )
