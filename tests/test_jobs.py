@@ -375,3 +375,31 @@ def test_readiness_fails_while_a_lane_has_no_worker():
         # the idle worker's death was noticed and repaired before any request needed it
         assert c.app.state.lanes.batch.restarts == 1
         assert c.post("/v1/transport/geodesic", json=geodesic(16)).status_code == 200
+
+
+@pytest.mark.parametrize("requeue", [False, True])
+def test_a_job_running_when_the_service_died_is_failed_or_run_again(requeue):
+    import asyncio
+    import json
+
+    from service.store import JobStore
+
+    db = job_db()
+
+    async def crashed_while_running() -> str:  # the store as a killed service left it
+        store = JobStore(db)
+        await store.open()
+        rec = await store.insert("a" * 32, "wasserstein", json.dumps(GAUSS).encode(), 60.0, None, "h")
+        await store.started(rec.id, time.time())
+        await store.close()
+        return rec.id
+
+    job_id = asyncio.run(crashed_while_running())
+    app = create_app(Settings(jobs_db=db, workers=1, requeue_interrupted=requeue))
+    with TestClient(app, raise_server_exceptions=False) as c:
+        status = wait_for(c, job_id, finished, timeout=30)
+        if requeue:
+            assert status["state"] == "succeeded"
+            assert c.get(f"/v1/jobs/{job_id}/result").json() == c.post("/v1/wasserstein", json=GAUSS).json()
+        else:
+            assert status["state"] == "failed" and status["error"]["type"] == "urn:densitrack:problem:interrupted"
