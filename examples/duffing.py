@@ -6,9 +6,11 @@
 1. ``/v1/models/propagate``: 500 samples of U([−2, 2]²) through the Duffing oscillator
    ẋ₁ = x₂, ẋ₂ = −αx₁³ − βx₁ − δx₂ (α = 1, β = −1, δ = 0.5) with their exact PDF values,
    at t_j = j/2, j = 1 … 10 — the paper's coloured scattered data.
-2. ``/v1/models/identify``: per horizon [t_j, t_{j+1}) the Benamou–Brenier geodesic between
-   the gridded η_j and η_{j+1}, its frames and velocity field v_j(x, t).
-3. ``/v1/models/simulate``: the samples at t_1 pushed through the identified model.
+2. identify, as a job (``POST /v1/jobs``, its progress printed while it runs): per horizon
+   [t_j, t_{j+1}) the Benamou–Brenier geodesic between the gridded η_j and η_{j+1}, its
+   frames and velocity field v_j(x, t).
+3. ``/v1/models/simulate``: the samples at t_1 pushed through the identified model, named by
+   its job id (``model_job``: the model does not travel back).
 4. ``/v1/wasserstein``: W(η₁, η(t)) along the true flow, beside the geodesic's s·W.
 
 Writes duffing_data.png, duffing_t1_t2.png, duffing_t8_t9.png and
@@ -36,6 +38,25 @@ def post(url: str, path: str, body: dict, timeout: float = 600) -> dict:
     req = urllib.request.Request(url + path, data=json.dumps(body).encode(), headers={"content-type": "application/json"})
     with urllib.request.urlopen(req, timeout=timeout) as r:
         return json.load(r)
+
+
+def get(url: str, path: str, timeout: float = 600) -> dict:
+    with urllib.request.urlopen(url + path, timeout=timeout) as r:
+        return json.load(r)
+
+
+def run_job(url: str, kind: str, request: dict, poll: float = 5.0) -> tuple[str, dict]:
+    """Submit a job, print its progress until it ends; its id and result."""
+    job = post(url, "/v1/jobs", {"kind": kind, "request": request})
+    while job["state"] in ("queued", "running"):
+        job = get(url, f"/v1/jobs/{job['id']}?wait={poll}")  # long polling
+        p = job.get("progress") or {}
+        if job["state"] == "running" and p.get("iteration"):
+            print(f"  {kind} job {job['id'][:8]}: {p['elapsed']:.0f} s, horizon {p.get('part', 0) + 1}, "
+                  f"iteration {p['iteration']}, W² {p.get('objective', float('nan')):.4g}", flush=True)
+    if job["state"] != "succeeded":
+        raise RuntimeError(f"{kind} job {job['id']} ended {job['state']}: {job.get('error')}")
+    return job["id"], get(url, f"/v1/jobs/{job['id']}/result")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -72,8 +93,8 @@ def main(argv: list[str] | None = None) -> dict:
     grid = {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [n, n]}
     observations = [{"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
                     for s in snaps]
-    model = post(args.url, "/v1/models/identify", {"observations": observations, "grid": grid,
-                                                   "time_steps": args.time_steps, "frames_per_horizon": 7})
+    job_id, model = run_job(args.url, "identify", {"observations": observations, "grid": grid,
+                                                    "time_steps": args.time_steps, "frames_per_horizon": 7})
     axis = np.linspace(-3, 3, n + 1)
     centres = 0.5 * (axis[1:] + axis[:-1])
     for j, name in ((0, "duffing_t1_t2.png"), (7, "duffing_t8_t9.png")):
@@ -101,12 +122,9 @@ def main(argv: list[str] | None = None) -> dict:
         fig.savefig(out / name, dpi=100, bbox_inches="tight")
         plt.close(fig)
 
-    # 3. simulate: the samples at t1 through the identified model to t2 … t10
-    # the model without its densities (simulate needs the velocities only)
-    lean = {"grid": model["grid"], "horizons": [
-        {"start": h["start"], "end": h["end"], "frames": [{"time": f["time"], "velocity": f["velocity"]} for f in h["frames"]]}
-        for h in model["horizons"]]}
-    sim = post(args.url, "/v1/models/simulate", {"model": lean, "points": snaps[0]["points"],
+    # 3. simulate: the samples at t1 through the identified model to t2 … t10; the service
+    # has the model (the identify job's result), so it is named, not sent back
+    sim = post(args.url, "/v1/models/simulate", {"model_job": job_id, "points": snaps[0]["points"],
                                                  "t0": times[0], "times": times[1:]})
 
     # 4. W(η1, η(t)) along the true flow vs the geodesic's s·W, t in [t1, t2]
