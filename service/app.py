@@ -18,7 +18,7 @@ from .jobs import JobManager
 from .kinds import Lanes
 from .logs import RequestIds
 from .metrics import Metrics, RequestMetrics
-from .middleware import RequestLimits
+from .middleware import BodyLimit
 from .problems import PROBLEM_MEDIA_TYPE
 from .routers import add_body_schemas, control, jobs, modelling, ops, transport
 from .settings import Settings
@@ -143,7 +143,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(ops.router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
     app.state.metrics = Metrics(lanes, job_manager)
-    app.add_middleware(RequestLimits, max_body_bytes=settings.max_body_bytes, limits=settings.limits)
+    app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # counts 413s too
     app.add_middleware(RequestIds)  # outermost: every log line of a request carries its id
     app.openapi = _openapi(app)

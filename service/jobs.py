@@ -19,7 +19,6 @@ import json
 import logging
 import time
 import uuid
-from contextvars import ContextVar
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -28,14 +27,13 @@ from ocp.errors import DomainError
 
 from . import store as st
 from .kinds import KINDS, Lanes
+from .logs import current_job
 from .problems import ServiceUnavailable
 from .requests import InvalidRequest
 from .schemas import JobError, JobProgress, JobStatus
 from .workers import RemoteError, WorkerLost
 
 log = logging.getLogger("densitrack")
-#: the job a log line belongs to (see :mod:`service.logs`)
-current_job: ContextVar[Optional[str]] = ContextVar("densitrack_job", default=None)
 #: a solver's own time limit inside a job: past the job's wall limit, as a backstop only
 SOLVER_BACKSTOP = 5.0
 
@@ -50,7 +48,6 @@ class KeyConflict(Exception):
 
 @dataclass
 class _Live:
-    kind: str
     task: Optional[asyncio.Task] = None
     started: Optional[float] = None
     progress: Optional[dict] = None
@@ -162,7 +159,7 @@ class JobManager:
         return rec
 
     def _launch(self, job_id: str, kind: str, request: bytes, time_limit: float, message: str) -> None:
-        live = _Live(kind)
+        live = _Live()
         self._live[job_id] = live
         token = current_job.set(job_id)  # the task copies the context: its log lines carry the job id
         try:

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from typing import Any, Awaitable, Callable, Optional, Protocol
 
 from . import solves
-from .requests import REQUESTS
 
 INTERACTIVE, BATCH = "interactive", "batch"
 #: transport requests up to this size are closed forms or small LPs (≈ 400 weighted 2-D
@@ -63,7 +62,7 @@ class Kind:
     """A request for the batch lane is first validated in an interactive worker — a bad one
     is refused at once, however busy the batch lane — which also says what the loop needs to
     dispatch it (:func:`service.solves.inspect`): ``split`` kinds make one worker call per
-    part (identify: per horizon), joined by ``join``; ``inputs(info, store, limits)`` are
+    part (identify: per horizon), joined by ``join``; ``inputs(info, store)`` are
     more arguments for the worker function, fetched on the loop (simulate: the model its
     ``model_job`` names)."""
 
@@ -71,11 +70,7 @@ class Kind:
     lane: Callable[[bytes], str] = lambda raw: BATCH
     split: bool = False
     join: Callable[[dict, list[bytes]], bytes] = lambda info, parts: parts[0]
-    inputs: Optional[Callable[[dict, Any, Any], Awaitable[tuple]]] = None
-
-    @property
-    def request(self):
-        return REQUESTS[self.name][0]
+    inputs: Optional[Callable[[dict, Any], Awaitable[tuple]]] = None
 
     async def run(
         self,
@@ -96,7 +91,7 @@ class Kind:
         if lane == BATCH:
             info = await lanes.interactive.run(solves.inspect, self.name, raw, limits, bounded=bounded,
                                                label=f"{self.name}_validation")
-        extra = () if self.inputs is None else await self.inputs(info, store, limits)
+        extra = () if self.inputs is None else await self.inputs(info, store)
         parts = [(j,) for j in range(info["parts"])] if self.split else [()]
 
         def relay(i: int):
@@ -119,21 +114,21 @@ class Kind:
             raise
 
 
-async def _simulate_inputs(info: dict, store, limits) -> tuple:
-    """The identify result ``model_job`` names (parsed in the worker), and the limits to
-    check the request against it with; ``(None, None)`` for a request carrying its model."""
+async def _simulate_inputs(info: dict, store) -> tuple:
+    """The identify result ``model_job`` names (parsed and checked in the worker); ``None``
+    for a request carrying its model."""
     from ocp.errors import DomainError
 
     job_id = info.get("model_job")
     if job_id is None:
-        return None, None
+        return (None,)
     rec = await store.get(job_id)
     if rec is None or rec.kind != "identify":
         raise DomainError(f"no identify job {job_id} (unknown, expired, or of another kind)", ("model_job",))
     if rec.state != "succeeded":
         raise DomainError(f"identify job {job_id} is {rec.state}: it has no model to simulate"
                           + (" yet" if rec.state in ("queued", "running") else ""), ("model_job",))
-    return await store.result(job_id), limits
+    return (await store.result(job_id),)
 
 
 def _identify_join(info: dict, parts: list[bytes]) -> bytes:

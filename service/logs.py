@@ -19,6 +19,8 @@ from contextvars import ContextVar
 from typing import Optional
 
 current_request: ContextVar[Optional[str]] = ContextVar("densitrack_request", default=None)
+#: the job a log line belongs to (set by :mod:`service.jobs` for each job's task)
+current_job: ContextVar[Optional[str]] = ContextVar("densitrack_job", default=None)
 _SANE_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 #: fresh request ids: random per process, then a counter (unique without a syscall per request)
 _PREFIX = os.urandom(10).hex()
@@ -27,8 +29,6 @@ _SEQUENCE = itertools.count()
 
 class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
-        from .jobs import current_job
-
         entry = {
             "time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
             "level": record.levelname.lower(),

@@ -21,7 +21,7 @@ import os
 import time
 from typing import Any, Callable
 
-from .workers import BLAS_ENV, QueueFull, _is_expected, RemoteError
+from .workers import BLAS_ENV, QueueFull, RemoteError, WorkerLost, _is_expected
 
 log = logging.getLogger("densitrack")
 POLL_SECONDS = 0.25
@@ -173,8 +173,6 @@ class RayExecutor:
             raise
         except self._ray.exceptions.RayError as exc:
             outcome = "lost"
-            from .workers import WorkerLost
-
             raise WorkerLost(f"the Ray task failed: {type(exc).__name__}: {exc}") from None
         finally:
             self._inflight.pop(key, None)

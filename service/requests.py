@@ -9,6 +9,7 @@ limits), so the loop stays free whatever arrives. A body that does not validate 
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
@@ -80,17 +81,24 @@ def error_items(errors: list[dict[str, Any]], prefix: tuple = ()) -> list[dict[s
     return items
 
 
-def parse(model: Any, raw: bytes, limits: Limits) -> Any:
-    """``raw`` validated as ``model`` (a model class or a type) under ``limits``."""
+@contextmanager
+def limits_in_force(limits: Limits):
+    """The service's size limits, as validators (and checks after them) see them."""
     token = current_limits.set(limits)
+    try:
+        yield
+    finally:
+        current_limits.reset(token)
+
+
+def parse(model: Any, raw: bytes) -> Any:
+    """``raw`` validated as ``model`` (a model class or a type), under the limits in force."""
     try:
         if isinstance(model, type) and issubclass(model, BaseModel):
             return model.model_validate_json(raw)
         return _adapter(model).validate_json(raw)
     except ValidationError as exc:
         raise InvalidRequest(error_items(exc.errors(include_url=False, include_context=True), ("body",))) from None
-    finally:
-        current_limits.reset(token)
 
 
 _ADAPTERS: dict[int, Any] = {}

@@ -12,17 +12,7 @@ from dataclasses import asdict
 
 import numpy as np
 
-from models.problems import (
-    BrenierMapRequest,
-    CovarianceSteeringRequest,
-    DensityFeedbackRequest,
-    GeodesicRequest,
-    IdentifyRequest,
-    PropagateRequest,
-    RefineRequest,
-    SimulateRequest,
-    WassersteinRequest,
-)
+from models import problems
 from ocp import distances, geodesic, liouville
 from ocp.covariance_steering import steer
 from ocp.errors import SolverFailure
@@ -47,24 +37,24 @@ from .schemas import (
 from .worker import report_progress
 
 
-def wasserstein_json(body: WassersteinRequest, time_limit: float) -> bytes:
+def wasserstein_json(body: problems.WassersteinRequest, time_limit: float) -> bytes:
     result = finite(distances.wasserstein(body.source.to_ocp(), body.target.to_ocp()))
     return WassersteinResponse.of(result).model_dump_json().encode()
 
 
-def brenier_map_json(body: BrenierMapRequest, time_limit: float) -> bytes:
+def brenier_map_json(body: problems.BrenierMapRequest, time_limit: float) -> bytes:
     result = finite(distances.brenier(body.source.to_ocp(), body.target.to_ocp(), body.steps))
     return BrenierMapResponse.of(result).model_dump_json().encode()
 
 
-def density_feedback_json(body: DensityFeedbackRequest, time_limit: float) -> bytes:
+def density_feedback_json(body: problems.DensityFeedbackRequest, time_limit: float) -> bytes:
     horizons = finite(density_feedback(
         [s.to_ocp() for s in body.systems], [t.to_ocp() for t in body.targets], body.objective.value
     ))
     return DensityFeedbackResponse(horizons=[FeedbackHorizonResult.of(h) for h in horizons]).model_dump_json().encode()
 
 
-def refine_json(body: RefineRequest, time_limit: float) -> bytes:
+def refine_json(body: problems.RefineRequest, time_limit: float) -> bytes:
     result = finite(refine(
         body.prediction.to_ocp(),
         body.measurement.to_ocp(),
@@ -74,7 +64,7 @@ def refine_json(body: RefineRequest, time_limit: float) -> bytes:
     return RefineResponse.of(result).model_dump_json().encode()
 
 
-def covariance_steering_json(body: CovarianceSteeringRequest, time_limit: float) -> bytes:
+def covariance_steering_json(body: problems.CovarianceSteeringRequest, time_limit: float) -> bytes:
     result = finite(steer(body.to_ocp(), time_limit, body.method.value))
     return CovarianceSteeringResponse.of(result).model_dump_json().encode()
 
@@ -100,35 +90,28 @@ def _solve_geodesic(problem, body, time_limit: float):
     return result
 
 
-def geodesic_json(body: GeodesicRequest, time_limit: float) -> bytes:
+def geodesic_json(body: problems.GeodesicRequest, time_limit: float) -> bytes:
     result = _solve_geodesic(body.to_ocp(), body, time_limit)
     return GeodesicResponse.of(result, body.resolved_grid(), body.frames).model_dump_json().encode()
 
 
-def identify_horizon_json(body: IdentifyRequest, j: int, time_limit: float) -> bytes:
+def identify_horizon_json(body: problems.IdentifyRequest, j: int, time_limit: float) -> bytes:
     """Horizon j of an identify request: the geodesic η_j → η_{j+1} in physical time."""
     result = _solve_geodesic(body.horizon_problem(j), body, time_limit)
     start, end = body.observations[j].time, body.observations[j + 1].time
     return IdentifyHorizon.of(result, start, end, body.frames_per_horizon).model_dump_json().encode()
 
 
-def simulate_json(body: SimulateRequest, model_json: bytes | None, limits, time_limit: float) -> bytes:
+def simulate_json(body: problems.SimulateRequest, model_json: bytes | None, time_limit: float) -> bytes:
     """``model_json``: the stored result of the identify job ``body.model_job`` names."""
     if model_json is not None:
-        from models.limits import current_limits
-        from models.problems import IdentifiedModel
-
         from pydantic import ValidationError
 
-        token = current_limits.set(limits)
         try:
-            model = IdentifiedModel.model_validate_json(model_json)
+            model = problems.IdentifiedModel.model_validate_json(model_json)
         except ValidationError as exc:  # the limits changed since the job ran, say
             raise SolverFailure(f"the model of job {body.model_job} no longer validates: {exc}") from None
-        try:
-            body = body.with_model(model)
-        finally:
-            current_limits.reset(token)
+        body = body.with_model(model)
     field = body.model.to_ocp()
     t0 = field.span[0] if body.t0 is None else body.t0
     paths = finite(field.integrate(body.start_points(), t0, body.times, time_limit=time_limit))
@@ -138,7 +121,7 @@ def simulate_json(body: SimulateRequest, model_json: bytes | None, limits, time_
     ).model_dump_json().encode()
 
 
-def propagate_json(body: PropagateRequest, time_limit: float) -> bytes:
+def propagate_json(body: problems.PropagateRequest, time_limit: float) -> bytes:
     points, log_pdf = body.initial_samples()
     snapshots = finite(liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit))
     return PropagateResponse.of(snapshots).model_dump_json().encode()
@@ -157,16 +140,21 @@ FUNCTIONS = {
 }
 
 
+assert FUNCTIONS.keys() == requests.REQUESTS.keys()
+
+
 def run(kind: str, raw: bytes, limits, *args):
-    """The response JSON of a ``kind`` request given as ``raw`` bytes; ``args`` as the kind's
-    function takes them after the body (the time limit last)."""
-    return FUNCTIONS[kind](requests.parse(requests.REQUESTS[kind][0], raw, limits), *args)
+    """The response JSON of a ``kind`` request given as ``raw`` bytes, under the service's
+    ``limits``; ``args`` as the kind's function takes them after the body (time limit last)."""
+    with requests.limits_in_force(limits):
+        return FUNCTIONS[kind](requests.parse(requests.REQUESTS[kind][0], raw), *args)
 
 
 def inspect(kind: str, raw: bytes, limits) -> dict:
     """What the loop needs to know of a request before it dispatches it: how many parts
     (identify: one per horizon), the grid JSON (to join the parts), a ``model_job``."""
-    body = requests.parse(requests.REQUESTS[kind][0], raw, limits)
+    with requests.limits_in_force(limits):
+        body = requests.parse(requests.REQUESTS[kind][0], raw)
     info = {"parts": 1, "model_job": getattr(body, "model_job", None)}
     if kind == "identify":
         info.update(parts=body.horizons, grid=body.grid.model_dump_json().encode())
@@ -175,5 +163,6 @@ def inspect(kind: str, raw: bytes, limits) -> dict:
 
 def parse_job(raw: bytes, limits) -> tuple[str, bytes, float | None]:
     """A ``POST /v1/jobs`` body: its kind, its request as normalised JSON, its time limit."""
-    job = requests.parse(requests.JobSubmission, raw, limits)
+    with requests.limits_in_force(limits):
+        job = requests.parse(requests.JobSubmission, raw)
     return job.kind, job.request.model_dump_json().encode(), job.time_limit

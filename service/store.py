@@ -23,7 +23,6 @@ from typing import Optional
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED, TIMED_OUT = (
     "queued", "running", "succeeded", "failed", "cancelled", "timed_out")
-STATES = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED, TIMED_OUT)
 FINAL = frozenset({SUCCEEDED, FAILED, CANCELLED, TIMED_OUT})
 
 _SCHEMA = """
@@ -239,10 +238,3 @@ class JobStore:
             return [JobRecord.of_row(r) for r in rows]
 
         return await self._call(unfinished)
-
-    async def count_by_state(self) -> dict[str, int]:
-        def count():
-            assert self._db is not None
-            return dict(self._db.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall())
-
-        return await self._call(count)

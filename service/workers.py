@@ -81,11 +81,6 @@ class _Worker:
         (size,) = HEADER.unpack(header)
         return pickle.loads(await self.reader.readexactly(size))
 
-    async def send(self, obj) -> None:
-        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-        self.writer.write(HEADER.pack(len(data)) + data)
-        await self.writer.drain()
-
     def send_nowait(self, obj) -> None:
         data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
         self.writer.write(HEADER.pack(len(data)) + data)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 import sys
 from pathlib import Path
@@ -12,7 +11,7 @@ import pytest
 
 from .conftest import start_server, stop_server
 from .test_jobs import GAUSS
-from .test_openapi import generate_client
+from .test_openapi import generated_client
 
 
 @pytest.fixture(scope="module")
@@ -54,13 +53,9 @@ def test_with_keys_on_every_v1_route_needs_one_and_health_stays_open(guarded):
 @pytest.mark.slow
 def test_a_generated_client_sends_the_key(guarded, tmp_path):
     _, url = guarded
-    generate_client(url, tmp_path, "guarded_client")
-    sys.path.insert(0, str(tmp_path))
-    try:
-        pkg = importlib.import_module("guarded_client")
-        wasserstein = importlib.import_module("guarded_client.api.transport.wasserstein")
-        submit_job = importlib.import_module("guarded_client.api.jobs.submit_job")
-        m = importlib.import_module("guarded_client.models")
+    with generated_client(url, tmp_path, "guarded_client") as load:
+        pkg, m = load(), load("models")
+        wasserstein, submit_job = load("api.transport.wasserstein"), load("api.jobs.submit_job")
         body = m.WassersteinRequest.from_dict(GAUSS)
         assert wasserstein.sync_detailed(client=pkg.Client(base_url=url), body=body).status_code == 401
         authed = pkg.AuthenticatedClient(base_url=url, token="beta-key-2")
@@ -70,8 +65,6 @@ def test_a_generated_client_sends_the_key(guarded, tmp_path):
         status = submit_job.sync(client=authed, body=job, wait=10)
         assert isinstance(status, m.JobStatus) and status.state == m.JobState.SUCCEEDED
         assert status.result.to_dict()["distance"] == pytest.approx(res.distance, rel=1e-12)
-    finally:
-        sys.path.remove(str(tmp_path))
 
 
 def test_logs_are_json_lines_with_request_and_job_ids(guarded):

@@ -7,6 +7,7 @@ import json
 import re
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -88,8 +89,10 @@ def test_docs_are_served_with_no_internet(client, page):
     )
 
 
-def generate_client(url: str, where: Path, package: str) -> None:
-    """``openapi-python-client`` on the live ``/openapi.json``: package ``package`` in ``where``."""
+@contextmanager
+def generated_client(url: str, where: Path, package: str):
+    """``openapi-python-client`` on the live ``/openapi.json``, as package ``package`` in
+    ``where``; yields ``load(module)`` importing ``package.module`` (``""``: the package)."""
     spec_file = where / "openapi.json"
     spec_file.write_text(httpx.get(f"{url}/openapi.json").text)
     config = where / "config.json"
@@ -100,17 +103,20 @@ def generate_client(url: str, where: Path, package: str) -> None:
          "--output-path", str(where / package)],
         check=True, capture_output=True,
     )
+    sys.path.insert(0, str(where))
+    try:
+        yield lambda module="": importlib.import_module(f"{package}.{module}" if module else package)
+    finally:
+        sys.path.remove(str(where))
 
 
 @pytest.mark.slow
 def test_a_generated_python_client_calls_the_live_service(live_server, tmp_path):
-    generate_client(live_server, tmp_path, "densitrack_client")
-    sys.path.insert(0, str(tmp_path))
-    try:
-        pkg = importlib.import_module("densitrack_client")
-        wasserstein = importlib.import_module("densitrack_client.api.transport.wasserstein")
-        density_feedback = importlib.import_module("densitrack_client.api.control.density_feedback")
-        m = importlib.import_module("densitrack_client.models")
+    with generated_client(live_server, tmp_path, "densitrack_client") as load:
+        pkg = load()
+        wasserstein = load("api.transport.wasserstein")
+        density_feedback = load("api.control.density_feedback")
+        m = load("models")
         client = pkg.Client(base_url=live_server)
 
         mu0, mu1, S0, S1 = np.zeros(2), np.array([1.0, 2.0]), np.eye(2), np.array([[2.0, 0.5], [0.5, 1.0]])
@@ -148,5 +154,3 @@ def test_a_generated_python_client_calls_the_live_service(live_server, tmp_path)
         )
         problem = wasserstein.sync(client=client, body=bad)
         assert isinstance(problem, m.Problem) and problem.status == 422
-    finally:
-        sys.path.remove(str(tmp_path))

@@ -15,30 +15,25 @@ from ..kinds import KINDS
 from ..problems import Problem
 
 _REF = "#/components/schemas/{model}"
-_BODIES: list[Any] = []
+#: the component schemas the declared bodies refer to
+_COMPONENTS: dict[str, dict] = {}
 
 
 def request_body(tp: Any, examples: dict) -> dict:
-    """``openapi_extra`` declaring a required JSON body of type ``tp`` with ``examples``."""
-    _BODIES.append(tp)
-    schema = {"$ref": _REF.format(model=tp.__name__)} if isinstance(tp, type) and issubclass(tp, BaseModel) \
-        else _schema(tp)[0]
-    return {"requestBody": {"required": True, "content": {"application/json": {"schema": schema, "examples": examples}}}}
-
-
-def _schema(tp: Any) -> tuple[dict, dict]:
+    """``openapi_extra`` declaring a required JSON body of type ``tp`` with ``examples``: a
+    model by reference, a union inline; the schemas they use go to the components."""
     schema = TypeAdapter(tp).json_schema(ref_template=_REF, mode="validation")
-    return {k: v for k, v in schema.items() if k != "$defs"}, schema.get("$defs", {})
+    _COMPONENTS.update(schema.pop("$defs", {}))
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        _COMPONENTS[tp.__name__] = schema
+        schema = {"$ref": _REF.format(model=tp.__name__)}
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": schema, "examples": examples}}}}
 
 
 def add_body_schemas(openapi: dict) -> None:
     components = openapi.setdefault("components", {}).setdefault("schemas", {})
-    for tp in _BODIES:
-        top, defs = _schema(tp)
-        for name, schema in defs.items():
-            components.setdefault(name, schema)
-        if isinstance(tp, type) and issubclass(tp, BaseModel):
-            components.setdefault(tp.__name__, top)
+    for name, schema in _COMPONENTS.items():
+        components.setdefault(name, schema)
 
 
 async def solve(request: Request, kind: str) -> Response:
