@@ -32,6 +32,20 @@ def machine() -> str:
     return f"{cpu}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}"
 
 
+def stalls(seconds: float = 5.0, threshold: float = 0.005) -> tuple[int, float]:
+    """(count, longest ms) of the pauses over ``threshold`` that a process spinning on one
+    core sees in ``seconds`` — time the machine (its host, on a VM) took away. A latency
+    goal below the longest of them cannot hold for every burst."""
+    count, longest = 0, 0.0
+    last = start = time.perf_counter()
+    while last - start < seconds:
+        now = time.perf_counter()
+        if now - last > threshold:
+            count, longest = count + 1, max(longest, now - last)
+        last = now
+    return count, longest * 1e3
+
+
 @contextmanager
 def served(workers: int = 2, **env):
     """``densitrack serve`` in a subprocess on a free port; yields the base URL."""

@@ -13,8 +13,12 @@ One run, one served densitrack (``--long`` batch workers, the default interactiv
    the bursts, so they ran throughout.
 
 Prints the p50/p99/max latency and the status counts of both phases, for ``/healthz`` (the
-floor: the HTTP stack alone) and Gaussian W₂. Goal: every request succeeds and p99 < 100 ms
-while the long solves run.
+HTTP stack alone) and Gaussian W₂, and first the same bursts against the smallest ASGI
+application on the same uvicorn (``_floor.py``): the machine's floor. p99 is over all
+bursts of a row; "bursts < 100 ms" counts the bursts whose own p99 (its 2nd slowest
+request) is below 100 ms — on a shared VM a stall of the host delays a whole burst, and the
+floor row shows how often that happens to a server that does nothing. Goal: every request
+succeeds and p99 < 100 ms while the long solves run.
 """
 
 from __future__ import annotations
@@ -22,13 +26,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import socket
+import subprocess
+import sys
 import time
+from contextlib import contextmanager
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
 
-from _harness import machine, served, table
+from _harness import machine, served, stalls, table
 
 W2 = {
     "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.2], [0.2, 1.0]]},
@@ -66,21 +75,22 @@ async def bursts(url: str, path: str, body: dict | None, concurrent: int, count:
         request = (f"POST {path} HTTP/1.1\r\nHost: {parts.netloc}\r\nContent-Type: application/json\r\n"
                    f"Content-Length: {len(payload)}\r\n\r\n").encode() + payload
     conns = [await asyncio.open_connection(parts.hostname, parts.port) for _ in range(concurrent)]
-    latencies, statuses = [], {}
+    latencies: list[list[float]] = []
+    statuses: dict[int, int] = {}
 
-    async def one(reader, writer):
+    async def one(reader, writer, burst: list[float]):
         t0 = time.perf_counter()
         writer.write(request)
         status = await _read_response(reader)
-        latencies.append(time.perf_counter() - t0)
+        burst.append(time.perf_counter() - t0)
         statuses[status] = statuses.get(status, 0) + 1
 
     try:
-        await asyncio.gather(*(one(r, w) for r, w in conns))  # warm: every connection used once
-        latencies.clear()
+        await asyncio.gather(*(one(r, w, []) for r, w in conns))  # warm: every connection used once
         statuses.clear()
         for _ in range(count):
-            await asyncio.gather(*(one(r, w) for r, w in conns))
+            latencies.append([])
+            await asyncio.gather(*(one(r, w, latencies[-1]) for r, w in conns))
             await asyncio.sleep(0.05)
     finally:
         for _, w in conns:
@@ -88,10 +98,42 @@ async def bursts(url: str, path: str, body: dict | None, concurrent: int, count:
     return latencies, statuses
 
 
-def row(latencies: list[float], statuses: dict) -> list:
-    ms = np.asarray(latencies) * 1e3
+GOAL_MS = 100.0
+
+
+def row(latencies: list[list[float]], statuses: dict) -> list:
+    """count, statuses, p50, p99 and max over all bursts, and the bursts whose p99 < goal."""
+    ms = np.concatenate(latencies) * 1e3
+    under = sum(np.percentile(np.asarray(b) * 1e3, 99) < GOAL_MS for b in latencies)
     return [len(ms), " ".join(f"{k}×{v}" for k, v in sorted(statuses.items())),
-            float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), float(ms.max())]
+            float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), float(ms.max()),
+            f"{under}/{len(latencies)}"]
+
+
+@contextmanager
+def floor_server():
+    """``_floor.py``'s app under uvicorn with densitrack's server options; yields its URL."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    code = (f"import uvicorn; uvicorn.run('_floor:app', host='127.0.0.1', port={port}, "
+            "log_level='warning', proxy_headers=True)")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(100):
+            try:
+                if httpx.get(url, timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        else:
+            raise RuntimeError("floor server did not start")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
 
 
 def main() -> None:
@@ -108,8 +150,14 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=128)
     args = ap.parse_args()
     print(f"machine: {machine()}")
+    count, longest = stalls()
+    print(f"a process spinning on one core of this machine, 5 s before the run: {count} pauses over 5 ms, "
+          f"the longest {longest:.0f} ms")
     rows = []
     cases = (("GET /healthz", "/healthz", None), ("POST /v1/wasserstein", "/v1/wasserstein", W2))
+    with floor_server() as url:
+        lat, st = asyncio.run(bursts(url, "/", None, args.concurrent, args.bursts))
+        rows.append(["GET, the smallest ASGI app (machine floor)", *row(lat, st)])
     with served(workers=args.long) as url:
         interactive = httpx.get(f"{url}/readyz").json()["interactive_workers"]
         for name, path, body in cases:
@@ -136,7 +184,7 @@ def main() -> None:
     print(f"\n{args.bursts} bursts of {args.concurrent} simultaneous requests (W₂ of Gaussians, d = 2; /healthz: "
           f"the floor of the HTTP stack), {args.long} batch workers + {interactive} interactive workers; the long solves "
           f"advanced {[a - b for a, b in zip(after, before)]} iterations during their bursts")
-    print(table(["requests", "count", "statuses", "p50 ms", "p99 ms", "max ms"], rows))
+    print(table(["requests", "count", "statuses", "p50 ms", "p99 ms", "max ms", f"bursts < {GOAL_MS:.0f} ms"], rows))
 
 
 if __name__ == "__main__":
