@@ -32,6 +32,18 @@ def machine() -> str:
     return f"{cpu}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}"
 
 
+def duffing_observations(client: httpx.Client, count: int, seed: int, times: list[float]) -> list[dict]:
+    """The paper's Duffing data by the service's ``/v1/models/propagate``: ``count`` samples of
+    U([−2, 2]²) with their PDF values at each of ``times``."""
+    from service.examples import DUFFING
+
+    r = client.post("/v1/models/propagate", json={
+        "system": DUFFING, "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
+        "count": count, "seed": seed, "times": times})
+    r.raise_for_status()
+    return r.json()["times"]
+
+
 def stalls(seconds: float = 5.0, threshold: float = 0.005) -> tuple[int, float]:
     """(count, longest ms) of the pauses over ``threshold`` that a process spinning on one
     core sees in ``seconds`` — time the machine (its host, on a VM) took away. A latency

@@ -22,8 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import httpx  # noqa: E402
 
-from _harness import machine, served, table  # noqa: E402
-from service.examples import DUFFING  # noqa: E402
+from _harness import duffing_observations, machine, served, table  # noqa: E402
 
 
 def main() -> None:
@@ -36,12 +35,11 @@ def main() -> None:
     rows = []
     for workers in [int(w) for w in args.workers.split(",")]:
         with served(workers=workers, DENSITRACK_MAX_BODY_BYTES=64 * 2**20, DENSITRACK_SOLVER_TIME_LIMIT=600) as url:
-            data = httpx.post(f"{url}/v1/models/propagate", timeout=600, json={
-                "system": DUFFING, "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
-                "count": 500, "seed": 0, "times": [0.5 * j for j in range(1, 11)]}).json()
+            with httpx.Client(base_url=url, timeout=600) as client:
+                snaps = duffing_observations(client, 500, seed=0, times=[0.5 * j for j in range(1, 11)])
             body = {
                 "observations": [{"time": s["time"], "density": {"kind": "samples", "points": s["points"],
-                                                                 "density": s["density"]}} for s in data["times"]],
+                                                                 "density": s["density"]}} for s in snaps],
                 "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [args.grid, args.grid]},
                 "time_steps": args.time_steps, "frames_per_horizon": 2,
             }

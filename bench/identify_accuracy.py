@@ -1,0 +1,108 @@
+"""Problem 1.2 on the paper's Duffing data: how well the identified model does, per horizon.
+
+    python bench/identify_accuracy.py [--grid 64] [--time-steps 32] [--frames 9] [--counts 500,4000]
+
+One table from one run, for each sample count: the Duffing observations (``count`` samples of
+U([−2, 2]²), PDF values by Liouville, t_j = j/2, j = 1 … 10, seed 0) from
+``/v1/models/propagate``; the model from ``/v1/models/identify`` (a job, 2 workers); then per
+horizon [t_j, t_{j+1}]:
+
+* W² — the reported squared distance — against the exact LP (POT ``ot.emd2``) of the two
+  gridded observations the service solved between (its frames s = 0 and 1) on the cell
+  centres: issue 3's "to 1 %";
+* pushed — the samples at t_j taken through the model by ``/v1/models/simulate`` — against
+  the samples at t_{j+1}: W²(pushed, samples at t_{j+1}) / W², issue 3's "below 25 %";
+* the sampling noise at this count, for scale: W² between the samples at t_{j+1} and an
+  independent draw of as many (seed 1), over W² — a second sample of the *same* density is
+  this far away. (The pushed samples can come closer only where the transport map follows
+  the true flow particle by particle; the Duffing flow rotates, an optimal map does not.)
+
+Empirical W² are exact LPs on uniform weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+import ot  # noqa: E402
+
+from _harness import duffing_observations, machine, served, table  # noqa: E402
+
+TIMES = [0.5 * j for j in range(1, 11)]
+
+
+def empirical(p: np.ndarray, q: np.ndarray) -> float:
+    u, v = np.full(len(p), 1 / len(p)), np.full(len(q), 1 / len(q))
+    return float(ot.emd2(u, v, ot.dist(p, q), numItermax=10**8))
+
+
+def gridded(frame: dict, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(weights, cell centres) of a frame's density where it is positive."""
+    a = np.asarray(frame["density"]).ravel()
+    keep = a > 0
+    return a[keep] / a[keep].sum(), centres[keep]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--grid", type=int, default=64)
+    ap.add_argument("--time-steps", type=int, default=32)
+    ap.add_argument("--frames", type=int, default=9, help="frames per horizon: the model simulate integrates "
+                    "(v between frames is linear in t)")
+    ap.add_argument("--counts", default="500,4000")
+    args = ap.parse_args()
+    print(f"machine: {machine()}")
+    n = args.grid
+    axis = np.linspace(-3.0, 3.0, n + 1)
+    c = 0.5 * (axis[1:] + axis[:-1])
+    centres = np.stack(np.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2)
+    rows = []
+    with served(workers=2, DENSITRACK_MAX_BODY_BYTES=64 * 2**20, DENSITRACK_JOB_TIME_LIMIT=3600) as url, \
+            httpx.Client(base_url=url, timeout=3600) as client:
+        for count in [int(k) for k in args.counts.split(",")]:
+            snaps = duffing_observations(client, count, seed=0, times=TIMES)
+            fresh = duffing_observations(client, count, seed=1, times=TIMES)
+            request = {
+                "observations": [{"time": s["time"], "density": {"kind": "samples", "points": s["points"],
+                                                                 "density": s["density"]}} for s in snaps],
+                "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [n, n]},
+                "time_steps": args.time_steps, "frames_per_horizon": args.frames,
+            }
+            t0 = time.perf_counter()
+            job = client.post("/v1/jobs", json={"kind": "identify", "request": request}).json()["id"]
+            while (state := client.get(f"/v1/jobs/{job}?wait=30").json()["state"]) in ("queued", "running"):
+                pass
+            if state != "succeeded":
+                raise RuntimeError(f"identify job {state}")
+            wall = time.perf_counter() - t0
+            horizons = client.get(f"/v1/jobs/{job}/result").json()["horizons"]
+            for j, h in enumerate(horizons):
+                sim = client.post("/v1/models/simulate", json={"model_job": job, "points": snaps[j]["points"],
+                                                               "t0": TIMES[j], "times": [TIMES[j + 1]]}).json()
+                target = np.asarray(snaps[j + 1]["points"])
+                pushed = empirical(np.asarray(sim["times"][0]["points"]), target)
+                floor = empirical(np.asarray(fresh[j + 1]["points"]), target)
+                (a, x), (b, y) = gridded(h["frames"][0], centres), gridded(h["frames"][-1], centres)
+                lp = float(ot.emd2(a, b, ot.dist(x, y), numItermax=10**8))
+                w2 = h["squared_distance"]
+                rows.append([count, f"{n}²×{args.time_steps}", args.frames, f"[t{j + 1}, t{j + 2}]", f"{w2:.5f}", f"{lp:.5f}",
+                             f"{100 * (w2 / lp - 1):+.1f} %", f"{pushed / w2:.2f}", f"{floor / w2:.2f}",
+                             h["convergence"]["iterations"]])
+                print(" | ".join(map(str, rows[-1])), flush=True)
+            print(f"{count} samples: identify {wall:.1f} s with 2 workers", flush=True)
+    print()
+    print(table(["samples", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP",
+                 "pushed / W²", "fresh draw / W²", "iterations"], rows))
+
+
+if __name__ == "__main__":
+    main()
