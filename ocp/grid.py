@@ -103,24 +103,49 @@ def kernel_on_grid(points: np.ndarray, masses: np.ndarray, grid: Grid, bandwidth
     return GridDensity.normalised(grid, _check_mass(values, "the kernel density estimate"))
 
 
+SUPPORT_EDGE_FACTOR = 3.0
+"""In 2-D and 3-D, interpolation of PDF values spans only the Delaunay simplices whose longest
+edge is at most this many times the median one: the samples' support, not their convex hull.
+(For uniform points in a square 1–2 % of the triangles are longer, slivers along the hull.)"""
+
+
 def scattered_pdf_on_grid(points: np.ndarray, pdf: np.ndarray, grid: Grid) -> GridDensity:
     """Coloured scattered data (points with PDF values) interpolated onto the cell centres,
     as the paper does: piecewise linear on the Delaunay triangulation of the points (in 1-D
-    linear between sorted points), 0 outside their convex hull, then renormalised."""
-    from scipy.interpolate import LinearNDInterpolator
+    linear between sorted points, 0 outside them), then renormalised.
 
+    In 2-D and 3-D the interpolant is 0 outside the samples' support: outside the convex hull,
+    and in every simplex with an edge longer than ``SUPPORT_EDGE_FACTOR`` × the median longest
+    edge. A simplex that long bridges a gap the samples leave empty — between the arms of a
+    density the flow has drawn into a curved filament (the Duffing data at later times) — and
+    linear interpolation across it would put mass where there is none (measured on the late
+    Duffing horizons, 4000 samples at 64²: the exact LP between the gridded observations 14–112 %
+    above the samples' own W², and a model that took the samples no closer to the next
+    observation than they started). In 1-D the gaps between sorted uniform points are
+    exponentially distributed (12 % of them exceed 3× the median), so no such rule is applied
+    there."""
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import Delaunay, QhullError
+
+    centres = grid.centres
     if grid.dim == 1:
         order = np.argsort(points[:, 0])
-        values = np.interp(grid.axes()[0], points[order, 0], pdf[order], left=0.0, right=0.0)
+        x, y = points[order, 0], pdf[order]
+        values = np.interp(centres[:, 0], x, y, left=0.0, right=0.0)
     else:
         if len(points) < grid.dim + 1:
             raise DomainError(f"interpolating PDF values in {grid.dim}-D needs at least {grid.dim + 1} points")
         try:
-            interp = LinearNDInterpolator(points, pdf, fill_value=0.0)
-        except Exception as exc:  # scipy's Qhull error for degenerate (e.g. collinear) points
+            tri = Delaunay(points)
+        except (QhullError, ValueError) as exc:  # degenerate (e.g. collinear) points
             raise DomainError(f"the points cannot be triangulated: {str(exc).splitlines()[0]}") from None
-        values = interp(grid.centres).reshape(grid.shape)
-    values = np.maximum(values, 0.0)
+        corners = points[tri.simplices]  # (simplices, d + 1, d)
+        longest = np.max(np.linalg.norm(corners[:, :, None, :] - corners[:, None, :, :], axis=-1), axis=(1, 2))
+        inside = longest <= SUPPORT_EDGE_FACTOR * np.median(longest)
+        simplex = tri.find_simplex(centres)
+        values = LinearNDInterpolator(tri, pdf, fill_value=0.0)(centres)
+        values[(simplex < 0) | ~inside[simplex]] = 0.0
+    values = np.maximum(values, 0.0).reshape(grid.shape)
     return GridDensity.normalised(grid, _check_mass(values, "the interpolated PDF"))
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import ot
 
 from ocp import gaussian as og
-from ocp.grid import Grid, samples_on_grid
+from ocp.grid import SUPPORT_EDGE_FACTOR, Grid, samples_on_grid, scattered_pdf_on_grid
 
 from .factories import gaussian_json, rng
 
@@ -58,12 +58,40 @@ def test_samples_are_binned_and_pdf_values_interpolated(client):
     hist, *_ = np.histogram2d(points[:, 0], points[:, 1], bins=24, range=[[-2, 2], [-2, 2]], weights=weights)
     np.testing.assert_allclose(binned, hist / (hist.sum() * grid.cell_volume), rtol=1e-12)
     np.testing.assert_allclose(out["frames"][0]["density"], binned, rtol=1e-9, atol=1e-12)
-    # independent interpolation: scipy's griddata (linear on the Delaunay triangulation)
+    # independent interpolation: scipy's griddata (linear on the Delaunay triangulation), 0 in
+    # the simplices whose longest edge is over SUPPORT_EDGE_FACTOR × the median one
     from scipy.interpolate import griddata
+    from scipy.spatial import Delaunay
 
-    values = griddata(scattered, pdf, grid.centres, method="linear", fill_value=0.0).reshape(grid.shape)
+    values = griddata(scattered, pdf, grid.centres, method="linear", fill_value=0.0)
+    tri = Delaunay(scattered)
+    longest = np.array([max(np.linalg.norm(scattered[i] - scattered[j]) for i in s for j in s) for s in tri.simplices])
+    dropped = np.flatnonzero(longest > SUPPORT_EDGE_FACTOR * np.median(longest))
+    values[np.isin(tri.find_simplex(grid.centres), dropped)] = 0.0
+    values = values.reshape(grid.shape)
     np.testing.assert_allclose(out["frames"][1]["density"], values / (values.sum() * grid.cell_volume),
                                rtol=1e-9, atol=1e-12)
+
+
+def test_pdf_values_are_interpolated_on_the_samples_support_not_their_hull():
+    """A ring of samples with its true PDF (uniform on the annulus 0.7 ≤ |x| ≤ 1): the hole gets
+    no mass — the plain interpolation over the convex hull gives it some — and the gridded
+    density is the true one away from the edges."""
+    r = rng(3)
+    grid = Grid((-1.2, -1.2), (1.2, 1.2), (48, 48))
+    radius, angle = np.sqrt(r.uniform(0.49, 1.0, 4000)), r.uniform(0, 2 * np.pi, 4000)
+    points = np.c_[radius * np.cos(angle), radius * np.sin(angle)]
+    truth = 1 / (np.pi * (1 - 0.49))
+    pdf = np.full(len(points), truth)
+    values = scattered_pdf_on_grid(points, pdf, grid).values.ravel()
+    dist = np.linalg.norm(grid.centres, axis=1)
+    assert np.all(values[dist < 0.6] == 0.0)  # the hole
+    interior = (dist > 0.75) & (dist < 0.95)
+    np.testing.assert_allclose(values[interior], truth, rtol=0.1)
+    from scipy.interpolate import griddata
+
+    hull = griddata(points, pdf, grid.centres, method="linear", fill_value=0.0)
+    assert hull[dist < 0.6].min() > 0
 
 
 def test_ipopt_1d_geodesic_is_exact(client):
