@@ -1,6 +1,7 @@
 """Problem 1.2 on the paper's Duffing data: how well the identified model does, per horizon.
 
     python bench/identify_accuracy.py [--grid 64] [--time-steps 32] [--frames 9] [--counts 500,4000]
+                                  [--rasterise auto|interpolate|bin|kernel]
 
 One table from one run, for each sample count: the Duffing observations (``count`` samples of
 U([−2, 2]²), PDF values by Liouville, t_j = j/2, j = 1 … 10, seed 0) from
@@ -59,6 +60,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=9, help="frames per horizon: the model simulate integrates "
                     "(v between frames is linear in t)")
     ap.add_argument("--counts", default="500,4000")
+    ap.add_argument("--rasterise", default="auto", help="how identify puts the samples on the grid")
     args = ap.parse_args()
     print(f"machine: {machine()}")
     n = args.grid
@@ -76,6 +78,7 @@ def main() -> None:
                                                                  "density": s["density"]}} for s in snaps],
                 "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [n, n]},
                 "time_steps": args.time_steps, "frames_per_horizon": args.frames,
+                "rasterise": args.rasterise,
             }
             t0 = time.perf_counter()
             job = client.post("/v1/jobs", json={"kind": "identify", "request": request}).json()["id"]
@@ -94,13 +97,13 @@ def main() -> None:
                 (a, x), (b, y) = gridded(h["frames"][0], centres), gridded(h["frames"][-1], centres)
                 lp = float(ot.emd2(a, b, ot.dist(x, y), numItermax=10**8))
                 w2 = h["squared_distance"]
-                rows.append([count, f"{n}²×{args.time_steps}", args.frames, f"[t{j + 1}, t{j + 2}]", f"{w2:.5f}", f"{lp:.5f}",
+                rows.append([count, args.rasterise, f"{n}²×{args.time_steps}", args.frames, f"[t{j + 1}, t{j + 2}]", f"{w2:.5f}", f"{lp:.5f}",
                              f"{100 * (w2 / lp - 1):+.1f} %", f"{pushed / w2:.2f}", f"{floor / w2:.2f}",
                              h["convergence"]["iterations"]])
                 print(" | ".join(map(str, rows[-1])), flush=True)
             print(f"{count} samples: identify {wall:.1f} s with 2 workers", flush=True)
     print()
-    print(table(["samples", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP",
+    print(table(["samples", "rasterise", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP",
                  "pushed / W²", "fresh draw / W²", "iterations"], rows))
 
 
