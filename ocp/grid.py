@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -140,7 +141,9 @@ def scattered_pdf_on_grid(points: np.ndarray, pdf: np.ndarray, grid: Grid) -> Gr
         except (QhullError, ValueError) as exc:  # degenerate (e.g. collinear) points
             raise DomainError(f"the points cannot be triangulated: {str(exc).splitlines()[0]}") from None
         corners = points[tri.simplices]  # (simplices, d + 1, d)
-        longest = np.max(np.linalg.norm(corners[:, :, None, :] - corners[:, None, :, :], axis=-1), axis=(1, 2))
+        longest = np.zeros(len(corners))
+        for i, j in itertools.combinations(range(grid.dim + 1), 2):
+            np.maximum(longest, np.linalg.norm(corners[:, i] - corners[:, j], axis=1), out=longest)
         inside = longest <= SUPPORT_EDGE_FACTOR * np.median(longest)
         simplex = tri.find_simplex(centres)
         values = LinearNDInterpolator(tri, pdf, fill_value=0.0)(centres)
