@@ -118,7 +118,9 @@ class SamplesDensity(_Model):
 
     def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
         """``interpolate`` (the default with ``density`` PDF values): linear interpolation of
-        the values onto the cell centres, 0 outside the points' convex hull. ``bin`` (the
+        the values onto the cell centres, 0 outside the points' support (their convex hull
+        less, in 2-D and 3-D, the Delaunay simplices over 3× the median size; see
+        :func:`ocp.grid.scattered_pdf_on_grid`). ``bin`` (the
         default otherwise): each point's mass into its cell (points outside the box are
         refused). ``kernel``: a Gaussian kernel density estimate of the weighted points."""
         points = as_array(self.points)

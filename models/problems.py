@@ -381,8 +381,9 @@ def initial_samples(init, count: Optional[int], seed: int) -> tuple[np.ndarray, 
 
 class RasterMethod(str, Enum):
     """How samples are put on the grid: ``auto`` (interpolate PDF values when the samples have
-    them, else bin), ``interpolate`` (linear interpolation of the PDF values, as the paper),
-    ``bin`` (each point's mass into its cell), ``kernel`` (Gaussian kernel density estimate)."""
+    them, else bin), ``interpolate`` (linear interpolation of the PDF values on the samples'
+    support, as the paper), ``bin`` (each point's mass into its cell), ``kernel`` (Gaussian
+    kernel density estimate)."""
 
     auto = "auto"
     interpolate = "interpolate"
