@@ -58,30 +58,41 @@ def stalls(seconds: float = 5.0, threshold: float = 0.005) -> tuple[int, float]:
     return count, longest * 1e3
 
 
-@contextmanager
-def served(workers: int = 2, **env):
-    """``densitrack serve`` in a subprocess on a free port; yields the base URL."""
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    exe = Path(sys.executable).with_name("densitrack")
-    full_env = {**os.environ, "DENSITRACK_PORT": str(port), "DENSITRACK_WORKERS": str(workers),
-                "DENSITRACK_LOG_LEVEL": "warning", **{k: str(v) for k, v in env.items()}}
-    proc = subprocess.Popen([str(exe), "serve"], env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
+        return s.getsockname()[1]
+
+
+@contextmanager
+def running(argv: list[str], ready_url: str, env: dict | None = None, cwd: Path | None = None):
+    """``argv`` in a subprocess until the context ends, once ``ready_url`` answers 200."""
+    proc = subprocess.Popen(argv, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     try:
         for _ in range(300):
             try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                if httpx.get(ready_url, timeout=2).status_code == 200:
                     break
             except httpx.HTTPError:
                 time.sleep(0.1)
         else:
-            raise RuntimeError("server did not become ready")
-        yield url
+            raise RuntimeError(f"{argv[0]} did not become ready at {ready_url}")
+        yield
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+@contextmanager
+def served(workers: int = 2, **env):
+    """``densitrack serve`` in a subprocess on a free port; yields the base URL."""
+    port = free_port()
+    exe = Path(sys.executable).with_name("densitrack")
+    full_env = {**os.environ, "DENSITRACK_PORT": str(port), "DENSITRACK_WORKERS": str(workers),
+                "DENSITRACK_LOG_LEVEL": "warning", **{k: str(v) for k, v in env.items()}}
+    url = f"http://127.0.0.1:{port}"
+    with running([str(exe), "serve"], f"{url}/readyz", env=full_env):
+        yield url
 
 
 async def _load(url: str, method: str, path: str, body, total: int, concurrency: int):

@@ -26,8 +26,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import socket
-import subprocess
 import sys
 import time
 from contextlib import contextmanager
@@ -37,7 +35,7 @@ from urllib.parse import urlsplit
 import httpx
 import numpy as np
 
-from _harness import machine, served, stalls, table
+from _harness import free_port, machine, running, served, stalls, table
 
 W2 = {
     "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.2], [0.2, 1.0]]},
@@ -113,27 +111,12 @@ def row(latencies: list[list[float]], statuses: dict) -> list:
 @contextmanager
 def floor_server():
     """``_floor.py``'s app under uvicorn with densitrack's server options; yields its URL."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     code = (f"import uvicorn; uvicorn.run('_floor:app', host='127.0.0.1', port={port}, "
             "log_level='warning', proxy_headers=True)")
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).parent,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(100):
-            try:
-                if httpx.get(url, timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        else:
-            raise RuntimeError("floor server did not start")
+    with running([sys.executable, "-c", code], url, cwd=Path(__file__).parent):
         yield url
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
 
 
 def main() -> None:
