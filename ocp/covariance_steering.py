@@ -51,6 +51,9 @@ Terminal = Literal["exact", "bounded"]
 IPOPT_TOLERANCE = 1e-10
 #: A relative duality gap at most this certifies the IPOPT solution as the global optimum.
 CERTIFICATE_TOLERANCE = 1e-7
+#: The terminal constraint, met to this relative to max(1, max|Σ_f|), makes a point feasible:
+#: the duality gap certifies only feasible points (weak duality bounds feasible costs only).
+TERMINAL_TOLERANCE = 1e-8
 
 
 @dataclass(frozen=True)
@@ -523,14 +526,21 @@ def _dual_ascent(
     return Lam, np.stack(state.gains), iterations
 
 
+def terminal_violation(problem: CovarianceSteeringProblem, final_cov: np.ndarray, terminal: Terminal | None = None) -> float:
+    """How far Σ_N misses the terminal constraint, relative to max(1, max|Σ_f|): the largest
+    entry of |Σ_N − Σ_f| (exact), the most negative eigenvalue of Σ_f − Σ_N (bounded)."""
+    terminal = problem.terminal if terminal is None else terminal
+    gap = problem.target_cov - final_cov
+    miss = -float(np.linalg.eigvalsh(0.5 * (gap + gap.T)).min()) if terminal == "bounded" else float(np.abs(gap).max())
+    return max(miss, 0.0) / max(1.0, float(np.abs(problem.target_cov).max()))
+
+
 def _dual_pass(problem: CovarianceSteeringProblem, terminal: Terminal = "exact"):
     """Either terminal by :func:`_dual_ascent`, shaped like a :func:`_solve_nlp` pass."""
     t0 = time.perf_counter()
     Lam, gains, iterations = _dual_ascent(problem, bounded=terminal == "bounded")
     seconds = time.perf_counter() - t0
-    gap = problem.target_cov - propagate_covariances(problem, gains)[-1]
-    tol = 1e-9 * max(1.0, float(np.abs(problem.target_cov).max()))
-    success = bool(np.linalg.eigvalsh(gap).min() >= -tol if terminal == "bounded" else np.abs(gap).max() <= tol)
+    success = terminal_violation(problem, propagate_covariances(problem, gains)[-1], terminal) <= 1e-9
     status = "Dual_Newton_Converged" if success else "Dual_Newton_Stalled"
     return gains, {"return_status": status, "success": success, "iter_count": iterations}, Lam, seconds, 0.0, True
 
@@ -592,7 +602,10 @@ def solve_covariance(
         if stats2.get("success") and cost2 < cost:
             gains, stats, cost, gap = gains2, stats2, cost2, gap2
             covs = propagate_covariances(problem, gains)
-    certified = gap is not None and gap <= CERTIFICATE_TOLERANCE
+    # a point that misses the terminal constraint (IPOPT stopped early, say) is not certified
+    # whatever its gap: its cost may lie below the optimum
+    feasible = terminal_violation(problem, covs[-1]) <= TERMINAL_TOLERANCE
+    certified = feasible and gap is not None and gap <= CERTIFICATE_TOLERANCE
     return CovarianceSolution(
         gains=gains,
         covariances=covs,

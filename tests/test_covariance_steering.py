@@ -73,6 +73,18 @@ def test_bounded_target_active_in_some_directions_only_matches_the_sdp(method):
     assert sol.passes == (2 if method == "ipopt" else 1)  # ipopt: exact pass, then the slack NLP
 
 
+@pytest.mark.parametrize("terminal", ["exact", "bounded"])
+def test_a_solve_stopped_early_is_not_certified(terminal):
+    """IPOPT stopped by its wall-time limit returns a point that misses Σ_f; without feedback
+    it costs nothing and its multiplier is 0, so its "gap" is 0 — weak duality bounds feasible
+    costs only, and such a point must not be reported as a certified optimum."""
+    problem = chain_problem(1, 10, terminal, seed=5)
+    sol = solve_covariance(problem, time_limit=1e-9)
+    assert not sol.success, sol.status
+    assert np.abs(sol.covariances[-1] - problem.target_cov).max() > 1e-3
+    assert not sol.certified
+
+
 @pytest.mark.parametrize("method", ["ipopt", "dual"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_random_stable_systems_match_the_sdp(seed, method):
