@@ -29,7 +29,8 @@ written against :math:`\Sigma_f` itself, and the bounded terminal through a PSD 
 :math:`\Sigma_f - \Sigma_N = S S^\top`. (A formulation with free symmetric :math:`\Sigma_k`
 lets IPOPT wander to indefinite iterates and negative costs.) The NLP is built once per
 structure — (n, m, p, N, terminal, state cost) — with all data as parameters, and cached
-per process.
+per process; the time limit is per call (:mod:`ocp.ipopt_watch`) and bounds the solves of
+one call together.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ import osqp
 import scipy.sparse as sp
 
 from .errors import DomainError
+from .ipopt_watch import SILENT, TIME_LIMIT_STATUS, IterationWatch
 
 Terminal = Literal["exact", "bounded"]
 
@@ -251,11 +253,12 @@ def _tril_np(M: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class _Built:
     solver: ca.Function
+    watch: IterationWatch  # its deadline is the per-call time limit
     build_seconds: float
 
 
 @lru_cache(maxsize=32)
-def _build(n: int, m: int, p: int, N: int, terminal: Terminal, state_cost: bool, time_limit: float) -> _Built:
+def _build(n: int, m: int, p: int, N: int, terminal: Terminal, state_cost: bool) -> _Built:
     """The NLP for one structure, data as parameters.
 
     Decision vector per step k: ``W_k`` (m×n) and, for k < N−1, the lower triangle of
@@ -295,17 +298,16 @@ def _build(n: int, m: int, p: int, N: int, terminal: Terminal, state_cost: bool,
             g.append(_tril_entries(reached + S_ @ S_.T - Sf, n))
     params += [_tril_entries(L0, n), target, ca.vec(rc), ca.vec(qc)]
     x, gg, pp = ca.vertcat(*z), ca.vertcat(*g), ca.vertcat(*params)
+    watch = IterationWatch("covariance_steering_watch", x.numel(), gg.numel(), pp.numel())
     opts = {
-        "print_time": False,
-        "ipopt.print_level": 0,
-        "ipopt.sb": "yes",
+        **SILENT,
+        "iteration_callback": watch,
         "ipopt.tol": IPOPT_TOLERANCE,
         "ipopt.constr_viol_tol": 1e-12,
         "ipopt.max_iter": 500,
-        "ipopt.max_wall_time": float(time_limit),
     }
     solver = ca.nlpsol("covariance_steering", "ipopt", {"x": x, "p": pp, "f": cost, "g": gg}, opts)
-    return _Built(solver, time.perf_counter() - t0)
+    return _Built(solver, watch, time.perf_counter() - t0)
 
 
 @dataclass(frozen=True)
@@ -364,10 +366,11 @@ def _initial_guess(problem: CovarianceSteeringProblem, terminal: Terminal, gains
 
 
 def _solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limit: float, start_gains=None):
+    """One IPOPT solve, stopped after ``time_limit`` seconds (the build, if any, apart)."""
     N, n, m, p = problem.steps, problem.n, problem.m, problem.p
     t = _tril_count(n)
     cached = _build.cache_info().currsize
-    built = _build(n, m, p, N, terminal, problem.state_weight is not None, float(time_limit))
+    built = _build(n, m, p, N, terminal, problem.state_weight is not None)
     was_cached = _build.cache_info().currsize == cached
     L0 = np.linalg.cholesky(problem.initial_cov)
     rc = np.linalg.cholesky(problem.R).T  # R = rcᵀ rc
@@ -382,9 +385,15 @@ def _solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limi
     )
     x0 = _initial_guess(problem, terminal, start_gains)
     t0 = time.perf_counter()
-    sol = built.solver(x0=x0, p=params, lbg=0, ubg=0)
+    built.watch.start(time_limit)
+    try:
+        sol = built.solver(x0=x0, p=params, lbg=0, ubg=0)
+    finally:
+        timed_out = built.watch.finish()
     seconds = time.perf_counter() - t0
-    stats = built.solver.stats()
+    stats = dict(built.solver.stats())
+    if timed_out:
+        stats.update(return_status=TIME_LIMIT_STATUS, success=False)
     z = np.asarray(sol["x"]).ravel()
     Ls, Ws, offset = [L0], [], 0  # unpack W_k and L_k, recover K_k = W_k L_k⁻¹
     for k in range(N):
@@ -569,12 +578,17 @@ def solve_covariance(
     """
     exact_feasible = problem.last_step_slack() > 0
     passes = []
+
+    def remaining() -> float:
+        """The time limit bounds the solves together (builds apart)."""
+        return time_limit - sum(p_[1] for p_ in passes)
+
     if method == "dual" and problem.terminal == "bounded":
         gains, stats, Lam, seconds, build, cached = _dual_pass(problem, "bounded")
         passes.append((stats, seconds, build, cached))
         accept = bool(stats.get("success"))
     elif problem.terminal == "exact" or exact_feasible:
-        first = _dual_pass(problem) if method == "dual" else _solve_nlp(problem, "exact", time_limit)
+        first = _dual_pass(problem) if method == "dual" else _solve_nlp(problem, "exact", remaining())
         gains, stats, Lam, seconds, build, cached = first
         passes.append((stats, seconds, build, cached))
         scale = max(1.0, float(np.abs(Lam).max()))
@@ -584,7 +598,7 @@ def solve_covariance(
     else:
         accept = False
     if not accept:
-        gains, stats, Lam, seconds, build, cached = _solve_nlp(problem, "bounded", time_limit)
+        gains, stats, Lam, seconds, build, cached = _solve_nlp(problem, "bounded", remaining())
         passes.append((stats, seconds, build, cached))
     covs = propagate_covariances(problem, gains)
     cost = _cost(problem, gains, covs)
@@ -595,7 +609,7 @@ def solve_covariance(
         t0 = time.perf_counter()
         start = _dual_ascent(problem)[1]
         dual_seconds = time.perf_counter() - t0
-        gains2, stats2, Lam2, seconds2, build2, cached2 = _solve_nlp(problem, "exact", time_limit, start)
+        gains2, stats2, Lam2, seconds2, build2, cached2 = _solve_nlp(problem, "exact", remaining(), start)
         passes.append((stats2, seconds2 + dual_seconds, build2, cached2))
         cost2 = _cost(problem, gains2)
         gap2 = duality_gap(problem, cost2, Lam2)

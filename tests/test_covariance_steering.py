@@ -83,6 +83,20 @@ def test_a_solve_stopped_early_is_not_certified(terminal):
     assert not sol.success, sol.status
     assert np.abs(sol.covariances[-1] - problem.target_cov).max() > 1e-3
     assert not sol.certified
+    assert sol.status == "Maximum_WallTime_Exceeded"
+
+
+def test_the_time_limit_is_a_per_call_value_not_part_of_the_built_solver():
+    """IPOPT's options are fixed at build time: were the limit one of them, every distinct
+    limit (a job's own) would build the NLP again."""
+    problem = chain_problem(1, 9, "exact", seed=3)
+    first = solve_covariance(problem, time_limit=30.0)
+    assert first.success and first.certified
+    for limit in (31.0, 1e-9, 45.5):
+        again = solve_covariance(problem, time_limit=limit)
+        assert again.cached and again.build_seconds == 0
+        assert again.success == (limit > 1)  # the tiny limit still stops the solve
+    np.testing.assert_allclose(again.gains, first.gains, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("method", ["ipopt", "dual"])

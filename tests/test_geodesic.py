@@ -258,6 +258,22 @@ def test_iteration_limit_returns_the_last_iterate_unconverged():
     assert not result.converged and np.isfinite(result.squared_distance)
 
 
+def test_ipopt_time_limit_is_per_call_and_reported():
+    """The cached IPOPT instance does not carry the time limit (a distinct limit would
+    build it again); a solve stopped by it says so."""
+    from ocp.geodesic.ipopt import _solver
+
+    problem = _problem("translate", 8, 4)
+    full = IpoptSolver(time_limit=60.0)(problem)
+    builds = _solver.cache_info().currsize
+    stopped = IpoptSolver(time_limit=1e-9)(problem)
+    assert _solver.cache_info().currsize == builds
+    assert not stopped.converged and stopped.status == "Maximum_WallTime_Exceeded"
+    again = IpoptSolver(time_limit=30.0)(problem)
+    assert again.converged and _solver.cache_info().currsize == builds
+    np.testing.assert_allclose(again.squared_distance, full.squared_distance, rtol=1e-10)
+
+
 def test_progress_is_reported():
     seen = []
     ProximalSolver()(_problem("translate", 16, 8), progress=seen.append)

@@ -7,7 +7,8 @@ written with the sparse operators of :class:`.staggered.Staggered` (sparse DM), 
 f ≥ 0 on the faces (so every centred density, a denominator, is ≥ 0; the proximal
 solver only needs the centred values ≥ 0 — on the cases tested the two optima agree to
 1e-5). The NLP and its IPOPT instance are built once per (grid shape, spacing, T,
-options) and cached in the process; the end densities are parameters. It is the exact
+tolerance, iteration limit) and cached in the process; the end densities are parameters
+and the time limit is per call (:mod:`ocp.ipopt_watch`). It is the exact
 optimum of the discretisation the proximal solver approximates: the reference for small
 grids and 1-D.
 """
@@ -22,15 +23,13 @@ import casadi as ca
 import numpy as np
 
 from ..errors import SolverFailure
+from ..ipopt_watch import SILENT, TIME_LIMIT_STATUS, IterationWatch
 from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
 from .staggered import Staggered, StaggeredSolution
 
 DENOMINATOR_SHIFT = 1e-12
 """|m̄|²/(f̄ + 1e-12) in normalised units (mean density 1): keeps the energy and its
 derivatives finite where the density vanishes (there the optimal m̄ is 0 as well)."""
-
-SILENT = {"print_time": 0, "ipopt.print_level": 0, "ipopt.sb": "yes"}
-
 
 def _dm(a) -> ca.DM:
     a = a.tocsc()
@@ -59,49 +58,10 @@ def _nlp(shape: tuple[int, ...], time_steps: int, spacing: tuple[float, ...]):
     return {"x": x, "p": p, "f": energy, "g": div * disc.ds}, nf, nm
 
 
-class _Relay(ca.Callback):
-    """IPOPT's iteration callback, forwarding (iteration, max |continuity|, energy) to
-    whatever ``target`` is set for the current solve (the solver object is cached)."""
-
-    def __init__(self, nx: int, ng: int, np_: int):
-        ca.Callback.__init__(self)
-        self._n = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "lam_p": np_}
-        self.target = None
-        #: an exception the target raised (a cancellation, say), re-raised after the solve
-        self.raised: BaseException | None = None
-        self.construct("bb_progress", {"enable_fd": False})
-
-    def get_n_in(self):
-        return ca.nlpsol_n_out()
-
-    def get_n_out(self):
-        return 1
-
-    def get_name_in(self, i):
-        return ca.nlpsol_out(i)
-
-    def get_name_out(self, i):
-        return "ret"
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self._n.get(ca.nlpsol_out(i), 1))
-
-    def eval(self, arg):
-        """Returns 1 (IPOPT stops: "user requested stop") once the target has raised."""
-        if self.target is not None and self.raised is None:
-            names = ca.nlpsol_out()
-            g = np.asarray(arg[names.index("g")]).ravel()
-            try:
-                self.target(float(arg[names.index("f")]), float(np.abs(g).max()) if g.size else 0.0)
-            except BaseException as exc:  # noqa: BLE001 - carried over CasADi's C++ frames
-                self.raised = exc
-        return [0 if self.raised is None else 1]
-
-
 @lru_cache(maxsize=8)
-def _solver(shape, time_steps, spacing, tolerance, max_iterations, time_limit):
+def _solver(shape, time_steps, spacing, tolerance, max_iterations):
     nlp, nf, nm = _nlp(shape, time_steps, spacing)
-    relay = _Relay(nf + nm, nlp["g"].numel(), nlp["p"].numel())
+    relay = IterationWatch("bb_progress", nf + nm, nlp["g"].numel(), nlp["p"].numel())
     opts = dict(SILENT)
     opts.update({
         "expand": True,
@@ -111,7 +71,6 @@ def _solver(shape, time_steps, spacing, tolerance, max_iterations, time_limit):
         "ipopt.compl_inf_tol": tolerance,
         "ipopt.constr_viol_tol": min(tolerance, 1e-9),
         "ipopt.max_iter": max_iterations,
-        "ipopt.max_wall_time": time_limit,
         "ipopt.bound_relax_factor": 0.0,  # f ≥ 0 exactly: f̄ is a denominator
     })
     return ca.nlpsol("benamou_brenier", "ipopt", nlp, opts), relay, nf, nm
@@ -136,7 +95,7 @@ class IpoptSolver:
         start = time.perf_counter()
         disc = Staggered.of(problem)
         solver, relay, nf, nm = _solver(disc.shape, disc.time_steps, disc.spacing, float(self.tolerance),
-                                        int(self.max_iterations), float(self.time_limit))
+                                        int(self.max_iterations))
         build_seconds = time.perf_counter() - start
         history: list[Progress] = []
 
@@ -148,7 +107,7 @@ class IpoptSolver:
 
         f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
         U0 = disc.linear_path(f0, f1)
-        relay.target, relay.raised = report, None
+        relay.start(self.time_limit, report)
         try:
             sol = solver(
                 x0=np.r_[U0[0][1:-1].ravel(), np.zeros(nm)],
@@ -156,12 +115,10 @@ class IpoptSolver:
                 lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)], ubx=np.inf, lbg=0.0, ubg=0.0,
             )
         finally:
-            relay.target, raised, relay.raised = None, relay.raised, None
-        if raised is not None:
-            raise raised
+            timed_out = relay.finish()
         stats = solver.stats()
         x = np.asarray(sol["x"]).ravel()
-        status = stats.get("return_status", "unknown")
+        status = TIME_LIMIT_STATUS if timed_out else stats.get("return_status", "unknown")
         if not np.all(np.isfinite(x)):
             raise SolverFailure(f"IPOPT ended with {status} and no usable iterate")
         U = _unpack(disc, x, nf, f0, f1)
