@@ -18,7 +18,11 @@ both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half the L1 error of the fr
 Accuracy: W₂² converges first; the frames follow. With the default tolerance 3e-4, W₂²
 is within 0.2 % of the discretisation's optimum while the intermediate densities are a
 few per cent off in L1 (4–5 % for a pair of Gaussians at 48²–64²); tolerance 1e-5 brings
-that below 1 %.
+that below 1 %. Where mass moves by about a cell (the late Duffing horizons) W₂² creeps
+for thousands of iterations and the default stops 2–3 % above the optimum (measured at
+32²×16: 0.009564 against 0.009294 at tolerance 1e-5). γ = 2 is the fastest step on the
+benchmark cases; on such sub-cell problems γ = 20–80 is 3–8× faster, but no rule tried
+(γ ∝ the density scale, residual balancing) was faster on both.
 
 Convergence: every ``check_every`` iterations, the relative distance between z (which
 satisfies the continuity equation exactly) and prox_γG₂(2 z − w) (which satisfies
