@@ -102,7 +102,10 @@ class SamplesDensity(_Model):
                 continue
             if len(values) != len(self.points):
                 raise ValueError(f"{name}: {len(values)} values for {len(self.points)} points")
-            total = math.fsum(values)
+            try:
+                total = math.fsum(values)
+            except OverflowError:  # fsum raises, rather than returning inf, when a partial sum overflows
+                total = math.inf
             if not total > 0:
                 raise ValueError(f"{name}: all values are zero; at least one must be positive")
             if not math.isfinite(total):

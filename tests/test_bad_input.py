@@ -58,6 +58,8 @@ CASES = [
     ("empty-point", "/v1/wasserstein", w({"kind": "samples", "points": [[]]}, S2), 422, ["points"]),
     ("ragged-points", "/v1/wasserstein", w({"kind": "samples", "points": [[0.0, 1.0], [1.0]]}, S2), 422, ["row 1"]),
     ("negative-weight", "/v1/wasserstein", w({**S2, "weights": [1.0, -0.5]}, S2), 422, ["greater than or equal to 0"]),
+    # each finite, their sum not (math.fsum raises OverflowError on it: was a 500, found by schemathesis)
+    ("weights-overflow-sum", "/v1/wasserstein", w({**S2, "weights": [1.6e308, 1.2e308]}, S2), 422, ["infinity"]),
     ("zero-weights", "/v1/wasserstein", w({**S2, "weights": [0.0, 0.0]}, S2), 422, ["all values are zero"]),
     ("weights-length", "/v1/wasserstein", w({**S2, "weights": [1.0]}, S2), 422, ["1 values for 2 points"]),
     ("negative-density", "/v1/wasserstein", w({**S2, "density": [1.0, -1.0]}, S2), 422, ["density"]),
