@@ -18,6 +18,13 @@ horizon [t_j, t_{j+1}]:
   this far away. (The pushed samples can come closer only where the transport map follows
   the true flow particle by particle; the Duffing flow rotates, an optimal map does not.)
 
+With ``--subcell``, a second reference for the gridded pair: the same LP with each cell's mass
+spread evenly over k² points inside it, for k = 2 and 3, extrapolated in 1/k² (the error of
+k² sub-points falls as 1/k² here: on [t7, t8] at 500 samples k = 2, 3, 4, 6 gave 0.006265,
+0.005845, 0.005706, 0.005611, and the k = 2, 3 extrapolation 0.005509) — the W² of the two
+gridded observations as piecewise-constant densities, which the cell-centre LP overestimates
+where mass moves by less than a cell.
+
 Empirical W² are exact LPs on uniform weights.
 """
 
@@ -46,6 +53,19 @@ def empirical(p: np.ndarray, q: np.ndarray) -> float:
     return float(ot.emd2(u, v, ot.dist(p, q), numItermax=10**8))
 
 
+def subcell_lp(a: np.ndarray, x: np.ndarray, b: np.ndarray, y: np.ndarray, spacing: float) -> float:
+    """The LP between (weights, cell centres) pairs with every cell as k² equal points,
+    k = 2 and 3, extrapolated in 1/k² to the piecewise-constant densities' W²."""
+    values = []
+    for k in (2, 3):
+        offsets = ((np.arange(k) + 0.5) / k - 0.5) * spacing
+        sub = np.stack(np.meshgrid(offsets, offsets, indexing="ij"), -1).reshape(-1, 2)
+        spread = [(np.repeat(w / k**2, k * k), (c[:, None, :] + sub[None]).reshape(-1, 2)) for w, c in ((a, x), (b, y))]
+        (u, p), (v, q) = spread
+        values.append(float(ot.emd2(u, v, ot.dist(p, q), numItermax=10**9)))
+    return (9 * values[1] - 4 * values[0]) / 5
+
+
 def gridded(frame: dict, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(weights, cell centres) of a frame's density where it is positive."""
     a = np.asarray(frame["density"]).ravel()
@@ -61,6 +81,8 @@ def main() -> None:
                     "(v between frames is linear in t)")
     ap.add_argument("--counts", default="500,4000")
     ap.add_argument("--rasterise", default="auto", help="how identify puts the samples on the grid")
+    ap.add_argument("--subcell", action="store_true", help="also the LP with cells as 2² and 3² points, extrapolated "
+                    "(minutes per horizon on the early, wide ones)")
     args = ap.parse_args()
     print(f"machine: {machine()}")
     n = args.grid
@@ -97,13 +119,16 @@ def main() -> None:
                 (a, x), (b, y) = gridded(h["frames"][0], centres), gridded(h["frames"][-1], centres)
                 lp = float(ot.emd2(a, b, ot.dist(x, y), numItermax=10**8))
                 w2 = h["squared_distance"]
+                sub = [] if not args.subcell else [f"{(pc := subcell_lp(a, x, b, y, axis[1] - axis[0])):.5f}",
+                                                   f"{100 * (w2 / pc - 1):+.1f} %"]
                 rows.append([count, args.rasterise, f"{n}²×{args.time_steps}", args.frames, f"[t{j + 1}, t{j + 2}]", f"{w2:.5f}", f"{lp:.5f}",
-                             f"{100 * (w2 / lp - 1):+.1f} %", f"{pushed / w2:.2f}", f"{floor / w2:.2f}",
+                             f"{100 * (w2 / lp - 1):+.1f} %", *sub, f"{pushed / w2:.2f}", f"{floor / w2:.2f}",
                              h["convergence"]["iterations"]])
                 print(" | ".join(map(str, rows[-1])), flush=True)
             print(f"{count} samples: identify {wall:.1f} s with 2 workers", flush=True)
     print()
-    print(table(["samples", "rasterise", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP",
+    subcell = ["piecewise-constant LP", "W² vs it"] if args.subcell else []
+    print(table(["samples", "rasterise", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP", *subcell,
                  "pushed / W²", "fresh draw / W²", "iterations"], rows))
 
 
