@@ -46,7 +46,7 @@ import osqp
 import scipy.sparse as sp
 
 from .errors import DomainError
-from .ipopt_watch import SILENT, TIME_LIMIT_STATUS, IterationWatch
+from .ipopt_watch import SILENT, IterationWatch
 
 Terminal = Literal["exact", "bounded"]
 
@@ -385,15 +385,8 @@ def _solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limi
     )
     x0 = _initial_guess(problem, terminal, start_gains)
     t0 = time.perf_counter()
-    built.watch.start(time_limit)
-    try:
-        sol = built.solver(x0=x0, p=params, lbg=0, ubg=0)
-    finally:
-        timed_out = built.watch.finish()
+    sol, stats = built.watch.solve(built.solver, time_limit, x0=x0, p=params, lbg=0, ubg=0)
     seconds = time.perf_counter() - t0
-    stats = dict(built.solver.stats())
-    if timed_out:
-        stats.update(return_status=TIME_LIMIT_STATUS, success=False)
     z = np.asarray(sol["x"]).ravel()
     Ls, Ws, offset = [L0], [], 0  # unpack W_k and L_k, recover K_k = W_k L_k⁻¹
     for k in range(N):

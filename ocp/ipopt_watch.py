@@ -3,12 +3,11 @@
 A CasADi ``nlpsol`` fixes its options when it is built, so an IPOPT ``max_wall_time``
 would make the time limit part of the cache key: every distinct limit (a job's own
 ``time_limit``, say) would build — and for the larger NLPs compile — the solver again.
-:class:`IterationWatch` keeps the limit a per-call value instead: set ``deadline`` (a
-``time.perf_counter()`` instant) before a solve, and IPOPT stops after the first iteration
-that ends past it ("User_Requested_Stop", reported by the caller as
-:data:`TIME_LIMIT_STATUS`). A ``target`` receives (objective, max |g|) per iteration;
-an exception it raises (a cancellation) stops the solve and is re-raised afterwards by
-:meth:`IterationWatch.finish`.
+:class:`IterationWatch` keeps the limit a per-call value instead: :meth:`IterationWatch.solve`
+runs the solver with a deadline, and IPOPT stops after the first iteration that ends past
+it (reported as :data:`TIME_LIMIT_STATUS`). A ``target`` receives (objective, max |g|) per
+iteration; an exception it raises (a cancellation) stops the solve and is re-raised once
+the solver has returned.
 """
 
 from __future__ import annotations
@@ -40,18 +39,24 @@ class IterationWatch(ca.Callback):
         self.timed_out = False
         self.construct(name, {"enable_fd": False})
 
-    def start(self, time_limit: float, target: Callable[[float, float], None] | None = None) -> None:
-        """Arm the watch for one solve of at most ``time_limit`` seconds from now."""
+    def solve(self, solver: ca.Function, time_limit: float,
+              target: Callable[[float, float], None] | None = None, **args) -> tuple[dict, dict]:
+        """``solver(**args)`` stopped after ``time_limit`` seconds: (solution, stats), the
+        stats' ``return_status`` :data:`TIME_LIMIT_STATUS` (and ``success`` False) when the
+        deadline stopped it."""
         self.deadline = time.perf_counter() + float(time_limit)
         self.target, self.raised, self.timed_out = target, None, False
-
-    def finish(self) -> bool:
-        """Disarm; re-raise what the target raised; whether the deadline stopped the solve."""
-        raised, timed_out = self.raised, self.timed_out
-        self.target, self.raised, self.deadline, self.timed_out = None, None, math.inf, False
+        try:
+            sol = solver(**args)
+        finally:
+            raised, timed_out = self.raised, self.timed_out
+            self.target, self.raised, self.deadline, self.timed_out = None, None, math.inf, False
         if raised is not None:
             raise raised
-        return timed_out
+        stats = dict(solver.stats())
+        if timed_out:
+            stats.update(return_status=TIME_LIMIT_STATUS, success=False)
+        return sol, stats
 
     def get_n_in(self):
         return ca.nlpsol_n_out()

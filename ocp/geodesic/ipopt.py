@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import SolverFailure
-from ..ipopt_watch import SILENT, TIME_LIMIT_STATUS, IterationWatch
+from ..ipopt_watch import SILENT, IterationWatch
 from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
 from .staggered import Staggered, StaggeredSolution
 
@@ -107,18 +107,14 @@ class IpoptSolver:
 
         f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
         U0 = disc.linear_path(f0, f1)
-        relay.start(self.time_limit, report)
-        try:
-            sol = solver(
-                x0=np.r_[U0[0][1:-1].ravel(), np.zeros(nm)],
-                p=np.r_[f0.ravel(), f1.ravel()],
-                lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)], ubx=np.inf, lbg=0.0, ubg=0.0,
-            )
-        finally:
-            timed_out = relay.finish()
-        stats = solver.stats()
+        sol, stats = relay.solve(
+            solver, self.time_limit, report,
+            x0=np.r_[U0[0][1:-1].ravel(), np.zeros(nm)],
+            p=np.r_[f0.ravel(), f1.ravel()],
+            lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)], ubx=np.inf, lbg=0.0, ubg=0.0,
+        )
         x = np.asarray(sol["x"]).ravel()
-        status = TIME_LIMIT_STATUS if timed_out else stats.get("return_status", "unknown")
+        status = stats.get("return_status", "unknown")
         if not np.all(np.isfinite(x)):
             raise SolverFailure(f"IPOPT ended with {status} and no usable iterate")
         U = _unpack(disc, x, nf, f0, f1)
