@@ -369,9 +369,9 @@ def _solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limi
     """One IPOPT solve, stopped after ``time_limit`` seconds (the build, if any, apart)."""
     N, n, m, p = problem.steps, problem.n, problem.m, problem.p
     t = _tril_count(n)
-    cached = _build.cache_info().currsize
+    misses = _build.cache_info().misses  # not currsize: a full cache builds without growing
     built = _build(n, m, p, N, terminal, problem.state_weight is not None)
-    was_cached = _build.cache_info().currsize == cached
+    was_cached = _build.cache_info().misses == misses
     L0 = np.linalg.cholesky(problem.initial_cov)
     rc = np.linalg.cholesky(problem.R).T  # R = rcᵀ rc
     qc = np.zeros((n, n))

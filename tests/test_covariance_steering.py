@@ -86,6 +86,17 @@ def test_a_solve_stopped_early_is_not_certified(terminal):
     assert sol.status == "Maximum_WallTime_Exceeded"
 
 
+def test_a_build_is_reported_as_such_when_the_cache_is_full():
+    """``cached`` must not be read off the cache's size, which stops growing once full."""
+    from ocp import covariance_steering as cs
+
+    cs._build.cache_clear()
+    for N in range(2, 2 + cs._build.cache_info().maxsize):
+        cs._build(2, 1, 2, N, "exact", False)
+    sol = solve_covariance(chain_problem(1, 1, "exact", seed=4))  # N = 1: not among them
+    assert not sol.cached and sol.build_seconds > 0
+
+
 def test_the_time_limit_is_a_per_call_value_not_part_of_the_built_solver():
     """IPOPT's options are fixed at build time: were the limit one of them, every distinct
     limit (a job's own) would build the NLP again."""

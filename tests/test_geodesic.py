@@ -265,12 +265,12 @@ def test_ipopt_time_limit_is_per_call_and_reported():
 
     problem = _problem("translate", 8, 4)
     full = IpoptSolver(time_limit=60.0)(problem)
-    builds = _solver.cache_info().currsize
+    builds = _solver.cache_info().misses  # not currsize: a full cache builds without growing
     stopped = IpoptSolver(time_limit=1e-9)(problem)
-    assert _solver.cache_info().currsize == builds
+    assert _solver.cache_info().misses == builds
     assert not stopped.converged and stopped.status == "Maximum_WallTime_Exceeded"
     again = IpoptSolver(time_limit=30.0)(problem)
-    assert again.converged and _solver.cache_info().currsize == builds
+    assert again.converged and _solver.cache_info().misses == builds
     np.testing.assert_allclose(again.squared_distance, full.squared_distance, rtol=1e-10)
 
 
