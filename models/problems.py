@@ -43,6 +43,39 @@ def _same_dim(a, b, a_name: str, b_name: str) -> None:
         raise ValueError(f"{a_name} is {a.dim}-dimensional but {b_name} is {b.dim}-dimensional")
 
 
+class _GridPair(_Problem):
+    """Two densities (``source``, ``target``) and an optional ``grid`` to put them on."""
+
+    def resolved_grid(self) -> Grid:
+        if self.grid is not None:
+            return self.grid
+        grids = [d.grid for d in (self.source, self.target) if d.kind == "grid"]
+        if len(grids) == 2 and grids[0] == grids[1]:
+            return grids[0]
+        raise ValueError("grid is required unless source and target are grid densities on the same grid")
+
+    def _check_grid(self) -> Grid:
+        _same_dim(self.source, self.target, "source", "target")
+        grid = self.resolved_grid()
+        _grid_axes(grid, "grid")
+        if grid.dim != self.source.dim:
+            raise ValueError(f"the grid is {grid.dim}-dimensional but the densities are {self.source.dim}-dimensional")
+        return grid
+
+    def grid_values(self):
+        """(ocp grid, source values, target values), each density put on the grid as documented."""
+        from ocp.errors import DomainError
+
+        grid = self.resolved_grid().to_ocp()
+        values = {}
+        for name in ("source", "target"):
+            try:
+                values[name] = getattr(self, name).on_grid(grid).values
+            except DomainError as exc:
+                raise type(exc)(f"{name}: {exc.detail}", (name, *exc.loc)) from None
+        return grid, values["source"], values["target"]
+
+
 class WassersteinRequest(_Problem):
     source: Density
     target: Density
@@ -53,8 +86,50 @@ class WassersteinRequest(_Problem):
         return self
 
 
-class BrenierMapRequest(WassersteinRequest):
+class BrenierMethod(str, Enum):
+    """How the Brenier map is computed when not by default (the closed form for two Gaussians,
+    the exact LP's barycentric projection for samples): ``static``, the back-and-forth method on
+    a grid (the densities put on ``grid`` as for geodesics), giving a map defined everywhere."""
+
+    static = "static"
+
+
+EvaluatePoints = Annotated[
+    list[Annotated[list[FiniteFloat], Field(min_length=1)]],
+    Field(min_length=1, description="points x at which to evaluate the map, n × d"),
+    _cap_length("max_samples", "number of points to evaluate"),
+]
+
+
+class BrenierMapRequest(_GridPair):
+    source: Density
+    target: Density
     steps: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS))
+    method: Optional[BrenierMethod] = Field(None, description="unset: closed form (Gaussians) or exact LP (samples)")
+    grid: Optional[Grid] = Field(None, description="static: the grid (required unless both are grid densities on one grid)")
+    evaluate: Optional[EvaluatePoints] = None
+    tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(None, description="static: as for geodesics")
+    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = Field(
+        None, description="static: as for geodesics"
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        _same_dim(self.source, self.target, "source", "target")
+        if self.method is BrenierMethod.static:
+            self._check_grid()
+        elif self.grid is not None:
+            raise ValueError("grid is used by method 'static' only")
+        elif self.evaluate is not None and not (self.source.kind == self.target.kind == "gaussian"):
+            raise ValueError(
+                "evaluate needs a map defined everywhere: the affine map of two Gaussians, or method 'static' "
+                "on a grid (the exact LP's map is defined at the source samples only)"
+            )
+        if self.evaluate is not None:
+            bad = [i for i, p in enumerate(self.evaluate) if len(p) != self.source.dim]
+            if bad:
+                raise ValueError(f"evaluate[{bad[0]}] has {len(self.evaluate[bad[0]])} coordinates, the densities {self.source.dim}")
+        return self
 
 
 class Objective(str, Enum):
@@ -222,15 +297,29 @@ class CovarianceSteeringRequest(_Problem):
 
 
 class GeodesicMethod(str, Enum):
-    """``proximal``: Douglas–Rachford splitting (Papadakis, Peyré & Oudet), coarse to fine —
-    any grid; ``ipopt``: the same discretisation solved exactly by IPOPT — small grids and
-    1-D, the accurate reference."""
+    """``proximal``: Douglas–Rachford splitting of the Benamou–Brenier problem (Papadakis, Peyré
+    & Oudet), coarse to fine — any grid; ``ipopt``: the same discretisation solved exactly by
+    IPOPT — small grids and 1-D, the accurate reference; ``static``: the Brenier map by the
+    back-and-forth method (Jacobs & Léger) and its displacement interpolation — W₂ geodesics on
+    any grid in a fraction of the time (``time_steps`` does not apply)."""
 
     proximal = "proximal"
     ipopt = "ipopt"
+    static = "static"
 
 
-class GeodesicRequest(_Problem):
+def _check_space_time(method: GeodesicMethod, cells: int, time_steps: int) -> None:
+    """The dynamic methods' size limit on grid cells × time steps (the static method has no
+    time grid: its size is the grid's, limited by ``max_grid_cells``)."""
+    from . import limits
+
+    if method is GeodesicMethod.ipopt:
+        limits.check("max_ipopt_space_time_cells", cells * time_steps, "grid cells × time steps")
+    elif method is GeodesicMethod.proximal:
+        limits.check("max_space_time_cells", cells * time_steps, "grid cells × time steps")
+
+
+class GeodesicRequest(_GridPair):
     """Two densities and the grid of the geodesic. Densities that are not grid densities are
     put on ``grid``: a Gaussian by its PDF at the cell centres (truncated to the box), samples
     with ``density`` values by linear interpolation of those values, samples with weights (or
@@ -244,10 +333,12 @@ class GeodesicRequest(_Problem):
     )
     method: GeodesicMethod = GeodesicMethod.proximal
     tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(
-        None, description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-7)"
+        None, description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-7); "
+        "static: on the relative gain of the dual W₂² over 5 iterations (default 1e-4)"
     )
     max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = Field(
-        None, description="proximal: per level of the coarse-to-fine solve (default 5000); ipopt: IPOPT's (default 1000)"
+        None, description="proximal and static: per level of the coarse-to-fine solve (defaults 5000 and 300); "
+        "ipopt: IPOPT's (default 1000)"
     )
     frames: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS), description="the s to return")
 
@@ -255,40 +346,17 @@ class GeodesicRequest(_Problem):
     def _consistent(self):
         from . import limits
 
-        _same_dim(self.source, self.target, "source", "target")
-        grid = self.resolved_grid()
-        _grid_axes(grid, "grid")
-        if grid.dim != self.source.dim:
-            raise ValueError(f"the grid is {grid.dim}-dimensional but the densities are {self.source.dim}-dimensional")
+        grid = self._check_grid()
         cells = math.prod(grid.shape)
-        if self.method is GeodesicMethod.ipopt:
-            limits.check("max_ipopt_space_time_cells", cells * self.time_steps, "grid cells × time steps")
-        else:
-            limits.check("max_space_time_cells", cells * self.time_steps, "grid cells × time steps")
+        _check_space_time(self.method, cells, self.time_steps)
         limits.check("max_response_values", len(self.frames) * cells * (1 + grid.dim), "numbers in the frames")
         return self
 
-    def resolved_grid(self) -> Grid:
-        if self.grid is not None:
-            return self.grid
-        grids = [d.grid for d in (self.source, self.target) if d.kind == "grid"]
-        if len(grids) == 2 and grids[0] == grids[1]:
-            return grids[0]
-        raise ValueError("grid is required unless source and target are grid densities on the same grid")
-
     def to_ocp(self):
         """The :class:`ocp.geodesic.BenamouBrenierProblem` (rasterising as documented)."""
-        from ocp.errors import DomainError
         from ocp.geodesic import BenamouBrenierProblem
 
-        grid = self.resolved_grid().to_ocp()
-        values = {}
-        for name in ("source", "target"):
-            try:
-                values[name] = getattr(self, name).on_grid(grid).values
-            except DomainError as exc:
-                raise type(exc)(f"{name}: {exc.detail}", (name, *exc.loc)) from None
-        return BenamouBrenierProblem(grid, values["source"], values["target"], self.time_steps)
+        return BenamouBrenierProblem(*self.grid_values(), self.time_steps)
 
 
 class UniformBox(_Problem):
@@ -425,8 +493,7 @@ class IdentifyRequest(_Problem):
             if o.density.dim != self.grid.dim:
                 raise ValueError(f"observations[{j}] is {o.density.dim}-dimensional, the grid {self.grid.dim}-dimensional")
         cells = math.prod(self.grid.shape)
-        limit = "max_ipopt_space_time_cells" if self.method is GeodesicMethod.ipopt else "max_space_time_cells"
-        limits.check(limit, cells * self.time_steps, "grid cells × time steps")
+        _check_space_time(self.method, cells, self.time_steps)
         limits.check("max_response_values", (len(times) - 1) * self.frames_per_horizon * cells * (1 + self.grid.dim),
                      "numbers in the frames")
         return self

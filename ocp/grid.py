@@ -65,6 +65,32 @@ class GridDensity:
         return (self.values * self.grid.cell_volume).ravel()
 
 
+def check_box(grid: Grid) -> None:
+    """A box whose squared size is finite (transport costs are squared lengths)."""
+    extent = np.asarray(grid.upper, float) - np.asarray(grid.lower, float)
+    if not (np.all(extent > 0) and np.isfinite(float(extent.max()) ** 2 * 4)):
+        raise DomainError("the grid's box is too large (its squared size overflows); rescale it", ("grid",))
+
+
+def unit_density(grid: Grid, values, name: str) -> np.ndarray:
+    """``values`` at the cell centres of ``grid`` as a density of unit mass (Σ ρ · cell volume
+    = 1); refused (naming ``name``) when of the wrong shape, negative, non-finite or massless."""
+    values = np.asarray(values, dtype=float)
+    shape = tuple(grid.shape)
+    if values.shape != shape:
+        raise DomainError(f"{name} has shape {values.shape}, the grid {shape}", (name,))
+    if not np.all(np.isfinite(values)) or values.min() < 0:
+        raise DomainError(f"{name} must be finite and non-negative", (name,))
+    total = values.sum()
+    if not total > 0:
+        raise DomainError(f"{name} has no mass on the grid", (name,))
+    # values / (Σ values · cell volume), written so it cannot overflow early
+    density = (values / total) / grid.cell_volume
+    if not np.all(np.isfinite(density)):
+        raise DomainError(f"{name}: the density overflows on cells this small; rescale the grid", (name,))
+    return density
+
+
 def _check_mass(values: np.ndarray, what: str) -> np.ndarray:
     if not values.sum() > 0:
         raise DomainError(f"{what} puts no mass on the grid; widen the grid's box")

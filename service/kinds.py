@@ -54,6 +54,13 @@ def _by_size(raw: bytes) -> str:
     return INTERACTIVE if len(raw) <= INTERACTIVE_TRANSPORT_BYTES else BATCH
 
 
+def _brenier_lane(raw: bytes) -> str:
+    """A grid solve (``method: static``; a small body may ask for a large grid) is batch work; the
+    closed form and small LPs go by size. A body that merely mentions the word goes to the batch
+    lane too: the lane decides where a request waits, never what it computes."""
+    return BATCH if b'"static"' in raw else _by_size(raw)
+
+
 Progress = Callable[[int, dict], None]
 
 
@@ -139,7 +146,7 @@ KINDS: dict[str, Kind] = {
     k.name: k
     for k in (
         Kind("wasserstein", lane=_by_size),
-        Kind("brenier_map", lane=_by_size),
+        Kind("brenier_map", lane=_brenier_lane),
         Kind("density_feedback", lane=lambda raw: INTERACTIVE),
         Kind("refine", lane=lambda raw: INTERACTIVE),
         Kind("covariance_steering"),

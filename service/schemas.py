@@ -32,6 +32,7 @@ class WassersteinMethod(str, Enum):
     exact_lp = "exact_lp"
     quantile_1d = "quantile_1d"
     grid = "grid"
+    static = "static"
 
 
 class WassersteinResponse(BaseModel):
@@ -70,7 +71,19 @@ class DiscreteMap(BaseModel):
         return cls(points=_l(m.points), images=_l(m.images), weights=_l(m.weights))
 
 
-Map = Annotated[Union[AffineMap, DiscreteMap], Field(discriminator="kind")]
+class GridMap(BaseModel):
+    """A map known at the cell centres of ``grid``: ``images[a]`` is the a-th coordinate of T(x)
+    at every centre (nested following grid.shape); ``potential`` the convex u with T = ∇u. Between
+    centres T is interpolated multilinearly; beyond the centres' box it is the gradient of u's
+    convex extension (the target grid point maximising x·y − u*(y)), so it stays monotone."""
+
+    kind: Literal["grid"] = "grid"
+    grid: Grid
+    images: list = Field(description="d arrays nested following grid.shape")
+    potential: Optional[list] = Field(None, description="the convex Brenier potential u at the cell centres")
+
+
+Map = Annotated[Union[AffineMap, DiscreteMap, GridMap], Field(discriminator="kind")]
 
 
 class PathEntry(BaseModel):
@@ -105,15 +118,36 @@ class BrenierMapResponse(BaseModel):
     squared_distance: float
     method: WassersteinMethod
     path: list[PathEntry]
+    evaluated: Optional[Matrix] = Field(None, description="the map at the request's `evaluate` points, n × d")
+    convergence: Optional["GeodesicConvergence"] = Field(None, description="static: the solver's convergence")
 
     @classmethod
-    def of(cls, r: BrenierResult) -> "BrenierMapResponse":
+    def of(cls, r: BrenierResult, evaluate=None) -> "BrenierMapResponse":
+        evaluated = None
+        if evaluate is not None:  # the request allows it for the affine map only
+            x = np.asarray(evaluate, float)
+            evaluated = _l(x @ r.map.matrix.T + r.map.offset)
         return cls(
             map=_map_of(r.map),
             distance=r.distance,
             squared_distance=r.distance**2,
             method=r.method,
             path=[PathEntry.of(p) for p in r.path],
+            evaluated=evaluated,
+        )
+
+    @classmethod
+    def of_grid(cls, r, grid: Grid, steps: list[float], evaluate=None) -> "BrenierMapResponse":
+        """From an :class:`ocp.static.StaticTransportResult`; the path gives W₂(ρ₀, ρ(s)) = s W₂."""
+        w = float(np.sqrt(max(r.squared_distance, 0.0)))
+        return cls(
+            map=GridMap(grid=grid, images=_l(r.map), potential=_l(r.source_potential)),
+            distance=w,
+            squared_distance=r.squared_distance,
+            method=WassersteinMethod.static,
+            path=[PathEntry(s=s, distance_from_source=s * w, distance_to_target=(1 - s) * w) for s in steps],
+            evaluated=None if evaluate is None else _l(r.evaluate(np.asarray(evaluate, float))),
+            convergence=GeodesicResponse.convergence_of(r),
         )
 
 
@@ -242,12 +276,17 @@ class GeodesicConvergence(BaseModel):
     iterations: int
     residual: float = Field(
         description="proximal: relative distance between the iterate satisfying continuity and the one "
-        "consistent with the centred variables; ipopt: relative continuity residual"
+        "consistent with the centred variables; ipopt: relative continuity residual; static: the push-forward's "
+        "mismatch ½∫|T#ρ₀ − ρ₁| (mass units)"
     )
-    energy_change: Optional[float] = Field(None, description="relative change of W₂² over the solver's last check")
+    energy_change: Optional[float] = Field(None, description="relative change of W₂² over the solver's last check "
+                                           "(static: relative gap between the map's cost and the dual W₂²)")
     negative_mass: float = Field(description="largest mass below 0 in any time face before the frames were clipped")
     seconds: float = Field(description="solve time, including any build")
     build_seconds: float = Field(0.0, description="ipopt: time to build the symbolic problem (0 when cached in the worker)")
+
+
+BrenierMapResponse.model_rebuild()  # its convergence field refers to GeodesicConvergence
 
 
 class GeodesicFrame(BaseModel):
@@ -261,8 +300,9 @@ class GeodesicResponse(BaseModel):
     distance: float = Field(description="W₂")
     method: str
     grid: Grid = Field(description="the grid of the frames")
-    time_steps: int
-    density_floor: float = Field(description="velocity is 0 where ρ < density_floor · max ρ(·, s)")
+    time_steps: Optional[int] = Field(description="the synthetic time steps of a dynamic method (null for static)")
+    density_floor: float = Field(description="velocity is 0 where ρ < density_floor · max ρ(·, s) (static: 0, "
+                                 "the velocity is the mean displacement of whatever mass reaches a cell)")
     frames: list[GeodesicFrame]
     convergence: GeodesicConvergence
 
@@ -279,8 +319,8 @@ class GeodesicResponse(BaseModel):
             distance=float(np.sqrt(max(r.squared_distance, 0.0))),
             method=r.method,
             grid=grid,
-            time_steps=r.problem.time_steps,
-            density_floor=DENSITY_FLOOR,
+            time_steps=getattr(r.problem, "time_steps", None) if r.method != "static" else None,
+            density_floor=getattr(r, "density_floor", DENSITY_FLOOR),
             frames=out,
             convergence=cls.convergence_of(r),
         )

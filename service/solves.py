@@ -43,8 +43,12 @@ def wasserstein_json(body: problems.WassersteinRequest, time_limit: float) -> by
 
 
 def brenier_map_json(body: problems.BrenierMapRequest, time_limit: float) -> bytes:
+    if body.method is problems.BrenierMethod.static:
+        problem = geodesic.BenamouBrenierProblem(*body.grid_values())
+        result = _solve_geodesic(problem, body, time_limit, "static")
+        return BrenierMapResponse.of_grid(result, body.resolved_grid(), body.steps, body.evaluate).model_dump_json().encode()
     result = finite(distances.brenier(body.source.to_ocp(), body.target.to_ocp(), body.steps))
-    return BrenierMapResponse.of(result).model_dump_json().encode()
+    return BrenierMapResponse.of(result, body.evaluate).model_dump_json().encode()
 
 
 def density_feedback_json(body: problems.DensityFeedbackRequest, time_limit: float) -> bytes:
@@ -69,22 +73,22 @@ def covariance_steering_json(body: problems.CovarianceSteeringRequest, time_limi
     return CovarianceSteeringResponse.of(result).model_dump_json().encode()
 
 
-def _solve_geodesic(problem, body, time_limit: float):
-    """The geodesic, refused if the solver ended with non-finite numbers (the frames are
-    interpolations of ``density`` and ``momentum``, and v is 0 where ρ is below the floor,
-    so finite arrays give finite frames)."""
+def _solve_geodesic(problem, body, time_limit: float, method: str | None = None):
+    """The geodesic (or, for ``static``, the Brenier map it interpolates), refused if the solver
+    ended with non-finite numbers (the frames are interpolations of finite arrays)."""
+    method = method or body.method.value
     result = geodesic.solve(
         problem,
-        body.method.value,
+        method,
         progress=lambda p: report_progress(asdict(p)),
         tolerance=body.tolerance,
         max_iterations=body.max_iterations,
         time_limit=time_limit,
     )
-    if not (np.isfinite(result.squared_distance) and np.all(np.isfinite(result.density))
-            and np.all(np.isfinite(result.momentum))):
+    arrays = (result.map, result.source_potential) if method == "static" else (result.density, result.momentum)
+    if not (np.isfinite(result.squared_distance) and all(np.all(np.isfinite(a)) for a in arrays)):
         raise SolverFailure(
-            f"the {body.method.value} solver ended ({result.status}) with non-finite values; "
+            f"the {method} solver ended ({result.status}) with non-finite values; "
             "check the scales of the grid and the densities"
         )
     return result

@@ -133,6 +133,9 @@ def main(fd: int, nice: int = 0) -> None:
     sock = socket.socket(fileno=fd)
     _channel = sock
     from service.calls import run_checked  # imports the solvers once, before "ready"
+    from ocp.static import warm_up
+
+    warm_up()  # the static engine's compiled kernels, loaded before the first request needs them
 
     # the imported solvers (casadi, scipy, POT: ~10⁶ objects) live as long as the worker: keep
     # them out of the cyclic collector's full sweeps, which otherwise pause a call for 10s of ms

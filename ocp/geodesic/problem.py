@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import DomainError
-from ..grid import Grid
+from ..grid import Grid, check_box, unit_density
 
 DENSITY_FLOOR = 1e-4
 """Relative density floor: where ρ(·, s) < DENSITY_FLOOR · max ρ(·, s) the velocity is
@@ -42,24 +42,9 @@ class BenamouBrenierProblem:
     time_steps: int = 32
 
     def __post_init__(self) -> None:
-        shape = tuple(self.grid.shape)
-        extent = np.asarray(self.grid.upper, float) - np.asarray(self.grid.lower, float)
-        if not (np.all(extent > 0) and np.isfinite(float(extent.max()) ** 2 * 4)):
-            raise DomainError("the grid's box is too large (its squared size overflows); rescale it", ("grid",))
+        check_box(self.grid)
         for name in ("source", "target"):
-            values = np.asarray(getattr(self, name), dtype=float)
-            if values.shape != shape:
-                raise DomainError(f"{name} has shape {values.shape}, the grid {shape}", (name,))
-            if not np.all(np.isfinite(values)) or values.min() < 0:
-                raise DomainError(f"{name} must be finite and non-negative", (name,))
-            total = values.sum()
-            if not total > 0:
-                raise DomainError(f"{name} has no mass on the grid", (name,))
-            # unit mass: values / (Σ values · cell volume), written so it cannot overflow early
-            density = (values / total) / self.grid.cell_volume
-            if not np.all(np.isfinite(density)):
-                raise DomainError(f"{name}: the density overflows on cells this small; rescale the grid", (name,))
-            object.__setattr__(self, name, density)
+            object.__setattr__(self, name, unit_density(self.grid, getattr(self, name), name))
         if int(self.time_steps) < 2:
             # with T = 1 no density is free: the continuity equation alone fixes m (and is
             # overdetermined for IPOPT's formulation)

@@ -1,0 +1,367 @@
+"""The back-and-forth method (Jacobs & Léger, *A fast approach to optimal transport: the
+back-and-forth method*, Numer. Math. 146, 2020) on a regular grid, for the quadratic cost.
+
+With convex potentials φ on the target side and ψ = φ* on the source side (see
+:mod:`.problem`), the dual functional
+
+    D(φ, ψ) = ∫ ½|x|² dμ + ∫ ½|y|² dν − ∫ ψ dμ − ∫ φ dν     (≤ ½W₂², = at the optimum)
+
+is maximised by gradient steps in the Ḣ¹ metric, alternately in φ and in ψ, each followed by
+the Legendre transforms that make the pair conjugate again:
+
+    φ ← φ + σ (−Δ)⁻¹ (∇ψ#μ − ν),   ψ ← φ*,  φ ← ψ*      (the "forth" step)
+    ψ ← ψ + σ (−Δ)⁻¹ (∇φ#ν − μ),   φ ← ψ*,  ψ ← φ*      (the "back" step)
+
+(−Δ)⁻¹ is the Neumann inverse Laplacian on the box (DCT-II, zero mean), so each step costs a few
+FFTs, two Legendre transforms (linear time, :mod:`.kernels`) and a push-forward. The step σ
+starts at 4 / max(μ, ν) and follows the paper's Armijo–Goldstein rule: the dual gain of a step
+against its first-order prediction σ ‖∇D‖²_{Ḣ⁻¹}; above ¾ of it σ grows by 1/0.95, below ¼ it
+shrinks by 0.95.
+
+Push-forwards are the paper's sampled ones (:func:`.kernels.push`): the map at the cell corners
+by centred differences of the potential, each cell split into as many sub-cells as the map
+stretches it, each sub-cell's mass put on its image's nearest centres. So zero densities need
+nothing special: the potentials are defined on the whole box (the Legendre transforms do not
+look at μ or ν), cells without mass push nothing, and a target with empty regions or several
+components (disk → ring, one bump → two) pulls the potential's gradient across them — the map
+of mass at a point of the source is then where the dual ascent's potential sends it, and between
+two components of the target the map is discontinuous, as the exact one is (the potential has a
+kink there). The Brenier map is determined only where μ > 0; elsewhere ``map`` is the gradient
+of the conjugate pair's extension, which is monotone and stays in the box.
+
+Stopping test: the push-forward's mismatch ½ ∫ |∇ψ#μ − ν| (total variation) below
+``tolerance`` and the relative gap between the primal value ∫ |∇ψ − x|² dμ and twice the dual
+below ``tolerance`` — or the dual's relative gain over 5 iterations below ``tolerance``/100,
+which is where sub-cell discretisation (the mismatch of a push-forward that cannot be exact on
+the grid) stops the method from improving. Whatever stops it, the best iterate (largest dual)
+is returned, with ``converged`` saying whether the test was met.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Optional
+
+import numpy as np
+from scipy import fft
+
+from . import kernels
+from .problem import Displacement, StaticProgress, StaticProgressCallback, StaticTransportProblem, StaticTransportResult
+
+SCALE_DOWN = 0.95
+UPPER, LOWER = 0.75, 0.25
+MAX_SPLIT = 32  # at most this many sub-cells per axis and cell in a push-forward
+STALL_WINDOW = 5
+
+
+class _Grid:
+    """What the iteration needs of the grid, computed once: coordinates, |x|²/2, the DCT
+    eigenvalues of −Δ, and the arrays the kernels take."""
+
+    def __init__(self, grid) -> None:
+        self.grid = grid
+        self.shape = tuple(int(n) for n in grid.shape)
+        if min(self.shape) < 2:
+            from ..errors import DomainError
+
+            raise DomainError("the static method needs at least 2 cells along every axis of the grid", ("grid",))
+        self.d = len(self.shape)
+        self.spacing = np.asarray(grid.spacing, float)
+        self.lower = np.asarray(grid.lower, float)
+        self.cell = float(grid.cell_volume)
+        axes = grid.axes()
+        self.axes_flat = np.concatenate(axes)
+        self.offsets = np.cumsum([0] + [len(a) for a in axes]).astype(np.int64)
+        self.shape_arr = np.asarray(self.shape, np.int64)
+        mesh = np.meshgrid(*axes, indexing="ij")
+        self.x = np.stack(mesh)  # (d, *shape)
+        self.half_sq = 0.5 * sum(m * m for m in mesh)
+        eig = 0.0
+        for a, (n, h) in enumerate(zip(self.shape, self.spacing)):
+            k = np.arange(n)
+            lam = (2.0 / h**2) * (1.0 - np.cos(np.pi * k / n))
+            eig = eig + lam.reshape([-1 if b == a else 1 for b in range(self.d)])
+        eig = np.array(eig, float)
+        eig.flat[0] = 1.0
+        self.inv_laplacian = 1.0 / eig
+        self.inv_laplacian.flat[0] = 0.0
+        # corner coordinates (d, *(shape + 1)), for the identity part of displacements
+        caxes = [lo + np.arange(n + 1) * h for lo, n, h in zip(self.lower, self.shape, self.spacing)]
+        self.corner_x = np.stack(np.meshgrid(*caxes, indexing="ij"))
+
+    def solve_poisson(self, f: np.ndarray) -> np.ndarray:
+        """(−Δ)⁻¹ f with Neumann conditions on the box, mean zero (f's mean is ignored)."""
+        return fft.idctn(fft.dctn(f, type=2, norm="ortho") * self.inv_laplacian, type=2, norm="ortho")
+
+    def conjugate(self, u: np.ndarray) -> np.ndarray:
+        """u*(y) = max_x x·y − u(x) on the grid."""
+        return kernels.legendre(u.ravel(), self.shape_arr, self.axes_flat, self.offsets).reshape(self.shape)
+
+    def corner_map(self, u: np.ndarray) -> np.ndarray:
+        """∇u at the cell corners, (d, *(shape + 1)): along axis a the difference of the two
+        cells across the corner (averaged over the 2^(d−1) such pairs), extrapolated linearly to the
+        faces."""
+        out = []
+        for a in range(self.d):
+            g = np.diff(u, axis=a) / self.spacing[a]
+            if g.shape[a] >= 2:  # linear extrapolation to the faces (exact for quadratic u)
+                first = 2 * np.take(g, [0], axis=a) - np.take(g, [1], axis=a)
+                last = 2 * np.take(g, [-1], axis=a) - np.take(g, [-2], axis=a)
+            else:
+                first = last = g
+            g = np.concatenate([first, g, last], axis=a)
+            for b in range(self.d):
+                if b != a:
+                    pad = [(1, 1) if c == b else (0, 0) for c in range(self.d)]
+                    p = np.pad(g, pad, mode="edge")
+                    lo = [slice(None)] * self.d
+                    hi = [slice(None)] * self.d
+                    lo[b], hi[b] = slice(0, -1), slice(1, None)
+                    g = 0.5 * (p[tuple(lo)] + p[tuple(hi)])
+            out.append(g)
+        return np.stack(out)
+
+    def centre_map(self, corners: np.ndarray) -> np.ndarray:
+        """The corner map averaged over each cell's 2^d corners: the map at the cell centres."""
+        out = corners
+        for a in range(self.d):
+            lo = [slice(None)] * (self.d + 1)
+            hi = [slice(None)] * (self.d + 1)
+            lo[a + 1], hi[a + 1] = slice(0, -1), slice(1, None)
+            out = 0.5 * (out[tuple(lo)] + out[tuple(hi)])
+        return out
+
+    def push(self, density: np.ndarray, corners: np.ndarray, s: float = 1.0, momentum: bool = False):
+        """(x ↦ (1 − s)x + s T(x))#density, T given at the corners; with ``momentum`` also the
+        moved mass times T(x) − x. Densities in, densities out."""
+        rho = np.zeros(density.size)
+        mom = np.zeros((self.d, density.size)) if momentum else np.zeros((self.d, 0))
+        kernel = kernels.push_2d if self.d == 2 else kernels.push
+        kernel(
+            (density * self.cell).ravel(), corners.reshape(self.d, -1), self.shape_arr, self.lower, self.spacing,
+            float(s), MAX_SPLIT, rho, mom, momentum,
+        )
+        rho = rho.reshape(self.shape) / self.cell
+        if momentum:
+            return rho, mom.reshape((self.d, *self.shape)) / self.cell
+        return rho
+
+    def integral(self, f: np.ndarray) -> float:
+        return float(f.sum() * self.cell)
+
+
+class StaticSolver:
+    """The back-and-forth method with its options; ``solver(problem, progress)`` →
+    :class:`StaticTransportResult`.
+
+    Coarse to fine: the densities are restricted (children's masses summed) while every axis
+    stays even and at least ``coarsest`` cells; each level is solved from the previous level's
+    potential (its part beyond ½|x|² interpolated multilinearly, then made a conjugate pair
+    again), the coarse levels to 10 × the tolerance. The slow modes of the method are in regions
+    of low density (the Ḣ¹ step there is scaled by the density), which are the same on every level,
+    so they are settled where an iteration costs 2^d times less.
+
+    ``warm_start``: a convex source potential on the problem's grid to start the finest level
+    from (the coarse levels are then skipped).
+    """
+
+    def __init__(self, tolerance: float = 1e-4, max_iterations: int = 300, time_limit: Optional[float] = None,
+                 coarsest: int = 32, start: str = "moments") -> None:
+        self.tolerance = float(tolerance)
+        self.max_iterations = int(max_iterations)
+        self.time_limit = time_limit
+        self.coarsest = int(coarsest)
+        self.start = start
+
+    def __call__(self, problem, progress: Optional[StaticProgressCallback] = None, warm_start=None) -> StaticTransportResult:
+        t0 = time.perf_counter()
+        if not isinstance(problem, StaticTransportProblem):
+            problem = StaticTransportProblem(problem.grid, problem.source, problem.target)
+        levels = [(problem.grid, problem.source, problem.target)]
+        while warm_start is None and all(n % 2 == 0 and n // 2 >= self.coarsest for n in levels[-1][0].shape):
+            levels.append(_restrict(*levels[-1]))
+        levels.reverse()
+        psi = None if warm_start is None else np.asarray(warm_start, float)
+        if psi is None and self.start == "moments":
+            psi = _moment_potential(_Grid(levels[0][0]), levels[0][1], levels[0][2])
+        history: list[StaticProgress] = []
+        iterations = 0
+        for k, (grid, mu, nu) in enumerate(levels):
+            g = _Grid(grid)
+            fine = k == len(levels) - 1
+            if psi is not None and psi.shape != g.shape:
+                psi = _prolong(g_prev, psi, g)
+            deadline = None if self.time_limit is None else t0 + self.time_limit
+            level = _Level(g, mu, nu, self.tolerance if fine else 10 * self.tolerance, self.max_iterations, deadline)
+            out = level.run(psi, progress if fine else None, history, iterations, t0)
+            psi, iterations = out.psi, iterations + out.iterations
+            g_prev = g
+            if out.status == "time_limit":
+                break
+        return out.result(problem, iterations, history, time.perf_counter() - t0)
+
+
+class _Level:
+    """The back-and-forth iteration on one grid."""
+
+    def __init__(self, g: _Grid, mu, nu, tolerance: float, max_iterations: int, deadline) -> None:
+        self.g, self.mu, self.nu = g, mu, nu
+        self.tolerance, self.max_iterations, self.deadline = tolerance, max_iterations, deadline
+
+    def dual(self, phi, psi) -> float:
+        g = self.g
+        return self.moments - g.integral(self.nu * phi) - g.integral(self.mu * psi)
+
+    def run(self, psi, progress, history, done: int, t0: float) -> "_Level":
+        g, mu, nu, tol = self.g, self.mu, self.nu, self.tolerance
+        self.moments = g.integral(g.half_sq * (mu + nu))
+        if psi is None:
+            psi = g.half_sq.copy()
+        phi = g.conjugate(psi)
+        psi = g.conjugate(phi)
+        sigma = 4.0 / max(float(mu.max()), float(nu.max()))
+        value = self.dual(phi, psi)
+        rho = g.push(mu, g.corner_map(psi))  # ∇ψ#μ
+        best = (value, phi, psi)
+        values = [value]
+        self.status, it = "max_iterations", 0
+        for it in range(1, self.max_iterations + 1):
+            # forth: φ against ν
+            step = g.solve_poisson(rho - nu)
+            phi = phi + sigma * step
+            grad_sq = g.integral(step * (rho - nu))
+            psi = g.conjugate(phi)
+            phi = g.conjugate(psi)
+            new = self.dual(phi, psi)
+            sigma = _armijo(sigma, new - value, grad_sq)
+            value = new
+            # back: ψ against μ
+            rho_back = g.push(nu, g.corner_map(phi))  # ∇φ#ν
+            step = g.solve_poisson(rho_back - mu)
+            psi = psi + sigma * step
+            grad_sq = g.integral(step * (rho_back - mu))
+            phi = g.conjugate(psi)
+            psi = g.conjugate(phi)
+            new = self.dual(phi, psi)
+            sigma = _armijo(sigma, new - value, grad_sq)
+            value = new
+            values.append(value)
+            if value > best[0]:
+                best = (value, phi, psi)
+            rho = g.push(mu, g.corner_map(psi))
+            seconds = time.perf_counter() - t0
+            if progress is not None:
+                report = StaticProgress(done + it, 0.5 * g.integral(np.abs(rho - nu)), 2 * value, seconds)
+                history.append(report)
+                progress(report)
+            if it >= STALL_WINDOW and values[-1] - values[-1 - STALL_WINDOW] <= tol * abs(values[-1]):
+                self.status = "converged"
+                break
+            if self.deadline is not None and time.perf_counter() > self.deadline:
+                self.status = "time_limit"
+                break
+        self.value, self.phi, self.psi = best
+        self.iterations = it
+        return self
+
+    def result(self, problem, iterations: int, history, seconds: float) -> StaticTransportResult:
+        g, mu, nu = self.g, self.mu, self.nu
+        corners_src, corners_tgt = g.corner_map(self.psi), g.corner_map(self.phi)
+        T, S = g.centre_map(corners_src), g.centre_map(corners_tgt)
+        primal = g.integral(mu * np.sum((T - g.x) ** 2, axis=0))
+        mismatch = 0.5 * g.integral(np.abs(g.push(mu, corners_src) - nu))
+
+        def interpolate(s: float, with_velocity: bool) -> Displacement:
+            return _displacement(g, mu, nu, corners_src, corners_tgt, s, with_velocity)
+
+        return StaticTransportResult(
+            problem=problem, source_potential=self.psi, target_potential=self.phi, map=T, inverse_map=S,
+            squared_distance=2 * self.value, primal_squared_distance=primal, converged=self.status == "converged",
+            status=self.status, iterations=iterations, residual=mismatch, seconds=seconds, interpolate=interpolate,
+            history=history,
+        )
+
+
+def _moment_potential(g: _Grid, mu: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """The convex potential ½ xᵀΓx + bᵀx of the Brenier map x ↦ m₁ + Γ(x − m₀) between the
+    Gaussians with the means and covariances of μ and ν (their linear part: exact for Gaussians),
+    or ½|x|² (the identity) when a covariance is singular on the grid."""
+    from ..gaussian import brenier_matrix
+    from ..errors import DomainError
+
+    X = g.x.reshape(g.d, -1)
+    moments = []
+    for rho in (mu, nu):
+        w = rho.ravel() * g.cell
+        m = X @ w
+        c = (X - m[:, None]) * w @ (X - m[:, None]).T
+        moments.append((m, c))
+    (m0, c0), (m1, c1) = moments
+    try:
+        gamma = brenier_matrix(c0, c1)
+    except (DomainError, np.linalg.LinAlgError):
+        return g.half_sq.copy()
+    b = m1 - gamma @ m0
+    return (0.5 * np.einsum("in,ij,jn->n", X, gamma, X) + b @ X).reshape(g.shape)
+
+
+def _restrict(grid, mu, nu):
+    """The grid with half the cells along every axis, and the densities on it (each coarse cell
+    the mean of its 2^d children: masses summed)."""
+    from ..grid import Grid
+
+    coarse = Grid(tuple(grid.lower), tuple(grid.upper), tuple(n // 2 for n in grid.shape))
+
+    def down(f):
+        shape = []
+        for n in f.shape:
+            shape += [n // 2, 2]
+        return f.reshape(shape).mean(axis=tuple(range(1, 2 * f.ndim, 2)))
+
+    return coarse, down(mu), down(nu)
+
+
+def _prolong(coarse: _Grid, psi: np.ndarray, fine: _Grid) -> np.ndarray:
+    """A coarse convex potential on the fine grid: its part beyond ½|x|² interpolated
+    multilinearly (extrapolated linearly at the faces), ½|x|² added back."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    interp = RegularGridInterpolator(coarse.grid.axes(), psi - coarse.half_sq, bounds_error=False, fill_value=None)
+    return interp(fine.x.reshape(fine.d, -1).T).reshape(fine.shape) + fine.half_sq
+
+
+def _armijo(sigma: float, gain: float, grad_sq: float) -> float:
+    if gain > UPPER * sigma * grad_sq:
+        return sigma / SCALE_DOWN
+    if gain < LOWER * sigma * grad_sq:
+        return sigma * SCALE_DOWN
+    return sigma
+
+
+def _displacement(g: _Grid, mu, nu, corners_src, corners_tgt, s: float, with_velocity: bool) -> Displacement:
+    """ρ(s) = (1 − s) T_s#μ + s (T⁻¹)_{1−s}#ν: the interpolant pushed forward from both ends and
+    blended, so that each end is exact (the push-forward of μ by the identity is μ) and each side's
+    push-forward error weighs least where it is largest. The velocity is the momentum deposited with
+    the same weights divided by ρ(s): a mass-weighted mean of displacements, bounded by the largest
+    one even where ρ(s) is small."""
+    if s <= 0.0 or s >= 1.0:
+        # the ends are the given densities, and the velocity is the map's displacement there:
+        # v(x, 0) = T(x) − x, v(y, 1) = y − T⁻¹(y) (0 where the density is 0, as between them)
+        if s <= 0.0:
+            density, velocity = mu, g.centre_map(corners_src) - g.x
+        else:
+            density, velocity = nu, g.x - g.centre_map(corners_tgt)
+        velocity = np.where(density > 0, velocity, 0.0) if with_velocity else np.zeros((g.d, *g.shape))
+        return Displacement(s, density.copy(), velocity)
+    fwd = g.push(mu, corners_src, s, momentum=with_velocity)
+    bwd = g.push(nu, corners_tgt, 1.0 - s, momentum=with_velocity)
+    if not with_velocity:
+        return Displacement(s, (1 - s) * fwd + s * bwd, np.zeros((g.d, *g.shape)))
+    rho = (1 - s) * fwd[0] + s * bwd[0]
+    mom = (1 - s) * fwd[1] - s * bwd[1]  # the backward side moves the other way
+    return Displacement(s, rho, _ratio(mom, rho))
+
+
+def _ratio(mom: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    reached = rho > 0
+    return np.where(reached, mom / np.where(reached, rho, 1.0), 0.0)

@@ -1,0 +1,306 @@
+"""The two loops of the back-and-forth method that numpy cannot vectorise, compiled by numba.
+
+- :func:`legendre_1d` — the discrete Legendre transform f*(y_i) = max_j (y_i x_j − f_j) of
+  values on a uniform axis, in O(n): the lower convex hull of (x_j, f_j), then one sweep of
+  the y_i in increasing order (the maximiser moves monotonically along the hull).
+  :func:`legendre` applies it along every axis in turn: for a function on a product grid
+
+      u*(y) = max_{x₁} [x₁y₁ + max_{x₂} [x₂y₂ + … − u(x)]],
+
+  so d one-dimensional transforms with a change of sign between them give the d-dimensional
+  transform exactly (on the grid, with u = +∞ outside the box).
+- :func:`push` — the push-forward of cell masses by a map known at the cell *corners*, with
+  the momentum of the same mass (for the Eulerian velocity of a displacement interpolant).
+  Each cell is split into k₁ × … × k_d sub-cells, k_a the largest stretch of the cell's edges
+  along axis a in cells (at least 1, at most ``max_split``), so that a cell the map stretches
+  over several cells still covers them; each sub-cell's centre is mapped by multilinear
+  interpolation of the corner images and its mass deposited on the 2^d nearest cell centres
+  (cloud in cell), clamped to the box. Every sub-cell deposits weights summing to 1, so the
+  total mass is conserved exactly.
+
+All arrays are flat, C order (axis 0 outermost); ``shape`` gives the grid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+CACHE = True  # compiled once per machine (numba's on-disk cache beside this file, or NUMBA_CACHE_DIR)
+
+
+@njit(cache=CACHE, nogil=True)
+def legendre_1d(x: np.ndarray, f: np.ndarray, y: np.ndarray, out: np.ndarray, hull: np.ndarray) -> None:
+    """out[i] = max_j (y[i] x[j] − f[j]) for increasing x and increasing y; ``hull`` is
+    scratch of len(x) ints."""
+    n = x.shape[0]
+    h = 0
+    for j in range(n):
+        # keep the lower convex hull of (x, f): drop the last vertex while it lies on or above
+        # the segment from the one before it to the new point
+        while h >= 2:
+            a, b = hull[h - 2], hull[h - 1]
+            if (f[b] - f[a]) * (x[j] - x[b]) >= (f[j] - f[b]) * (x[b] - x[a]):
+                h -= 1
+            else:
+                break
+        hull[h] = j
+        h += 1
+    k = 0
+    for i in range(y.shape[0]):
+        # advance while the next hull edge's slope is below y[i] (the maximiser of y·x − f)
+        while k < h - 1:
+            a, b = hull[k], hull[k + 1]
+            if f[b] - f[a] < y[i] * (x[b] - x[a]):
+                k += 1
+            else:
+                break
+        j = hull[k]
+        out[i] = y[i] * x[j] - f[j]
+
+
+@njit(cache=CACHE, nogil=True)
+def _legendre_axis(values: np.ndarray, shape: np.ndarray, axis: int, x: np.ndarray, out: np.ndarray) -> None:
+    """The 1-D transform along ``axis`` of every line of ``values`` (negated on the way in when
+    this is not the first axis transformed — see :func:`legendre`); y on the same axis x."""
+    n = shape[axis]
+    stride = 1
+    for a in range(axis + 1, shape.shape[0]):
+        stride *= shape[a]
+    total = values.shape[0]
+    lines = total // n
+    line = np.empty(n)
+    res = np.empty(n)
+    hull = np.empty(n, np.int64)
+    for q in range(lines):
+        outer = q // stride
+        inner = q % stride
+        base = outer * n * stride + inner
+        for j in range(n):
+            line[j] = values[base + j * stride]
+        legendre_1d(x, line, x, res, hull)
+        for j in range(n):
+            out[base + j * stride] = res[j]
+
+
+@njit(cache=CACHE, nogil=True)
+def legendre(u: np.ndarray, shape: np.ndarray, axes_flat: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """u*(y) = max_x (x·y − u(x)) on the grid whose axis a has coordinates
+    ``axes_flat[offsets[a]:offsets[a + 1]]`` (cell centres), y on the same grid."""
+    d = shape.shape[0]
+    cur = u.copy()
+    tmp = np.empty_like(u)
+    for a in range(d - 1, -1, -1):
+        if a != d - 1:
+            cur = -cur
+        _legendre_axis(cur, shape, a, axes_flat[offsets[a]:offsets[a + 1]], tmp)
+        cur, tmp = tmp, cur
+    return cur
+
+
+@njit(cache=CACHE, nogil=True)
+def push(
+    mass: np.ndarray,
+    corners: np.ndarray,
+    shape: np.ndarray,
+    lower: np.ndarray,
+    spacing: np.ndarray,
+    s: float,
+    max_split: int,
+    rho: np.ndarray,
+    momentum: np.ndarray,
+    with_momentum: bool,
+) -> None:
+    """Deposit ``mass`` (per cell) moved by x ↦ (1 − s)x + s T(x) into ``rho`` (per cell, added
+    to); with ``with_momentum`` also the moved mass times its displacement T(x) − x into
+    ``momentum`` (d × cells, added to). ``corners``: T at the (n_a + 1) corners, (d, corners)."""
+    d = shape.shape[0]
+    cshape = shape + 1
+    cells = mass.shape[0]
+    ncorner = 1 << d
+    idx = np.empty(d, np.int64)
+    k = np.empty(d, np.int64)
+    img = np.empty((ncorner, d))
+    orig = np.empty((ncorner, d))
+    pos = np.empty(d)
+    disp = np.empty(d)
+    sub_frac = np.empty(d)
+    cic_frac = np.empty(d)
+    base_i = np.empty(d, np.int64)
+    for c in range(cells):
+        m = mass[c]
+        if m <= 0.0:
+            continue
+        rem = c
+        for a in range(d - 1, -1, -1):
+            idx[a] = rem % shape[a]
+            rem //= shape[a]
+        # the images of the cell's 2^d corners (bit a of the corner number: +1 along axis a)
+        for q in range(ncorner):
+            flat = 0
+            for a in range(d):
+                flat = flat * cshape[a] + idx[a] + ((q >> a) & 1)
+            for a in range(d):
+                x0 = lower[a] + (idx[a] + ((q >> a) & 1)) * spacing[a]
+                orig[q, a] = x0
+                img[q, a] = corners[a, flat]
+        # sub-cells per axis: the longest image edge along that axis, in cells of every axis
+        total = 1
+        for a in range(d):
+            stretch = 0.0
+            for q in range(ncorner):
+                if (q >> a) & 1 == 0:
+                    r = q | (1 << a)
+                    for b in range(d):
+                        e = abs(s * (img[r, b] - img[q, b]) + (1.0 - s) * (orig[r, b] - orig[q, b])) / spacing[b]
+                        if e > stretch:
+                            stretch = e
+            ka = int(np.ceil(stretch - 1e-9))
+            if ka < 1:
+                ka = 1
+            if ka > max_split:
+                ka = max_split
+            k[a] = ka
+            total *= ka
+        w_sub = m / total
+        for sub in range(total):
+            rem = sub
+            for a in range(d - 1, -1, -1):
+                sub_frac[a] = ((rem % k[a]) + 0.5) / k[a]
+                rem //= k[a]
+            # multilinear interpolation of the corner images at the sub-cell's centre
+            for a in range(d):
+                pos[a] = 0.0
+                disp[a] = 0.0
+            for q in range(ncorner):
+                wq = 1.0
+                for a in range(d):
+                    wq *= sub_frac[a] if (q >> a) & 1 else 1.0 - sub_frac[a]
+                for a in range(d):
+                    pos[a] += wq * (s * img[q, a] + (1.0 - s) * orig[q, a])
+                    disp[a] += wq * (img[q, a] - orig[q, a])
+            # cloud in cell onto the 2^d nearest centres, clamped to the box
+            for a in range(d):
+                t = (pos[a] - lower[a]) / spacing[a] - 0.5
+                i0 = int(np.floor(t))
+                f = t - i0
+                if i0 < 0:
+                    i0 = 0
+                    f = 0.0
+                elif i0 >= shape[a] - 1:
+                    i0 = shape[a] - 1
+                    f = 0.0
+                base_i[a] = i0
+                cic_frac[a] = f
+            for q in range(ncorner):
+                wq = w_sub
+                flat = 0
+                skip = False
+                for a in range(d):
+                    up = (q >> a) & 1
+                    if up:
+                        if cic_frac[a] == 0.0:
+                            skip = True
+                            break
+                        wq *= cic_frac[a]
+                    else:
+                        wq *= 1.0 - cic_frac[a]
+                    flat = flat * shape[a] + base_i[a] + up
+                if skip or wq == 0.0:
+                    continue
+                rho[flat] += wq
+                if with_momentum:
+                    for a in range(d):
+                        momentum[a, flat] += wq * disp[a]
+
+
+@njit(cache=CACHE, nogil=True)
+def push_2d(
+    mass: np.ndarray,
+    corners: np.ndarray,
+    shape: np.ndarray,
+    lower: np.ndarray,
+    spacing: np.ndarray,
+    s: float,
+    max_split: int,
+    rho: np.ndarray,
+    momentum: np.ndarray,
+    with_momentum: bool,
+) -> None:
+    """:func:`push` written out for d = 2 (the common case; 4–5× faster than the general loop)."""
+    n0, n1 = shape[0], shape[1]
+    c1 = n1 + 1
+    l0, l1 = lower[0], lower[1]
+    h0, h1 = spacing[0], spacing[1]
+    X, Y = corners[0], corners[1]
+    for i in range(n0):
+        for j in range(n1):
+            m = mass[i * n1 + j]
+            if m <= 0.0:
+                continue
+            q00, q01, q10, q11 = i * c1 + j, i * c1 + j + 1, (i + 1) * c1 + j, (i + 1) * c1 + j + 1
+            x0, x1 = l0 + i * h0, l0 + (i + 1) * h0
+            y0, y1 = l1 + j * h1, l1 + (j + 1) * h1
+            # displaced corners: (1 − s) corner + s T(corner)
+            a00 = (1 - s) * x0 + s * X[q00]; b00 = (1 - s) * y0 + s * Y[q00]
+            a01 = (1 - s) * x0 + s * X[q01]; b01 = (1 - s) * y1 + s * Y[q01]
+            a10 = (1 - s) * x1 + s * X[q10]; b10 = (1 - s) * y0 + s * Y[q10]
+            a11 = (1 - s) * x1 + s * X[q11]; b11 = (1 - s) * y1 + s * Y[q11]
+            # stretch along axis 0 (edges q0· → q1·) and axis 1 (edges q·0 → q·1), in cells
+            st0 = max(abs(a10 - a00) / h0, abs(b10 - b00) / h1, abs(a11 - a01) / h0, abs(b11 - b01) / h1)
+            st1 = max(abs(a01 - a00) / h0, abs(b01 - b00) / h1, abs(a11 - a10) / h0, abs(b11 - b10) / h1)
+            k0 = min(max(int(np.ceil(st0 - 1e-9)), 1), max_split)
+            k1 = min(max(int(np.ceil(st1 - 1e-9)), 1), max_split)
+            w = m / (k0 * k1)
+            d00x, d00y = X[q00] - x0, Y[q00] - y0
+            d01x, d01y = X[q01] - x0, Y[q01] - y1
+            d10x, d10y = X[q10] - x1, Y[q10] - y0
+            d11x, d11y = X[q11] - x1, Y[q11] - y1
+            for u in range(k0):
+                fu = (u + 0.5) / k0
+                for v in range(k1):
+                    fv = (v + 0.5) / k1
+                    w00, w01 = (1 - fu) * (1 - fv), (1 - fu) * fv
+                    w10, w11 = fu * (1 - fv), fu * fv
+                    px = w00 * a00 + w01 * a01 + w10 * a10 + w11 * a11
+                    py = w00 * b00 + w01 * b01 + w10 * b10 + w11 * b11
+                    t0 = (px - l0) / h0 - 0.5
+                    t1 = (py - l1) / h1 - 0.5
+                    i0 = int(np.floor(t0))
+                    f0 = t0 - i0
+                    if i0 < 0:
+                        i0, f0 = 0, 0.0
+                    elif i0 >= n0 - 1:
+                        i0, f0 = n0 - 1, 0.0
+                    j0 = int(np.floor(t1))
+                    f1 = t1 - j0
+                    if j0 < 0:
+                        j0, f1 = 0, 0.0
+                    elif j0 >= n1 - 1:
+                        j0, f1 = n1 - 1, 0.0
+                    e00 = w * (1 - f0) * (1 - f1)
+                    e01 = w * (1 - f0) * f1
+                    e10 = w * f0 * (1 - f1)
+                    e11 = w * f0 * f1
+                    p = i0 * n1 + j0
+                    rho[p] += e00
+                    if f1 > 0.0:
+                        rho[p + 1] += e01
+                    if f0 > 0.0:
+                        rho[p + n1] += e10
+                        if f1 > 0.0:
+                            rho[p + n1 + 1] += e11
+                    if with_momentum:
+                        dx = w00 * d00x + w01 * d01x + w10 * d10x + w11 * d11x
+                        dy = w00 * d00y + w01 * d01y + w10 * d10y + w11 * d11y
+                        momentum[0, p] += e00 * dx
+                        momentum[1, p] += e00 * dy
+                        if f1 > 0.0:
+                            momentum[0, p + 1] += e01 * dx
+                            momentum[1, p + 1] += e01 * dy
+                        if f0 > 0.0:
+                            momentum[0, p + n1] += e10 * dx
+                            momentum[1, p + n1] += e10 * dy
+                            if f1 > 0.0:
+                                momentum[0, p + n1 + 1] += e11 * dx
+                                momentum[1, p + n1 + 1] += e11 * dy

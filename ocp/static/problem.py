@@ -1,0 +1,138 @@
+"""Static optimal transport on a regular grid: the problem and its result, independent of the solver.
+
+Given densities μ (source) and ν (target) of unit mass at the cell centres of a
+:class:`~ocp.grid.Grid`, find the Brenier map T = ∇u, u convex, with T#μ = ν, minimising
+
+    W₂²(μ, ν) = ∫ |T(x) − x|² μ(x) dx.
+
+In the convex (Brenier) potentials u on the source side and its Legendre transform u* on the
+target side, Kantorovich duality reads
+
+    ½W₂² = ∫ ½|x|² dμ + ∫ ½|y|² dν − min_{u} [ ∫ u dμ + ∫ u* dν ],
+
+and the Kantorovich potentials of the cost ½|x − y|² are ½|x|² − u and ½|y|² − u*.
+
+The geodesic between μ and ν is McCann's displacement interpolation ρ(s) = T_s#μ,
+T_s = (1 − s) Id + s T, with W₂(μ, ρ(s)) = s W₂(μ, ν), and its Eulerian velocity satisfies
+v(T_s(x), s) = T(x) − x (the paper's Section II.E).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..grid import Grid, check_box, unit_density
+
+
+@dataclass(frozen=True)
+class StaticTransportProblem:
+    """Source and target as PDF values at the cell centres of ``grid``, normalised to unit mass
+    here (any object with ``grid``, ``source`` and ``target`` arrays can be solved, a
+    :class:`~ocp.geodesic.BenamouBrenierProblem` among them)."""
+
+    grid: Grid
+    source: np.ndarray
+    target: np.ndarray
+
+    def __post_init__(self) -> None:
+        check_box(self.grid)
+        for name in ("source", "target"):
+            object.__setattr__(self, name, unit_density(self.grid, getattr(self, name), name))
+
+
+@dataclass
+class StaticProgress:
+    """What the solver reports after each back-and-forth iteration."""
+
+    iteration: int
+    residual: float  # the push-forward's mismatch ½ ∫ |T#μ − ν| (total variation, mass units)
+    squared_distance: float  # W₂² of the current map
+    seconds: float
+
+
+StaticProgressCallback = Callable[[StaticProgress], None]
+
+
+@dataclass
+class Displacement:
+    """ρ(s) and the Eulerian velocity v(·, s) on the grid (d, *shape); v is the mass-weighted
+    mean displacement T(x) − x of the mass that lands in each cell, 0 in cells no mass reaches."""
+
+    s: float
+    density: np.ndarray
+    velocity: np.ndarray
+    negative_mass: float = 0.0  # the push-forward is non-negative by construction
+
+
+@dataclass
+class StaticTransportResult:
+    """The back-and-forth method's outcome.
+
+    ``source_potential`` u and ``target_potential`` u* are the convex Brenier potentials at the
+    cell centres (T = ∇u, T⁻¹ = ∇u*); ``map`` is T at the cell centres, (d, *shape), and
+    ``inverse_map`` T⁻¹ likewise. ``squared_distance`` is twice the dual value (see
+    :mod:`.bfm`; a lower bound of the discrete problem's W₂², and the accurate one: the
+    push-forward's approximate gradient makes the map's own cost ``primal_squared_distance``
+    = ∫ |T − x|² dμ a biased estimate on coarse grids); ``residual`` the push-forward's mismatch
+    ½ ∫ |T#μ − ν| dx.
+    """
+
+    problem: StaticTransportProblem
+    source_potential: np.ndarray
+    target_potential: np.ndarray
+    map: np.ndarray
+    inverse_map: np.ndarray
+    squared_distance: float
+    primal_squared_distance: float
+    converged: bool
+    status: str
+    iterations: int
+    residual: float
+    seconds: float
+    interpolate: Callable[[float, bool], Displacement] = field(repr=False)
+    method: str = "static"
+    history: list[StaticProgress] = field(default_factory=list, repr=False)
+    build_seconds: float = 0.0
+    negative_mass: float = 0.0
+    density_floor: float = 0.0  # velocities are 0 only where ρ(s) = 0 (cf. the dynamic solvers' floor)
+
+    @property
+    def energy_change(self) -> float:
+        """The relative gap between the map's cost and the dual W₂² (the dynamic solvers report
+        the relative change of W₂² here)."""
+        return abs(self.primal_squared_distance - self.squared_distance) / max(abs(self.squared_distance), 1e-300)
+
+    def frame(self, s: float) -> Displacement:
+        """ρ(s) and v(·, s) by displacement interpolation (mass-conserving on the grid)."""
+        return self.interpolate(float(np.clip(s, 0.0, 1.0)), True)
+
+    def density_at(self, s: float) -> np.ndarray:
+        return self.interpolate(float(np.clip(s, 0.0, 1.0)), False).density
+
+    def evaluate(self, points: np.ndarray) -> np.ndarray:
+        """T at arbitrary points, (n, d). Inside the box spanned by the cell centres: multilinear
+        interpolation of ``map``. Outside it: the gradient of the source potential's convex
+        extension u(x) = max_y (x·y − u*(y)) over the grid's y — the target grid point that
+        maximises x·y − u*(y) — so the extended map is still the gradient of a convex function
+        (monotone) and never leaves the target's grid."""
+        from scipy.interpolate import RegularGridInterpolator
+
+        grid = self.problem.grid
+        points = np.asarray(points, float).reshape(-1, grid.dim)
+        axes = grid.axes()
+        lo = np.array([a[0] for a in axes])
+        hi = np.array([a[-1] for a in axes])
+        inside = np.all((points >= lo) & (points <= hi), axis=1)
+        out = np.empty_like(points)
+        if inside.any():
+            for a in range(grid.dim):
+                out[inside, a] = RegularGridInterpolator(axes, self.map[a])(points[inside])
+        if (~inside).any():
+            y = grid.centres
+            conj = self.target_potential.ravel()
+            for i in np.flatnonzero(~inside):  # one point at a time: memory O(cells)
+                out[i] = y[np.argmax(y @ points[i] - conj)]
+        return out
