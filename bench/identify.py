@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=64)
     ap.add_argument("--time-steps", type=int, default=32)
     ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--method", default="proximal", help="proximal | static | ipopt")
+    ap.add_argument("--frames", type=int, default=2, help="frames per horizon in the response")
     args = ap.parse_args()
     print(f"machine: {machine()}")
     rows = []
@@ -41,7 +43,7 @@ def main() -> None:
                 "observations": [{"time": s["time"], "density": {"kind": "samples", "points": s["points"],
                                                                  "density": s["density"]}} for s in snaps],
                 "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [args.grid, args.grid]},
-                "time_steps": args.time_steps, "frames_per_horizon": 2,
+                "time_steps": args.time_steps, "frames_per_horizon": args.frames, "method": args.method,
             }
             t0 = time.perf_counter()
             r = httpx.post(f"{url}/v1/models/identify", json=body, timeout=3600)
@@ -51,11 +53,12 @@ def main() -> None:
             solve = sum(h["convergence"]["seconds"] for h in horizons)
             iters = [h["convergence"]["iterations"] for h in horizons]
             converged = sum(h["convergence"]["converged"] for h in horizons)
-            rows.append([workers, f"{args.grid}²×{args.time_steps}", len(horizons), f"{wall:.1f}", f"{solve:.1f}",
+            rows.append([args.method, workers, f"{args.grid}²" + ("" if args.method == "static" else f"×{args.time_steps}"),
+                         args.frames, len(horizons), f"{wall:.1f}", f"{solve:.1f}",
                          f"{min(iters)}–{max(iters)}", f"{converged}/{len(horizons)}"])
             print(" | ".join(map(str, rows[-1])), flush=True)
     print()
-    print(table(["workers", "grid×T", "horizons", "identify wall s", "Σ solve s", "iterations", "converged"], rows))
+    print(table(["method", "workers", "grid×T", "frames", "horizons", "identify wall s", "Σ solve s", "iterations", "converged"], rows))
 
 
 if __name__ == "__main__":

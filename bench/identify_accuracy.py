@@ -81,6 +81,9 @@ def main() -> None:
                     "(v between frames is linear in t)")
     ap.add_argument("--counts", default="500,4000")
     ap.add_argument("--rasterise", default="auto", help="how identify puts the samples on the grid")
+    ap.add_argument("--method", default="proximal", help="proximal | static | ipopt")
+    ap.add_argument("--reference", type=int, default=0, help="also W² of the exact LP between this many samples of "
+                    "η_j and of η_{j+1} (a sample estimate of the horizon's W², independent of any grid)")
     ap.add_argument("--subcell", action="store_true", help="also the LP with cells as 2² and 3² points, extrapolated "
                     "(minutes per horizon on the early, wide ones)")
     args = ap.parse_args()
@@ -100,8 +103,9 @@ def main() -> None:
                                                                  "density": s["density"]}} for s in snaps],
                 "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [n, n]},
                 "time_steps": args.time_steps, "frames_per_horizon": args.frames,
-                "rasterise": args.rasterise,
+                "rasterise": args.rasterise, "method": args.method,
             }
+            big = duffing_observations(client, args.reference, seed=2, times=TIMES) if args.reference else None
             t0 = time.perf_counter()
             job = client.post("/v1/jobs", json={"kind": "identify", "request": request}).json()["id"]
             while (state := client.get(f"/v1/jobs/{job}?wait=30").json()["state"]) in ("queued", "running"):
@@ -121,14 +125,21 @@ def main() -> None:
                 w2 = h["squared_distance"]
                 sub = [] if not args.subcell else [f"{(pc := subcell_lp(a, x, b, y, axis[1] - axis[0])):.5f}",
                                                    f"{100 * (w2 / pc - 1):+.1f} %"]
-                rows.append([count, args.rasterise, f"{n}²×{args.time_steps}", args.frames, f"[t{j + 1}, t{j + 2}]", f"{w2:.5f}", f"{lp:.5f}",
-                             f"{100 * (w2 / lp - 1):+.1f} %", *sub, f"{pushed / w2:.2f}", f"{floor / w2:.2f}",
+                ref = []
+                if big is not None:
+                    p, q = np.asarray(big[j]["points"]), np.asarray(big[j + 1]["points"])
+                    est = float(ot.emd2(np.full(len(p), 1 / len(p)), np.full(len(q), 1 / len(q)), ot.dist(p, q),
+                                        numItermax=10**8))
+                    ref = [f"{est:.5f}", f"{100 * (w2 / est - 1):+.1f} %"]
+                rows.append([args.method, count, args.rasterise, f"{n}²×{args.time_steps}", args.frames, f"[t{j + 1}, t{j + 2}]", f"{w2:.5f}", f"{lp:.5f}",
+                             f"{100 * (w2 / lp - 1):+.1f} %", *sub, *ref, f"{pushed / w2:.2f}", f"{floor / w2:.2f}",
                              h["convergence"]["iterations"]])
                 print(" | ".join(map(str, rows[-1])), flush=True)
             print(f"{count} samples: identify {wall:.1f} s with 2 workers", flush=True)
     print()
     subcell = ["piecewise-constant LP", "W² vs it"] if args.subcell else []
-    print(table(["samples", "rasterise", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP", *subcell,
+    reference = [f"W² of {args.reference} samples", "W² vs it"] if args.reference else []
+    print(table(["method", "samples", "rasterise", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP", *subcell, *reference,
                  "pushed / W²", "fresh draw / W²", "iterations"], rows))
 
 

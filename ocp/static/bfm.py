@@ -228,6 +228,16 @@ class _Level:
         g = self.g
         return self.moments - g.integral(self.nu * phi) - g.integral(self.mu * psi)
 
+    def ascend(self, u, pushed, density, sigma: float):
+        """One Ḣ¹ step of the potential ``u`` on ``density``'s side, ``pushed`` being the other
+        density pushed there by its conjugate's gradient: u + σ(−Δ)⁻¹(pushed − density), then the
+        conjugate pair (u**, u*) — and ‖pushed − density‖²_{Ḣ⁻¹}, the step's predicted gain / σ."""
+        g = self.g
+        step = g.solve_poisson(pushed - density)
+        u = u + sigma * step
+        conjugate = g.conjugate(u)
+        return g.conjugate(conjugate), conjugate, g.integral(step * (pushed - density))
+
     def run(self, psi, progress, history, done: int, t0: float) -> "_Level":
         g, mu, nu, tol = self.g, self.mu, self.nu, self.tolerance
         self.moments = g.integral(g.half_sq * (mu + nu))
@@ -242,22 +252,11 @@ class _Level:
         bests = [value]
         self.status, it = "max_iterations", 0
         for it in range(1, self.max_iterations + 1):
-            # forth: φ against ν
-            step = g.solve_poisson(rho - nu)
-            phi = phi + sigma * step
-            grad_sq = g.integral(step * (rho - nu))
-            psi = g.conjugate(phi)
-            phi = g.conjugate(psi)
+            phi, psi, grad_sq = self.ascend(phi, rho, nu, sigma)  # forth: φ against ν
             new = self.dual(phi, psi)
             sigma = _armijo(sigma, new - value, grad_sq)
             value = new
-            # back: ψ against μ
-            rho_back = g.push(nu, g.corner_map(phi))  # ∇φ#ν
-            step = g.solve_poisson(rho_back - mu)
-            psi = psi + sigma * step
-            grad_sq = g.integral(step * (rho_back - mu))
-            phi = g.conjugate(psi)
-            psi = g.conjugate(phi)
+            psi, phi, grad_sq = self.ascend(psi, g.push(nu, g.corner_map(phi)), mu, sigma)  # back: ψ against μ
             new = self.dual(phi, psi)
             sigma = _armijo(sigma, new - value, grad_sq)
             value = new
