@@ -115,16 +115,17 @@ class BrenierMapRequest(_GridPair):
 
     @model_validator(mode="after")
     def _consistent(self):
-        _same_dim(self.source, self.target, "source", "target")
         if self.method is BrenierMethod.static:
-            self._check_grid()
-        elif self.grid is not None:
-            raise ValueError("grid is used by method 'static' only")
-        elif self.evaluate is not None and not (self.source.kind == self.target.kind == "gaussian"):
-            raise ValueError(
-                "evaluate needs a map defined everywhere: the affine map of two Gaussians, or method 'static' "
-                "on a grid (the exact LP's map is defined at the source samples only)"
-            )
+            self._check_grid()  # the densities' dimensions, and the grid's
+        else:
+            _same_dim(self.source, self.target, "source", "target")
+            if self.grid is not None:
+                raise ValueError("grid is used by method 'static' only")
+            if self.evaluate is not None and not (self.source.kind == self.target.kind == "gaussian"):
+                raise ValueError(
+                    "evaluate needs a map defined everywhere: the affine map of two Gaussians, or method 'static' "
+                    "on a grid (the exact LP's map is defined at the source samples only)"
+                )
         if self.evaluate is not None:
             bad = [i for i, p in enumerate(self.evaluate) if len(p) != self.source.dim]
             if bad:

@@ -319,7 +319,7 @@ class GeodesicResponse(BaseModel):
             distance=float(np.sqrt(max(r.squared_distance, 0.0))),
             method=r.method,
             grid=grid,
-            time_steps=getattr(r.problem, "time_steps", None) if r.method != "static" else None,
+            time_steps=getattr(r.problem, "time_steps", None),
             density_floor=getattr(r, "density_floor", DENSITY_FLOOR),
             frames=out,
             convergence=cls.convergence_of(r),

@@ -18,6 +18,7 @@ from ocp.covariance_steering import steer
 from ocp.errors import SolverFailure
 from ocp.feedback import density_feedback
 from ocp.refinement import refine
+from ocp.static import StaticTransportProblem
 
 from . import requests
 from .calls import finite
@@ -44,8 +45,7 @@ def wasserstein_json(body: problems.WassersteinRequest, time_limit: float) -> by
 
 def brenier_map_json(body: problems.BrenierMapRequest, time_limit: float) -> bytes:
     if body.method is problems.BrenierMethod.static:
-        problem = geodesic.BenamouBrenierProblem(*body.grid_values())
-        result = _solve_geodesic(problem, body, time_limit, "static")
+        result = _solve_geodesic(StaticTransportProblem(*body.grid_values()), body, time_limit, "static")
         return BrenierMapResponse.of_grid(result, body.resolved_grid(), body.steps, body.evaluate).model_dump_json().encode()
     result = finite(distances.brenier(body.source.to_ocp(), body.target.to_ocp(), body.steps))
     return BrenierMapResponse.of(result, body.evaluate).model_dump_json().encode()
@@ -85,8 +85,7 @@ def _solve_geodesic(problem, body, time_limit: float, method: str | None = None)
         max_iterations=body.max_iterations,
         time_limit=time_limit,
     )
-    arrays = (result.map, result.source_potential) if method == "static" else (result.density, result.momentum)
-    if not (np.isfinite(result.squared_distance) and all(np.all(np.isfinite(a)) for a in arrays)):
+    if not (np.isfinite(result.squared_distance) and all(np.all(np.isfinite(a)) for a in result.arrays)):
         raise SolverFailure(
             f"the {method} solver ended ({result.status}) with non-finite values; "
             "check the scales of the grid and the densities"

@@ -112,7 +112,9 @@ def test_w2_within_0_5_percent_of_the_lp_at_32(name):
     grid, a, b = geodesic_case(name, 32)
     r = StaticSolver()(StaticTransportProblem(grid, a, b))
     assert r.converged
-    np.testing.assert_allclose(r.squared_distance, grid_lp(grid, a, b), rtol=5e-3)
+    exact = grid_lp(grid, a, b)
+    np.testing.assert_allclose(r.squared_distance, exact, rtol=5e-3)
+    assert r.squared_distance <= exact * (1 + 1e-9)  # conjugate potentials are dual-feasible for the LP
 
 
 @pytest.mark.slow
@@ -120,7 +122,9 @@ def test_w2_within_0_5_percent_of_the_lp_at_32(name):
 def test_w2_within_0_5_percent_of_the_lp_at_64(name):
     grid, a, b = geodesic_case(name, 64)
     r = StaticSolver()(StaticTransportProblem(grid, a, b))
-    np.testing.assert_allclose(r.squared_distance, grid_lp(grid, a, b), rtol=5e-3)
+    exact = grid_lp(grid, a, b)
+    np.testing.assert_allclose(r.squared_distance, exact, rtol=5e-3)
+    assert r.squared_distance <= exact * (1 + 1e-9)
 
 
 @pytest.mark.parametrize("name", ["split", "disk_ring"])
@@ -151,12 +155,15 @@ def test_1d_w2_matches_the_quantile_formula(name):
     exact = float(ot.wasserstein_1d(x, x, a.ravel() / a.sum(), b.ravel() / b.sum(), p=2))
     r = StaticSolver()(StaticTransportProblem(grid, a, b))
     np.testing.assert_allclose(r.squared_distance, exact, rtol=1e-3)
+    assert r.squared_distance <= exact * (1 + 1e-9)
 
 
 def test_3d_w2_within_1_percent_of_the_lp():
     grid, a, b = geodesic_case("rescale", 12, d=3)
     r = StaticSolver()(StaticTransportProblem(grid, a, b))
-    np.testing.assert_allclose(r.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
+    exact = grid_lp(grid, a, b)
+    np.testing.assert_allclose(r.squared_distance, exact, rtol=1e-2)
+    assert r.squared_distance <= exact * (1 + 1e-9)
 
 
 def test_static_and_proximal_midpoints_agree():

@@ -97,7 +97,7 @@ def test_static_brenier_map_is_a_grid_map_and_evaluates_like_the_affine_one(clie
 
 @pytest.mark.parametrize("body, field", [
     ({"method": "static"}, "grid"),  # Gaussians need a grid to be put on
-    ({"method": "static", "grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [16, 1]}}, None),
+    ({"method": "static", "grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [16, 1]}}, "grid"),
     ({"evaluate": [[0.0, 0.0, 1.0]], "method": "static", "grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [8, 8]}},
      "evaluate"),
     ({"grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [8, 8]}}, "grid"),

@@ -125,6 +125,11 @@ class GeodesicResult:
         return Frame(float(s), clipped, self._velocity(rho, s), negative)
 
     @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The solver's arrays, every frame an interpolation of them."""
+        return self.density, self.momentum
+
+    @property
     def negative_mass(self) -> float:
         """The largest mass below 0 in any time face of ``density`` (0 for an exactly
         non-negative solution)."""

@@ -94,9 +94,6 @@ class _Grid:
         eig.flat[0] = 1.0
         self.inv_laplacian = 1.0 / eig
         self.inv_laplacian.flat[0] = 0.0
-        # corner coordinates (d, *(shape + 1)), for the identity part of displacements
-        caxes = [lo + np.arange(n + 1) * h for lo, n, h in zip(self.lower, self.shape, self.spacing)]
-        self.corner_x = np.stack(np.meshgrid(*caxes, indexing="ij"))
 
     def solve_poisson(self, f: np.ndarray) -> np.ndarray:
         """(−Δ)⁻¹ f with Neumann conditions on the box, mean zero (f's mean is ignored)."""
@@ -196,22 +193,20 @@ class StaticSolver:
         while (warm_start is None and self.coarsest is not None
                and all(n % 2 == 0 and n // 2 >= self.coarsest for n in levels[-1][0].shape)):
             levels.append(_restrict(*levels[-1]))
-        levels.reverse()
+        levels = [(_Grid(grid), mu, nu) for grid, mu, nu in reversed(levels)]
         psi = None if warm_start is None else np.asarray(warm_start, float)
         if psi is None and self.start == "moments":
-            psi = _moment_potential(_Grid(levels[0][0]), levels[0][1], levels[0][2])
+            psi = _moment_potential(*levels[0])
+        deadline = None if self.time_limit is None else t0 + self.time_limit
         history: list[StaticProgress] = []
-        iterations = 0
-        for k, (grid, mu, nu) in enumerate(levels):
-            g = _Grid(grid)
+        iterations, previous = 0, None
+        for k, (g, mu, nu) in enumerate(levels):
             fine = k == len(levels) - 1
-            if psi is not None and psi.shape != g.shape:
-                psi = _prolong(g_prev, psi, g)
-            deadline = None if self.time_limit is None else t0 + self.time_limit
+            if previous is not None:
+                psi = _prolong(previous, psi, g)
             level = _Level(g, mu, nu, self.tolerance if fine else 10 * self.tolerance, self.max_iterations, deadline)
             out = level.run(psi, progress if fine else None, history, iterations, t0)
-            psi, iterations = out.psi, iterations + out.iterations
-            g_prev = g
+            psi, iterations, previous = out.psi, iterations + out.iterations, g
             if out.status == "time_limit":
                 break
         return out.result(problem, iterations, history, time.perf_counter() - t0)
@@ -223,10 +218,11 @@ class _Level:
     def __init__(self, g: _Grid, mu, nu, tolerance: float, max_iterations: int, deadline) -> None:
         self.g, self.mu, self.nu = g, mu, nu
         self.tolerance, self.max_iterations, self.deadline = tolerance, max_iterations, deadline
+        self.second_moments = g.integral(g.half_sq * (mu + nu))  # ∫ ½|x|² dμ + ∫ ½|y|² dν
 
     def dual(self, phi, psi) -> float:
         g = self.g
-        return self.moments - g.integral(self.nu * phi) - g.integral(self.mu * psi)
+        return self.second_moments - g.integral(self.nu * phi) - g.integral(self.mu * psi)
 
     def ascend(self, u, pushed, density, sigma: float):
         """One Ḣ¹ step of the potential ``u`` on ``density``'s side, ``pushed`` being the other
@@ -240,7 +236,6 @@ class _Level:
 
     def run(self, psi, progress, history, done: int, t0: float) -> "_Level":
         g, mu, nu, tol = self.g, self.mu, self.nu, self.tolerance
-        self.moments = g.integral(g.half_sq * (mu + nu))
         if psi is None:
             psi = g.half_sq.copy()
         phi = g.conjugate(psi)

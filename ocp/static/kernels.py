@@ -227,7 +227,7 @@ def push_2d(
     momentum: np.ndarray,
     with_momentum: bool,
 ) -> None:
-    """:func:`push` written out for d = 2 (the common case; 4–5× faster than the general loop)."""
+    """:func:`push` written out for d = 2 (the common case; 3× faster than the general loop at 256²)."""
     n0, n1 = shape[0], shape[1]
     c1 = n1 + 1
     l0, l1 = lower[0], lower[1]

@@ -74,10 +74,11 @@ class StaticTransportResult:
     ``source_potential`` u and ``target_potential`` u* are the convex Brenier potentials at the
     cell centres (T = ∇u, T⁻¹ = ∇u*); ``map`` is T at the cell centres, (d, *shape), and
     ``inverse_map`` T⁻¹ likewise. ``squared_distance`` is twice the dual value (see
-    :mod:`.bfm`; a lower bound of the discrete problem's W₂², and the accurate one: the
-    push-forward's approximate gradient makes the map's own cost ``primal_squared_distance``
-    = ∫ |T − x|² dμ a biased estimate on coarse grids); ``residual`` the push-forward's mismatch
-    ½ ∫ |T#μ − ν| dx.
+    :mod:`.bfm`). The potentials are conjugate on the grid, u(x) + u*(y) ≥ x·y at every pair of
+    centres, so they are feasible for the dual of the exact LP between the cell-centre masses and
+    the value is a lower bound of that LP's W₂² — and the accurate estimate: the push-forward's
+    approximate gradient makes the map's own cost ``primal_squared_distance`` = ∫ |T − x|² dμ a
+    biased one where the map jumps. ``residual`` is the push-forward's mismatch ½ ∫ |T#μ − ν| dx.
     """
 
     problem: StaticTransportProblem
@@ -98,6 +99,11 @@ class StaticTransportResult:
     build_seconds: float = 0.0
     negative_mass: float = 0.0
     density_floor: float = 0.0  # velocities are 0 only where ρ(s) = 0 (cf. the dynamic solvers' floor)
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The solver's arrays, the frames and the map computed from them."""
+        return self.source_potential, self.target_potential, self.map
 
     @property
     def energy_change(self) -> float:
