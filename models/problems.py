@@ -11,7 +11,7 @@ from enum import Enum
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
 from ocp.refinement import OutputMap as OcpOutputMap
 
@@ -499,9 +499,19 @@ class IdentifyRequest(_Problem):
                      "numbers in the frames")
         return self
 
+    #: index in the original request of ``observations[0]`` (``horizon`` parts keep two)
+    _first: int = PrivateAttr(0)
+
     @property
     def horizons(self) -> int:
         return len(self.observations) - 1
+
+    def horizon(self, j: int) -> "IdentifyRequest":
+        """This request cut to horizon j alone (observations j and j + 1): what one parallel part
+        needs, already validated; errors still name the observations by their original index."""
+        part = self.model_copy(update={"observations": self.observations[j:j + 2]})
+        part._first = self._first + j
+        return part
 
     def horizon_problem(self, j: int):
         """The geodesic problem of horizon j (η_j → η_{j+1}) on the grid."""
@@ -514,7 +524,8 @@ class IdentifyRequest(_Problem):
             try:
                 values.append(self.observations[k].density.on_grid(grid, self.rasterise.value, self.bandwidth).values)
             except DomainError as exc:
-                raise type(exc)(f"observations[{k}]: {exc.detail}", ("observations", k, "density", *exc.loc)) from None
+                k0 = self._first + k
+                raise type(exc)(f"observations[{k0}]: {exc.detail}", ("observations", k0, "density", *exc.loc)) from None
         return BenamouBrenierProblem(grid, values[0], values[1], self.time_steps)
 
 

@@ -14,13 +14,14 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from . import __version__, auth, problems
+from .dispatch import Lanes
+from .endpoints import ENDPOINTS, Endpoint
 from .jobs import JobManager
-from .kinds import Lanes
 from .logs import RequestIds
 from .metrics import Metrics, RequestMetrics
 from .middleware import BodyLimit
 from .problems import PROBLEM_MEDIA_TYPE
-from .routers import add_body_schemas, control, jobs, modelling, ops, transport
+from .routers import add_body_schemas, jobs, ops, solves
 from .settings import Settings
 from .store import JobStore
 from .workers import SolverPool
@@ -75,12 +76,15 @@ def _openapi(app: FastAPI):
 
 
 def _lanes(settings: Settings) -> Lanes:
-    """The interactive lane is always local worker processes; the batch lane local ones or Ray."""
+    """The interactive and quick lanes are always local worker processes; the batch lane local
+    ones or Ray."""
     common = dict(blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves,
                   cancel_grace=settings.cancel_grace)
     # interactive calls are short closed forms: recycling (a 1.4 s start on a busy CPU every
     # few seconds under load) would cost more than any leak it bounds
     interactive = SolverPool(settings.interactive_workers, name="interactive", pipeline=32, **common)
+    quick = SolverPool(settings.quick_workers, name="quick", nice=settings.quick_nice,
+                       max_tasks=settings.worker_max_tasks, **common)
     if settings.executor == "ray":
         from .ray_executor import RayExecutor
 
@@ -89,13 +93,18 @@ def _lanes(settings: Settings) -> Lanes:
     else:
         batch = SolverPool(settings.workers, name="batch", nice=settings.batch_nice,
                            max_tasks=settings.worker_max_tasks, **common)
-    return Lanes(interactive=interactive, batch=batch)
+    return Lanes(interactive=interactive, quick=quick, batch=batch, inline_cost=settings.inline_cost,
+                 quick_cost=settings.quick_cost, max_sync_wait=settings.max_sync_wait)
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] | None = None) -> FastAPI:
+    """The service for ``settings`` (default: from the environment) serving ``endpoints`` (default:
+    the registry, :data:`service.endpoints.ENDPOINTS`)."""
     settings = settings or Settings()
+    endpoints = dict(ENDPOINTS if endpoints is None else endpoints)
     lanes = _lanes(settings)
-    job_manager = JobManager(JobStore(settings.jobs_db), lanes, settings, concurrency=lanes.batch.workers)
+    job_manager = JobManager(JobStore(settings.jobs_db), lanes, settings, concurrency=lanes.batch.workers,
+                             endpoints=endpoints)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -134,11 +143,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.lanes = lanes
     app.state.jobs = job_manager
+    app.state.endpoints = endpoints
+    #: kind → request model, what a job submission is validated against
+    app.state.job_requests = {kind: ep.request for kind, ep in endpoints.items()}
     problems.install(app)
     guarded, auth_errors = [], {}
     if settings.api_keys_file is not None:
         guarded, auth_errors = [Depends(auth.require_key(auth.read_keys(settings.api_keys_file)))], auth.ERRORS
-    for router in (transport.router, control.router, modelling.router, jobs.router):
+    for router in (solves.router(endpoints.values()), jobs.router(endpoints)):
         app.include_router(router, dependencies=guarded, responses=auth_errors)
     app.include_router(ops.router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")

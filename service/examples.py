@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-from fastapi.openapi.models import Example
+from typing import Any, TypedDict
+
+
+class Example(TypedDict):
+    """An OpenAPI example object (as FastAPI's ``Example``, without importing FastAPI in workers)."""
+
+    summary: str
+    value: Any
 
 _I2 = [[1.0, 0.0], [0.0, 1.0]]
 

@@ -26,7 +26,8 @@ from models.limits import LimitExceeded
 from ocp.errors import DomainError
 
 from . import store as st
-from .kinds import KINDS, Lanes
+from .dispatch import Lanes, dispatch
+from .endpoints import Endpoint
 from .logs import current_job
 from .problems import ServiceUnavailable
 from .requests import InvalidRequest
@@ -52,6 +53,8 @@ class _Live:
     started: Optional[float] = None
     progress: Optional[dict] = None
     timed_out: bool = False
+    #: the store's write of the start
+    recorded: Optional[asyncio.Future] = None
     shutting_down: bool = False
     done: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -81,8 +84,9 @@ def _error(exc: BaseException) -> dict:
 
 
 class JobManager:
-    def __init__(self, store: st.JobStore, lanes: Lanes, settings, concurrency: int) -> None:
-        self.store, self.lanes, self.settings = store, lanes, settings
+    def __init__(self, store: st.JobStore, lanes: Lanes, settings, concurrency: int,
+                 endpoints: dict[str, Endpoint]) -> None:
+        self.store, self.lanes, self.settings, self.endpoints = store, lanes, settings, endpoints
         self._gate = asyncio.Semaphore(concurrency)
         self._live: dict[str, _Live] = {}
         self._background: set[asyncio.Task] = set()
@@ -177,21 +181,24 @@ class JobManager:
             nonlocal timer
             if live.started is None:
                 live.started = time.time()
-                self._spawn(self.store.started(job_id, live.started))
+                live.recorded = asyncio.ensure_future(self.store.started(job_id, live.started))
                 timer = loop.call_later(time_limit, self._time_out, live)
 
         def on_progress(part: int, data: dict) -> None:
             live.progress = {
                 "iteration": data.get("iteration"), "residual": data.get("residual"),
                 "objective": data.get("objective", data.get("squared_distance")),
-                "part": part if KINDS[kind].split else None,
+                "part": part if endpoint is not None and endpoint.split is not None else None,
             }
 
+        endpoint = self.endpoints.get(kind)
         state, result, error = st.FAILED, None, None
         try:
+            if endpoint is None:  # stored by a version of the service that had this kind
+                raise DomainError(f"this service has no solve kind {kind!r}; submit the job again")
             async with self._gate:
-                result = await KINDS[kind].run(request, self.lanes, time_limit + SOLVER_BACKSTOP, self.settings.limits,
-                                              on_progress, on_start, bounded=False, store=self.store)
+                result = await dispatch(endpoint, request, self.lanes, time_limit + SOLVER_BACKSTOP,
+                                        self.settings.limits, on_progress, on_start, bounded=False, store=self.store)
             state = st.SUCCEEDED
         except asyncio.CancelledError:
             state = st.TIMED_OUT if live.timed_out else st.CANCELLED
@@ -203,6 +210,8 @@ class JobManager:
         finally:
             if timer is not None:
                 timer.cancel()
+            if live.recorded is not None:  # the start is stored before the end, however quick the solve
+                await asyncio.gather(live.recorded, return_exceptions=True)
         if live.shutting_down and state == st.CANCELLED:
             await self.store.requeue(job_id)  # not the job's fault: run it after the restart
             log.info("job %s interrupted by the shutdown; queued again", job_id)

@@ -72,6 +72,8 @@ class RayExecutor:
         self._remote = None
         self._board = None
         self._inflight: dict[str, Callable[[dict], None] | None] = {}
+        #: estimated seconds of each call in flight (for :meth:`backlog`)
+        self._costs: dict[str, float] = {}
         self._keys = itertools.count()
         self._poller: asyncio.Task | None = None
         self._starting: asyncio.Future | None = None
@@ -147,8 +149,13 @@ class RayExecutor:
                     callback(data)
 
     # -- calls -----------------------------------------------------------------------------
+    def backlog(self) -> float:
+        """Estimated seconds until a slot is free: Ray's own queue is not visible here, so the
+        estimated work in flight over the slots."""
+        return sum(self._costs.values()) / max(self.workers, 1)
+
     async def run(self, fn: Callable[..., Any], *args: Any, on_progress=None, on_start=None, bounded=True,
-                  label: str | None = None) -> Any:
+                  label: Any = None, cost: float = 0.0) -> Any:
         await self.start()
         if bounded and self.max_pending and self.queue_depth() >= self.max_pending:
             raise QueueFull(f"{self.queue_depth()} solves are waiting for a Ray task slot (limit "
@@ -156,12 +163,15 @@ class RayExecutor:
         key = str(next(self._keys))
         ref = self._remote.remote(fn, args, key, self._board if on_progress is not None else None)
         self._inflight[key] = on_progress
+        self._costs[key] = cost
         if on_start is not None:
             on_start()
-        t0, outcome = time.perf_counter(), "error"
+        t0, outcome, value = time.perf_counter(), "error", None
+        name = None
         try:
             status, value, pid, started, ended = await ref
-            self.recent.append((label or getattr(fn, "__name__", "call"), pid, started, ended))
+            name = label(value) if callable(label) else label
+            self.recent.append((name or getattr(fn, "__name__", "call"), pid, started, ended))
             if status == "error":
                 exc, tb = value
                 raise exc if _is_expected(exc) else RemoteError(exc, tb)
@@ -176,5 +186,8 @@ class RayExecutor:
             raise WorkerLost(f"the Ray task failed: {type(exc).__name__}: {exc}") from None
         finally:
             self._inflight.pop(key, None)
+            self._costs.pop(key, None)
+            if name is None and not callable(label):
+                name = label
             for observe in self.observers:
-                observe(label or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
+                observe(name or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)

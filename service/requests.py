@@ -15,38 +15,13 @@ from typing import Annotated, Any, Literal, Optional, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from models.limits import Limits, current_limits
-from models.problems import (
-    BrenierMapRequest,
-    CovarianceSteeringRequest,
-    DensityFeedbackRequest,
-    GeodesicRequest,
-    IdentifyRequest,
-    PropagateRequest,
-    RefineRequest,
-    SimulateRequest,
-    WassersteinRequest,
-)
-
-#: kind → (request model, what it is)
-REQUESTS: dict[str, tuple[type[BaseModel], str]] = {
-    "wasserstein": (WassersteinRequest, "2-Wasserstein distance"),
-    "brenier_map": (BrenierMapRequest, "Brenier map and displacement interpolation"),
-    "density_feedback": (DensityFeedbackRequest, "Problem 1.1 feedback"),
-    "refine": (RefineRequest, "Problem 1.3 refinement"),
-    "covariance_steering": (CovarianceSteeringRequest, "multi-step covariance steering"),
-    "geodesic": (GeodesicRequest, "Benamou–Brenier geodesic"),
-    "identify": (IdentifyRequest, "Problem 1.2 identification"),
-    "propagate": (PropagateRequest, "Liouville propagation"),
-    "simulate": (SimulateRequest, "simulation of an identified model"),
-}
 
 
-def _job_model(kind: str) -> type[BaseModel]:
-    model, summary = REQUESTS[kind]
+def _job_model(kind: str, model: type[BaseModel]) -> type[BaseModel]:
     return create_model(
         "".join(w.capitalize() for w in kind.split("_")) + "Job",
         __config__=ConfigDict(extra="forbid"),
-        __doc__=f"A {summary} job: `request` is the body of its endpoint.",
+        __doc__=f"A `{kind}` job: `request` is the body of its endpoint.",
         kind=(Literal[kind], ...),
         request=(model, ...),
         time_limit=(Optional[Annotated[float, Field(gt=0, allow_inf_nan=False)]],
@@ -54,8 +29,17 @@ def _job_model(kind: str) -> type[BaseModel]:
     )
 
 
-JOB_MODELS = {kind: _job_model(kind) for kind in REQUESTS}
-JobSubmission = Annotated[Union[tuple(JOB_MODELS.values())], Field(discriminator="kind")]
+_SUBMISSIONS: dict[tuple, Any] = {}
+
+
+def job_submission(requests: dict[str, type[BaseModel]]) -> Any:
+    """The body of ``POST /v1/jobs`` for the kinds ``requests`` maps to their request models: a
+    union of ``{"kind", "request", "time_limit"?}`` models discriminated by ``kind``."""
+    key = tuple(requests.items())
+    if key not in _SUBMISSIONS:
+        models = tuple(_job_model(kind, model) for kind, model in requests.items())
+        _SUBMISSIONS[key] = Annotated[Union[models], Field(discriminator="kind")] if len(models) > 1 else models[0]
+    return _SUBMISSIONS[key]
 
 
 class InvalidRequest(Exception):

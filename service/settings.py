@@ -43,6 +43,21 @@ class Settings(BaseSettings):
     interactive_workers: int = Field(
         2, ge=1, description="Interactive-lane worker processes: closed forms, and the validation of every request (they never wait behind a batch solve)."
     )
+    quick_workers: int = Field(
+        1, ge=1, description="Quick-lane worker processes: solves estimated to take at most `quick_cost` seconds, which never wait behind a long one."
+    )
+    quick_nice: int = Field(
+        5, ge=0, le=19, description="CPU niceness of quick workers (between the interactive lane's 0 and the batch lane's)."
+    )
+    inline_cost: float = Field(
+        0.02, ge=0, description="Requests estimated to cost at most this many seconds are solved in the interactive worker that validates them."
+    )
+    quick_cost: float = Field(
+        3.0, ge=0, description="Requests estimated to cost at most this many seconds (per part) go to the quick lane; longer ones to the batch lane."
+    )
+    max_sync_wait: float = Field(
+        60.0, gt=0, description="A synchronous request whose lane has more estimated work queued than this many seconds is refused (503 with Retry-After; submit it as a job instead)."
+    )
     batch_nice: int = Field(
         19, ge=0, le=19, description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane (they run at full speed when the CPU is otherwise idle)."
     )

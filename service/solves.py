@@ -1,9 +1,8 @@
-"""Work done inside a worker process: from the raw request to a serialised response.
+"""The solve function of every endpoint, run inside a worker process: validated request → JSON.
 
-:func:`run` validates the request bytes (:mod:`service.requests`) and calls the kind's
-function, which takes ``(body, …, time_limit)`` and returns the response's JSON bytes:
-parsing the request and writing the response (large frames, say) are as much work as a
-small solve, so they run here too, never on the event loop, which passes bytes through.
+Each takes ``(body, …, time_limit)`` and returns the response's JSON bytes: writing the
+response (large frames, say) is as much work as a small solve, so it runs here too, never on
+the event loop, which passes bytes through. The registry (:mod:`service.endpoints`) names them.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from ocp.feedback import density_feedback
 from ocp.refinement import refine
 from ocp.static import StaticTransportProblem
 
-from . import requests
 from .calls import finite
 from .schemas import (
     BrenierMapResponse,
@@ -98,10 +96,11 @@ def geodesic_json(body: problems.GeodesicRequest, time_limit: float) -> bytes:
     return GeodesicResponse.of(result, body.resolved_grid(), body.frames).model_dump_json().encode()
 
 
-def identify_horizon_json(body: problems.IdentifyRequest, j: int, time_limit: float) -> bytes:
-    """Horizon j of an identify request: the geodesic η_j → η_{j+1} in physical time."""
-    result = _solve_geodesic(body.horizon_problem(j), body, time_limit)
-    start, end = body.observations[j].time, body.observations[j + 1].time
+def identify_horizon_json(body: problems.IdentifyRequest, time_limit: float) -> bytes:
+    """An identify request of one horizon (a part, :meth:`~models.problems.IdentifyRequest.horizon`):
+    the geodesic η_0 → η_1 in physical time."""
+    result = _solve_geodesic(body.horizon_problem(0), body, time_limit)
+    start, end = body.observations[0].time, body.observations[1].time
     return IdentifyHorizon.of(result, start, end, body.frames_per_horizon).model_dump_json().encode()
 
 
@@ -128,44 +127,3 @@ def propagate_json(body: problems.PropagateRequest, time_limit: float) -> bytes:
     points, log_pdf = body.initial_samples()
     snapshots = finite(liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit))
     return PropagateResponse.of(snapshots).model_dump_json().encode()
-
-
-FUNCTIONS = {
-    "wasserstein": wasserstein_json,
-    "brenier_map": brenier_map_json,
-    "density_feedback": density_feedback_json,
-    "refine": refine_json,
-    "covariance_steering": covariance_steering_json,
-    "geodesic": geodesic_json,
-    "identify": identify_horizon_json,
-    "propagate": propagate_json,
-    "simulate": simulate_json,
-}
-
-
-assert FUNCTIONS.keys() == requests.REQUESTS.keys()
-
-
-def run(kind: str, raw: bytes, limits, *args):
-    """The response JSON of a ``kind`` request given as ``raw`` bytes, under the service's
-    ``limits``; ``args`` as the kind's function takes them after the body (time limit last)."""
-    with requests.limits_in_force(limits):
-        return FUNCTIONS[kind](requests.parse(requests.REQUESTS[kind][0], raw), *args)
-
-
-def inspect(kind: str, raw: bytes, limits) -> dict:
-    """What the loop needs to know of a request before it dispatches it: how many parts
-    (identify: one per horizon), the grid JSON (to join the parts), a ``model_job``."""
-    with requests.limits_in_force(limits):
-        body = requests.parse(requests.REQUESTS[kind][0], raw)
-    info = {"parts": 1, "model_job": getattr(body, "model_job", None)}
-    if kind == "identify":
-        info.update(parts=body.horizons, grid=body.grid.model_dump_json().encode())
-    return info
-
-
-def parse_job(raw: bytes, limits) -> tuple[str, bytes, float | None]:
-    """A ``POST /v1/jobs`` body: its kind, its request as normalised JSON, its time limit."""
-    with requests.limits_in_force(limits):
-        job = requests.parse(requests.JobSubmission, raw)
-    return job.kind, job.request.model_dump_json().encode(), job.time_limit

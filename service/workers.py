@@ -44,6 +44,10 @@ class QueueFull(ServiceUnavailable):
     """More solves are waiting than the pool's ``max_pending``."""
 
 
+class Busy(ServiceUnavailable):
+    """A synchronous request would wait longer than ``max_sync_wait`` for its lane."""
+
+
 class RemoteError(Exception):
     """An unexpected exception in a worker; carries the worker's traceback for the log."""
 
@@ -60,6 +64,9 @@ class _Task:
     on_progress: Callable[[dict], None] | None = None
     on_start: Callable[[], None] | None = None
     worker: "_Worker | None" = field(default=None, repr=False)
+    #: estimated seconds (:mod:`service.endpoints`), and when a worker took it
+    cost: float = 0.0
+    started: float | None = None
 
 
 @dataclass
@@ -169,6 +176,15 @@ class SolverPool:
 
     def queue_depth(self) -> int:
         return self._queue.qsize() if self._queue is not None else 0
+
+    def backlog(self) -> float:
+        """Estimated seconds until a worker is free for a new task: the estimated work queued,
+        plus what remains of the running tasks' estimates, spread over the workers."""
+        now = time.monotonic()
+        queued = sum(t.cost for t in self._queue._queue if not t.future.done()) if self._queue is not None else 0.0  # type: ignore[attr-defined]
+        running = sum(max(0.0, w.current.cost - (now - (w.current.started or now)))
+                      for w in self._live.values() if w.current is not None)
+        return (queued + running) / max(self.workers, 1)
 
     @property
     def alive(self) -> int:
@@ -320,7 +336,7 @@ class SolverPool:
         worker.writer.write(b"".join(frames))
         await worker.writer.drain()
         for task in sent:
-            worker.current, task.worker = task, worker
+            worker.current, task.worker, task.started = task, worker, time.monotonic()
             if task.on_start is not None and not task.future.done():
                 task.on_start()
             try:
@@ -367,21 +383,23 @@ class SolverPool:
         on_progress: Callable[[dict], None] | None = None,
         on_start: Callable[[], None] | None = None,
         bounded: bool = True,
-        label: str | None = None,
+        label: str | Callable[[Any], str] | None = None,
+        cost: float = 0.0,
     ) -> Any:
         """Run ``fn(*args)`` in a worker and return its result (or raise its exception);
         ``on_start()`` when a worker takes it, ``on_progress(data)`` as the solver reports.
         ``bounded=False`` skips the ``max_pending`` check (for work already accepted: jobs);
-        ``label`` names the call in the metrics (default: the function's name)."""
+        ``label`` names the call in the metrics (default: the function's name; a callable: of
+        the result, or of None if there is none); ``cost``: its estimated seconds (:meth:`backlog`)."""
         await self.start()
         assert self._queue is not None
         if bounded and self.max_pending and self._queue.qsize() >= self.max_pending:
             raise QueueFull(f"{self._queue.qsize()} solves are waiting for a {self.name} worker (limit "
                             f"{self.max_pending}); retry later")
         future = asyncio.get_running_loop().create_future()
-        task = _Task(fn, args, future, on_progress, on_start)
+        task = _Task(fn, args, future, on_progress, on_start, cost=cost)
         self._queue.put_nowait(task)
-        t0, outcome = time.perf_counter(), "error"
+        t0, outcome, result = time.perf_counter(), "error", None
         try:
             result = await future
             outcome = "ok"
@@ -394,8 +412,9 @@ class SolverPool:
             self._abandon(task)
             raise
         finally:
+            name = label(result) if callable(label) else label
             for observe in self.observers:
-                observe(label or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
+                observe(name or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
 
 
 def _is_expected(exc: BaseException) -> bool:

@@ -37,6 +37,15 @@ def client(app):
         yield c
 
 
+def api_routes(routes):
+    """The routes of an app, those of included routers too (FastAPI ≥ 0.16x wraps them)."""
+    for r in routes:
+        if hasattr(r, "original_router"):
+            yield from api_routes(r.original_router.routes)
+        else:
+            yield r
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -27,15 +27,10 @@ def operations(spec):
             yield path, method, op
 
 
-def test_every_operation_has_a_snake_case_id_a_tag_and_a_summary(spec):
-    from service.routers import control, jobs, modelling, ops, transport
+def test_every_operation_has_a_snake_case_id_a_tag_and_a_summary(spec, app):
+    from tests.conftest import api_routes
 
-    route_names = {
-        r.name
-        for m in (control, jobs, modelling, ops, transport)
-        for r in m.router.routes
-        if getattr(r, "include_in_schema", False)
-    }
+    route_names = {r.name for r in api_routes(app.routes) if getattr(r, "include_in_schema", False)}
     ids = []
     for path, method, op in operations(spec):
         assert re.fullmatch(r"[a-z][a-z0-9_]*", op["operationId"]), op["operationId"]

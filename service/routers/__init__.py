@@ -1,17 +1,14 @@
-"""HTTP routes, one module per area; each only passes a request's bytes to its solve kind.
+"""HTTP routes: the solve routes made from the endpoint registry, the jobs API, operations.
 
-Solve routes do not let FastAPI parse their bodies: the worker does (see
-:mod:`service.requests`). The body each route takes is declared for the OpenAPI document
-with :func:`request_body`, and its schemas are added to the components by
-:func:`add_body_schemas`.
+Solve routes do not let FastAPI parse their bodies: a worker does (see :mod:`service.dispatch`).
+The body each route takes is declared for the OpenAPI document with :func:`request_body`, and
+its schemas are added to the components by :func:`add_body_schemas`.
 """
 
 from typing import Any
 
-from fastapi import Request, Response
 from pydantic import BaseModel, TypeAdapter
 
-from ..kinds import KINDS
 from ..problems import Problem
 
 _REF = "#/components/schemas/{model}"
@@ -34,15 +31,6 @@ def add_body_schemas(openapi: dict) -> None:
     components = openapi.setdefault("components", {}).setdefault("schemas", {})
     for name, schema in _COMPONENTS.items():
         components.setdefault(name, schema)
-
-
-async def solve(request: Request, kind: str) -> Response:
-    """The solve ``kind`` of this request's body in its lane's worker, its JSON passed through."""
-    app = request.app
-    settings = app.state.settings
-    content = await KINDS[kind].run(await request.body(), app.state.lanes, settings.solver_time_limit,
-                                    settings.limits, store=app.state.jobs.store)
-    return Response(content=content, media_type="application/json")
 
 
 #: Error responses every solve route can give (problem+json; see ``service.app.openapi``).

@@ -7,15 +7,15 @@ from typing import Annotated, Optional
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import JSONResponse
 
-from .. import examples, solves
+from .. import examples
+from ..dispatch import parse_job
+from ..endpoints import Endpoint
 from ..jobs import JobManager, KeyConflict
 from ..problems import Problem, problem_response
-from ..requests import JobSubmission
+from ..requests import job_submission
 from ..schemas import JobList, JobState, JobStatus
 from ..store import FINAL, SUCCEEDED
 from . import request_body
-
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 NOT_FOUND = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
 
@@ -39,21 +39,6 @@ def _missing(job_id: str) -> JSONResponse:
                             type_="urn:densitrack:problem:no-such-job")
 
 
-@router.post(
-    "",
-    summary="Submit a solve of any kind as a job",
-    status_code=202,
-    response_model=JobStatus,
-    responses={
-        200: {"model": JobStatus, "description": "Finished within `wait` (the result inline), or the job an "
-                                                  "Idempotency-Key already names"},
-        409: {"model": Problem, "description": "The Idempotency-Key names a job with a different request"},
-        413: {"model": Problem, "description": "Request over a server limit"},
-        422: {"model": Problem, "description": "Invalid request"},
-        503: {"model": Problem, "description": "Too many jobs queued; retry after the given delay"},
-    },
-    openapi_extra=request_body(JobSubmission, examples.JOBS),
-)
 async def submit_job(
     request: Request,
     wait: Annotated[Optional[float], Query(ge=0, description="seconds to wait for the job to finish (capped by "
@@ -69,7 +54,7 @@ async def submit_job(
     settings = request.app.state.settings
     # validated in an interactive worker, like every request body
     kind, body, time_limit = await request.app.state.lanes.interactive.run(
-        solves.parse_job, await request.body(), settings.limits, label="job_validation")
+        parse_job, await request.body(), settings.limits, request.app.state.job_requests, label="job_validation")
     try:
         rec, new = await jobs.submit(kind, body, time_limit, idempotency_key)
     except KeyConflict as exc:
@@ -85,7 +70,6 @@ async def submit_job(
     return _status_response(status, code)
 
 
-@router.get("", summary="List jobs, newest first", response_model_exclude_none=True)
 async def list_jobs(
     request: Request,
     state: Optional[JobState] = None,
@@ -99,7 +83,6 @@ async def list_jobs(
     return JobList(items=[jobs.status(r) for r in records], next=str(records[-1].seq) if more else None)
 
 
-@router.get("/{job_id}", summary="A job's state and progress", response_model=JobStatus, responses=NOT_FOUND)
 async def get_job(
     job_id: str,
     request: Request,
@@ -115,17 +98,6 @@ async def get_job(
     return _status_response(jobs.status(rec), 200)
 
 
-@router.get(
-    "/{job_id}/result",
-    summary="The result of a succeeded job",
-    responses={
-        200: {"content": {"application/json": {"schema": {"type": "object"}}},
-              "description": "The response body the kind's endpoint would have given"},
-        409: {"model": Problem, "description": "The job has not succeeded (yet)"},
-        **NOT_FOUND,
-    },
-    response_class=Response,
-)
 async def get_job_result(job_id: str, request: Request) -> Response:
     jobs = _manager(request)
     rec = await jobs.get(job_id)
@@ -140,12 +112,6 @@ async def get_job_result(job_id: str, request: Request) -> Response:
     return Response(await jobs.store.result(job_id), media_type="application/json")
 
 
-@router.delete(
-    "/{job_id}",
-    summary="Cancel a job",
-    response_model=JobStatus,
-    responses={409: {"model": Problem, "description": "The job has already finished"}, **NOT_FOUND},
-)
 async def cancel_job(job_id: str, request: Request) -> Response:
     """A queued job is cancelled at once; a running one is stopped within a second (its
     worker is killed if the solver does not stop by itself)."""
@@ -157,3 +123,43 @@ async def cancel_job(job_id: str, request: Request) -> Response:
         return problem_response(409, f"job {job_id} has already finished ({rec.state})",
                                 type_="urn:densitrack:problem:job-finished")
     return _status_response(jobs.status(await jobs.get(job_id)), 200)
+
+
+def router(endpoints: dict[str, Endpoint]) -> APIRouter:
+    """The jobs API for the kinds of ``endpoints``: submissions validated as their requests, results
+    declared as their responses."""
+    submission = job_submission({kind: ep.request for kind, ep in endpoints.items()})
+    results = [{"$ref": f"#/components/schemas/{ep.response.__name__}"} for ep in endpoints.values()]
+    r = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+    r.add_api_route(
+        "", submit_job, methods=["POST"], name="submit_job", summary="Submit a solve of any kind as a job",
+        status_code=202, response_model=JobStatus,
+        responses={
+            200: {"model": JobStatus, "description": "Finished within `wait` (the result inline), or the job an "
+                                                      "Idempotency-Key already names"},
+            409: {"model": Problem, "description": "The Idempotency-Key names a job with a different request"},
+            413: {"model": Problem, "description": "Request over a server limit"},
+            422: {"model": Problem, "description": "Invalid request"},
+            503: {"model": Problem, "description": "Too many jobs queued; retry after the given delay"},
+        },
+        openapi_extra=request_body(submission, examples.JOBS),
+    )
+    r.add_api_route("", list_jobs, methods=["GET"], name="list_jobs", summary="List jobs, newest first",
+                    response_model_exclude_none=True)
+    r.add_api_route("/{job_id}", get_job, methods=["GET"], name="get_job", summary="A job's state and progress",
+                    response_model=JobStatus, responses=NOT_FOUND)
+    r.add_api_route(
+        "/{job_id}/result", get_job_result, methods=["GET"], name="get_job_result",
+        summary="The result of a succeeded job",
+        responses={
+            200: {"content": {"application/json": {"schema": {"anyOf": results}}},
+                  "description": "The response body the kind's endpoint would have given (the job's `kind` says which)"},
+            409: {"model": Problem, "description": "The job has not succeeded (yet)"},
+            **NOT_FOUND,
+        },
+        response_class=Response,
+    )
+    r.add_api_route("/{job_id}", cancel_job, methods=["DELETE"], name="cancel_job", summary="Cancel a job",
+                    response_model=JobStatus,
+                    responses={409: {"model": Problem, "description": "The job has already finished"}, **NOT_FOUND})
+    return r

@@ -9,6 +9,7 @@ from .. import __version__
 from ..problems import Problem, ServiceUnavailable
 from ..schemas import Health, Readiness
 from ..calls import solver_versions
+from ..dispatch import LANES
 
 router = APIRouter(tags=["operations"])
 
@@ -28,7 +29,7 @@ async def healthz() -> Health:
 async def readyz(request: Request) -> Readiness:
     """Runs a call in an interactive worker, and fails (503) while either lane has no worker."""
     lanes = request.app.state.lanes
-    for lane in ("interactive", "batch"):
+    for lane in LANES:
         if lanes[lane].started and lanes[lane].alive == 0:
             raise ServiceUnavailable(f"no {lane} solver worker is alive; they are being restarted")
     versions = await lanes.interactive.run(solver_versions)

@@ -1,0 +1,186 @@
+"""Where each request runs, and how: the lanes, and the two steps of every solve.
+
+Three lanes, each its own pool of worker processes (or Ray, for the batch lane):
+
+- ``interactive``: validates every request, and solves at once those whose estimated cost
+  (:attr:`~service.endpoints.Endpoint.cost`) is at most ``inline_cost`` — closed forms, small LPs;
+- ``quick``: solves estimated at most ``quick_cost`` seconds (a 16² geodesic, 100 propagated
+  samples): they never queue behind a long solve, and a long one never waits for them;
+- ``batch``: everything longer, at low CPU priority.
+
+Step one, :func:`prepare`, runs in an interactive worker: it validates the raw request bytes
+(the event loop never parses a solve's JSON) — once; a bad request is refused at once however
+busy the other lanes are — estimates the cost and either solves it there or returns the
+validated body, pickled, cut into its parallel parts (identify: one per horizon, each holding its
+two observations). Step two, :func:`execute`, runs each part in the lane the cost calls for.
+A synchronous request whose lane has more estimated work queued than ``max_sync_wait`` seconds
+is refused (503, with the wait as Retry-After and the advice to submit a job).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import pickle
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional, Protocol
+
+from .endpoints import Endpoint
+from .requests import job_submission, limits_in_force, parse
+
+INTERACTIVE, QUICK, BATCH = "interactive", "quick", "batch"
+LANES = (INTERACTIVE, QUICK, BATCH)
+
+
+class Executor(Protocol):
+    """Where a lane's calls run: the local :class:`~service.workers.SolverPool` or Ray."""
+
+    workers: int
+
+    async def start(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+    def backlog(self) -> float: ...
+
+    async def run(self, fn: Callable[..., Any], *args: Any, on_progress=None, on_start=None, bounded=True,
+                  label=None, cost: float = 0.0) -> Any: ...
+
+
+@dataclass
+class Lanes:
+    interactive: Executor
+    quick: Executor
+    batch: Executor
+    #: solved at once in the validating interactive worker up to this estimated cost, seconds
+    inline_cost: float = 0.02
+    #: the quick lane takes solves up to this estimated cost, seconds
+    quick_cost: float = 3.0
+    #: a synchronous request waiting for more estimated work than this is refused (503)
+    max_sync_wait: float = 60.0
+
+    def __getitem__(self, lane: str) -> Executor:
+        return getattr(self, lane)
+
+    def for_cost(self, cost: float) -> str:
+        return QUICK if cost <= self.quick_cost else BATCH
+
+    async def start(self) -> None:
+        await asyncio.gather(*(self[lane].start() for lane in LANES))
+
+    async def close(self) -> None:
+        await asyncio.gather(*(self[lane].close() for lane in LANES), return_exceptions=True)
+
+
+# -- in the interactive worker -----------------------------------------------------------------
+
+
+@dataclass
+class Prepared:
+    """A validated request: solved already (``result``), or its parts pickled for the lane that
+    ``cost`` (seconds, per part) calls for, the frame their JSON is joined in, and the key of the
+    inputs the loop must fetch."""
+
+    cost: float
+    result: Optional[bytes] = None
+    parts: list[bytes] = field(default_factory=list)
+    frame: tuple[bytes, bytes, bytes] = (b"", b"", b"")
+    key: Any = None
+
+
+def _join(frame: tuple[bytes, bytes, bytes], parts: list[bytes]) -> bytes:
+    prefix, separator, suffix = frame
+    return prefix + separator.join(parts) + suffix
+
+
+def prepare(ep: Endpoint, raw: bytes, limits: Any, inline_cost: float, time_limit: float) -> Prepared:
+    """Validate ``raw`` as ``ep``'s request; solve it here if it is cheap, else cut it into parts."""
+    with limits_in_force(limits):
+        body = parse(ep.request, raw)
+        parts = ep.split.parts(body) if ep.split is not None else [body]
+        frame = ep.split.frame(body) if ep.split is not None else (b"", b"", b"")
+        key = ep.inputs.key(body) if ep.inputs is not None else None
+        cost = float(ep.cost(body))
+        if key is None and cost * len(parts) <= inline_cost:
+            extra = () if ep.inputs is None else (None,)
+            return Prepared(cost, result=_join(frame, [ep.solve(p, *extra, time_limit) for p in parts]))
+    return Prepared(cost, parts=[pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL) for p in parts], frame=frame,
+                    key=key)
+
+
+def parse_job(raw: bytes, limits: Any, requests: dict[str, Any]) -> tuple[str, bytes, Optional[float]]:
+    """A ``POST /v1/jobs`` body (kinds: ``requests``, kind → request model): its kind, its request
+    as normalised JSON, its time limit."""
+    with limits_in_force(limits):
+        job = parse(job_submission(requests), raw)
+    return job.kind, job.request.model_dump_json().encode(), job.time_limit
+
+
+# -- in the lane's worker ----------------------------------------------------------------------
+
+
+def execute(ep: Endpoint, part: bytes, limits: Any, *args: Any) -> bytes:
+    """The response JSON of one part prepared by :func:`prepare`; ``args``: the inputs, then the
+    time limit."""
+    with limits_in_force(limits):
+        return ep.solve(pickle.loads(part), *args)
+
+
+# -- on the event loop -------------------------------------------------------------------------
+
+Progress = Callable[[int, dict], None]
+
+
+async def dispatch(
+    ep: Endpoint,
+    raw: bytes,
+    lanes: Lanes,
+    time_limit: float,
+    limits: Any,
+    on_progress: Optional[Progress] = None,
+    on_start: Optional[Callable[[], None]] = None,
+    bounded: bool = True,
+    store: Any = None,
+) -> bytes:
+    """The response JSON of the request ``raw`` to ``ep``. ``bounded=False`` for accepted work
+    (jobs): neither the lanes' queue bounds nor ``max_sync_wait`` refuse it."""
+
+    def label(prep: Any) -> str:
+        return ep.kind if isinstance(prep, Prepared) and prep.result is not None else f"{ep.kind}_validation"
+
+    prep: Prepared = await lanes.interactive.run(prepare, ep, raw, limits, lanes.inline_cost, time_limit,
+                                                 bounded=bounded, label=label, cost=lanes.inline_cost)
+    if prep.result is not None:  # solved in the validating worker
+        if on_start is not None:
+            on_start()
+        return prep.result
+    extra = () if ep.inputs is None else await ep.inputs.fetch(prep.key, store)
+    lane = lanes.for_cost(prep.cost)
+    executor = lanes[lane]
+    if bounded:
+        from .workers import Busy  # HTTP-side: workers import this module without FastAPI
+
+        wait = executor.backlog()
+        if wait > lanes.max_sync_wait:
+            raise Busy(f"about {wait:.0f} s of solves are queued ahead of this request in the {lane} lane "
+                       f"(more than the server's max_sync_wait of {lanes.max_sync_wait:g} s); retry later, or "
+                       "submit it as a job (POST /v1/jobs) and poll it", retry_after=max(1, math.ceil(wait)))
+
+    def relay(i: int):
+        return None if on_progress is None else (lambda data: on_progress(i, data))
+
+    calls = [
+        executor.run(execute, ep, part, limits, *extra, time_limit, on_progress=relay(i), on_start=on_start,
+                     bounded=bounded, label=ep.kind, cost=prep.cost)
+        for i, part in enumerate(prep.parts)
+    ]
+    if len(calls) == 1:
+        return _join(prep.frame, [await calls[0]])
+    tasks = [asyncio.ensure_future(c) for c in calls]
+    try:
+        return _join(prep.frame, list(await asyncio.gather(*tasks)))
+    except BaseException:
+        for t in tasks:  # one part failed or the whole was cancelled: stop the others
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        raise

@@ -1,0 +1,39 @@
+"""The solve routes, one per registry entry (:data:`service.endpoints.ENDPOINTS`).
+
+Each route only passes its request's bytes to :func:`service.dispatch.dispatch`; its path,
+operation id (the kind), tag, summary, description, request and response schemas and
+examples all come from the entry.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+from fastapi import APIRouter, Request, Response
+
+from ..dispatch import dispatch
+from ..endpoints import Endpoint
+from . import ERRORS, request_body
+
+
+def _handler(ep: Endpoint):
+    async def handler(request: Request) -> Response:
+        app = request.app
+        settings = app.state.settings
+        content = await dispatch(ep, await request.body(), app.state.lanes, settings.solver_time_limit,
+                                 settings.limits, store=app.state.jobs.store)
+        return Response(content=content, media_type="application/json")
+
+    handler.__name__ = ep.kind
+    handler.__doc__ = ep.description
+    return handler
+
+
+def router(endpoints: Iterable[Endpoint]) -> APIRouter:
+    """A router with one ``POST`` route per endpoint."""
+    r = APIRouter(responses=ERRORS)
+    for ep in endpoints:
+        r.add_api_route(ep.path, _handler(ep), methods=["POST"], name=ep.kind, summary=ep.summary,
+                        description=ep.description, tags=[ep.tag], response_model=ep.response,
+                        openapi_extra=request_body(ep.request, ep.examples))
+    return r
