@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from service import examples
 from service.app import create_app
 from service.settings import Settings
 
@@ -403,3 +404,20 @@ def test_a_job_running_when_the_service_died_is_failed_or_run_again(requeue):
             assert c.get(f"/v1/jobs/{job_id}/result").json() == c.post("/v1/wasserstein", json=GAUSS).json()
         else:
             assert status["state"] == "failed" and status["error"]["type"] == "urn:densitrack:problem:interrupted"
+
+
+def test_small_solves_do_not_wait_behind_long_ones_and_a_long_wait_is_refused_with_advice():
+    with jobs_client(max_sync_wait=1.0) as c:
+        job = submit(c, "geodesic", geodesic(128, long=True))  # hours of estimated work: the batch lane
+        wait_for(c, job["id"], lambda s: s["state"] == "running")
+        small = c.post("/v1/transport/geodesic", json=geodesic(16))  # the quick lane
+        assert small.status_code == 200 and small.json()["convergence"]["converged"]
+        propagate = c.post("/v1/models/propagate", json={**examples.PROPAGATE["duffing"]["value"], "count": 100})
+        assert propagate.status_code == 200
+        assert c.get(f"/v1/jobs/{job['id']}").json()["state"] == "running"  # neither waited for it
+        assert c.app.state.lanes.quick.busy == 0 and c.app.state.lanes.batch.busy == 1
+        # a long synchronous request behind it would wait longer than max_sync_wait: refused, with advice
+        r = c.post("/v1/transport/geodesic", json=geodesic(128, long=True))
+        assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+        assert int(r.headers["retry-after"]) > 1 and "POST /v1/jobs" in r.json()["detail"]
+        c.delete(f"/v1/jobs/{job['id']}")
