@@ -88,3 +88,39 @@ def as_array(values: Any) -> np.ndarray:
 def symmetric_array(rows: list[list[float]]) -> np.ndarray:
     S = as_array(rows)
     return 0.5 * (S + S.T)
+
+
+#: the JSON schema of a numeric array sent as ``?arrays=base64`` asks
+ENCODED_ARRAY_SCHEMA = {
+    "type": "object",
+    "title": "EncodedArray",
+    "description": "a numeric array as little-endian C-order bytes, base64 (`?arrays=base64`)",
+    "properties": {
+        "dtype": {"type": "string", "enum": ["float64", "float32"]},
+        "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+    "required": ["dtype", "shape", "data"],
+}
+
+
+def decode_array(value: Any) -> Any:
+    """An encoded array (``{"dtype", "shape", "data"}``) as nested lists; anything else as it is.
+    Lets a client send back what ``?arrays=base64`` gave it (an identify result to simulate)."""
+    if not isinstance(value, dict):
+        return value
+    import base64
+    import binascii
+
+    dtype = {"float64": "<f8", "float32": "<f4"}.get(value.get("dtype"))
+    shape = value.get("shape")
+    if dtype is None or not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+        raise ValueError("an encoded array needs dtype float64 or float32, shape (non-negative integers) and data")
+    try:
+        raw = base64.b64decode(value.get("data", ""), validate=True)
+    except (binascii.Error, TypeError):
+        raise ValueError("data of an encoded array must be base64") from None
+    a = np.frombuffer(raw, dtype=dtype)
+    if a.size != int(np.prod(shape)):
+        raise ValueError(f"data of an encoded array holds {a.size} numbers, its shape {shape} needs {int(np.prod(shape))}")
+    return a.reshape(shape).astype(float).tolist()

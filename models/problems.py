@@ -11,11 +11,11 @@ from enum import Enum
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, model_validator
 
 from ocp.refinement import OutputMap as OcpOutputMap
 
-from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array, check_symmetric, symmetric_array
+from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array, check_symmetric, decode_array, symmetric_array
 from .densities import Density, Gaussian, GaussianDensity, Grid, SamplesDensity
 from .systems import ContinuousSystemModel, LinearSystem
 
@@ -532,7 +532,8 @@ class IdentifyRequest(_Problem):
 class ModelFrame(BaseModel):
     model_config = ConfigDict(extra="ignore")
     time: FiniteFloat
-    velocity: list = Field(description="d arrays nested following grid.shape")
+    velocity: Annotated[list, BeforeValidator(decode_array)] = Field(
+        description="d arrays nested following grid.shape (or encoded, as `?arrays=base64` gives them)")
 
 
 class ModelHorizon(BaseModel):

@@ -27,6 +27,7 @@ from typing import Any, Callable, Optional, Protocol
 
 from .endpoints import Endpoint
 from .requests import job_submission, limits_in_force, parse
+from .schemas import ArrayEncoding, arrays_as
 
 INTERACTIVE, QUICK, BATCH = "interactive", "quick", "batch"
 LANES = (INTERACTIVE, QUICK, BATCH)
@@ -93,9 +94,11 @@ def _join(frame: tuple[bytes, bytes, bytes], parts: list[bytes]) -> bytes:
     return prefix + separator.join(parts) + suffix
 
 
-def prepare(ep: Endpoint, raw: bytes, limits: Any, inline_cost: float, time_limit: float) -> Prepared:
-    """Validate ``raw`` as ``ep``'s request; solve it here if it is cheap, else cut it into parts."""
-    with limits_in_force(limits):
+def prepare(ep: Endpoint, raw: bytes, limits: Any, inline_cost: float, time_limit: float,
+            arrays: ArrayEncoding = ArrayEncoding.json) -> Prepared:
+    """Validate ``raw`` as ``ep``'s request; solve it here if it is cheap (its grid arrays written
+    as ``arrays`` says), else cut it into parts."""
+    with limits_in_force(limits), arrays_as(arrays):
         body = parse(ep.request, raw)
         parts = ep.split.parts(body) if ep.split is not None else [body]
         frame = ep.split.frame(body) if ep.split is not None else (b"", b"", b"")
@@ -119,11 +122,17 @@ def parse_job(raw: bytes, limits: Any, requests: dict[str, Any]) -> tuple[str, b
 # -- in the lane's worker ----------------------------------------------------------------------
 
 
-def execute(ep: Endpoint, part: bytes, limits: Any, *args: Any) -> bytes:
+def execute(ep: Endpoint, part: bytes, limits: Any, arrays: ArrayEncoding, *args: Any) -> bytes:
     """The response JSON of one part prepared by :func:`prepare`; ``args``: the inputs, then the
     time limit."""
-    with limits_in_force(limits):
+    with limits_in_force(limits), arrays_as(arrays):
         return ep.solve(pickle.loads(part), *args)
+
+
+def reencode(ep: Endpoint, result: bytes, arrays: ArrayEncoding) -> bytes:
+    """A stored response of ``ep`` with its grid arrays written as ``arrays`` says."""
+    with arrays_as(arrays):
+        return ep.response.model_validate_json(result).model_dump_json().encode()
 
 
 # -- on the event loop -------------------------------------------------------------------------
@@ -141,14 +150,16 @@ async def dispatch(
     on_start: Optional[Callable[[], None]] = None,
     bounded: bool = True,
     store: Any = None,
+    arrays: ArrayEncoding = ArrayEncoding.json,
 ) -> bytes:
-    """The response JSON of the request ``raw`` to ``ep``. ``bounded=False`` for accepted work
-    (jobs): neither the lanes' queue bounds nor ``max_sync_wait`` refuse it."""
+    """The response JSON of the request ``raw`` to ``ep``, grid arrays as ``arrays`` says.
+    ``bounded=False`` for accepted work (jobs): neither the lanes' queue bounds nor
+    ``max_sync_wait`` refuse it."""
 
     def label(prep: Any) -> str:
         return ep.kind if isinstance(prep, Prepared) and prep.result is not None else f"{ep.kind}_validation"
 
-    prep: Prepared = await lanes.interactive.run(prepare, ep, raw, limits, lanes.inline_cost, time_limit,
+    prep: Prepared = await lanes.interactive.run(prepare, ep, raw, limits, lanes.inline_cost, time_limit, arrays,
                                                  bounded=bounded, label=label, cost=lanes.inline_cost)
     if prep.result is not None:  # solved in the validating worker
         if on_start is not None:
@@ -170,7 +181,7 @@ async def dispatch(
         return None if on_progress is None else (lambda data: on_progress(i, data))
 
     calls = [
-        executor.run(execute, ep, part, limits, *extra, time_limit, on_progress=relay(i), on_start=on_start,
+        executor.run(execute, ep, part, limits, arrays, *extra, time_limit, on_progress=relay(i), on_start=on_start,
                      bounded=bounded, label=ep.kind, cost=prep.cost)
         for i, part in enumerate(prep.parts)
     ]

@@ -22,7 +22,7 @@ a scheduling hint, never a limit: a solve that takes longer than estimated still
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Awaitable, Callable, Optional
 
 from pydantic import BaseModel
@@ -73,6 +73,17 @@ class Endpoint:
     cost: Callable[[Any], float]
     split: Optional[Split] = None
     inputs: Optional[Inputs] = None
+
+    def __reduce__(self):
+        # an entry of the registry travels to workers as its kind (a few bytes per call); any
+        # other endpoint (a test's, say) by value
+        if ENDPOINTS.get(self.kind) is self:
+            return (_registered, (self.kind,))
+        return (Endpoint, tuple(getattr(self, f.name) for f in fields(self)))
+
+
+def _registered(kind: str) -> Endpoint:
+    return ENDPOINTS[kind]
 
 
 # -- sizes and costs ---------------------------------------------------------------------------

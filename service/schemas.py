@@ -5,12 +5,16 @@ Request bodies are problem descriptions and live in :mod:`models.problems`.
 
 from __future__ import annotations
 
+import base64
+from contextlib import contextmanager
+from contextvars import ContextVar
 from enum import Enum
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, PlainSerializer, WithJsonSchema
 
+from models.arrays import ENCODED_ARRAY_SCHEMA
 from models.densities import Grid
 from ocp.distances import BrenierResult, DiscreteMap as OcpDiscreteMap, DistanceResult
 from ocp.feedback import FeedbackHorizon
@@ -23,6 +27,51 @@ Vector = list[float]
 
 def _l(a: np.ndarray) -> list:
     return np.asarray(a, dtype=float).tolist()
+
+
+class ArrayEncoding(str, Enum):
+    """How grid arrays are written: nested JSON lists, or base64 of their float64 bytes (exact), or
+    of their float32 bytes (``base64_float32``: 7 significant digits, half the size)."""
+
+    json = "json"
+    base64 = "base64"
+    base64_float32 = "base64_float32"
+
+
+#: the encoding grid arrays are dumped in (set around a solve by :func:`arrays_as`)
+_array_encoding: ContextVar[ArrayEncoding] = ContextVar("densitrack_array_encoding", default=ArrayEncoding.json)
+
+
+@contextmanager
+def arrays_as(encoding: ArrayEncoding):
+    token = _array_encoding.set(ArrayEncoding(encoding))
+    try:
+        yield
+    finally:
+        _array_encoding.reset(token)
+
+
+def _dump_grid_array(value: Any) -> Any:
+    encoding = _array_encoding.get()
+    if encoding is not ArrayEncoding.json:
+        if isinstance(value, dict):  # encoded already (a stored result read back)
+            return value
+        dtype, name = ("<f4", "float32") if encoding is ArrayEncoding.base64_float32 else ("<f8", "float64")
+        a = np.ascontiguousarray(value, dtype=dtype)
+        return {"dtype": name, "shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode("ascii")}
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+def _grid_array(description: str) -> Any:
+    """A numeric array on a grid: an ndarray (or nested lists) dumped as nested lists, or encoded."""
+    return Annotated[
+        Any,
+        PlainSerializer(_dump_grid_array),
+        WithJsonSchema({"anyOf": [{"type": "array", "items": {}}, ENCODED_ARRAY_SCHEMA], "description": description}),
+        Field(description=description),
+    ]
 
 
 class WassersteinMethod(str, Enum):
@@ -79,8 +128,8 @@ class GridMap(BaseModel):
 
     kind: Literal["grid"] = "grid"
     grid: Grid
-    images: list = Field(description="d arrays nested following grid.shape")
-    potential: Optional[list] = Field(None, description="the convex Brenier potential u at the cell centres")
+    images: _grid_array("d arrays nested following grid.shape")
+    potential: Optional[_grid_array("the convex Brenier potential u at the cell centres")] = None
 
 
 Map = Annotated[Union[AffineMap, DiscreteMap, GridMap], Field(discriminator="kind")]
@@ -141,7 +190,7 @@ class BrenierMapResponse(BaseModel):
         """From an :class:`ocp.static.StaticTransportResult`; the path gives W₂(ρ₀, ρ(s)) = s W₂."""
         w = float(np.sqrt(max(r.squared_distance, 0.0)))
         return cls(
-            map=GridMap(grid=grid, images=_l(r.map), potential=_l(r.source_potential)),
+            map=GridMap(grid=grid, images=np.asarray(r.map, float), potential=np.asarray(r.source_potential, float)),
             distance=w,
             squared_distance=r.squared_distance,
             method=WassersteinMethod.static,
@@ -291,8 +340,8 @@ BrenierMapResponse.model_rebuild()  # its convergence field refers to GeodesicCo
 
 class GeodesicFrame(BaseModel):
     s: float
-    density: list = Field(description="ρ(·, s) at the cell centres, nested following grid.shape, unit mass")
-    velocity: list = Field(description="v(·, s): d arrays nested following grid.shape; 0 where ρ is below the floor")
+    density: _grid_array("ρ(·, s) at the cell centres, nested following grid.shape, unit mass")
+    velocity: _grid_array("v(·, s): d arrays nested following grid.shape; 0 where ρ is below the floor")
 
 
 class GeodesicResponse(BaseModel):
@@ -313,7 +362,7 @@ class GeodesicResponse(BaseModel):
         out = []
         for s in frames:
             f = r.frame(s)
-            out.append(GeodesicFrame(s=f.s, density=_l(f.density), velocity=_l(f.velocity)))
+            out.append(GeodesicFrame(s=f.s, density=np.asarray(f.density, float), velocity=np.asarray(f.velocity, float)))
         return cls(
             squared_distance=r.squared_distance,
             distance=float(np.sqrt(max(r.squared_distance, 0.0))),
@@ -354,8 +403,8 @@ class PropagateResponse(BaseModel):
 
 class IdentifyFrame(BaseModel):
     time: float = Field(description="physical time t_j + s Δt_j")
-    density: list = Field(description="ρ(·, t), nested following grid.shape, unit mass")
-    velocity: list = Field(description="v_j(·, t) in physical time (the geodesic's velocity / Δt_j), d nested arrays")
+    density: _grid_array("ρ(·, t), nested following grid.shape, unit mass")
+    velocity: _grid_array("v_j(·, t) in physical time (the geodesic's velocity / Δt_j), d nested arrays")
 
 
 class IdentifyHorizon(BaseModel):
@@ -371,7 +420,8 @@ class IdentifyHorizon(BaseModel):
         out = []
         for s in np.linspace(0.0, 1.0, frames):
             f = r.frame(float(s))
-            out.append(IdentifyFrame(time=start + float(s) * dt, density=_l(f.density), velocity=_l(f.velocity / dt)))
+            out.append(IdentifyFrame(time=start + float(s) * dt, density=np.asarray(f.density, float),
+                                     velocity=np.asarray(f.velocity, float) / dt))
         geo = GeodesicResponse.convergence_of(r)
         return cls(start=start, end=end, squared_distance=r.squared_distance, frames=out, convergence=geo)
 

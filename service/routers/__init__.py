@@ -5,11 +5,19 @@ The body each route takes is declared for the OpenAPI document with :func:`reque
 its schemas are added to the components by :func:`add_body_schemas`.
 """
 
-from typing import Any
+from typing import Annotated, Any
 
+from fastapi import Query
 from pydantic import BaseModel, TypeAdapter
 
 from ..problems import Problem
+from ..schemas import ArrayEncoding
+
+#: the ``arrays`` query parameter of every route returning grid arrays
+ARRAYS = Annotated[ArrayEncoding, Query(description="`base64`: every numeric array of a grid (densities, velocities, "
+                                                    "map images, potentials) as `{dtype, shape, data}` with data the "
+                                                    "base64 of its little-endian C-order float64 bytes (exact); "
+                                                    "`base64_float32`: of float32 bytes (7 digits, half the size)")]
 
 _REF = "#/components/schemas/{model}"
 #: the component schemas the declared bodies refer to

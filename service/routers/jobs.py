@@ -8,14 +8,14 @@ from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import JSONResponse
 
 from .. import examples
-from ..dispatch import parse_job
+from ..dispatch import parse_job, reencode
 from ..endpoints import Endpoint
 from ..jobs import JobManager, KeyConflict
 from ..problems import Problem, problem_response
 from ..requests import job_submission
-from ..schemas import JobList, JobState, JobStatus
+from ..schemas import ArrayEncoding, JobList, JobState, JobStatus
 from ..store import FINAL, SUCCEEDED
-from . import request_body
+from . import ARRAYS, request_body
 
 NOT_FOUND = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
 
@@ -98,7 +98,7 @@ async def get_job(
     return _status_response(jobs.status(rec), 200)
 
 
-async def get_job_result(job_id: str, request: Request) -> Response:
+async def get_job_result(job_id: str, request: Request, arrays: ARRAYS = ArrayEncoding.json) -> Response:
     jobs = _manager(request)
     rec = await jobs.get(job_id)
     if rec is None:
@@ -109,7 +109,12 @@ async def get_job_result(job_id: str, request: Request) -> Response:
         return problem_response(409, f"job {job_id} is {status.state.value}, it has no result{why}",
                                 type_="urn:densitrack:problem:no-result",
                                 headers={"Retry-After": "1"} if status.state.value not in FINAL else None)
-    return Response(await jobs.store.result(job_id), media_type="application/json")
+    result = await jobs.store.result(job_id)
+    endpoint = request.app.state.endpoints.get(rec.kind)
+    if arrays is not ArrayEncoding.json and endpoint is not None:  # stored as JSON lists: encoded in a worker
+        result = await request.app.state.lanes.interactive.run(reencode, endpoint, result, arrays,
+                                                               label="result_encoding")
+    return Response(result, media_type="application/json")
 
 
 async def cancel_job(job_id: str, request: Request) -> Response:

@@ -12,16 +12,17 @@ from typing import Iterable
 from fastapi import APIRouter, Request, Response
 
 from ..dispatch import dispatch
+from ..schemas import ArrayEncoding
 from ..endpoints import Endpoint
-from . import ERRORS, request_body
+from . import ARRAYS, ERRORS, request_body
 
 
 def _handler(ep: Endpoint):
-    async def handler(request: Request) -> Response:
+    async def handler(request: Request, arrays: ARRAYS = ArrayEncoding.json) -> Response:
         app = request.app
         settings = app.state.settings
         content = await dispatch(ep, await request.body(), app.state.lanes, settings.solver_time_limit,
-                                 settings.limits, store=app.state.jobs.store)
+                                 settings.limits, store=app.state.jobs.store, arrays=arrays)
         return Response(content=content, media_type="application/json")
 
     handler.__name__ = ep.kind
