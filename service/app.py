@@ -12,7 +12,6 @@ from fastapi import Depends, FastAPI
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
-from starlette.middleware.gzip import GZipMiddleware
 
 from . import __version__, auth, problems
 from .dispatch import Lanes
@@ -156,8 +155,6 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     app.include_router(ops.router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
     app.state.metrics = Metrics(lanes, job_manager)
-    # responses over 1 KiB compressed when the client accepts gzip (in a thread from 128 KiB on)
-    app.add_middleware(GZipMiddleware, minimum_size=1024, compresslevel=6)
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # counts 413s too
     app.add_middleware(RequestIds)  # outermost: every log line of a request carries its id

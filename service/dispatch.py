@@ -78,12 +78,11 @@ class Lanes:
 
 @dataclass
 class Prepared:
-    """A validated request: solved already (``result``), or its parts pickled for the lane that
-    ``cost`` (seconds, per part) calls for, the frame their JSON is joined in, and the key of the
-    inputs the loop must fetch."""
+    """A validated request not solved yet: its parts pickled for the lane that ``cost`` (seconds,
+    per part) calls for, the frame their JSON is joined in, and the key of the inputs the loop
+    must fetch."""
 
     cost: float
-    result: Optional[bytes] = None
     parts: list[bytes] = field(default_factory=list)
     frame: tuple[bytes, bytes, bytes] = (b"", b"", b"")
     key: Any = None
@@ -95,9 +94,9 @@ def _join(frame: tuple[bytes, bytes, bytes], parts: list[bytes]) -> bytes:
 
 
 def prepare(ep: Endpoint, raw: bytes, limits: Any, inline_cost: float, time_limit: float,
-            arrays: ArrayEncoding = ArrayEncoding.json) -> Prepared:
-    """Validate ``raw`` as ``ep``'s request; solve it here if it is cheap (its grid arrays written
-    as ``arrays`` says), else cut it into parts."""
+            arrays: ArrayEncoding = ArrayEncoding.json) -> bytes | Prepared:
+    """Validate ``raw`` as ``ep``'s request; solve it here if it is cheap (the response JSON, its
+    grid arrays written as ``arrays`` says), else cut it into parts."""
     with limits_in_force(limits), arrays_as(arrays):
         body = parse(ep.request, raw)
         parts = ep.split.parts(body) if ep.split is not None else [body]
@@ -106,7 +105,7 @@ def prepare(ep: Endpoint, raw: bytes, limits: Any, inline_cost: float, time_limi
         cost = float(ep.cost(body))
         if key is None and cost * len(parts) <= inline_cost:
             extra = () if ep.inputs is None else (None,)
-            return Prepared(cost, result=_join(frame, [ep.solve(p, *extra, time_limit) for p in parts]))
+            return _join(frame, [ep.solve(p, *extra, time_limit) for p in parts])
     return Prepared(cost, parts=[pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL) for p in parts], frame=frame,
                     key=key)
 
@@ -157,14 +156,14 @@ async def dispatch(
     ``max_sync_wait`` refuse it."""
 
     def label(prep: Any) -> str:
-        return ep.kind if isinstance(prep, Prepared) and prep.result is not None else f"{ep.kind}_validation"
+        return ep.kind if isinstance(prep, bytes) else f"{ep.kind}_validation"
 
-    prep: Prepared = await lanes.interactive.run(prepare, ep, raw, limits, lanes.inline_cost, time_limit, arrays,
+    prep: bytes | Prepared = await lanes.interactive.run(prepare, ep, raw, limits, lanes.inline_cost, time_limit, arrays,
                                                  bounded=bounded, label=label, cost=lanes.inline_cost)
-    if prep.result is not None:  # solved in the validating worker
+    if isinstance(prep, bytes):  # solved in the validating worker
         if on_start is not None:
             on_start()
-        return prep.result
+        return prep
     extra = () if ep.inputs is None else await ep.inputs.fetch(prep.key, store)
     lane = lanes.for_cost(prep.cost)
     executor = lanes[lane]

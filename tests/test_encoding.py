@@ -72,6 +72,9 @@ def test_a_grid_map_and_a_job_result_are_encoded_too(client):
     for fs, fe in zip(stored["frames"], encoded["frames"]):
         np.testing.assert_array_equal(decode(fe["velocity"]), np.asarray(fs["velocity"]))
     assert client.get(f"/v1/jobs/{job['id']}/result?arrays=hex").status_code == 422
+    bad = client.post("/v1/transport/geodesic?arrays=hex", json=GEODESIC["gaussians_2d"]["value"])
+    assert bad.status_code == 422 and bad.json()["errors"][0]["loc"] == ["query", "arrays"]
+    assert bad.headers["content-type"] == "application/problem+json"
 
 
 def test_an_encoded_identify_result_simulates_as_the_plain_one(client):

@@ -75,7 +75,7 @@ def test_a_request_is_validated_once_and_a_part_carries_only_its_horizon():
     ep = ENDPOINTS["identify"]
     raw = ep.request.model_validate(next(iter(IDENTIFY.values()))["value"]).model_dump_json().encode()
     prep = prepare(ep, raw, Settings().limits, 0.0, 10.0)
-    assert isinstance(prep, Prepared) and prep.result is None
+    assert isinstance(prep, Prepared)
     parts = [pickle.loads(p) for p in prep.parts]
     body = parse(ep.request, raw)
     assert len(parts) == body.horizons >= 2
@@ -91,10 +91,10 @@ def test_cheap_requests_are_solved_in_the_validating_worker_and_costly_ones_cut(
     limits = Settings().limits
     w = ENDPOINTS["wasserstein"]
     closed = prepare(w, pickle_free_json(WASSERSTEIN["gaussians"]["value"]), limits, 0.02, 10.0)
-    assert closed.result is not None and b"squared_distance" in closed.result
+    assert isinstance(closed, bytes) and b"squared_distance" in closed
     g = ENDPOINTS["geodesic"]
     cut = prepare(g, pickle_free_json(GEODESIC["gaussians_2d"]["value"]), limits, 0.02, 10.0)
-    assert cut.result is None and len(cut.parts) == 1 and cut.cost > 0.02
+    assert isinstance(cut, Prepared) and len(cut.parts) == 1 and cut.cost > 0.02
 
 
 def pickle_free_json(value) -> bytes:

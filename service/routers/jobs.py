@@ -15,7 +15,7 @@ from ..problems import Problem, problem_response
 from ..requests import job_submission
 from ..schemas import ArrayEncoding, JobList, JobState, JobStatus
 from ..store import FINAL, SUCCEEDED
-from . import ARRAYS, request_body
+from . import ARRAYS, json_response, request_body
 
 NOT_FOUND = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
 
@@ -114,7 +114,7 @@ async def get_job_result(job_id: str, request: Request, arrays: ARRAYS = ArrayEn
     if arrays is not ArrayEncoding.json and endpoint is not None:  # stored as JSON lists: encoded in a worker
         result = await request.app.state.lanes.interactive.run(reencode, endpoint, result, arrays,
                                                                label="result_encoding")
-    return Response(result, media_type="application/json")
+    return await json_response(request, result)
 
 
 async def cancel_job(job_id: str, request: Request) -> Response:

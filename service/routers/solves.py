@@ -12,18 +12,17 @@ from typing import Iterable
 from fastapi import APIRouter, Request, Response
 
 from ..dispatch import dispatch
-from ..schemas import ArrayEncoding
 from ..endpoints import Endpoint
-from . import ARRAYS, ERRORS, request_body
+from . import ARRAYS_PARAMETER, ERRORS, array_encoding, json_response, request_body
 
 
 def _handler(ep: Endpoint):
-    async def handler(request: Request, arrays: ARRAYS = ArrayEncoding.json) -> Response:
+    async def handler(request: Request) -> Response:
         app = request.app
         settings = app.state.settings
         content = await dispatch(ep, await request.body(), app.state.lanes, settings.solver_time_limit,
-                                 settings.limits, store=app.state.jobs.store, arrays=arrays)
-        return Response(content=content, media_type="application/json")
+                                 settings.limits, store=app.state.jobs.store, arrays=array_encoding(request))
+        return await json_response(request, content)
 
     handler.__name__ = ep.kind
     handler.__doc__ = ep.description
@@ -36,5 +35,5 @@ def router(endpoints: Iterable[Endpoint]) -> APIRouter:
     for ep in endpoints:
         r.add_api_route(ep.path, _handler(ep), methods=["POST"], name=ep.kind, summary=ep.summary,
                         description=ep.description, tags=[ep.tag], response_model=ep.response,
-                        openapi_extra=request_body(ep.request, ep.examples))
+                        openapi_extra={**request_body(ep.request, ep.examples), "parameters": [ARRAYS_PARAMETER]})
     return r
