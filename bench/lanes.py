@@ -4,8 +4,9 @@
 
 One served densitrack with 2 batch workers. Two long geodesics (``--grid``², proximal, run as
 synchronous requests, as any client may send them) occupy the batch lane; while both run, each
-small request is sent ``--repeat`` times in turn and timed from send to the end of its response:
-a 100-sample Duffing propagate, a 16² geodesic and a Gaussian W₂. The same small requests are
+small request is sent ``--repeat`` times and timed from send to the end of its response:
+a 100-sample Duffing propagate, a 16² geodesic and a Gaussian W₂, each kind on its own
+connection at the same time, so each request meets the long ones. The same small requests are
 timed first on the idle service: the reference. ``--single-lane`` sets the quick lane's cost
 threshold to 0, so every solve that is not inline goes to the batch lane — the service as it was
 before the lanes, measured in the same run.
@@ -73,9 +74,18 @@ def main() -> None:
             t.start()
         time.sleep(2.0)  # both long ones have reached their workers
         busy: dict[str, list] = {name: [] for name in SMALL}
-        for _ in range(args.repeat):
-            for name, (path, body) in SMALL.items():
-                busy[name].append(timed(client, path, body))
+
+        def run_small(name: str) -> None:  # each kind on its own connection, all at once
+            path, body = SMALL[name]
+            with httpx.Client(base_url=url, timeout=1200) as c:
+                for _ in range(args.repeat):
+                    busy[name].append(timed(c, path, body))
+
+        smalls = [threading.Thread(target=run_small, args=(name,)) for name in SMALL]
+        for t in smalls:
+            t.start()
+        for t in smalls:
+            t.join()
         small_done = time.perf_counter() - t_long
         for t in threads:
             t.join()

@@ -165,7 +165,8 @@ async def dispatch(
             on_start()
         return prep
     extra = () if ep.inputs is None else await ep.inputs.fetch(prep.key, store)
-    lane = lanes.for_cost(prep.cost)
+    # by the whole request's work: a split one that is long in sum runs its parts in parallel
+    lane = lanes.for_cost(prep.cost * len(prep.parts))
     executor = lanes[lane]
     if bounded:
         from .workers import Busy  # HTTP-side: workers import this module without FastAPI

@@ -53,7 +53,7 @@ class Settings(BaseSettings):
         0.02, ge=0, description="Requests estimated to cost at most this many seconds are solved in the interactive worker that validates them."
     )
     quick_cost: float = Field(
-        3.0, ge=0, description="Requests estimated to cost at most this many seconds (per part) go to the quick lane; longer ones to the batch lane."
+        3.0, ge=0, description="Requests estimated to cost at most this many seconds (all parts together) go to the quick lane; longer ones to the batch lane, whose workers run a split request's parts in parallel."
     )
     max_sync_wait: float = Field(
         60.0, gt=0, description="A synchronous request whose lane has more estimated work queued than this many seconds is refused (503 with Retry-After; submit it as a job instead)."
