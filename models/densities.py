@@ -22,8 +22,11 @@ class _Model(BaseModel):
 
 
 class Gaussian(_Model):
-    """A Gaussian ``N(mean, cov)``; ``cov`` symmetric PSD (tolerances in the API docs)."""
+    """A Gaussian ``N(mean, cov)``; ``cov`` symmetric PSD (tolerances in the API docs). Where the
+    context fixes the kind (steering's ``initial``, feedback's ``targets``) ``kind`` may be given
+    or left out, so one shape serves everywhere."""
 
+    kind: Optional[Literal["gaussian"]] = Field(None, description="optional here: the context fixes it")
     mean: Vector = Field(description="mean, length d")
     cov: Covariance = Field(description="covariance, d×d, symmetric positive semidefinite")
 

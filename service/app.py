@@ -11,6 +11,7 @@ from pathlib import Path
 from fastapi import Depends, FastAPI
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 from . import __version__, auth, problems
@@ -63,12 +64,28 @@ def _openapi(app: FastAPI):
             separate_input_output_schemas=False,
         )
         add_body_schemas(schema)
+        problem = {"$ref": "#/components/schemas/Problem"}
         for path in schema["paths"].values():
             for op in path.values():
                 for status, response in op.get("responses", {}).items():
                     content = response.get("content", {})
                     if status[0] in "45" and "application/json" in content:
                         content[PROBLEM_MEDIA_TYPE] = content.pop("application/json")
+                    if status == "422":  # FastAPI's own parameter errors are sent as problems too
+                        response["description"] = "Invalid input, or input for which no solution exists"
+                        content[PROBLEM_MEDIA_TYPE] = {"schema": problem}
+        components = schema["components"]["schemas"]
+        for unused in ("HTTPValidationError", "ValidationError"):
+            components.pop(unused, None)
+        # a job's kind is one of the registry's, and its inline result that kind's response
+        endpoints = app.state.endpoints
+        components["JobKind"] = {"type": "string", "enum": list(endpoints), "title": "JobKind",
+                                 "description": "The solve kind: the operation id of its endpoint"}
+        status = components["JobStatus"]["properties"]
+        status["kind"] = {"$ref": "#/components/schemas/JobKind"}
+        status["result"] = {"anyOf": [*({"$ref": f"#/components/schemas/{ep.response.__name__}"}
+                                        for ep in endpoints.values()), {"type": "null"}],
+                            "description": status["result"].get("description", "")}
         app.openapi_schema = schema
         return schema
 
@@ -155,6 +172,10 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     app.include_router(ops.router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
     app.state.metrics = Metrics(lanes, job_manager)
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
+                           allow_headers=["Content-Type", "Authorization", "Idempotency-Key", "Accept-Encoding"],
+                           expose_headers=["Location", "Retry-After", "X-Request-ID"], max_age=600)
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # counts 413s too
     app.add_middleware(RequestIds)  # outermost: every log line of a request carries its id

@@ -7,7 +7,10 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="densitrack", description="densitrack HTTP service")
+    parser.add_argument("--version", action="version", version=f"densitrack {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     serve = sub.add_parser("serve", help="serve the HTTP API (settings also from DENSITRACK_* env vars)")
     serve.add_argument("--host", help="interface to bind (default DENSITRACK_HOST or 127.0.0.1)")

@@ -76,13 +76,162 @@ def limits_in_force(limits: Limits):
 
 
 def parse(model: Any, raw: bytes) -> Any:
-    """``raw`` validated as ``model`` (a model class or a type), under the limits in force."""
+    """``raw`` validated as ``model`` (a model class or a type), under the limits in force; a body
+    that does not validate raises :class:`InvalidRequest` with the errors in the request's terms
+    (:func:`request_errors`)."""
     try:
         if isinstance(model, type) and issubclass(model, BaseModel):
             return model.model_validate_json(raw)
         return _adapter(model).validate_json(raw)
     except ValidationError as exc:
-        raise InvalidRequest(error_items(exc.errors(include_url=False, include_context=True), ("body",))) from None
+        errors = exc.errors(include_url=False, include_context=True)
+        raise InvalidRequest(request_errors(model, raw, errors)) from None
+
+
+def request_errors(model: Any, raw: bytes, errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """pydantic's errors as problem items whose ``loc`` is the path in the request's own JSON:
+    without the tags pydantic inserts for union members (``source.gaussian.cov`` is
+    ``source.cov``); an unknown field names the closest valid one; a missing or unknown ``kind``
+    lists the kinds allowed there."""
+    import json
+
+    try:
+        document = json.loads(raw)
+    except ValueError:  # not JSON at all: pydantic's own words
+        return error_items(errors, ("body",))
+    schema = _schema(model)
+    items = []
+    for err in errors:
+        loc, node, value = [], schema, document
+        raw_loc = [p for p in err.get("loc", ()) if isinstance(p, (str, int))]
+        parent = (schema, document)
+        for i, p in enumerate(raw_loc):
+            last = i == len(raw_loc) - 1
+            if isinstance(value, dict) and value.get("kind") == p and _tags(node, value):
+                node = _member(node, value)  # the tag pydantic puts before a discriminated union member's fields
+                continue
+            if isinstance(value, dict) and p in value:
+                parent = (node, value)
+                loc.append(p)
+                node, value = _child(node, value, p), value[p]
+            elif isinstance(value, list) and isinstance(p, int) and 0 <= p < len(value):
+                parent = (node, value)
+                loc.append(p)
+                node, value = _child(node, value, p), value[p]
+            elif last or not isinstance(p, str):
+                parent = (node, value)
+                loc.append(p)
+            # else: a member tag of a plain union (``list[float]``, ``function-after[…]``): not in the JSON
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        kind = err.get("type")
+        if kind == "json_invalid":
+            msg = f"request body is not valid JSON: {err.get('ctx', {}).get('error', msg)}"
+        elif kind == "extra_forbidden" and loc and isinstance(loc[-1], str):
+            import difflib
+
+            allowed = sorted(_properties(*parent))
+            close = difflib.get_close_matches(loc[-1], allowed, n=1, cutoff=0.6)
+            msg = f"unknown field {loc[-1]!r}" + (f"; did you mean {close[0]!r}?" if close else "") + (
+                f" (allowed here: {', '.join(allowed)})" if allowed else "")
+        elif kind in ("union_tag_not_found", "union_tag_invalid"):
+            tags = _tags(node, value)
+            found = value.get("kind") if isinstance(value, dict) else None
+            msg = (f"unknown kind {found!r}" if kind == "union_tag_invalid" else "kind is required") + (
+                f": one of {', '.join(repr(t) for t in tags)}" if tags else "")
+        items.append({"loc": ["body", *loc], "msg": msg})
+    return items
+
+
+_SCHEMAS: dict[int, dict] = {}
+
+
+def _schema(model: Any) -> dict:
+    key = id(model)
+    if key not in _SCHEMAS:
+        schema = _adapter(model).json_schema(mode="validation")
+        _SCHEMAS[key] = {"root": schema, "defs": schema.get("$defs", {})}
+    return _SCHEMAS[key]
+
+
+def _resolve(node: Any, schema_root: dict, value: Any) -> list[dict]:
+    """The object schemas ``node`` can be for ``value``: ``$ref`` followed, unions opened (a
+    discriminated one by the value's tag)."""
+    if not isinstance(node, dict):
+        return []
+    defs = schema_root["defs"]
+    if "$ref" in node:
+        return _resolve(defs.get(node["$ref"].rsplit("/", 1)[-1], {}), schema_root, value)
+    branches = node.get("oneOf") or node.get("anyOf") or node.get("allOf")
+    if branches:
+        disc = node.get("discriminator")
+        if disc and isinstance(value, dict) and value.get(disc["propertyName"]) in disc.get("mapping", {}):
+            ref = disc["mapping"][value[disc["propertyName"]]]
+            return _resolve({"$ref": ref}, schema_root, value)
+        out = []
+        for b in branches:
+            out.extend(_resolve(b, schema_root, value))
+        return out
+    return [node]
+
+
+def _wrap(node: Any, root: dict) -> Any:
+    """A schema node inside the document ``root`` (whose ``$defs`` its references name)."""
+    return {"__node__": node, "__root__": root}
+
+
+def _properties(node: Any, value: Any) -> set[str]:
+    root, inner = _unwrap(node)
+    names: set[str] = set()
+    for n in _resolve(inner, root, value):
+        names.update(n.get("properties", {}))
+    return names
+
+
+def _tags(node: Any, value: Any) -> list[str]:
+    root, inner = _unwrap(node)
+    for n in _union_nodes(inner, root):
+        disc = n.get("discriminator")
+        if disc:
+            return list(disc.get("mapping", {}))
+    return []
+
+
+def _union_nodes(node: Any, root: dict) -> list[dict]:
+    if not isinstance(node, dict):
+        return []
+    if "$ref" in node:
+        return _union_nodes(root["defs"].get(node["$ref"].rsplit("/", 1)[-1], {}), root)
+    out = [node]
+    for b in node.get("anyOf", []) + node.get("allOf", []):
+        out.extend(_union_nodes(b, root))
+    return out
+
+
+def _unwrap(node: Any) -> tuple[dict, Any]:
+    if isinstance(node, dict) and "__root__" in node:
+        return node["__root__"], node["__node__"]
+    # the top of a document: ``_schema``'s value
+    return node, node["root"]
+
+
+def _member(node: Any, value: Any) -> Any:
+    """The member of the union ``node`` that the tag of ``value`` names."""
+    root, inner = _unwrap(node)
+    members = _resolve(inner, root, value)
+    return _wrap(members[0] if len(members) == 1 else {"anyOf": members}, root)
+
+
+def _child(node: Any, value: Any, key: Any) -> Any:
+    root, inner = _unwrap(node)
+    for n in _resolve(inner, root, value):
+        if isinstance(key, int):
+            if "items" in n:
+                return _wrap(n["items"], root)
+            if "prefixItems" in n and key < len(n["prefixItems"]):
+                return _wrap(n["prefixItems"][key], root)
+        elif key in n.get("properties", {}):
+            return _wrap(n["properties"][key], root)
+    return _wrap({}, root)
 
 
 _ADAPTERS: dict[int, Any] = {}

@@ -95,6 +95,9 @@ class Settings(BaseSettings):
         False, description="On restart, run again the jobs that were running when the service stopped (default: mark them failed)."
     )
     max_wait: float = Field(60.0, ge=0, description="Longest `wait` a job request may ask for, seconds.")
+    cors_origins: list[str] = Field(
+        default_factory=list, description="Origins allowed to call the API from a browser (CORS), as a JSON list, e.g. `[\"https://app.example.org\"]`; `[\"*\"]` for any. Empty: no CORS headers (browsers refuse cross-origin calls)."
+    )
     api_keys_file: Optional[Path] = Field(
         None, description="File of bearer API keys, one per line (# comments); when set every /v1 route requires one."
     )
@@ -151,7 +154,7 @@ def markdown_table() -> str:
     rows = ["| variable | default | meaning |", "|---|---|---|"]
     for name, field in Settings.model_fields.items():
         if field.default_factory is not None:
-            default = {"workers": "CPUs available", "jobs_db": "`$XDG_STATE_HOME/densitrack/jobs.sqlite3` (`~/.local/state/…` if unset)"}[name]
+            default = {"workers": "CPUs available", "cors_origins": "`[]`", "jobs_db": "`$XDG_STATE_HOME/densitrack/jobs.sqlite3` (`~/.local/state/…` if unset)"}[name]
         else:
             default = "unset" if field.default is None else str(field.default)
         rows.append(f"| `DENSITRACK_{name.upper()}` | {default} | {field.description} |")

@@ -3,6 +3,7 @@ back-pressure, a worker killed under a job, and a service killed under twenty.""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -421,3 +422,19 @@ def test_small_solves_do_not_wait_behind_long_ones_and_a_long_wait_is_refused_wi
         assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
         assert int(r.headers["retry-after"]) > 1 and "POST /v1/jobs" in r.json()["detail"]
         c.delete(f"/v1/jobs/{job['id']}")
+
+
+def test_events_stream_a_jobs_progress_until_its_final_state():
+    with jobs_client() as c:
+        job = submit(c, "geodesic", geodesic(32))
+        with c.stream("GET", f"/v1/jobs/{job['id']}/events") as r:
+            assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+            events = [json.loads(line[len("data: "):]) for line in r.iter_lines() if line.startswith("data: ")]
+        assert events and all(e["id"] == job["id"] for e in events)
+        assert events[-1]["state"] == "succeeded" and all(e["state"] != "succeeded" for e in events[:-1])
+        # a finished job gives its final state at once; an unknown one is a 404 problem
+        with c.stream("GET", f"/v1/jobs/{job['id']}/events") as r:
+            again = [line for line in r.iter_lines() if line.startswith("data: ")]
+        assert len(again) == 1 and json.loads(again[0][6:])["state"] == "succeeded"
+        missing = c.get("/v1/jobs/" + "0" * 32 + "/events")
+        assert missing.status_code == 404 and missing.headers["content-type"] == "application/problem+json"

@@ -44,3 +44,30 @@ def test_metrics_count_requests_by_route_template_and_solves_by_kind(client):
     for name in ("densitrack_solver_queue_depth", "densitrack_solver_worker_restarts", "densitrack_solver_workers_busy"):
         assert f'{name}{{lane="interactive"}}' in after and f'{name}{{lane="batch"}}' in after
     assert 'densitrack_jobs{state="queued"}' in after and 'densitrack_jobs{state="running"}' in after
+
+
+def test_version_and_cors():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from fastapi.testclient import TestClient
+
+    from service import __version__
+    from service.app import create_app
+    from service.settings import Settings
+
+    exe = Path(sys.executable).with_name("densitrack")
+    out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == f"densitrack {__version__}"
+    app = create_app(Settings(workers=1, cors_origins=["https://app.example.org"]))
+    with TestClient(app) as c:
+        pre = {"Access-Control-Request-Method": "POST", "Access-Control-Request-Headers": "content-type"}
+        ok = c.options("/v1/wasserstein", headers={"Origin": "https://app.example.org", **pre})
+        assert ok.status_code == 200 and ok.headers["access-control-allow-origin"] == "https://app.example.org"
+        other = c.options("/v1/wasserstein", headers={"Origin": "https://elsewhere.example", **pre})
+        assert other.status_code == 400 and "access-control-allow-origin" not in other.headers
+        assert c.get("/healthz", headers={"Origin": "https://app.example.org"}).headers[
+            "access-control-allow-origin"] == "https://app.example.org"
+    with TestClient(create_app(Settings(workers=1))) as c:  # by default: no CORS headers at all
+        assert "access-control-allow-origin" not in c.get("/healthz", headers={"Origin": "https://app.example.org"}).headers

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Optional
 
 from fastapi import APIRouter, Header, Query, Request, Response
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 
 from .. import examples
 from ..dispatch import parse_job, reencode
@@ -130,6 +131,42 @@ async def cancel_job(job_id: str, request: Request) -> Response:
     return _status_response(jobs.status(await jobs.get(job_id)), 200)
 
 
+#: seconds between two looks at a running job's progress; a comment keeps idle streams open
+EVENT_INTERVAL, KEEP_ALIVE = 0.5, 15.0
+
+
+async def job_events(job_id: str, request: Request) -> Response:
+    """Server-sent events: ``data: <JobStatus JSON>`` whenever the job's state or progress
+    changes (at most every half second), the last one with its final state; then the stream
+    ends. A job that has finished already gives that one event."""
+    jobs = _manager(request)
+    if await jobs.get(job_id) is None:
+        return _missing(job_id)
+
+    async def stream():
+        last, quiet = None, 0.0
+        while True:
+            rec = await jobs.get(job_id)
+            if rec is None:  # expired while we watched
+                return
+            status = jobs.status(rec)
+            data = status.model_dump_json(exclude_none=True)
+            if data != last:
+                yield f"data: {data}\n\n".encode()
+                last, quiet = data, 0.0
+            elif quiet >= KEEP_ALIVE:
+                yield b": keep-alive\n\n"
+                quiet = 0.0
+            if status.state.value in FINAL or await request.is_disconnected():
+                return
+            t0 = time.monotonic()
+            await jobs.wait(job_id, EVENT_INTERVAL)
+            quiet += time.monotonic() - t0
+
+    return StreamingResponse(stream(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
 def router(endpoints: dict[str, Endpoint]) -> APIRouter:
     """The jobs API for the kinds of ``endpoints``: submissions validated as their requests, results
     declared as their responses."""
@@ -163,6 +200,14 @@ def router(endpoints: dict[str, Endpoint]) -> APIRouter:
             **NOT_FOUND,
         },
         response_class=Response,
+    )
+    r.add_api_route(
+        "/{job_id}/events", job_events, methods=["GET"], name="job_events",
+        summary="A job's progress as server-sent events, until it finishes",
+        responses={200: {"content": {"text/event-stream": {"schema": {"type": "string"}}},
+                         "description": "`data: {JobStatus}` events; the last carries the final state"},
+                   **NOT_FOUND},
+        response_class=StreamingResponse,
     )
     r.add_api_route("/{job_id}", cancel_job, methods=["DELETE"], name="cancel_job", summary="Cancel a job",
                     response_model=JobStatus,
