@@ -37,9 +37,16 @@ def duffing_observations(client: httpx.Client, count: int, seed: int, times: lis
     U([−2, 2]²) with their PDF values at each of ``times``."""
     from service.examples import DUFFING
 
-    r = client.post("/v1/models/propagate", json={
-        "system": DUFFING, "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
-        "count": count, "seed": seed, "times": times})
+    r = client.post(
+        "/v1/models/propagate",
+        json={
+            "system": DUFFING,
+            "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
+            "count": count,
+            "seed": seed,
+            "times": times,
+        },
+    )
     r.raise_for_status()
     return r.json()["times"]
 
@@ -88,8 +95,13 @@ def served(workers: int = 2, **env):
     """``densitrack serve`` in a subprocess on a free port; yields the base URL."""
     port = free_port()
     exe = Path(sys.executable).with_name("densitrack")
-    full_env = {**os.environ, "DENSITRACK_PORT": str(port), "DENSITRACK_WORKERS": str(workers),
-                "DENSITRACK_LOG_LEVEL": "warning", **{k: str(v) for k, v in env.items()}}
+    full_env = {
+        **os.environ,
+        "DENSITRACK_PORT": str(port),
+        "DENSITRACK_WORKERS": str(workers),
+        "DENSITRACK_LOG_LEVEL": "warning",
+        **{k: str(v) for k, v in env.items()},
+    }
     url = f"http://127.0.0.1:{port}"
     with running([str(exe), "serve"], f"{url}/readyz", env=full_env):
         yield url
@@ -128,7 +140,7 @@ def _unit_ms(text: str) -> float:
 
 
 def _wrk(url: str, method: str, path: str, body, seconds: float, concurrency: int) -> dict:
-    script = tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False)
+    script = tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False)  # noqa: SIM115 (wrk reads it by name)
     script.write(
         f'wrk.method = "{method}"\n'
         + (f"wrk.body = [==[{json.dumps(body)}]==]\n" if body is not None else "")
@@ -137,8 +149,10 @@ def _wrk(url: str, method: str, path: str, body, seconds: float, concurrency: in
     script.close()
     try:
         out = subprocess.run(
-            ["wrk", "-t1", f"-c{concurrency}", f"-d{int(round(seconds))}s", "--latency", "-s", script.name, url + path],
-            capture_output=True, text=True, check=True,
+            ["wrk", "-t1", f"-c{concurrency}", f"-d{round(seconds)}s", "--latency", "-s", script.name, url + path],
+            capture_output=True,
+            text=True,
+            check=True,
         ).stdout
     finally:
         os.unlink(script.name)
@@ -160,8 +174,9 @@ def load_generator() -> str:
     return "wrk (1 thread)" if shutil.which("wrk") else "httpx.AsyncClient"
 
 
-def load(url: str, method: str, path: str, body=None, total: int = 2000, concurrency: int = 16,
-         seconds: float = 10.0) -> dict:
+def load(
+    url: str, method: str, path: str, body=None, total: int = 2000, concurrency: int = 16, seconds: float = 10.0
+) -> dict:
     """Throughput and latency from ``concurrency`` keep-alive connections: ``wrk`` for
     ``seconds`` when installed (apt-get install wrk), else ``total`` requests from httpx."""
     if shutil.which("wrk"):
@@ -172,5 +187,5 @@ def load(url: str, method: str, path: str, body=None, total: int = 2000, concurr
 def table(headers: list[str], rows: list[list]) -> str:
     cells = [[str(h) for h in headers]] + [[f"{c:.4g}" if isinstance(c, float) else str(c) for c in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-    line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
+    line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) + " |"  # noqa: E731
     return "\n".join([line(cells[0]), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, cells[1:])])

@@ -17,15 +17,16 @@ import time
 import httpx
 import numpy as np
 import ot
-
 from _harness import load, load_generator, machine, served, table
 
 
 def gaussian_body(d: int, seed: int) -> dict:
     r = np.random.default_rng(seed)
+
     def g():
         X = r.normal(size=(d, d))
         return {"kind": "gaussian", "mean": r.normal(size=d).tolist(), "cov": (X @ X.T + 0.1 * np.eye(d)).tolist()}
+
     return {"source": g(), "target": g()}
 
 
@@ -48,8 +49,16 @@ def main() -> None:
             res = load(url, method, path, body, total=args.requests, concurrency=args.concurrency)
             assert set(res["statuses"]) == {200}, res["statuses"]
             results[name] = res
-            rows.append([name, res["requests"], res["rps"], res["p50_ms"], res["p99_ms"],
-                         res["rps"] / results["GET /healthz"]["rps"]])
+            rows.append(
+                [
+                    name,
+                    res["requests"],
+                    res["rps"],
+                    res["p50_ms"],
+                    res["p99_ms"],
+                    res["rps"] / results["GET /healthz"]["rps"],
+                ]
+            )
         print(f"\nHTTP load by {load_generator()}: {args.concurrency} concurrent connections, 2 solver workers")
         print(table(["endpoint", "requests", "req/s", "p50 ms", "p99 ms", "× healthz req/s"], rows))
 
@@ -58,8 +67,10 @@ def main() -> None:
         x, y = r.normal(size=(n, 2)), r.normal(size=(n, 2)) * 1.3 + 0.5
         a, b = r.random(n) + 0.01, r.random(n) + 0.01
         a, b = a / a.sum(), b / b.sum()
-        body = {"source": {"kind": "samples", "points": x.tolist(), "weights": a.tolist()},
-                "target": {"kind": "samples", "points": y.tolist(), "weights": b.tolist()}}
+        body = {
+            "source": {"kind": "samples", "points": x.tolist(), "weights": a.tolist()},
+            "target": {"kind": "samples", "points": y.tolist(), "weights": b.tolist()},
+        }
         service, direct, values = [], [], []
         with httpx.Client(base_url=url, timeout=300) as client:
             client.post("/v1/wasserstein", json=body)  # warm
@@ -74,9 +85,15 @@ def main() -> None:
         s_med, d_med = float(np.median(service)), float(np.median(direct))
         rel = max(abs(v - ref) / ref for v, ref in values)
         print(f"\nexact W₂, {n} vs {n} weighted samples in 2-D (median of {args.repeats})")
-        print(table(["path", "seconds", "ratio", "max rel. diff of W₂²"],
-                    [["service over HTTP (JSON, validation, worker)", s_med, s_med / d_med, rel],
-                     ["direct ot.emd2(a, b, ot.dist(x, y))", d_med, 1.0, 0.0]]))
+        print(
+            table(
+                ["path", "seconds", "ratio", "max rel. diff of W₂²"],
+                [
+                    ["service over HTTP (JSON, validation, worker)", s_med, s_med / d_med, rel],
+                    ["direct ot.emd2(a, b, ot.dist(x, y))", d_med, 1.0, 0.0],
+                ],
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -22,11 +22,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
+from _harness import machine, table
 
-from _harness import machine, table  # noqa: E402
-from ocp.covariance_steering import CovarianceSteeringProblem, StochasticSystem, solve_covariance  # noqa: E402
-from tests.references import covariance_sdp, spring_chain  # noqa: E402
+from ocp.covariance_steering import CovarianceSteeringProblem, StochasticSystem, solve_covariance
+from tests.references import covariance_sdp, spring_chain
 
 
 def problem(masses: int, N: int, terminal: str) -> CovarianceSteeringProblem:
@@ -35,7 +35,9 @@ def problem(masses: int, N: int, terminal: str) -> CovarianceSteeringProblem:
     r = np.random.default_rng(masses * 1000 + N)
     X = r.normal(size=(n, n))
     systems = tuple(StochasticSystem(A, B, 0.05 * np.eye(n)) for _ in range(N))
-    return CovarianceSteeringProblem(systems, r.normal(size=n), X @ X.T + np.eye(n), np.zeros(n), 0.5 * np.eye(n), terminal)
+    return CovarianceSteeringProblem(
+        systems, r.normal(size=n), X @ X.T + np.eye(n), np.zeros(n), 0.5 * np.eye(n), terminal
+    )
 
 
 def main() -> None:
@@ -57,19 +59,55 @@ def main() -> None:
             dual = solve_covariance(pr, time_limit=600, method="dual")
             sdp_s, diff, diff_dual = "—", "—", "—"
             if with_sdp:
-                sdp_cost, _, _, status, solver_s = covariance_sdp(pr)
+                sdp_cost, _, _, _status, solver_s = covariance_sdp(pr)
                 sdp_s = solver_s
                 diff = abs(again.cost - sdp_cost) / sdp_cost
                 diff_dual = abs(dual.cost - sdp_cost) / sdp_cost
-            rows.append([n, N, terminal, first.build_seconds, first_wall, again.seconds, again.iterations,
-                         again.passes, "yes" if again.certified else "no", dual.seconds,
-                         "yes" if dual.certified else "no", sdp_s,
-                         (sdp_s / again.seconds) if with_sdp else "—",
-                         (sdp_s / dual.seconds) if with_sdp else "—", diff, diff_dual])
+            rows.append(
+                [
+                    n,
+                    N,
+                    terminal,
+                    first.build_seconds,
+                    first_wall,
+                    again.seconds,
+                    again.iterations,
+                    again.passes,
+                    "yes" if again.certified else "no",
+                    dual.seconds,
+                    "yes" if dual.certified else "no",
+                    sdp_s,
+                    (sdp_s / again.seconds) if with_sdp else "—",
+                    (sdp_s / dual.seconds) if with_sdp else "—",
+                    diff,
+                    diff_dual,
+                ]
+            )
             print(" ".join(map(str, rows[-1])), flush=True)
     print()
-    print(table(["n", "N", "terminal", "ipopt build s", "ipopt first call s", "ipopt solve s", "iters", "passes",
-                 "certified", "dual s", "certified", "SDP s", "SDP/ipopt", "SDP/dual", "ipopt Δcost", "dual Δcost"], rows))
+    print(
+        table(
+            [
+                "n",
+                "N",
+                "terminal",
+                "ipopt build s",
+                "ipopt first call s",
+                "ipopt solve s",
+                "iters",
+                "passes",
+                "certified",
+                "dual s",
+                "certified",
+                "SDP s",
+                "SDP/ipopt",
+                "SDP/dual",
+                "ipopt Δcost",
+                "dual Δcost",
+            ],
+            rows,
+        )
+    )
 
 
 if __name__ == "__main__":

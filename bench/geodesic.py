@@ -24,11 +24,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import ot  # noqa: E402
+import ot
+from _harness import machine, table
 
-from _harness import machine, table  # noqa: E402
-from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver  # noqa: E402
-from tests.factories import GEODESIC_CASES, geodesic_case  # noqa: E402
+from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
+from tests.factories import GEODESIC_CASES, geodesic_case
 
 
 def exact(grid, a, b):
@@ -71,16 +71,41 @@ def main() -> None:
                 if method == "ipopt":
                     build = result.build_seconds  # first call of this structure; repeats reuse it
                 err = "—" if ref is None else f"{100 * (result.squared_distance / ref - 1):+.3f} %"
-                rows.append([
-                    name, "×".join(map(str, grid.shape)) + f"×{T}", method, result.iterations,
-                    "—" if build is None else f"{build:.2f}", f"{solve_s:.2f}",
-                    f"{result.squared_distance:.6f}", "—" if ref is None else f"{ref:.6f}", err,
-                    "—" if ref_s is None else f"{ref_s:.2f}", "yes" if result.converged else "no",
-                ])
+                rows.append(
+                    [
+                        name,
+                        "×".join(map(str, grid.shape)) + f"×{T}",
+                        method,
+                        result.iterations,
+                        "—" if build is None else f"{build:.2f}",
+                        f"{solve_s:.2f}",
+                        f"{result.squared_distance:.6f}",
+                        "—" if ref is None else f"{ref:.6f}",
+                        err,
+                        "—" if ref_s is None else f"{ref_s:.2f}",
+                        "yes" if result.converged else "no",
+                    ]
+                )
                 print(" | ".join(map(str, rows[-1])), flush=True)
     print()
-    print(table(["case", "grid×T", "method", "iterations", "build s", "solve s", "W₂²", "exact W₂²",
-                 "error", "exact s", "converged"], rows))
+    print(
+        table(
+            [
+                "case",
+                "grid×T",
+                "method",
+                "iterations",
+                "build s",
+                "solve s",
+                "W₂²",
+                "exact W₂²",
+                "error",
+                "exact s",
+                "converged",
+            ],
+            rows,
+        )
+    )
 
 
 if __name__ == "__main__":

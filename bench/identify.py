@@ -20,9 +20,8 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import httpx  # noqa: E402
-
-from _harness import duffing_observations, machine, served, table  # noqa: E402
+import httpx
+from _harness import duffing_observations, machine, served, table
 
 
 def main() -> None:
@@ -40,10 +39,14 @@ def main() -> None:
             with httpx.Client(base_url=url, timeout=600) as client:
                 snaps = duffing_observations(client, 500, seed=0, times=[0.5 * j for j in range(1, 11)])
             body = {
-                "observations": [{"time": s["time"], "density": {"kind": "samples", "points": s["points"],
-                                                                 "density": s["density"]}} for s in snaps],
+                "observations": [
+                    {"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
+                    for s in snaps
+                ],
                 "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [args.grid, args.grid]},
-                "time_steps": args.time_steps, "frames_per_horizon": args.frames, "method": args.method,
+                "time_steps": args.time_steps,
+                "frames_per_horizon": args.frames,
+                "method": args.method,
             }
             t0 = time.perf_counter()
             r = httpx.post(f"{url}/v1/models/identify", json=body, timeout=3600)
@@ -53,12 +56,37 @@ def main() -> None:
             solve = sum(h["convergence"]["seconds"] for h in horizons)
             iters = [h["convergence"]["iterations"] for h in horizons]
             converged = sum(h["convergence"]["converged"] for h in horizons)
-            rows.append([args.method, workers, f"{args.grid}²" + ("" if args.method == "static" else f"×{args.time_steps}"),
-                         args.frames, len(horizons), f"{wall:.1f}", f"{solve:.1f}",
-                         f"{min(iters)}–{max(iters)}", f"{converged}/{len(horizons)}"])
+            rows.append(
+                [
+                    args.method,
+                    workers,
+                    f"{args.grid}²" + ("" if args.method == "static" else f"×{args.time_steps}"),
+                    args.frames,
+                    len(horizons),
+                    f"{wall:.1f}",
+                    f"{solve:.1f}",
+                    f"{min(iters)}–{max(iters)}",
+                    f"{converged}/{len(horizons)}",
+                ]
+            )
             print(" | ".join(map(str, rows[-1])), flush=True)
     print()
-    print(table(["method", "workers", "grid×T", "frames", "horizons", "identify wall s", "Σ solve s", "iterations", "converged"], rows))
+    print(
+        table(
+            [
+                "method",
+                "workers",
+                "grid×T",
+                "frames",
+                "horizons",
+                "identify wall s",
+                "Σ solve s",
+                "iterations",
+                "converged",
+            ],
+            rows,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -39,11 +39,10 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import httpx  # noqa: E402
-import numpy as np  # noqa: E402
-import ot  # noqa: E402
-
-from _harness import duffing_observations, machine, served, table  # noqa: E402
+import httpx
+import numpy as np
+import ot
+from _harness import duffing_observations, machine, served, table
 
 TIMES = [0.5 * j for j in range(1, 11)]
 
@@ -77,15 +76,27 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--grid", type=int, default=64)
     ap.add_argument("--time-steps", type=int, default=32)
-    ap.add_argument("--frames", type=int, default=9, help="frames per horizon: the model simulate integrates "
-                    "(v between frames is linear in t)")
+    ap.add_argument(
+        "--frames",
+        type=int,
+        default=9,
+        help="frames per horizon: the model simulate integrates (v between frames is linear in t)",
+    )
     ap.add_argument("--counts", default="500,4000")
     ap.add_argument("--rasterise", default="auto", help="how identify puts the samples on the grid")
     ap.add_argument("--method", default="proximal", help="proximal | static | ipopt")
-    ap.add_argument("--reference", type=int, default=0, help="also W² of the exact LP between this many samples of "
-                    "η_j and of η_{j+1} (a sample estimate of the horizon's W², independent of any grid)")
-    ap.add_argument("--subcell", action="store_true", help="also the LP with cells as 2² and 3² points, extrapolated "
-                    "(minutes per horizon on the early, wide ones)")
+    ap.add_argument(
+        "--reference",
+        type=int,
+        default=0,
+        help="also W² of the exact LP between this many samples of "
+        "η_j and of η_{j+1} (a sample estimate of the horizon's W², independent of any grid)",
+    )
+    ap.add_argument(
+        "--subcell",
+        action="store_true",
+        help="also the LP with cells as 2² and 3² points, extrapolated (minutes per horizon on the early, wide ones)",
+    )
     args = ap.parse_args()
     print(f"machine: {machine()}")
     n = args.grid
@@ -93,17 +104,23 @@ def main() -> None:
     c = 0.5 * (axis[1:] + axis[:-1])
     centres = np.stack(np.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2)
     rows = []
-    with served(workers=2, DENSITRACK_MAX_BODY_BYTES=64 * 2**20, DENSITRACK_JOB_TIME_LIMIT=3600) as url, \
-            httpx.Client(base_url=url, timeout=3600) as client:
+    with (
+        served(workers=2, DENSITRACK_MAX_BODY_BYTES=64 * 2**20, DENSITRACK_JOB_TIME_LIMIT=3600) as url,
+        httpx.Client(base_url=url, timeout=3600) as client,
+    ):
         for count in [int(k) for k in args.counts.split(",")]:
             snaps = duffing_observations(client, count, seed=0, times=TIMES)
             fresh = duffing_observations(client, count, seed=1, times=TIMES)
             request = {
-                "observations": [{"time": s["time"], "density": {"kind": "samples", "points": s["points"],
-                                                                 "density": s["density"]}} for s in snaps],
+                "observations": [
+                    {"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
+                    for s in snaps
+                ],
                 "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [n, n]},
-                "time_steps": args.time_steps, "frames_per_horizon": args.frames,
-                "rasterise": args.rasterise, "method": args.method,
+                "time_steps": args.time_steps,
+                "frames_per_horizon": args.frames,
+                "rasterise": args.rasterise,
+                "method": args.method,
             }
             big = duffing_observations(client, args.reference, seed=2, times=TIMES) if args.reference else None
             t0 = time.perf_counter()
@@ -115,32 +132,74 @@ def main() -> None:
             wall = time.perf_counter() - t0
             horizons = client.get(f"/v1/jobs/{job}/result").json()["horizons"]
             for j, h in enumerate(horizons):
-                sim = client.post("/v1/models/simulate", json={"model_job": job, "points": snaps[j]["points"],
-                                                               "t0": TIMES[j], "times": [TIMES[j + 1]]}).json()
+                sim = client.post(
+                    "/v1/models/simulate",
+                    json={"model_job": job, "points": snaps[j]["points"], "t0": TIMES[j], "times": [TIMES[j + 1]]},
+                ).json()
                 target = np.asarray(snaps[j + 1]["points"])
                 pushed = empirical(np.asarray(sim["times"][0]["points"]), target)
                 floor = empirical(np.asarray(fresh[j + 1]["points"]), target)
                 (a, x), (b, y) = gridded(h["frames"][0], centres), gridded(h["frames"][-1], centres)
                 lp = float(ot.emd2(a, b, ot.dist(x, y), numItermax=10**8))
                 w2 = h["squared_distance"]
-                sub = [] if not args.subcell else [f"{(pc := subcell_lp(a, x, b, y, axis[1] - axis[0])):.5f}",
-                                                   f"{100 * (w2 / pc - 1):+.1f} %"]
+                sub = (
+                    []
+                    if not args.subcell
+                    else [f"{(pc := subcell_lp(a, x, b, y, axis[1] - axis[0])):.5f}", f"{100 * (w2 / pc - 1):+.1f} %"]
+                )
                 ref = []
                 if big is not None:
                     p, q = np.asarray(big[j]["points"]), np.asarray(big[j + 1]["points"])
-                    est = float(ot.emd2(np.full(len(p), 1 / len(p)), np.full(len(q), 1 / len(q)), ot.dist(p, q),
-                                        numItermax=10**8))
+                    est = float(
+                        ot.emd2(
+                            np.full(len(p), 1 / len(p)), np.full(len(q), 1 / len(q)), ot.dist(p, q), numItermax=10**8
+                        )
+                    )
                     ref = [f"{est:.5f}", f"{100 * (w2 / est - 1):+.1f} %"]
-                rows.append([args.method, count, args.rasterise, f"{n}²×{args.time_steps}", args.frames, f"[t{j + 1}, t{j + 2}]", f"{w2:.5f}", f"{lp:.5f}",
-                             f"{100 * (w2 / lp - 1):+.1f} %", *sub, *ref, f"{pushed / w2:.2f}", f"{floor / w2:.2f}",
-                             h["convergence"]["iterations"]])
+                rows.append(
+                    [
+                        args.method,
+                        count,
+                        args.rasterise,
+                        f"{n}²×{args.time_steps}",
+                        args.frames,
+                        f"[t{j + 1}, t{j + 2}]",
+                        f"{w2:.5f}",
+                        f"{lp:.5f}",
+                        f"{100 * (w2 / lp - 1):+.1f} %",
+                        *sub,
+                        *ref,
+                        f"{pushed / w2:.2f}",
+                        f"{floor / w2:.2f}",
+                        h["convergence"]["iterations"],
+                    ]
+                )
                 print(" | ".join(map(str, rows[-1])), flush=True)
             print(f"{count} samples: identify {wall:.1f} s with 2 workers", flush=True)
     print()
     subcell = ["piecewise-constant LP", "W² vs it"] if args.subcell else []
     reference = [f"W² of {args.reference} samples", "W² vs it"] if args.reference else []
-    print(table(["method", "samples", "rasterise", "grid×T", "frames", "horizon", "W²", "LP of the gridded pair", "W² vs LP", *subcell, *reference,
-                 "pushed / W²", "fresh draw / W²", "iterations"], rows))
+    print(
+        table(
+            [
+                "method",
+                "samples",
+                "rasterise",
+                "grid×T",
+                "frames",
+                "horizon",
+                "W²",
+                "LP of the gridded pair",
+                "W² vs LP",
+                *subcell,
+                *reference,
+                "pushed / W²",
+                "fresh draw / W²",
+                "iterations",
+            ],
+            rows,
+        )
+    )
 
 
 if __name__ == "__main__":

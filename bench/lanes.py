@@ -19,29 +19,49 @@ import threading
 import time
 
 import httpx
-
 from _harness import machine, served, table
+
 from service.examples import DUFFING
 
 SMALL = {
-    "propagate, 100 samples": ("/v1/models/propagate", {
-        "system": DUFFING, "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
-        "count": 100, "seed": 0, "times": [0.5 * j for j in range(1, 11)]}),
-    "geodesic 16²": ("/v1/transport/geodesic", {
-        "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.1, 0.0], [0.0, 0.1]]},
-        "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.2, 0.05], [0.05, 0.1]]},
-        "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [16, 16]}, "frames": [0.5]}),
-    "Gaussian W₂": ("/v1/wasserstein", {
-        "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
-        "target": {"kind": "gaussian", "mean": [1.0, 2.0], "cov": [[2.0, 0.5], [0.5, 1.0]]}}),
+    "propagate, 100 samples": (
+        "/v1/models/propagate",
+        {
+            "system": DUFFING,
+            "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
+            "count": 100,
+            "seed": 0,
+            "times": [0.5 * j for j in range(1, 11)],
+        },
+    ),
+    "geodesic 16²": (
+        "/v1/transport/geodesic",
+        {
+            "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+            "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.2, 0.05], [0.05, 0.1]]},
+            "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [16, 16]},
+            "frames": [0.5],
+        },
+    ),
+    "Gaussian W₂": (
+        "/v1/wasserstein",
+        {
+            "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+            "target": {"kind": "gaussian", "mean": [1.0, 2.0], "cov": [[2.0, 0.5], [0.5, 1.0]]},
+        },
+    ),
 }
 
 
 def long_geodesic(n: int) -> dict:
-    return {"source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.05, 0.0], [0.0, 0.05]]},
-            "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.1, 0.0], [0.0, 0.1]]},
-            "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]}, "frames": [0.5],
-            "tolerance": 1e-6, "max_iterations": 3000}
+    return {
+        "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.05, 0.0], [0.0, 0.05]]},
+        "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+        "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]},
+        "frames": [0.5],
+        "tolerance": 1e-6,
+        "max_iterations": 3000,
+    }
 
 
 def timed(client: httpx.Client, path: str, body: dict) -> tuple[float, int]:
@@ -59,9 +79,11 @@ def main() -> None:
     env = {"DENSITRACK_QUICK_COST": 0} if args.single_lane else {}
     rows = []
     with served(workers=2, **env) as url, httpx.Client(base_url=url, timeout=600) as client:
-        for name, (path, body) in SMALL.items():  # warm: the first call of a kind loads its code
+        for path, body in SMALL.values():  # warm: the first call of a kind loads its code
             timed(client, path, body)
-        idle = {name: min(timed(client, path, body)[0] for _ in range(args.repeat)) for name, (path, body) in SMALL.items()}
+        idle = {
+            name: min(timed(client, path, body)[0] for _ in range(args.repeat)) for name, (path, body) in SMALL.items()
+        }
         long_results: list = []
 
         def run_long() -> None:
@@ -91,11 +113,20 @@ def main() -> None:
             t.join()
         for name in SMALL:
             seconds = [s for s, _ in busy[name]]
-            rows.append([name, f"{idle[name]:.3f}", f"{max(seconds):.3f}", f"{sum(seconds) / len(seconds):.3f}",
-                         ",".join(str(c) for _, c in busy[name])])
-    print(f"# {machine()}; 2 batch workers{' (quick lane off)' if args.single_lane else ''}; two {args.grid}² "
-          f"geodesics running (synchronous): they answered {', '.join(f'{s:.1f} s ({c})' for s, c in long_results)} "
-          f"after they were sent, the small ones were all answered {small_done:.1f} s after")
+            rows.append(
+                [
+                    name,
+                    f"{idle[name]:.3f}",
+                    f"{max(seconds):.3f}",
+                    f"{sum(seconds) / len(seconds):.3f}",
+                    ",".join(str(c) for _, c in busy[name]),
+                ]
+            )
+    print(
+        f"# {machine()}; 2 batch workers{' (quick lane off)' if args.single_lane else ''}; two {args.grid}² "
+        f"geodesics running (synchronous): they answered {', '.join(f'{s:.1f} s ({c})' for s, c in long_results)} "
+        f"after they were sent, the small ones were all answered {small_done:.1f} s after"
+    )
     print(table(["request", "idle (s)", "while busy: max (s)", "mean (s)", "statuses"], rows))
 
 

@@ -34,7 +34,6 @@ from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
-
 from _harness import free_port, machine, running, served, stalls, table
 
 W2 = {
@@ -44,11 +43,18 @@ W2 = {
 
 
 def long_geodesic(n: int) -> dict:
-    return {"kind": "geodesic", "request": {
-        "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.05, 0.0], [0.0, 0.05]]},
-        "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.1, 0.0], [0.0, 0.1]]},
-        "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]},
-        "time_steps": 32, "tolerance": 1e-9, "max_iterations": 100000, "frames": [0.5]}}
+    return {
+        "kind": "geodesic",
+        "request": {
+            "source": {"kind": "gaussian", "mean": [-0.8, -0.8], "cov": [[0.05, 0.0], [0.0, 0.05]]},
+            "target": {"kind": "gaussian", "mean": [0.8, 0.6], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+            "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]},
+            "time_steps": 32,
+            "tolerance": 1e-9,
+            "max_iterations": 100000,
+            "frames": [0.5],
+        },
+    }
 
 
 async def _read_response(reader: asyncio.StreamReader) -> int:
@@ -70,8 +76,10 @@ async def bursts(url: str, path: str, body: dict | None, concurrent: int, count:
         request = f"GET {path} HTTP/1.1\r\nHost: {parts.netloc}\r\n\r\n".encode()
     else:
         payload = json.dumps(body).encode()
-        request = (f"POST {path} HTTP/1.1\r\nHost: {parts.netloc}\r\nContent-Type: application/json\r\n"
-                   f"Content-Length: {len(payload)}\r\n\r\n").encode() + payload
+        request = (
+            f"POST {path} HTTP/1.1\r\nHost: {parts.netloc}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(payload)}\r\n\r\n"
+        ).encode() + payload
     conns = [await asyncio.open_connection(parts.hostname, parts.port) for _ in range(concurrent)]
     latencies: list[list[float]] = []
     statuses: dict[int, int] = {}
@@ -103,17 +111,24 @@ def row(latencies: list[list[float]], statuses: dict) -> list:
     """count, statuses, p50, p99 and max over all bursts, and the bursts whose p99 < goal."""
     ms = np.concatenate(latencies) * 1e3
     under = sum(np.percentile(np.asarray(b) * 1e3, 99) < GOAL_MS for b in latencies)
-    return [len(ms), " ".join(f"{k}×{v}" for k, v in sorted(statuses.items())),
-            float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), float(ms.max()),
-            f"{under}/{len(latencies)}"]
+    return [
+        len(ms),
+        " ".join(f"{k}×{v}" for k, v in sorted(statuses.items())),
+        float(np.percentile(ms, 50)),
+        float(np.percentile(ms, 99)),
+        float(ms.max()),
+        f"{under}/{len(latencies)}",
+    ]
 
 
 @contextmanager
 def floor_server():
     """``_floor.py``'s app under uvicorn with densitrack's server options; yields its URL."""
     port = free_port()
-    code = (f"import uvicorn; uvicorn.run('_floor:app', host='127.0.0.1', port={port}, "
-            "log_level='warning', proxy_headers=True)")
+    code = (
+        f"import uvicorn; uvicorn.run('_floor:app', host='127.0.0.1', port={port}, "
+        "log_level='warning', proxy_headers=True)"
+    )
     url = f"http://127.0.0.1:{port}"
     with running([sys.executable, "-c", code], url, cwd=Path(__file__).parent):
         yield url
@@ -134,8 +149,10 @@ def main() -> None:
     args = ap.parse_args()
     print(f"machine: {machine()}")
     count, longest = stalls()
-    print(f"a process spinning on one core of this machine, 5 s before the run: {count} pauses over 5 ms, "
-          f"the longest {longest:.0f} ms")
+    print(
+        f"a process spinning on one core of this machine, 5 s before the run: {count} pauses over 5 ms, "
+        f"the longest {longest:.0f} ms"
+    )
     rows = []
     cases = (("GET /healthz", "/healthz", None), ("POST /v1/wasserstein", "/v1/wasserstein", W2))
     with floor_server() as url:
@@ -163,10 +180,16 @@ def main() -> None:
             states = [c.get(f"/v1/jobs/{j}").json()["state"] for j in jobs]
             for j in jobs:
                 c.delete(f"/v1/jobs/{j}")
-        assert all(s == "running" for s in states) and all(b < a for b, a in zip(before, after)), (states, before, after)
-    print(f"\n{args.bursts} bursts of {args.concurrent} simultaneous requests (W₂ of Gaussians, d = 2; /healthz: "
-          f"the floor of the HTTP stack), {args.long} batch workers + {interactive} interactive workers; the long solves "
-          f"advanced {[a - b for a, b in zip(after, before)]} iterations during their bursts")
+        assert all(s == "running" for s in states) and all(b < a for b, a in zip(before, after, strict=True)), (
+            states,
+            before,
+            after,
+        )
+    print(
+        f"\n{args.bursts} bursts of {args.concurrent} simultaneous requests (W₂ of Gaussians, d = 2; /healthz: "
+        f"the floor of the HTTP stack), {args.long} batch workers + {interactive} interactive workers; the long solves "
+        f"advanced {[a - b for a, b in zip(after, before, strict=True)]} iterations during their bursts"
+    )
     print(table(["requests", "count", "statuses", "p50 ms", "p99 ms", "max ms", f"bursts < {GOAL_MS:.0f} ms"], rows))
 
 

@@ -23,14 +23,14 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-import ot  # noqa: E402
+import numpy as np
+import ot
+from _harness import machine, table
 
-from _harness import machine, table  # noqa: E402
-from ocp.gaussian import Gaussian, bures_squared  # noqa: E402
-from ocp.geodesic import BenamouBrenierProblem, ProximalSolver  # noqa: E402
-from ocp.grid import Grid, gaussian_on_grid  # noqa: E402
-from ocp.static import StaticSolver, StaticTransportProblem, warm_up  # noqa: E402
+from ocp.gaussian import Gaussian, bures_squared
+from ocp.geodesic import BenamouBrenierProblem, ProximalSolver
+from ocp.grid import Grid, gaussian_on_grid
+from ocp.static import StaticSolver, StaticTransportProblem, warm_up
 
 A = Gaussian(np.array([-0.8, 0.3]), np.array([[0.6, 0.25], [0.25, 0.35]]))
 B = Gaussian(np.array([0.9, -0.4]), np.array([[0.3, -0.15], [-0.15, 0.8]]))
@@ -95,14 +95,33 @@ def main() -> None:
         exact = bures_squared(A, B)
         for start in ("moments", "identity"):
             solver = StaticSolver(start=start)
-            sec, r = timed(lambda: solver(StaticTransportProblem(grid, mu, nu)), 1 if n >= 1024 else 3)
-            row(f"gaussians {n}²", f"static ({start} start)", r.iterations, f"{sec:.3f}", f"{r.squared_distance:.5f}",
-                f"{exact:.5f} (Bures)", "—", f"{100 * (r.squared_distance / exact - 1):+.3f} %")
+            sec, r = timed(
+                lambda solver=solver, grid=grid, mu=mu, nu=nu: solver(StaticTransportProblem(grid, mu, nu)),
+                1 if n >= 1024 else 3,
+            )
+            row(
+                f"gaussians {n}²",
+                f"static ({start} start)",
+                r.iterations,
+                f"{sec:.3f}",
+                f"{r.squared_distance:.5f}",
+                f"{exact:.5f} (Bures)",
+                "—",
+                f"{100 * (r.squared_distance / exact - 1):+.3f} %",
+            )
     for name, grid, a, b in cases(64):
         ref, ref_sec = lp(grid, a, b)
-        sec, r = timed(lambda: StaticSolver()(StaticTransportProblem(grid, a, b)))
-        row(f"{name} 64²", "static", r.iterations, f"{sec:.3f}", f"{r.squared_distance:.5f}", f"{ref:.5f} (LP)",
-            f"{ref_sec:.1f}", f"{100 * (r.squared_distance / ref - 1):+.3f} %")
+        sec, r = timed(lambda grid=grid, a=a, b=b: StaticSolver()(StaticTransportProblem(grid, a, b)))
+        row(
+            f"{name} 64²",
+            "static",
+            r.iterations,
+            f"{sec:.3f}",
+            f"{r.squared_distance:.5f}",
+            f"{ref:.5f} (LP)",
+            f"{ref_sec:.1f}",
+            f"{100 * (r.squared_distance / ref - 1):+.3f} %",
+        )
     if not args.quick:
         grid = Grid((-4.0,) * 3, (4.0,) * 3, (64,) * 3)
         a3 = Gaussian(np.array([-0.6, 0.2, 0.0]), np.diag([0.5, 0.4, 0.6]))
@@ -110,8 +129,16 @@ def main() -> None:
         mu, nu = gaussian_on_grid(a3.mean, a3.cov, grid).values, gaussian_on_grid(b3.mean, b3.cov, grid).values
         sec, r = timed(lambda: StaticSolver()(StaticTransportProblem(grid, mu, nu)), 1)
         exact = bures_squared(a3, b3)
-        row("gaussians 64³", "static", r.iterations, f"{sec:.3f}", f"{r.squared_distance:.5f}", f"{exact:.5f} (Bures)",
-            "—", f"{100 * (r.squared_distance / exact - 1):+.3f} %")
+        row(
+            "gaussians 64³",
+            "static",
+            r.iterations,
+            f"{sec:.3f}",
+            f"{r.squared_distance:.5f}",
+            f"{exact:.5f} (Bures)",
+            "—",
+            f"{100 * (r.squared_distance / exact - 1):+.3f} %",
+        )
         name, grid, a, b = cases(128)[2]
         frames = [0.0, 0.25, 0.5, 0.75, 1.0]
 
@@ -127,10 +154,17 @@ def main() -> None:
         p_sec, (p_r, p_frames) = timed(proximal_geodesic, 1)
         coarse = Grid((0.0, 0.0), (1.0, 1.0), (32, 32))
         between, _ = lp(coarse, restrict(s_frames[2].density, 4), restrict(p_frames[2].density, 4))
-        row("split 128², 5 frames", "static", s_r.iterations, f"{s_sec:.3f}", f"{s_r.squared_distance:.5f}",
-            f"{p_r.squared_distance:.5f} (proximal)", f"{p_sec:.1f}",
+        row(
+            "split 128², 5 frames",
+            "static",
+            s_r.iterations,
+            f"{s_sec:.3f}",
+            f"{s_r.squared_distance:.5f}",
+            f"{p_r.squared_distance:.5f} (proximal)",
+            f"{p_sec:.1f}",
             f"{100 * (s_r.squared_distance / p_r.squared_distance - 1):+.3f} %; {p_sec / s_sec:.0f}× faster; "
-            f"W²(midpoints) / W² = {between / s_r.squared_distance:.4f}")
+            f"W²(midpoints) / W² = {between / s_r.squared_distance:.4f}",
+        )
     print()
     print(table(["case", "method", "iterations", "seconds", "W²", "reference", "reference s", "W² vs reference"], rows))
 

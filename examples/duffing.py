@@ -28,14 +28,18 @@ from pathlib import Path
 import numpy as np
 
 DUFFING = {
-    "kind": "ode", "states": ["x1", "x2"], "parameters": {"alpha": 1.0, "beta": -1.0, "delta": 0.5},
+    "kind": "ode",
+    "states": ["x1", "x2"],
+    "parameters": {"alpha": 1.0, "beta": -1.0, "delta": 0.5},
     "rhs": ["x2", "-alpha*x1**3 - beta*x1 - delta*x2"],
 }
 BOX = {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]}
 
 
 def post(url: str, path: str, body: dict, timeout: float = 600) -> dict:
-    req = urllib.request.Request(url + path, data=json.dumps(body).encode(), headers={"content-type": "application/json"})
+    req = urllib.request.Request(
+        url + path, data=json.dumps(body).encode(), headers={"content-type": "application/json"}
+    )
     with urllib.request.urlopen(req, timeout=timeout) as r:
         return json.load(r)
 
@@ -52,8 +56,11 @@ def run_job(url: str, kind: str, request: dict, poll: float = 5.0) -> tuple[str,
         job = get(url, f"/v1/jobs/{job['id']}?wait={poll}")  # long polling
         p = job.get("progress") or {}
         if job["state"] == "running" and p.get("iteration"):
-            print(f"  {kind} job {job['id'][:8]}: {p['elapsed']:.0f} s, horizon {p.get('part', 0) + 1}, "
-                  f"iteration {p['iteration']}, W² {p.get('objective', float('nan')):.4g}", flush=True)
+            print(
+                f"  {kind} job {job['id'][:8]}: {p['elapsed']:.0f} s, horizon {p.get('part', 0) + 1}, "
+                f"iteration {p['iteration']}, W² {p.get('objective', float('nan')):.4g}",
+                flush=True,
+            )
     if job["state"] != "succeeded":
         raise RuntimeError(f"{kind} job {job['id']} ended {job['state']}: {job.get('error')}")
     return job["id"], get(url, f"/v1/jobs/{job['id']}/result")
@@ -74,13 +81,15 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     times = [0.5 * j for j in range(1, 11)]
-    data = post(args.url, "/v1/models/propagate", {"system": DUFFING, "initial": BOX, "count": 500, "seed": 0, "times": times})
+    data = post(
+        args.url, "/v1/models/propagate", {"system": DUFFING, "initial": BOX, "count": 500, "seed": 0, "times": times}
+    )
     snaps = data["times"]
 
     # 1. the coloured scattered data
     fig, axes = plt.subplots(2, 5, figsize=(15, 6), sharex=True, sharey=True)
     vmax = max(max(s["density"]) for s in snaps)
-    for ax, s, j in zip(axes.ravel(), snaps, range(1, 11)):
+    for ax, s, j in zip(axes.ravel(), snaps, range(1, 11), strict=True):
         p = np.array(s["points"])
         sc = ax.scatter(p[:, 0], p[:, 1], c=s["density"], s=6, cmap="jet", vmin=0, vmax=vmax)
         ax.set_title(f"$t_{{{j}}}$ = {s['time']:g}")
@@ -91,10 +100,15 @@ def main(argv: list[str] | None = None) -> dict:
     # 2. identify
     n = args.grid
     grid = {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [n, n]}
-    observations = [{"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
-                    for s in snaps]
-    job_id, model = run_job(args.url, "identify", {"observations": observations, "grid": grid,
-                                                    "time_steps": args.time_steps, "frames_per_horizon": 7})
+    observations = [
+        {"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
+        for s in snaps
+    ]
+    job_id, model = run_job(
+        args.url,
+        "identify",
+        {"observations": observations, "grid": grid, "time_steps": args.time_steps, "frames_per_horizon": 7},
+    )
     axis = np.linspace(-3, 3, n + 1)
     centres = 0.5 * (axis[1:] + axis[:-1])
     for j, name in ((0, "duffing_t1_t2.png"), (7, "duffing_t8_t9.png")):
@@ -103,37 +117,59 @@ def main(argv: list[str] | None = None) -> dict:
         fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 3.4), sharey=True)
         step = max(n // 16, 1)
         top = max(float(np.max(f["density"])) for f in frames)
+
         def typical_speed(f):  # the 90th percentile of |v| where there is mass
             rho, v = np.array(f["density"]), np.hypot(*np.array(f["velocity"]))
             return float(np.percentile(v[rho > 0.05 * rho.max()], 90))
 
         speed = max(typical_speed(f) for f in frames[1:-1])
-        for ax, f in zip(axes, frames):
+        for ax, f in zip(axes, frames, strict=True):
             rho = np.array(f["density"])
             v = np.array(f["velocity"])
             ax.pcolormesh(axis, axis, rho.T, cmap="jet", shading="flat", vmin=0, vmax=top)
             X, Y = np.meshgrid(centres[::step], centres[::step], indexing="ij")
             keep = rho[::step, ::step] > 0.05 * rho.max()  # arrows where there is mass
-            ax.quiver(X[keep], Y[keep], v[0][::step, ::step][keep], v[1][::step, ::step][keep], color="k",
-                      angles="xy", scale_units="xy", scale=speed / (0.8 * step * 6 / n), width=0.005)
+            ax.quiver(
+                X[keep],
+                Y[keep],
+                v[0][::step, ::step][keep],
+                v[1][::step, ::step][keep],
+                color="k",
+                angles="xy",
+                scale_units="xy",
+                scale=speed / (0.8 * step * 6 / n),
+                width=0.005,
+            )
             ax.set_title(f"t = {f['time']:.3f}")
             ax.set_aspect("equal")
-        fig.suptitle(f"η{j + 1} → η{j + 2}: Benamou–Brenier reconstruction and v{j + 1} (W² = {h['squared_distance']:.4f})")
+        fig.suptitle(
+            f"η{j + 1} → η{j + 2}: Benamou–Brenier reconstruction and v{j + 1} (W² = {h['squared_distance']:.4f})"
+        )
         fig.savefig(out / name, dpi=100, bbox_inches="tight")
         plt.close(fig)
 
     # 3. simulate: the samples at t1 through the identified model to t2 … t10; the service
     # has the model (the identify job's result), so it is named, not sent back
-    sim = post(args.url, "/v1/models/simulate", {"model_job": job_id, "points": snaps[0]["points"],
-                                                 "t0": times[0], "times": times[1:]})
+    sim = post(
+        args.url,
+        "/v1/models/simulate",
+        {"model_job": job_id, "points": snaps[0]["points"], "t0": times[0], "times": times[1:]},
+    )
 
     # 4. W(η1, η(t)) along the true flow vs the geodesic's s·W, t in [t1, t2]
     fine = np.linspace(times[0], times[1], 11)
-    true = post(args.url, "/v1/models/propagate", {"system": DUFFING, "initial": BOX, "count": 500, "seed": 0,
-                                                   "times": fine.tolist()})["times"]
+    true = post(
+        args.url,
+        "/v1/models/propagate",
+        {"system": DUFFING, "initial": BOX, "count": 500, "seed": 0, "times": fine.tolist()},
+    )["times"]
     start = {"kind": "samples", "points": snaps[0]["points"]}
-    along = [post(args.url, "/v1/wasserstein", {"source": start, "target": {"kind": "samples", "points": s["points"]}})["distance"]
-             for s in true]
+    along = [
+        post(args.url, "/v1/wasserstein", {"source": start, "target": {"kind": "samples", "points": s["points"]}})[
+            "distance"
+        ]
+        for s in true
+    ]
     w12 = np.sqrt(model["horizons"][0]["squared_distance"])
     s = (fine - fine[0]) / (fine[-1] - fine[0])
     fig, ax = plt.subplots(figsize=(5.5, 4))
@@ -147,7 +183,9 @@ def main(argv: list[str] | None = None) -> dict:
     plt.close(fig)
 
     summary = {
-        "horizons": [(h["start"], h["end"], h["squared_distance"], h["convergence"]["converged"]) for h in model["horizons"]],
+        "horizons": [
+            (h["start"], h["end"], h["squared_distance"], h["convergence"]["converged"]) for h in model["horizons"]
+        ],
         "simulated": len(sim["times"]),
         "w_along_flow": along,
     }

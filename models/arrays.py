@@ -40,9 +40,7 @@ def _rectangular(rows: list[list[float]]) -> list[list[float]]:
     return rows
 
 
-Vector = Annotated[
-    list[FiniteFloat], Field(min_length=1), _cap_length("max_dimension", "vector length")
-]
+Vector = Annotated[list[FiniteFloat], Field(min_length=1), _cap_length("max_dimension", "vector length")]
 
 Matrix = Annotated[
     list[Annotated[list[FiniteFloat], _cap_length("max_dimension", "matrix width")]],
@@ -122,5 +120,7 @@ def decode_array(value: Any) -> Any:
         raise ValueError("data of an encoded array must be base64") from None
     a = np.frombuffer(raw, dtype=dtype)
     if a.size != int(np.prod(shape)):
-        raise ValueError(f"data of an encoded array holds {a.size} numbers, its shape {shape} needs {int(np.prod(shape))}")
+        raise ValueError(
+            f"data of an encoded array holds {a.size} numbers, its shape {shape} needs {int(np.prod(shape))}"
+        )
     return a.reshape(shape).astype(float).tolist()

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ocp import discrete
-from ocp.errors import DomainError
 from ocp import gaussian as og
 from ocp import grid as ogrid
+from ocp.errors import DomainError
 
 from . import limits
 from .arrays import Covariance, FiniteFloat, Vector, _cap_length, as_array, symmetric_array
@@ -26,7 +26,7 @@ class Gaussian(_Model):
     context fixes the kind (steering's ``initial``, feedback's ``targets``) ``kind`` may be given
     or left out, so one shape serves everywhere."""
 
-    kind: Optional[Literal["gaussian"]] = Field(None, description="optional here: the context fixes it")
+    kind: Literal["gaussian"] | None = Field(None, description="optional here: the context fixes it")
     mean: Vector = Field(description="mean, length d")
     cov: Covariance = Field(description="covariance, d×d, symmetric positive semidefinite")
 
@@ -38,9 +38,7 @@ class Gaussian(_Model):
     @model_validator(mode="after")
     def _dims_agree(self):
         if len(self.cov) != len(self.mean):
-            raise ValueError(
-                f"cov is {len(self.cov)}×{len(self.cov)} but mean has length {len(self.mean)}"
-            )
+            raise ValueError(f"cov is {len(self.cov)}×{len(self.cov)} but mean has length {len(self.mean)}")
         return self
 
     @property
@@ -60,9 +58,7 @@ class GaussianDensity(Gaussian):
 
     model_config = ConfigDict(
         extra="forbid",
-        json_schema_extra={
-            "examples": [{"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}]
-        },
+        json_schema_extra={"examples": [{"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}]},
     )
 
 
@@ -80,11 +76,11 @@ class SamplesDensity(_Model):
     """
 
     kind: Literal["samples"]
-    points: Annotated[
-        list[Point], Field(min_length=1), _cap_length("max_samples", "number of samples")
-    ] = Field(description="n×d sample points")
-    weights: Optional[list[NonNegative]] = Field(None, description="n probability masses ≥ 0, not all 0")
-    density: Optional[list[NonNegative]] = Field(None, description="n PDF values ≥ 0 at the points")
+    points: Annotated[list[Point], Field(min_length=1), _cap_length("max_samples", "number of samples")] = Field(
+        description="n×d sample points"
+    )
+    weights: list[NonNegative] | None = Field(None, description="n probability masses ≥ 0, not all 0")
+    density: list[NonNegative] | None = Field(None, description="n PDF values ≥ 0 at the points")
 
     model_config = ConfigDict(
         extra="forbid",
@@ -120,7 +116,9 @@ class SamplesDensity(_Model):
         return len(self.points[0])
 
     def to_ocp(self) -> discrete.Empirical:
-        return discrete.Empirical.from_masses(as_array(self.points), None if self.weights is None else as_array(self.weights))
+        return discrete.Empirical.from_masses(
+            as_array(self.points), None if self.weights is None else as_array(self.weights)
+        )
 
     def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
         """``interpolate`` (the default with ``density`` PDF values): linear interpolation of
@@ -161,11 +159,11 @@ class Grid(_Model):
                 f"lower, upper and shape must have one entry per axis "
                 f"(got {len(self.lower)}, {len(self.upper)}, {len(self.shape)})"
             )
-        bad = [i for i, (lo, hi) in enumerate(zip(self.lower, self.upper)) if not hi > lo]
+        bad = [i for i, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True)) if not hi > lo]
         if bad:
             raise ValueError(f"upper must exceed lower on every axis; not on axis {bad}")
         limits.check("max_grid_cells", math.prod(self.shape), "number of grid cells")
-        volume = math.prod((hi - lo) / n for lo, hi, n in zip(self.lower, self.upper, self.shape))
+        volume = math.prod((hi - lo) / n for lo, hi, n in zip(self.lower, self.upper, self.shape, strict=True))
         if not (math.isfinite(volume) and volume > 0):
             raise ValueError(f"the cell volume {volume:g} is not a positive finite number; rescale the box")
         return self
@@ -242,4 +240,4 @@ class GridDensity(_Model):
         return own
 
 
-Density = Annotated[Union[GaussianDensity, SamplesDensity, GridDensity], Field(discriminator="kind")]
+Density = Annotated[GaussianDensity | SamplesDensity | GridDensity, Field(discriminator="kind")]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import ast
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import casadi as ca
 
@@ -22,15 +22,30 @@ MAX_DEPTH = 50
 MAX_NODES = 2000
 
 FUNCTIONS = {
-    "sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "exp": ca.exp, "log": ca.log, "sqrt": ca.sqrt,
-    "tanh": ca.tanh, "sinh": ca.sinh, "cosh": ca.cosh, "arctan": ca.atan, "atan": ca.atan,
-    "abs": ca.fabs, "sign": ca.sign,
+    "sin": ca.sin,
+    "cos": ca.cos,
+    "tan": ca.tan,
+    "exp": ca.exp,
+    "log": ca.log,
+    "sqrt": ca.sqrt,
+    "tanh": ca.tanh,
+    "sinh": ca.sinh,
+    "cosh": ca.cosh,
+    "arctan": ca.atan,
+    "atan": ca.atan,
+    "abs": ca.fabs,
+    "sign": ca.sign,
 }
 CONSTANTS = {"pi": math.pi}
 RESERVED = set(FUNCTIONS) | set(CONSTANTS) | {"t"}
 
-_BINARY = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
-           ast.Div: lambda a, b: a / b, ast.Pow: lambda a, b: a**b}
+_BINARY = {
+    ast.Add: lambda a, b: a + b,
+    ast.Sub: lambda a, b: a - b,
+    ast.Mult: lambda a, b: a * b,
+    ast.Div: lambda a, b: a / b,
+    ast.Pow: lambda a, b: a**b,
+}
 _UNARY = {ast.USub: lambda a: -a, ast.UAdd: lambda a: a}
 
 

@@ -30,15 +30,14 @@ class LimitExceeded(Exception):
     def __init__(self, limit: str, value: int, maximum: int, what: str) -> None:
         self.limit, self.value, self.maximum, self.what = limit, value, maximum, what
         super().__init__(
-            f"{what} is {value}, over the server's limit {limit} = {maximum} "
-            f"(setting DENSITRACK_{limit.upper()})"
+            f"{what} is {value}, over the server's limit {limit} = {maximum} (setting DENSITRACK_{limit.upper()})"
         )
 
     def __reduce__(self):  # requests are validated in worker processes: keep the fields
         return (type(self), (self.limit, self.value, self.maximum, self.what))
 
 
-current_limits: ContextVar[Limits] = ContextVar("densitrack_limits", default=Limits())
+current_limits: ContextVar[Limits] = ContextVar("densitrack_limits", default=Limits())  # noqa: B039 (frozen)
 
 
 def check(limit: str, value: int, what: str) -> None:

@@ -7,8 +7,9 @@ must match) and converts itself into the ``ocp`` objects the solvers take.
 from __future__ import annotations
 
 import math
-from enum import Enum
-from typing import Annotated, Literal, Optional, Union
+from enum import StrEnum
+from itertools import pairwise
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, model_validator
@@ -26,6 +27,7 @@ MAX_GRID_AXES = 3  # geodesics, identification and simulation are on 1-, 2- or 3
 def _grid_axes(grid, where: str) -> None:
     if grid.dim > MAX_GRID_AXES:
         raise ValueError(f"{where}: geodesics are computed on grids of 1 to {MAX_GRID_AXES} axes, not {grid.dim}")
+
 
 Steps = Annotated[
     list[Annotated[FiniteFloat, Field(ge=0.0, le=1.0)]],
@@ -86,7 +88,7 @@ class WassersteinRequest(_Problem):
         return self
 
 
-class BrenierMethod(str, Enum):
+class BrenierMethod(StrEnum):
     """How the Brenier map is computed when not by default (the closed form for two Gaussians,
     the exact LP's barycentric projection for samples): ``static``, the back-and-forth method on
     a grid (the densities put on ``grid`` as for geodesics), giving a map defined everywhere."""
@@ -105,11 +107,13 @@ class BrenierMapRequest(_GridPair):
     source: Density
     target: Density
     steps: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS))
-    method: Optional[BrenierMethod] = Field(None, description="unset: closed form (Gaussians) or exact LP (samples)")
-    grid: Optional[Grid] = Field(None, description="static: the grid (required unless both are grid densities on one grid)")
-    evaluate: Optional[EvaluatePoints] = None
-    tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(None, description="static: as for geodesics")
-    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = Field(
+    method: BrenierMethod | None = Field(None, description="unset: closed form (Gaussians) or exact LP (samples)")
+    grid: Grid | None = Field(
+        None, description="static: the grid (required unless both are grid densities on one grid)"
+    )
+    evaluate: EvaluatePoints | None = None
+    tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(None, description="static: as for geodesics")
+    max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = Field(
         None, description="static: as for geodesics"
     )
 
@@ -129,11 +133,13 @@ class BrenierMapRequest(_GridPair):
         if self.evaluate is not None:
             bad = [i for i, p in enumerate(self.evaluate) if len(p) != self.source.dim]
             if bad:
-                raise ValueError(f"evaluate[{bad[0]}] has {len(self.evaluate[bad[0]])} coordinates, the densities {self.source.dim}")
+                raise ValueError(
+                    f"evaluate[{bad[0]}] has {len(self.evaluate[bad[0]])} coordinates, the densities {self.source.dim}"
+                )
         return self
 
 
-class Objective(str, Enum):
+class Objective(StrEnum):
     """What the density feedback minimises: ``transport`` E‖x_{j+1} − x_j‖² (the paper), or
     ``control_energy`` E‖u_j‖²."""
 
@@ -143,9 +149,9 @@ class Objective(str, Enum):
 
 class DensityFeedbackRequest(_Problem):
     systems: Annotated[list[LinearSystem], Field(min_length=1), _cap_length("max_horizons", "number of systems")]
-    targets: Annotated[
-        list[Gaussian], Field(min_length=2), _cap_length("max_horizons", "number of targets")
-    ] = Field(description="η_0 … η_M")
+    targets: Annotated[list[Gaussian], Field(min_length=2), _cap_length("max_horizons", "number of targets")] = Field(
+        description="η_0 … η_M"
+    )
     objective: Objective = Objective.transport
 
     @model_validator(mode="after")
@@ -153,8 +159,7 @@ class DensityFeedbackRequest(_Problem):
         horizons = len(self.targets) - 1
         if len(self.systems) not in (1, horizons):
             raise ValueError(
-                f"systems: give one system for all horizons or one per horizon ({horizons}), "
-                f"not {len(self.systems)}"
+                f"systems: give one system for all horizons or one per horizon ({horizons}), not {len(self.systems)}"
             )
         d = self.systems[0].dim
         for i, s in enumerate(self.systems):
@@ -170,7 +175,7 @@ class OutputMap(_Problem):
     """Linear output map ``y = C x + offset``; ``C`` p×n."""
 
     C: Matrix
-    offset: Optional[Vector] = None
+    offset: Vector | None = None
 
     @model_validator(mode="after")
     def _shapes(self):
@@ -187,7 +192,7 @@ class OutputMap(_Problem):
 class RefineRequest(_Problem):
     prediction: Density = Field(description="the nominal model's predicted output PDF")
     measurement: Density = Field(description="the measured output PDF, at the same physical time")
-    output_map: Optional[OutputMap] = None
+    output_map: OutputMap | None = None
     steps: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS))
 
     @model_validator(mode="after")
@@ -195,8 +200,7 @@ class RefineRequest(_Problem):
         _same_dim(self.prediction, self.measurement, "prediction", "measurement")
         if self.output_map is not None and len(self.output_map.C) != self.prediction.dim:
             raise ValueError(
-                f"output_map.C has {len(self.output_map.C)} rows but the outputs are "
-                f"{self.prediction.dim}-dimensional"
+                f"output_map.C has {len(self.output_map.C)} rows but the outputs are {self.prediction.dim}-dimensional"
             )
         return self
 
@@ -206,7 +210,7 @@ class StochasticSystem(_Problem):
 
     A: Matrix
     B: Matrix
-    D: Optional[Matrix] = None
+    D: Matrix | None = None
 
     @model_validator(mode="after")
     def _shapes(self):
@@ -231,14 +235,14 @@ class StochasticSystem(_Problem):
         return Ocp(A, B, D)
 
 
-class TerminalCondition(str, Enum):
+class TerminalCondition(StrEnum):
     """``exact``: x_N ~ N(μ_f, Σ_f); ``bounded``: μ_N = μ_f and Σ_N ⪯ Σ_f."""
 
     exact = "exact"
     bounded = "bounded"
 
 
-class SteeringMethod(str, Enum):
+class SteeringMethod(StrEnum):
     """``ipopt``: the Cholesky-factor NLP by IPOPT (certified by the dual); ``dual``: Newton
     ascent on the dual of the convex relaxation (faster, no symbolic build)."""
 
@@ -247,16 +251,17 @@ class SteeringMethod(str, Enum):
 
 
 class CovarianceSteeringRequest(_Problem):
-    system: Optional[StochasticSystem] = Field(None, description="one system for every step")
-    systems: Optional[
+    system: StochasticSystem | None = Field(None, description="one system for every step")
+    systems: (
         Annotated[list[StochasticSystem], Field(min_length=1), _cap_length("max_steering_steps", "number of systems")]
-    ] = Field(None, description="one system per step (LTV); instead of system")
+        | None
+    ) = Field(None, description="one system per step (LTV); instead of system")
     steps: Annotated[int, Field(strict=True, ge=1, description="horizon N")]
     initial: Gaussian
     target: Gaussian
     terminal: TerminalCondition = TerminalCondition.exact
-    control_weight: Optional[Matrix] = Field(None, description="R, m×m positive definite; default I")
-    state_weight: Optional[Matrix] = Field(None, description="Q, n×n positive semidefinite; default none")
+    control_weight: Matrix | None = Field(None, description="R, m×m positive definite; default I")
+    state_weight: Matrix | None = Field(None, description="Q, n×n positive semidefinite; default none")
     method: SteeringMethod = SteeringMethod.ipopt
 
     @model_validator(mode="after")
@@ -292,12 +297,18 @@ class CovarianceSteeringRequest(_Problem):
         g0, gf = self.initial.to_ocp(), self.target.to_ocp()
         sym = lambda W: None if W is None else 0.5 * (as_array(W) + as_array(W).T)  # noqa: E731
         return CovarianceSteeringProblem(
-            tuple(systems), g0.mean, g0.cov, gf.mean, gf.cov, self.terminal.value,
-            sym(self.control_weight), sym(self.state_weight),
+            tuple(systems),
+            g0.mean,
+            g0.cov,
+            gf.mean,
+            gf.cov,
+            self.terminal.value,
+            sym(self.control_weight),
+            sym(self.state_weight),
         )
 
 
-class GeodesicMethod(str, Enum):
+class GeodesicMethod(StrEnum):
     """``proximal``: Douglas–Rachford splitting of the Benamou–Brenier problem (Papadakis, Peyré
     & Oudet), coarse to fine — any grid; ``ipopt``: the same discretisation solved exactly by
     IPOPT — small grids and 1-D, the accurate reference; ``static``: the Brenier map by the
@@ -328,18 +339,21 @@ class GeodesicRequest(_GridPair):
 
     source: Density
     target: Density
-    grid: Optional[Grid] = Field(None, description="required unless both densities are grid densities on one grid")
+    grid: Grid | None = Field(None, description="required unless both densities are grid densities on one grid")
     time_steps: Annotated[int, Field(strict=True, ge=2, le=4096)] = Field(
-        32, description="T ≥ 2, the number of steps of the synthetic time s ∈ [0, 1] (T = 1 has no intermediate density)"
+        32,
+        description="T ≥ 2, the number of steps of the synthetic time s ∈ [0, 1] (T = 1 has no intermediate density)",
     )
     method: GeodesicMethod = GeodesicMethod.proximal
-    tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = Field(
-        None, description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-7); "
-        "static: on the relative gain of the dual W₂² over 5 iterations (default 1e-4)"
+    tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(
+        None,
+        description="proximal: on the relative residual and W₂² change (default 3e-4); ipopt: KKT (default 1e-7); "
+        "static: on the relative gain of the dual W₂² over 5 iterations (default 1e-4)",
     )
-    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = Field(
-        None, description="proximal and static: per level of the coarse-to-fine solve (defaults 5000 and 300); "
-        "ipopt: IPOPT's (default 1000)"
+    max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = Field(
+        None,
+        description="proximal and static: per level of the coarse-to-fine solve (defaults 5000 and 300); "
+        "ipopt: IPOPT's (default 1000)",
     )
     frames: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS), description="the s to return")
 
@@ -371,9 +385,9 @@ class UniformBox(_Problem):
     def _box(self):
         if len(self.lower) != len(self.upper):
             raise ValueError("lower and upper must have the same length")
-        if not all(hi > lo for lo, hi in zip(self.lower, self.upper)):
+        if not all(hi > lo for lo, hi in zip(self.lower, self.upper, strict=True)):
             raise ValueError("upper must exceed lower on every axis")
-        volume = math.prod(hi - lo for lo, hi in zip(self.lower, self.upper))
+        volume = math.prod(hi - lo for lo, hi in zip(self.lower, self.upper, strict=True))
         if not (math.isfinite(volume) and volume > 0):
             raise ValueError("the box's volume is not a positive finite number; rescale it")
         return self
@@ -383,7 +397,7 @@ class UniformBox(_Problem):
         return len(self.lower)
 
 
-InitialDensity = Annotated[Union[GaussianDensity, SamplesDensity, UniformBox], Field(discriminator="kind")]
+InitialDensity = Annotated[GaussianDensity | SamplesDensity | UniformBox, Field(discriminator="kind")]
 
 
 class PropagateRequest(_Problem):
@@ -393,7 +407,9 @@ class PropagateRequest(_Problem):
 
     system: ContinuousSystemModel
     initial: InitialDensity
-    count: Optional[Annotated[int, Field(strict=True, ge=1)]] = Field(None, description="draws of a gaussian or uniform initial density")
+    count: Annotated[int, Field(strict=True, ge=1)] | None = Field(
+        None, description="draws of a gaussian or uniform initial density"
+    )
     seed: Annotated[int, Field(strict=True, ge=0)] = 0
     t0: FiniteFloat = 0.0
     times: Annotated[list[FiniteFloat], Field(min_length=1), _cap_length("max_path_steps", "number of times")]
@@ -425,7 +441,7 @@ class PropagateRequest(_Problem):
         return initial_samples(self.initial, self.count, self.seed)
 
 
-def initial_samples(init, count: Optional[int], seed: int) -> tuple[np.ndarray, np.ndarray]:
+def initial_samples(init, count: int | None, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """The given samples with their log PDF values, or ``count`` draws (with ``seed``) of a
     Gaussian or uniform box with theirs; −inf where the PDF is 0."""
     if init.kind == "samples":
@@ -448,7 +464,7 @@ def initial_samples(init, count: Optional[int], seed: int) -> tuple[np.ndarray, 
     return x, logpdf
 
 
-class RasterMethod(str, Enum):
+class RasterMethod(StrEnum):
     """How samples are put on the grid: ``auto`` (interpolate PDF values when the samples have
     them, else bin), ``interpolate`` (linear interpolation of the PDF values on the samples'
     support, as the paper), ``bin`` (each point's mass into its cell), ``kernel`` (Gaussian
@@ -469,17 +485,21 @@ class IdentifyRequest(_Problem):
     """Observations η_j at strictly increasing times t_j (any spacing) → per horizon the
     Benamou–Brenier geodesic between η_j and η_{j+1} on ``grid``, in physical time."""
 
-    observations: Annotated[list[Observation], Field(min_length=2), _cap_length("max_horizons", "number of observations")]
+    observations: Annotated[
+        list[Observation], Field(min_length=2), _cap_length("max_horizons", "number of observations")
+    ]
     grid: Grid
     time_steps: Annotated[int, Field(strict=True, ge=2, le=4096)] = 32
     method: GeodesicMethod = GeodesicMethod.proximal
-    tolerance: Optional[Annotated[FiniteFloat, Field(gt=0, le=0.1)]] = None
-    max_iterations: Optional[Annotated[int, Field(strict=True, ge=1, le=100_000)]] = None
+    tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = None
+    max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = None
     frames_per_horizon: Annotated[int, Field(strict=True, ge=2, le=1000)] = Field(
         5, description="frames at t_j + s Δt_j for s = 0, 1/(F−1), …, 1"
     )
     rasterise: RasterMethod = RasterMethod.auto
-    bandwidth: Optional[Annotated[FiniteFloat, Field(gt=0)]] = Field(None, description="kernel: factor on the data covariance (Scott's rule by default)")
+    bandwidth: Annotated[FiniteFloat, Field(gt=0)] | None = Field(
+        None, description="kernel: factor on the data covariance (Scott's rule by default)"
+    )
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -492,11 +512,16 @@ class IdentifyRequest(_Problem):
             raise ValueError(f"observation times must increase strictly; observations[{bad[0]}] does not")
         for j, o in enumerate(self.observations):
             if o.density.dim != self.grid.dim:
-                raise ValueError(f"observations[{j}] is {o.density.dim}-dimensional, the grid {self.grid.dim}-dimensional")
+                raise ValueError(
+                    f"observations[{j}] is {o.density.dim}-dimensional, the grid {self.grid.dim}-dimensional"
+                )
         cells = math.prod(self.grid.shape)
         _check_space_time(self.method, cells, self.time_steps)
-        limits.check("max_response_values", (len(times) - 1) * self.frames_per_horizon * cells * (1 + self.grid.dim),
-                     "numbers in the frames")
+        limits.check(
+            "max_response_values",
+            (len(times) - 1) * self.frames_per_horizon * cells * (1 + self.grid.dim),
+            "numbers in the frames",
+        )
         return self
 
     #: index in the original request of ``observations[0]`` (``horizon`` parts keep two)
@@ -506,10 +531,10 @@ class IdentifyRequest(_Problem):
     def horizons(self) -> int:
         return len(self.observations) - 1
 
-    def horizon(self, j: int) -> "IdentifyRequest":
+    def horizon(self, j: int) -> IdentifyRequest:
         """This request cut to horizon j alone (observations j and j + 1): what one parallel part
         needs, already validated; errors still name the observations by their original index."""
-        part = self.model_copy(update={"observations": self.observations[j:j + 2]})
+        part = self.model_copy(update={"observations": self.observations[j : j + 2]})
         part._first = self._first + j
         return part
 
@@ -525,7 +550,9 @@ class IdentifyRequest(_Problem):
                 values.append(self.observations[k].density.on_grid(grid, self.rasterise.value, self.bandwidth).values)
             except DomainError as exc:
                 k0 = self._first + k
-                raise type(exc)(f"observations[{k0}]: {exc.detail}", ("observations", k0, "density", *exc.loc)) from None
+                raise type(exc)(
+                    f"observations[{k0}]: {exc.detail}", ("observations", k0, "density", *exc.loc)
+                ) from None
         return BenamouBrenierProblem(grid, values[0], values[1], self.time_steps)
 
 
@@ -533,7 +560,8 @@ class ModelFrame(BaseModel):
     model_config = ConfigDict(extra="ignore")
     time: FiniteFloat
     velocity: Annotated[list, BeforeValidator(decode_array)] = Field(
-        description="d arrays nested following grid.shape (or encoded, as `?arrays=base64` gives them)")
+        description="d arrays nested following grid.shape (or encoded, as `?arrays=base64` gives them)"
+    )
 
 
 class ModelHorizon(BaseModel):
@@ -559,27 +587,39 @@ class IdentifiedModel(BaseModel):
             if not h.end > h.start:
                 raise ValueError(f"horizons[{j}]: end must exceed start")
             if previous_end is not None and h.start != previous_end:
-                raise ValueError(f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({previous_end})")
+                raise ValueError(
+                    f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({previous_end})"
+                )
             previous_end = h.end
             times = [f.time for f in h.frames]
-            if times[0] != h.start or times[-1] != h.end or any(b <= a for a, b in zip(times, times[1:])):
+            if times[0] != h.start or times[-1] != h.end or any(b <= a for a, b in pairwise(times)):
                 raise ValueError(f"horizons[{j}]: frame times must increase from start to end")
             for k, f in enumerate(h.frames):
                 try:
                     v = np.asarray(f.velocity, dtype=float)
                 except (ValueError, TypeError):
-                    raise ValueError(f"horizons[{j}].frames[{k}].velocity is not a numeric array of shape {list(shape)}") from None
+                    raise ValueError(
+                        f"horizons[{j}].frames[{k}].velocity is not a numeric array of shape {list(shape)}"
+                    ) from None
                 if v.shape != shape or not np.all(np.isfinite(v)):
-                    raise ValueError(f"horizons[{j}].frames[{k}].velocity must be finite with shape {list(shape)}, not {list(v.shape)}")
+                    raise ValueError(
+                        f"horizons[{j}].frames[{k}].velocity must be finite with shape {list(shape)}, not {list(v.shape)}"
+                    )
         return self
 
     def to_ocp(self):
         from ocp.flow import Horizon, PiecewiseField
 
-        return PiecewiseField(self.grid.to_ocp(), [
-            Horizon(np.array([f.time for f in h.frames]), np.stack([np.asarray(f.velocity, dtype=float) for f in h.frames]))
-            for h in self.horizons
-        ])
+        return PiecewiseField(
+            self.grid.to_ocp(),
+            [
+                Horizon(
+                    np.array([f.time for f in h.frames]),
+                    np.stack([np.asarray(f.velocity, dtype=float) for f in h.frames]),
+                )
+                for h in self.horizons
+            ],
+        )
 
 
 class VelocityQuery(_Problem):
@@ -593,18 +633,26 @@ class SimulateRequest(_Problem):
     of a succeeded identify job) — from ``t0`` (default: its start) to each of ``times``; and
     the model's velocity at ``queries``."""
 
-    model: Optional[IdentifiedModel] = None
-    model_job: Optional[Annotated[str, Field(pattern=r"^[0-9a-f]{32}$")]] = Field(
+    model: IdentifiedModel | None = None
+    model_job: Annotated[str, Field(pattern=r"^[0-9a-f]{32}$")] | None = Field(
         None, description="id of a succeeded identify job whose result is the model (instead of `model`)"
     )
-    points: Optional[Annotated[list[Annotated[list[FiniteFloat], Field(min_length=1)]], Field(min_length=1),
-                               _cap_length("max_samples", "number of points")]] = None
-    initial: Optional[InitialDensity] = None
-    count: Optional[Annotated[int, Field(strict=True, ge=1)]] = None
+    points: (
+        Annotated[
+            list[Annotated[list[FiniteFloat], Field(min_length=1)]],
+            Field(min_length=1),
+            _cap_length("max_samples", "number of points"),
+        ]
+        | None
+    ) = None
+    initial: InitialDensity | None = None
+    count: Annotated[int, Field(strict=True, ge=1)] | None = None
     seed: Annotated[int, Field(strict=True, ge=0)] = 0
-    t0: Optional[FiniteFloat] = None
+    t0: FiniteFloat | None = None
     times: Annotated[list[FiniteFloat], Field(min_length=1), _cap_length("max_path_steps", "number of times")]
-    queries: Annotated[list[VelocityQuery], Field(default_factory=list), _cap_length("max_samples", "number of queries")]
+    queries: Annotated[
+        list[VelocityQuery], Field(default_factory=list), _cap_length("max_samples", "number of queries")
+    ]
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -616,7 +664,7 @@ class SimulateRequest(_Problem):
             self._check_against_model()
         return self
 
-    def with_model(self, model: IdentifiedModel) -> "SimulateRequest":
+    def with_model(self, model: IdentifiedModel) -> SimulateRequest:
         """This request with the model of ``model_job`` resolved, checked against it."""
         resolved = self.model_copy(update={"model": model, "model_job": None})
         try:

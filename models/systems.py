@@ -3,7 +3,7 @@ continuous-time ``ẋ = f(x, t)`` — linear or written as expressions — for p
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, Literal
 
 import casadi as ca
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -52,14 +52,20 @@ class OdeSystem(BaseModel):
     states: list[Annotated[str, Field(pattern=_IDENT, max_length=32)]] = Field(min_length=1, max_length=64)
     parameters: dict[Annotated[str, Field(pattern=_IDENT, max_length=32)], FiniteFloat] = Field(default_factory=dict)
     rhs: list[str] = Field(description="f_i(x, t), one expression per state")
-    output: Optional[list[str]] = Field(None, description="h(x, t); default y = x")
+    output: list[str] | None = Field(None, description="h(x, t); default y = x")
 
     model_config = ConfigDict(
         extra="forbid",
-        json_schema_extra={"examples": [{
-            "kind": "ode", "states": ["x1", "x2"], "parameters": {"alpha": 1.0, "beta": -1.0, "delta": 0.5},
-            "rhs": ["x2", "-alpha*x1**3 - beta*x1 - delta*x2"],
-        }]},
+        json_schema_extra={
+            "examples": [
+                {
+                    "kind": "ode",
+                    "states": ["x1", "x2"],
+                    "parameters": {"alpha": 1.0, "beta": -1.0, "delta": 0.5},
+                    "rhs": ["x2", "-alpha*x1**3 - beta*x1 - delta*x2"],
+                }
+            ]
+        },
     )
 
     @model_validator(mode="after")
@@ -67,7 +73,9 @@ class OdeSystem(BaseModel):
         names = list(self.states) + list(self.parameters)
         reserved = [n for n in names if n in RESERVED]
         if reserved:
-            raise ValueError(f"{reserved[0]!r} is reserved (t, pi and the function names) and cannot name a state or parameter")
+            raise ValueError(
+                f"{reserved[0]!r} is reserved (t, pi and the function names) and cannot name a state or parameter"
+            )
         if len(set(names)) != len(names):
             raise ValueError("state and parameter names must be distinct")
         if len(self.rhs) != len(self.states):
@@ -86,7 +94,11 @@ class OdeSystem(BaseModel):
         symbols.update({name: ca.SX(value) for name, value in self.parameters.items()})
         symbols["t"] = t
         f = ca.vertcat(*[parse(e, symbols, f"rhs[{i}]") for i, e in enumerate(self.rhs)])
-        h = x if self.output is None else ca.vertcat(*[parse(e, symbols, f"output[{i}]") for i, e in enumerate(self.output)])
+        h = (
+            x
+            if self.output is None
+            else ca.vertcat(*[parse(e, symbols, f"output[{i}]") for i, e in enumerate(self.output)])
+        )
         return ContinuousSystem(x, t, f, h)
 
 
@@ -95,7 +107,7 @@ class LinearOde(BaseModel):
 
     kind: Literal["linear"]
     A: SquareMatrix
-    C: Optional[Matrix] = None
+    C: Matrix | None = None
 
     model_config = ConfigDict(extra="forbid")
 
@@ -116,4 +128,4 @@ class LinearOde(BaseModel):
         return ContinuousSystem(x, ca.SX.sym("t"), ca.mtimes(A, x), h)
 
 
-ContinuousSystemModel = Annotated[Union[OdeSystem, LinearOde], Field(discriminator="kind")]
+ContinuousSystemModel = Annotated[OdeSystem | LinearOde, Field(discriminator="kind")]

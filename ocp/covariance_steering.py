@@ -36,9 +36,10 @@ one call together.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
-from typing import Literal, Sequence
+from typing import Literal
 
 import casadi as ca
 import numpy as np
@@ -137,7 +138,7 @@ class CovarianceSteeringProblem:
         if self.terminal == "exact" and self.last_step_slack() < -1e-9 * max(1.0, np.abs(self.target_cov).max()):
             raise DomainError(
                 "the target covariance is smaller than the noise of the last step (Σ_f − D Dᵀ is "
-                "not PSD): no feedback reaches it exactly; use terminal \"bounded\" or a larger Σ_f",
+                'not PSD): no feedback reaches it exactly; use terminal "bounded" or a larger Σ_f',
                 loc=("target", "cov"),
             )
 
@@ -201,8 +202,16 @@ def solve_mean(problem: CovarianceSteeringProblem) -> MeanSolution:
     t0 = time.perf_counter()
     solver = osqp.OSQP()
     solver.setup(
-        P=sp.triu(P, format="csc"), q=np.zeros(P.shape[0]), A=E, l=e, u=e,
-        eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=100_000, verbose=False,
+        P=sp.triu(P, format="csc"),
+        q=np.zeros(P.shape[0]),
+        A=E,
+        l=e,
+        u=e,
+        eps_abs=1e-10,
+        eps_rel=1e-10,
+        polishing=True,
+        max_iter=100_000,
+        verbose=False,
     )
     res = solver.solve(raise_error=False)  # the status is reported, not raised
     seconds = time.perf_counter() - t0
@@ -329,7 +338,7 @@ class CovarianceSolution:
 
 def _propagated_factors(problem: CovarianceSteeringProblem, gains) -> tuple[list[np.ndarray], np.ndarray]:
     parts, S = [], problem.initial_cov
-    for k, (s, K) in enumerate(zip(problem.systems, gains)):
+    for k, (s, K) in enumerate(zip(problem.systems, gains, strict=True)):
         parts.append((K @ np.linalg.cholesky(S)).reshape(-1, order="F"))
         M = s.A + s.B @ K
         S = M @ S @ M.T + s.D @ s.D.T
@@ -379,8 +388,10 @@ def _solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limi
         w_, v_ = np.linalg.eigh(problem.state_weight)
         qc = (v_ * np.sqrt(np.clip(w_, 0, None))).T  # Q = qcᵀ qc
     params = np.concatenate(
-        [np.concatenate([s.A.reshape(-1, order="F"), s.B.reshape(-1, order="F"), s.D.reshape(-1, order="F")])
-         for s in problem.systems]
+        [
+            np.concatenate([s.A.reshape(-1, order="F"), s.B.reshape(-1, order="F"), s.D.reshape(-1, order="F")])
+            for s in problem.systems
+        ]
         + [_tril_np(L0), _tril_np(problem.target_cov), rc.reshape(-1, order="F"), qc.reshape(-1, order="F")]
     )
     x0 = _initial_guess(problem, terminal, start_gains)
@@ -437,7 +448,9 @@ def duality_gap(problem: CovarianceSteeringProblem, cost: float, Lam: np.ndarray
     """``cost − g(Λ)`` relative to the cost: a certificate of global optimality when ≈ 0 and
     Λ is dual feasible (in the domain, and PSD for a bounded terminal); ``None`` otherwise."""
     point = _dual_backward(problem, Lam)
-    if point is None or (problem.terminal == "bounded" and np.linalg.eigvalsh(Lam).min() < -1e-9 * max(1.0, np.abs(Lam).max())):
+    if point is None or (
+        problem.terminal == "bounded" and np.linalg.eigvalsh(Lam).min() < -1e-9 * max(1.0, np.abs(Lam).max())
+    ):
         return None
     return (cost - point.value) / max(abs(cost), 1e-300)
 
@@ -484,7 +497,7 @@ def _dual_ascent(
         return st.value + (mu * float(np.linalg.slogdet(L)[1]) if bounded else 0.0)
 
     iterations = 0
-    for iterations in range(1, max_iterations * (8 if bounded else 1) + 1):
+    for iterations in range(1, max_iterations * (8 if bounded else 1) + 1):  # noqa: B007 (reported after the loop)
         loops, G_inv = state.loops, state.G_inv
         covs = forward(loops)
         grad = covs[-1] - Sf
@@ -528,7 +541,9 @@ def _dual_ascent(
     return Lam, np.stack(state.gains), iterations
 
 
-def terminal_violation(problem: CovarianceSteeringProblem, final_cov: np.ndarray, terminal: Terminal | None = None) -> float:
+def terminal_violation(
+    problem: CovarianceSteeringProblem, final_cov: np.ndarray, terminal: Terminal | None = None
+) -> float:
     """How far Σ_N misses the terminal constraint, relative to max(1, max|Σ_f|): the largest
     entry of |Σ_N − Σ_f| (exact), the most negative eigenvalue of Σ_f − Σ_N (bounded)."""
     terminal = problem.terminal if terminal is None else terminal
@@ -632,7 +647,7 @@ def solve_covariance(
 
 def _cost(problem: CovarianceSteeringProblem, gains: np.ndarray, covs: np.ndarray | None = None) -> float:
     covs = propagate_covariances(problem, gains) if covs is None else covs
-    cost = sum(np.trace(problem.R @ K @ S @ K.T) for K, S in zip(gains, covs))
+    cost = sum(np.trace(problem.R @ K @ S @ K.T) for K, S in zip(gains, covs[:-1], strict=True))
     if problem.state_weight is not None:
         cost += sum(np.trace(problem.state_weight @ S) for S in covs[:-1])
     return float(cost)
@@ -647,7 +662,7 @@ def _tril_from_np(vec: np.ndarray, n: int) -> np.ndarray:
 def propagate_covariances(problem: CovarianceSteeringProblem, gains: np.ndarray) -> np.ndarray:
     """Σ_{k+1} = (A_k + B_k K_k) Σ_k (A_k + B_k K_k)ᵀ + D_k D_kᵀ, exactly in floating point."""
     covs = [problem.initial_cov]
-    for s, K in zip(problem.systems, gains):
+    for s, K in zip(problem.systems, gains, strict=True):
         M = s.A + s.B @ K
         nxt = M @ covs[-1] @ M.T + s.D @ s.D.T
         covs.append(0.5 * (nxt + nxt.T))
@@ -672,7 +687,9 @@ class CovarianceSteeringResult:
     mean: MeanSolution
 
 
-def steer(problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt") -> CovarianceSteeringResult:
+def steer(
+    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt"
+) -> CovarianceSteeringResult:
     """Solve both parts; ``converged`` when both succeeded and the covariance is certified."""
     problem.validate()
     mean = solve_mean(problem)

@@ -39,7 +39,7 @@ class Empirical:
         return int(self.points.shape[1])
 
     @classmethod
-    def from_masses(cls, points: np.ndarray, masses: np.ndarray | None = None) -> "Empirical":
+    def from_masses(cls, points: np.ndarray, masses: np.ndarray | None = None) -> Empirical:
         """Normalise non-negative masses (equal ones when ``None``) and drop zero-mass points."""
         points = np.asarray(points, dtype=float)
         if masses is None:
@@ -77,11 +77,7 @@ def exact_plan(source: Empirical, target: Empirical) -> DiscretePlan:
 
 def quantile_squared_distance(source: Empirical, target: Empirical) -> float:
     """Exact W₂² of two weighted 1-D measures from their quantile functions."""
-    return float(
-        ot.wasserstein_1d(
-            source.points[:, 0], target.points[:, 0], source.weights, target.weights, p=2
-        )
-    )
+    return float(ot.wasserstein_1d(source.points[:, 0], target.points[:, 0], source.weights, target.weights, p=2))
 
 
 def barycentric_images(source: Empirical, target: Empirical, plan: np.ndarray) -> np.ndarray:

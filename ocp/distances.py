@@ -17,7 +17,6 @@ Gaussian Ã— samples                refused: no exact method                    â
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Union
 
 import numpy as np
 
@@ -26,7 +25,7 @@ from .errors import DomainError, UnsupportedCombination
 from .gaussian import Gaussian, GaussianMap, PathPoint
 from .grid import GridDensity, gaussian_on_grid
 
-Measure = Union[Gaussian, discrete.Empirical, GridDensity]
+Measure = Gaussian | discrete.Empirical | GridDensity
 
 GAUSSIAN_CLOSED_FORM = "gaussian_closed_form"
 EXACT_LP = "exact_lp"
@@ -131,8 +130,6 @@ def brenier(source: Measure, target: Measure, steps: list[float]) -> BrenierResu
     a, b = _as_discrete(source, target), _as_discrete(target, source)
     plan = discrete.exact_plan(a, b)
     w = float(np.sqrt(max(plan.squared_distance, 0.0)))
-    dmap = DiscreteMap(
-        a.points, discrete.barycentric_images(a, b, plan.plan), a.weights, plan.squared_distance
-    )
+    dmap = DiscreteMap(a.points, discrete.barycentric_images(a, b, plan.plan), a.weights, plan.squared_distance)
     path = [DiscretePathPoint(s, s * w, (1.0 - s) * w) for s in steps]
     return BrenierResult(dmap, w, path, EXACT_LP if method == QUANTILE_1D else method)

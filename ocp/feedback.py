@@ -31,13 +31,14 @@ Which map :math:`(G, g)` is realised depends on the objective:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
 from .errors import DomainError, NoBrenierMap
-from .gaussian import Gaussian, bures_squared, brenier_matrix
+from .gaussian import Gaussian, brenier_matrix, bures_squared
 from .linalg import psd_power
 
 Objective = Literal["transport", "control_energy"]
@@ -116,7 +117,8 @@ def solve_horizon(
     gain_res = float(np.linalg.norm(leftover @ (G - A)))
     ff_res = float(np.linalg.norm(leftover @ g))
     exists = gain_res <= EXISTENCE_TOLERANCE * (np.linalg.norm(G) + np.linalg.norm(A)) and (
-        ff_res <= EXISTENCE_TOLERANCE * (np.linalg.norm(g) + np.linalg.norm(target.mean) + np.linalg.norm(G @ source.mean))
+        ff_res
+        <= EXISTENCE_TOLERANCE * (np.linalg.norm(g) + np.linalg.norm(target.mean) + np.linalg.norm(G @ source.mean))
     )
     M = A + B @ K
     m_off = B @ kappa
@@ -158,9 +160,7 @@ def density_feedback(
     if horizons < 1:
         raise DomainError("at least two targets (η_0 and η_1) are needed", loc=("targets",))
     if len(systems) not in (1, horizons):
-        raise DomainError(
-            f"give one system or one per horizon ({horizons}), not {len(systems)}", loc=("systems",)
-        )
+        raise DomainError(f"give one system or one per horizon ({horizons}), not {len(systems)}", loc=("systems",))
     return [
         solve_horizon(j, systems[j if len(systems) > 1 else 0], targets[j], targets[j + 1], objective)
         for j in range(horizons)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
@@ -59,8 +60,9 @@ class PiecewiseField:
         at = lambda f: np.stack([g(xc) for g in self._interp[j][f]], axis=1)  # noqa: E731
         return (1 - w) * at(k) + w * at(k + 1)
 
-    def integrate(self, points: np.ndarray, t0: float, times: list[float], substeps: int = 4,
-                  time_limit: float = float("inf")) -> list[np.ndarray]:
+    def integrate(
+        self, points: np.ndarray, t0: float, times: list[float], substeps: int = 4, time_limit: float = float("inf")
+    ) -> list[np.ndarray]:
         """The points (N, d) at each of ``times`` (≥ t0, within the span), by RK4; refused
         when it takes longer than ``time_limit`` seconds."""
         deadline = time.perf_counter() + time_limit
@@ -73,7 +75,7 @@ class PiecewiseField:
         knots = knots[(knots >= t0) & (knots <= end)]
         x = np.array(points, dtype=float)
         at = {float(t0): x.copy()}
-        for a, b in zip(knots[:-1], knots[1:]):
+        for a, b in pairwise(knots):
             if time.perf_counter() > deadline:
                 raise SolverFailure(f"the simulation took longer than the time limit ({time_limit:g} s)")
             j = self.horizon_of(0.5 * (a + b))

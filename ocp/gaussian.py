@@ -46,7 +46,7 @@ class Gaussian:
     def dim(self) -> int:
         return int(self.mean.shape[0])
 
-    def pushforward(self, matrix: np.ndarray, offset: np.ndarray) -> "Gaussian":
+    def pushforward(self, matrix: np.ndarray, offset: np.ndarray) -> Gaussian:
         """The law of ``matrix @ x + offset`` for ``x ~ self``."""
         return Gaussian(matrix @ self.mean + offset, symmetric(matrix @ self.cov @ matrix.T))
 
@@ -67,9 +67,8 @@ def bures_squared(source: Gaussian, target: Gaussian) -> float:
     """Squared 2-Wasserstein distance between two Gaussians (clipped at 0 against rounding)."""
     root_t = psd_power(target.cov, 0.5)
     cross = psd_power(root_t @ source.cov @ root_t, 0.5)
-    w2 = (
-        float(np.sum((source.mean - target.mean) ** 2))
-        + float(np.trace(source.cov) + np.trace(target.cov) - 2.0 * np.trace(cross))
+    w2 = float(np.sum((source.mean - target.mean) ** 2)) + float(
+        np.trace(source.cov) + np.trace(target.cov) - 2.0 * np.trace(cross)
     )
     return max(w2, 0.0)
 
@@ -96,7 +95,6 @@ def mccann(source: Gaussian, gamma: np.ndarray, target_mean: np.ndarray, s: floa
     """Displacement interpolant at ``s`` along the map ``μ1 + Γ(x − μ0)``."""
     t_s = (1.0 - s) * np.eye(source.dim) + s * gamma
     return Gaussian((1.0 - s) * source.mean + s * target_mean, symmetric(t_s @ source.cov @ t_s))
-
 
 
 @dataclass(frozen=True)

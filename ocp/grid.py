@@ -35,10 +35,7 @@ class Grid:
 
     def axes(self) -> list[np.ndarray]:
         """Cell-centre coordinates along each axis."""
-        return [
-            lo + (np.arange(n) + 0.5) * h
-            for lo, n, h in zip(self.lower, self.shape, self.spacing)
-        ]
+        return [lo + (np.arange(n) + 0.5) * h for lo, n, h in zip(self.lower, self.shape, self.spacing, strict=True)]
 
     @cached_property
     def centres(self) -> np.ndarray:
@@ -57,7 +54,7 @@ class GridDensity:
     mass: float
 
     @classmethod
-    def normalised(cls, grid: Grid, values: np.ndarray) -> "GridDensity":
+    def normalised(cls, grid: Grid, values: np.ndarray) -> GridDensity:
         mass = float(values.sum() * grid.cell_volume)
         return cls(grid, values / mass, mass)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
@@ -39,8 +39,9 @@ class IterationWatch(ca.Callback):
         self.timed_out = False
         self.construct(name, {"enable_fd": False})
 
-    def solve(self, solver: ca.Function, time_limit: float,
-              target: Callable[[float, float], None] | None = None, **args) -> tuple[dict, dict]:
+    def solve(
+        self, solver: ca.Function, time_limit: float, target: Callable[[float, float], None] | None = None, **args
+    ) -> tuple[dict, dict]:
         """``solver(**args)`` stopped after ``time_limit`` seconds: (solution, stats), the
         stats' ``return_status`` :data:`TIME_LIMIT_STATUS` (and ``success`` False) when the
         deadline stopped it."""
@@ -81,7 +82,7 @@ class IterationWatch(ca.Callback):
             g = np.asarray(arg[names.index("g")]).ravel()
             try:
                 self.target(float(arg[names.index("f")]), float(np.abs(g).max()) if g.size else 0.0)
-            except BaseException as exc:  # noqa: BLE001 - carried over CasADi's C++ frames
+            except BaseException as exc:
                 self.raised = exc
         if self.raised is None and time.perf_counter() > self.deadline:
             self.timed_out = True

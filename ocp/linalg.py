@@ -37,4 +37,3 @@ def psd_power(matrix: np.ndarray, power: float) -> np.ndarray:
 def psd_rank(matrix: np.ndarray) -> int:
     w = np.linalg.eigvalsh(symmetric(matrix))
     return int(np.sum(w > rank_tolerance(w)))
-

@@ -13,9 +13,8 @@ Jacobian, formed symbolically by CasADi.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import time
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -57,8 +56,14 @@ class _OutOfTime(Exception):
 
 
 def propagate(
-    system: ContinuousSystem, points: np.ndarray, log_density: np.ndarray, t0: float, times: list[float],
-    rtol: float = 1e-10, atol: float = 1e-12, time_limit: float = float("inf"),
+    system: ContinuousSystem,
+    points: np.ndarray,
+    log_density: np.ndarray,
+    t0: float,
+    times: list[float],
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    time_limit: float = float("inf"),
 ) -> list[Snapshot]:
     """The samples, their log-PDF values and outputs at each of ``times`` (≥ t0); a solve
     longer than ``time_limit`` seconds (a stiff or nearly singular system) is refused."""
@@ -85,8 +90,9 @@ def propagate(
     if order and order[-1] > t0:
         with np.errstate(over="raise", invalid="raise"):
             try:
-                sol = solve_ivp(rhs, (t0, order[-1]), y0, method="DOP853", t_eval=[t for t in order if t > t0],
-                                rtol=rtol, atol=atol)
+                sol = solve_ivp(
+                    rhs, (t0, order[-1]), y0, method="DOP853", t_eval=[t for t in order if t > t0], rtol=rtol, atol=atol
+                )
             except FloatingPointError:
                 sol = None
             except _OutOfTime:
@@ -104,5 +110,5 @@ def propagate(
         y = out.get(t, y0)
         X = y[: n * N].reshape(n, N, order="F")
         Y = np.asarray(Hm(X, np.full((1, N), t)))
-        snapshots.append(Snapshot(t, X.T.copy(), np.where(zero, -np.inf, y[n * N:]), Y.T.copy()))
+        snapshots.append(Snapshot(t, X.T.copy(), np.where(zero, -np.inf, y[n * N :]), Y.T.copy()))
     return snapshots

@@ -58,4 +58,3 @@ def refine(prediction: Measure, measurement: Measure, output_map: OutputMap | No
         gamma = result.map.matrix
         refined = OutputMap(gamma @ output_map.C, result.map.offset + gamma @ output_map.offset)
     return Refinement(result, result.distance, after, refined)
-

@@ -9,9 +9,9 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import Depends, FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
-from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 from . import __version__, auth, problems
@@ -79,13 +79,21 @@ def _openapi(app: FastAPI):
             components.pop(unused, None)
         # a job's kind is one of the registry's, and its inline result that kind's response
         endpoints = app.state.endpoints
-        components["JobKind"] = {"type": "string", "enum": list(endpoints), "title": "JobKind",
-                                 "description": "The solve kind: the operation id of its endpoint"}
+        components["JobKind"] = {
+            "type": "string",
+            "enum": list(endpoints),
+            "title": "JobKind",
+            "description": "The solve kind: the operation id of its endpoint",
+        }
         status = components["JobStatus"]["properties"]
         status["kind"] = {"$ref": "#/components/schemas/JobKind"}
-        status["result"] = {"anyOf": [*({"$ref": f"#/components/schemas/{ep.response.__name__}"}
-                                        for ep in endpoints.values()), {"type": "null"}],
-                            "description": status["result"].get("description", "")}
+        status["result"] = {
+            "anyOf": [
+                *({"$ref": f"#/components/schemas/{ep.response.__name__}"} for ep in endpoints.values()),
+                {"type": "null"},
+            ],
+            "description": status["result"].get("description", ""),
+        }
         app.openapi_schema = schema
         return schema
 
@@ -95,23 +103,39 @@ def _openapi(app: FastAPI):
 def _lanes(settings: Settings) -> Lanes:
     """The interactive and quick lanes are always local worker processes; the batch lane local
     ones or Ray."""
-    common = dict(blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves,
-                  cancel_grace=settings.cancel_grace)
+    common = {
+        "blas_threads": settings.blas_threads,
+        "max_pending": settings.max_pending_solves,
+        "cancel_grace": settings.cancel_grace,
+    }
     # interactive calls are short closed forms: recycling (a 1.4 s start on a busy CPU every
     # few seconds under load) would cost more than any leak it bounds
     interactive = SolverPool(settings.interactive_workers, name="interactive", pipeline=32, **common)
-    quick = SolverPool(settings.quick_workers, name="quick", nice=settings.quick_nice,
-                       max_tasks=settings.worker_max_tasks, **common)
+    quick = SolverPool(
+        settings.quick_workers, name="quick", nice=settings.quick_nice, max_tasks=settings.worker_max_tasks, **common
+    )
     if settings.executor == "ray":
         from .ray_executor import RayExecutor
 
-        batch = RayExecutor(settings.ray_address, settings.ray_task_cpus, settings.workers,
-                            blas_threads=settings.blas_threads, max_pending=settings.max_pending_solves)
+        batch = RayExecutor(
+            settings.ray_address,
+            settings.ray_task_cpus,
+            settings.workers,
+            blas_threads=settings.blas_threads,
+            max_pending=settings.max_pending_solves,
+        )
     else:
-        batch = SolverPool(settings.workers, name="batch", nice=settings.batch_nice,
-                           max_tasks=settings.worker_max_tasks, **common)
-    return Lanes(interactive=interactive, quick=quick, batch=batch, inline_cost=settings.inline_cost,
-                 quick_cost=settings.quick_cost, max_sync_wait=settings.max_sync_wait)
+        batch = SolverPool(
+            settings.workers, name="batch", nice=settings.batch_nice, max_tasks=settings.worker_max_tasks, **common
+        )
+    return Lanes(
+        interactive=interactive,
+        quick=quick,
+        batch=batch,
+        inline_cost=settings.inline_cost,
+        quick_cost=settings.quick_cost,
+        max_sync_wait=settings.max_sync_wait,
+    )
 
 
 def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] | None = None) -> FastAPI:
@@ -120,8 +144,9 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     settings = settings or Settings()
     endpoints = dict(ENDPOINTS if endpoints is None else endpoints)
     lanes = _lanes(settings)
-    job_manager = JobManager(JobStore(settings.jobs_db), lanes, settings, concurrency=lanes.batch.workers,
-                             endpoints=endpoints)
+    job_manager = JobManager(
+        JobStore(settings.jobs_db), lanes, settings, concurrency=lanes.batch.workers, endpoints=endpoints
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -173,9 +198,14 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
     app.state.metrics = Metrics(lanes, job_manager)
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
-                           allow_headers=["Content-Type", "Authorization", "Idempotency-Key", "Accept-Encoding"],
-                           expose_headers=["Location", "Retry-After", "X-Request-ID"], max_age=600)
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Content-Type", "Authorization", "Idempotency-Key", "Accept-Encoding"],
+            expose_headers=["Location", "Retry-After", "X-Request-ID"],
+            max_age=600,
+        )
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # counts 413s too
     app.add_middleware(RequestIds)  # outermost: every log line of a request carries its id

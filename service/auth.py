@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hmac
 from pathlib import Path
-from typing import Optional
 
 from fastapi import Depends, HTTPException
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -38,13 +37,19 @@ def read_keys(path: Path) -> tuple[bytes, ...]:
 def require_key(keys: tuple[bytes, ...]):
     """A FastAPI dependency accepting only requests that carry one of ``keys``."""
 
-    async def check(credentials: Optional[HTTPAuthorizationCredentials] = Depends(bearer)) -> None:
+    async def check(credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
         if credentials is None:
-            raise HTTPException(401, "this server requires an API key: send Authorization: Bearer <key>",
-                                headers={"WWW-Authenticate": "Bearer"})
+            raise HTTPException(
+                401,
+                "this server requires an API key: send Authorization: Bearer <key>",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
         given = credentials.credentials.encode()
         if not any(hmac.compare_digest(given, key) for key in keys):
-            raise HTTPException(403, "the API key is not valid for this server",
-                                headers={"WWW-Authenticate": 'Bearer error="invalid_token"'})
+            raise HTTPException(
+                403,
+                "the API key is not valid for this server",
+                headers={"WWW-Authenticate": 'Bearer error="invalid_token"'},
+            )
 
     return check

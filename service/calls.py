@@ -6,13 +6,14 @@ import dataclasses
 import glob
 import math
 import os
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-import ocp.covariance_steering  # noqa: F401  (imported once per worker, before it reports ready)
-import ocp.distances  # noqa: F401
-import ocp.feedback  # noqa: F401
+import ocp.covariance_steering
+import ocp.distances
+import ocp.feedback
 import ocp.refinement  # noqa: F401
 from ocp.errors import DomainError
 
@@ -66,10 +67,7 @@ def solver_versions() -> dict[str, str]:
     import scipy
 
     libs = sorted(glob.glob(os.path.join(os.path.dirname(casadi.__file__), "libipopt.so.*.*.*")))
-    if libs:
-        ipopt = libs[-1].rsplit("libipopt.so.", 1)[1]
-    else:
-        ipopt = "bundled" if casadi.has_nlpsol("ipopt") else "missing"
+    ipopt = libs[-1].rsplit("libipopt.so.", 1)[1] if libs else "bundled" if casadi.has_nlpsol("ipopt") else "missing"
     return {
         "casadi": casadi.__version__,
         "ipopt": ipopt,

@@ -22,8 +22,9 @@ from __future__ import annotations
 import asyncio
 import math
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Protocol
+from typing import Any, Protocol
 
 from .endpoints import Endpoint
 from .requests import job_submission, limits_in_force, parse
@@ -44,8 +45,16 @@ class Executor(Protocol):
 
     def backlog(self) -> float: ...
 
-    async def run(self, fn: Callable[..., Any], *args: Any, on_progress=None, on_start=None, bounded=True,
-                  label=None, cost: float = 0.0) -> Any: ...
+    async def run(
+        self,
+        fn: Callable[..., Any],
+        *args: Any,
+        on_progress=None,
+        on_start=None,
+        bounded=True,
+        label=None,
+        cost: float = 0.0,
+    ) -> Any: ...
 
 
 @dataclass
@@ -93,8 +102,14 @@ def _join(frame: tuple[bytes, bytes, bytes], parts: list[bytes]) -> bytes:
     return prefix + separator.join(parts) + suffix
 
 
-def prepare(ep: Endpoint, raw: bytes, limits: Any, inline_cost: float, time_limit: float,
-            arrays: ArrayEncoding = ArrayEncoding.json) -> bytes | Prepared:
+def prepare(
+    ep: Endpoint,
+    raw: bytes,
+    limits: Any,
+    inline_cost: float,
+    time_limit: float,
+    arrays: ArrayEncoding = ArrayEncoding.json,
+) -> bytes | Prepared:
     """Validate ``raw`` as ``ep``'s request; solve it here if it is cheap (the response JSON, its
     grid arrays written as ``arrays`` says), else cut it into parts."""
     with limits_in_force(limits), arrays_as(arrays):
@@ -106,11 +121,12 @@ def prepare(ep: Endpoint, raw: bytes, limits: Any, inline_cost: float, time_limi
         if key is None and cost * len(parts) <= inline_cost:
             extra = () if ep.inputs is None else (None,)
             return _join(frame, [ep.solve(p, *extra, time_limit) for p in parts])
-    return Prepared(cost, parts=[pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL) for p in parts], frame=frame,
-                    key=key)
+    return Prepared(
+        cost, parts=[pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL) for p in parts], frame=frame, key=key
+    )
 
 
-def parse_job(raw: bytes, limits: Any, requests: dict[str, Any]) -> tuple[str, bytes, Optional[float]]:
+def parse_job(raw: bytes, limits: Any, requests: dict[str, Any]) -> tuple[str, bytes, float | None]:
     """A ``POST /v1/jobs`` body (kinds: ``requests``, kind → request model): its kind, its request
     as normalised JSON, its time limit."""
     with limits_in_force(limits):
@@ -145,8 +161,8 @@ async def dispatch(
     lanes: Lanes,
     time_limit: float,
     limits: Any,
-    on_progress: Optional[Progress] = None,
-    on_start: Optional[Callable[[], None]] = None,
+    on_progress: Progress | None = None,
+    on_start: Callable[[], None] | None = None,
     bounded: bool = True,
     store: Any = None,
     arrays: ArrayEncoding = ArrayEncoding.json,
@@ -158,8 +174,18 @@ async def dispatch(
     def label(prep: Any) -> str:
         return ep.kind if isinstance(prep, bytes) else f"{ep.kind}_validation"
 
-    prep: bytes | Prepared = await lanes.interactive.run(prepare, ep, raw, limits, lanes.inline_cost, time_limit, arrays,
-                                                 bounded=bounded, label=label, cost=lanes.inline_cost)
+    prep: bytes | Prepared = await lanes.interactive.run(
+        prepare,
+        ep,
+        raw,
+        limits,
+        lanes.inline_cost,
+        time_limit,
+        arrays,
+        bounded=bounded,
+        label=label,
+        cost=lanes.inline_cost,
+    )
     if isinstance(prep, bytes):  # solved in the validating worker
         if on_start is not None:
             on_start()
@@ -173,16 +199,31 @@ async def dispatch(
 
         wait = executor.backlog()
         if wait > lanes.max_sync_wait:
-            raise Busy(f"about {wait:.0f} s of solves are queued ahead of this request in the {lane} lane "
-                       f"(more than the server's max_sync_wait of {lanes.max_sync_wait:g} s); retry later, or "
-                       "submit it as a job (POST /v1/jobs) and poll it", retry_after=max(1, math.ceil(wait)))
+            raise Busy(
+                f"about {wait:.0f} s of solves are queued ahead of this request in the {lane} lane "
+                f"(more than the server's max_sync_wait of {lanes.max_sync_wait:g} s); retry later, or "
+                "submit it as a job (POST /v1/jobs) and poll it",
+                retry_after=max(1, math.ceil(wait)),
+            )
 
     def relay(i: int):
         return None if on_progress is None else (lambda data: on_progress(i, data))
 
     calls = [
-        executor.run(execute, ep, part, limits, arrays, *extra, time_limit, on_progress=relay(i), on_start=on_start,
-                     bounded=bounded, label=ep.kind, cost=prep.cost)
+        executor.run(
+            execute,
+            ep,
+            part,
+            limits,
+            arrays,
+            *extra,
+            time_limit,
+            on_progress=relay(i),
+            on_start=on_start,
+            bounded=bounded,
+            label=ep.kind,
+            cost=prep.cost,
+        )
         for i, part in enumerate(prep.parts)
     ]
     if len(calls) == 1:

@@ -22,8 +22,9 @@ a scheduling hint, never a limit: a solve that takes longer than estimated still
 from __future__ import annotations
 
 import math
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, fields
-from typing import Any, Awaitable, Callable, Optional
+from typing import Any
 
 from pydantic import BaseModel
 
@@ -71,8 +72,8 @@ class Endpoint:
     solve: Callable[..., bytes]
     examples: dict
     cost: Callable[[Any], float]
-    split: Optional[Split] = None
-    inputs: Optional[Inputs] = None
+    split: Split | None = None
+    inputs: Inputs | None = None
 
     def __reduce__(self):
         # an entry of the registry travels to workers as its kind (a few bytes per call); any
@@ -108,8 +109,14 @@ def _lp_cost(n: int, m: int) -> float:
     return n * m * (n + m) * 1e-10
 
 
-def _geodesic_cost(method: Any, cells: int, time_steps: int, frames: int, tolerance: Optional[float] = None,
-                   max_iterations: Optional[int] = None) -> float:
+def _geodesic_cost(
+    method: Any,
+    cells: int,
+    time_steps: int,
+    frames: int,
+    tolerance: float | None = None,
+    max_iterations: int | None = None,
+) -> float:
     """Seconds of one geodesic. Proximal: ≈ 3e-4 s + 1e-8 s per space-time cell per iteration, and
     ≈ 1000 iterations at the default tolerance (16² × 32: 0.4 s, 64² × 32: 1.7 s, 128² × 32: 5.6 s
     measured), or the iteration bound when a tighter tolerance is asked for; IPOPT ≈ 2e-3 s per
@@ -130,8 +137,9 @@ def wasserstein_cost(body: problems.WassersteinRequest) -> float:
 
 def brenier_map_cost(body: problems.BrenierMapRequest) -> float:
     if body.method is problems.BrenierMethod.static:
-        return _geodesic_cost("static", _cells(body.resolved_grid()), 0, len(body.steps), body.tolerance,
-                              body.max_iterations)
+        return _geodesic_cost(
+            "static", _cells(body.resolved_grid()), 0, len(body.steps), body.tolerance, body.max_iterations
+        )
     return BASE_COST + _lp_cost(_points(body.source), _points(body.target))
 
 
@@ -151,14 +159,21 @@ def covariance_steering_cost(body: problems.CovarianceSteeringRequest) -> float:
 
 
 def geodesic_cost(body: problems.GeodesicRequest) -> float:
-    return _geodesic_cost(body.method, _cells(body.resolved_grid()), body.time_steps, len(body.frames),
-                          body.tolerance, body.max_iterations)
+    return _geodesic_cost(
+        body.method,
+        _cells(body.resolved_grid()),
+        body.time_steps,
+        len(body.frames),
+        body.tolerance,
+        body.max_iterations,
+    )
 
 
 def identify_cost(body: problems.IdentifyRequest) -> float:
     """Of one horizon: the horizons run in parallel, each its own task."""
-    return _geodesic_cost(body.method, _cells(body.grid), body.time_steps, body.frames_per_horizon,
-                          body.tolerance, body.max_iterations)
+    return _geodesic_cost(
+        body.method, _cells(body.grid), body.time_steps, body.frames_per_horizon, body.tolerance, body.max_iterations
+    )
 
 
 def propagate_cost(body: problems.PropagateRequest) -> float:
@@ -186,11 +201,11 @@ def identify_frame(body: problems.IdentifyRequest) -> tuple[bytes, bytes, bytes]
     return b'{"grid":' + body.grid.model_dump_json().encode() + b',"horizons":[', b",", b"]}"
 
 
-def simulate_model_job(body: problems.SimulateRequest) -> Optional[str]:
+def simulate_model_job(body: problems.SimulateRequest) -> str | None:
     return body.model_job
 
 
-async def fetch_identify_result(job_id: Optional[str], store: Any) -> tuple:
+async def fetch_identify_result(job_id: str | None, store: Any) -> tuple:
     """The stored result of the identify job ``model_job`` names; ``None`` for a request
     carrying its model."""
     from ocp.errors import DomainError
@@ -201,90 +216,148 @@ async def fetch_identify_result(job_id: Optional[str], store: Any) -> tuple:
     if rec is None or rec.kind != "identify":
         raise DomainError(f"no identify job {job_id} (unknown, expired, or of another kind)", ("model_job",))
     if rec.state != "succeeded":
-        raise DomainError(f"identify job {job_id} is {rec.state}: it has no model to simulate"
-                          + (" yet" if rec.state in ("queued", "running") else ""), ("model_job",))
+        raise DomainError(
+            f"identify job {job_id} is {rec.state}: it has no model to simulate"
+            + (" yet" if rec.state in ("queued", "running") else ""),
+            ("model_job",),
+        )
     return (await store.result(job_id),)
 
 
 # -- the registry ------------------------------------------------------------------------------
 
-ENDPOINTS: dict[str, Endpoint] = {e.kind: e for e in (
-    Endpoint(
-        "wasserstein", "/v1/wasserstein", "transport", "2-Wasserstein distance between two densities",
-        "W₂ by the Bures closed form (two Gaussians), the exact network-simplex LP (weighted samples, "
-        "any d), the quantile formula (1-D) or on cell centres (grids); ``method`` says which.",
-        problems.WassersteinRequest, schemas.WassersteinResponse, solves.wasserstein_json,
-        examples.WASSERSTEIN, wasserstein_cost,
-    ),
-    Endpoint(
-        "brenier_map", "/v1/brenier-map", "transport", "Brenier map and displacement interpolation",
-        "For Gaussians the affine map ``x ↦ μ1 + Γ(x − μ0)`` and McCann's interpolants (mean, cov) at "
-        "each ``s``; for samples the barycentric projection of the optimal plan; with ``method: static`` "
-        "the map on a grid (back-and-forth method), evaluable at any point.",
-        problems.BrenierMapRequest, schemas.BrenierMapResponse, solves.brenier_map_json,
-        examples.BRENIER, brenier_map_cost,
-    ),
-    Endpoint(
-        "geodesic", "/v1/transport/geodesic", "transport", "Benamou–Brenier geodesic between two densities on a grid",
-        "The curve ρ(·, s), s ∈ [0, 1], of least kinetic energy from ``source`` to ``target``, with its "
-        "velocity v(·, s) and W₂², on the staggered space-time grid of Papadakis, Peyré & Oudet with "
-        "T = ``time_steps`` (``proximal``, ``ipopt``), or as the displacement interpolation of the "
-        "static Brenier map (``static``). Densities other than grid densities are put on ``grid`` "
-        "(Gaussians by their PDF at the cell centres, samples with PDF values by linear interpolation, "
-        "weighted samples by binning). A solve that stops at its iteration or time limit returns its "
-        "last iterate with ``convergence.converged: false``.",
-        problems.GeodesicRequest, schemas.GeodesicResponse, solves.geodesic_json,
-        examples.GEODESIC, geodesic_cost,
-    ),
-    Endpoint(
-        "density_feedback", "/v1/control/density-feedback", "control",
-        "Affine feedback realising the Brenier map (Problem 1.1)",
-        "Per horizon j, ``u_j = K_j x_j + κ_j`` with ``A_j + B_j K_j = G`` and ``B_j κ_j = g`` for the "
-        "map (G, g) the objective calls for; existence, uniqueness and the residual reported.",
-        problems.DensityFeedbackRequest, schemas.DensityFeedbackResponse, solves.density_feedback_json,
-        examples.DENSITY_FEEDBACK, density_feedback_cost,
-    ),
-    Endpoint(
-        "covariance_steering", "/v1/control/covariance-steering", "control",
-        "Multi-step covariance steering (CasADi/IPOPT, OSQP)",
-        "Minimum expected control effort from N(μ0, Σ0) to N(μf, Σf) in N steps of "
-        "``x⁺ = A x + B u + D w``, with ``u_k = K_k (x_k − μ_k) + v_k``: the mean by a QP (OSQP), the "
-        "covariance by an NLP in Cholesky factors (IPOPT) or its certified dual. Non-convergence is "
-        "reported in ``status``.",
-        problems.CovarianceSteeringRequest, schemas.CovarianceSteeringResponse, solves.covariance_steering_json,
-        examples.COVARIANCE_STEERING, covariance_steering_cost,
-    ),
-    Endpoint(
-        "refine", "/v1/models/refine", "models", "Refine a model's output map by the Brenier map (Problem 1.3)",
-        "The Brenier map β from the predicted to the measured output PDF, the refined output map β∘h "
-        "(Gaussians with a linear output map) and the synthetic-time path between them.",
-        problems.RefineRequest, schemas.RefineResponse, solves.refine_json,
-        examples.REFINE, refine_cost,
-    ),
-    Endpoint(
-        "propagate", "/v1/models/propagate", "models",
-        "Propagate a density through a system (Liouville, exact PDF values)",
-        "Samples of the initial density and their PDF values carried along the characteristics of "
-        "ẋ = f(x, t): d log ξ/dt = −∇·f (the divergence from CasADi's Jacobian), integrated by DOP853 "
-        "(relative tolerance 1e-10); the outputs y = h(x, t) at every requested time.",
-        problems.PropagateRequest, schemas.PropagateResponse, solves.propagate_json,
-        examples.PROPAGATE, propagate_cost,
-    ),
-    Endpoint(
-        "identify", "/v1/models/identify", "models",
-        "Per-horizon Benamou–Brenier models from observed densities (Problem 1.2)",
-        "For each horizon [t_j, t_{j+1}] the geodesic between the gridded η_j and η_{j+1}: its frames "
-        "at t_j + s Δt_j with the velocity in physical time (v / Δt_j) and W₂². The horizons are "
-        "independent and solved in parallel by the worker processes.",
-        problems.IdentifyRequest, schemas.IdentifyResponse, solves.identify_horizon_json,
-        examples.IDENTIFY, identify_cost, split=Split(identify_parts, identify_frame),
-    ),
-    Endpoint(
-        "simulate", "/v1/models/simulate", "models", "Push points through an identified model",
-        "Trajectories of the points under the identified piecewise-in-time field (multilinear in x, "
-        "linear in t between frames; classical Runge–Kutta), at each requested time; and v at each "
-        "query (time, point).",
-        problems.SimulateRequest, schemas.SimulateResponse, solves.simulate_json,
-        examples.SIMULATE, simulate_cost, inputs=Inputs(simulate_model_job, fetch_identify_result),
-    ),
-)}
+ENDPOINTS: dict[str, Endpoint] = {
+    e.kind: e
+    for e in (
+        Endpoint(
+            "wasserstein",
+            "/v1/wasserstein",
+            "transport",
+            "2-Wasserstein distance between two densities",
+            "W₂ by the Bures closed form (two Gaussians), the exact network-simplex LP (weighted samples, "
+            "any d), the quantile formula (1-D) or on cell centres (grids); ``method`` says which.",
+            problems.WassersteinRequest,
+            schemas.WassersteinResponse,
+            solves.wasserstein_json,
+            examples.WASSERSTEIN,
+            wasserstein_cost,
+        ),
+        Endpoint(
+            "brenier_map",
+            "/v1/brenier-map",
+            "transport",
+            "Brenier map and displacement interpolation",
+            "For Gaussians the affine map ``x ↦ μ1 + Γ(x − μ0)`` and McCann's interpolants (mean, cov) at "
+            "each ``s``; for samples the barycentric projection of the optimal plan; with ``method: static`` "
+            "the map on a grid (back-and-forth method), evaluable at any point.",
+            problems.BrenierMapRequest,
+            schemas.BrenierMapResponse,
+            solves.brenier_map_json,
+            examples.BRENIER,
+            brenier_map_cost,
+        ),
+        Endpoint(
+            "geodesic",
+            "/v1/transport/geodesic",
+            "transport",
+            "Benamou–Brenier geodesic between two densities on a grid",
+            "The curve ρ(·, s), s ∈ [0, 1], of least kinetic energy from ``source`` to ``target``, with its "
+            "velocity v(·, s) and W₂², on the staggered space-time grid of Papadakis, Peyré & Oudet with "
+            "T = ``time_steps`` (``proximal``, ``ipopt``), or as the displacement interpolation of the "
+            "static Brenier map (``static``). Densities other than grid densities are put on ``grid`` "
+            "(Gaussians by their PDF at the cell centres, samples with PDF values by linear interpolation, "
+            "weighted samples by binning). A solve that stops at its iteration or time limit returns its "
+            "last iterate with ``convergence.converged: false``.",
+            problems.GeodesicRequest,
+            schemas.GeodesicResponse,
+            solves.geodesic_json,
+            examples.GEODESIC,
+            geodesic_cost,
+        ),
+        Endpoint(
+            "density_feedback",
+            "/v1/control/density-feedback",
+            "control",
+            "Affine feedback realising the Brenier map (Problem 1.1)",
+            "Per horizon j, ``u_j = K_j x_j + κ_j`` with ``A_j + B_j K_j = G`` and ``B_j κ_j = g`` for the "
+            "map (G, g) the objective calls for; existence, uniqueness and the residual reported.",
+            problems.DensityFeedbackRequest,
+            schemas.DensityFeedbackResponse,
+            solves.density_feedback_json,
+            examples.DENSITY_FEEDBACK,
+            density_feedback_cost,
+        ),
+        Endpoint(
+            "covariance_steering",
+            "/v1/control/covariance-steering",
+            "control",
+            "Multi-step covariance steering (CasADi/IPOPT, OSQP)",
+            "Minimum expected control effort from N(μ0, Σ0) to N(μf, Σf) in N steps of "
+            "``x⁺ = A x + B u + D w``, with ``u_k = K_k (x_k − μ_k) + v_k``: the mean by a QP (OSQP), the "
+            "covariance by an NLP in Cholesky factors (IPOPT) or its certified dual. Non-convergence is "
+            "reported in ``status``.",
+            problems.CovarianceSteeringRequest,
+            schemas.CovarianceSteeringResponse,
+            solves.covariance_steering_json,
+            examples.COVARIANCE_STEERING,
+            covariance_steering_cost,
+        ),
+        Endpoint(
+            "refine",
+            "/v1/models/refine",
+            "models",
+            "Refine a model's output map by the Brenier map (Problem 1.3)",
+            "The Brenier map β from the predicted to the measured output PDF, the refined output map β∘h "
+            "(Gaussians with a linear output map) and the synthetic-time path between them.",
+            problems.RefineRequest,
+            schemas.RefineResponse,
+            solves.refine_json,
+            examples.REFINE,
+            refine_cost,
+        ),
+        Endpoint(
+            "propagate",
+            "/v1/models/propagate",
+            "models",
+            "Propagate a density through a system (Liouville, exact PDF values)",
+            "Samples of the initial density and their PDF values carried along the characteristics of "
+            "ẋ = f(x, t): d log ξ/dt = −∇·f (the divergence from CasADi's Jacobian), integrated by DOP853 "
+            "(relative tolerance 1e-10); the outputs y = h(x, t) at every requested time.",
+            problems.PropagateRequest,
+            schemas.PropagateResponse,
+            solves.propagate_json,
+            examples.PROPAGATE,
+            propagate_cost,
+        ),
+        Endpoint(
+            "identify",
+            "/v1/models/identify",
+            "models",
+            "Per-horizon Benamou–Brenier models from observed densities (Problem 1.2)",
+            "For each horizon [t_j, t_{j+1}] the geodesic between the gridded η_j and η_{j+1}: its frames "
+            "at t_j + s Δt_j with the velocity in physical time (v / Δt_j) and W₂². The horizons are "
+            "independent and solved in parallel by the worker processes.",
+            problems.IdentifyRequest,
+            schemas.IdentifyResponse,
+            solves.identify_horizon_json,
+            examples.IDENTIFY,
+            identify_cost,
+            split=Split(identify_parts, identify_frame),
+        ),
+        Endpoint(
+            "simulate",
+            "/v1/models/simulate",
+            "models",
+            "Push points through an identified model",
+            "Trajectories of the points under the identified piecewise-in-time field (multilinear in x, "
+            "linear in t between frames; classical Runge–Kutta), at each requested time; and v at each "
+            "query (time, point).",
+            problems.SimulateRequest,
+            schemas.SimulateResponse,
+            solves.simulate_json,
+            examples.SIMULATE,
+            simulate_cost,
+            inputs=Inputs(simulate_model_job, fetch_identify_result),
+        ),
+    )
+}

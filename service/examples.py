@@ -11,6 +11,7 @@ class Example(TypedDict):
     summary: str
     value: Any
 
+
 _I2 = [[1.0, 0.0], [0.0, 1.0]]
 
 WASSERSTEIN = {
@@ -140,21 +141,31 @@ GEODESIC = {
 }
 
 DUFFING = {
-    "kind": "ode", "states": ["x1", "x2"], "parameters": {"alpha": 1.0, "beta": -1.0, "delta": 0.5},
+    "kind": "ode",
+    "states": ["x1", "x2"],
+    "parameters": {"alpha": 1.0, "beta": -1.0, "delta": 0.5},
     "rhs": ["x2", "-alpha*x1**3 - beta*x1 - delta*x2"],
 }
 
 PROPAGATE = {
     "duffing": Example(
         summary="The paper's Duffing data: 500 samples of U([−2, 2]²) at t = 0.5, 1, …, 5",
-        value={"system": DUFFING, "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
-               "count": 500, "seed": 0, "times": [0.5 * j for j in range(1, 11)]},
+        value={
+            "system": DUFFING,
+            "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
+            "count": 500,
+            "seed": 0,
+            "times": [0.5 * j for j in range(1, 11)],
+        },
     ),
     "linear_gaussian": Example(
         summary="A Gaussian through a linear system",
-        value={"system": {"kind": "linear", "A": [[0.0, 1.0], [-1.0, -0.2]]},
-               "initial": {"kind": "gaussian", "mean": [1.0, 0.0], "cov": [[0.1, 0.0], [0.0, 0.1]]},
-               "count": 100, "times": [0.5, 1.0]},
+        value={
+            "system": {"kind": "linear", "A": [[0.0, 1.0], [-1.0, -0.2]]},
+            "initial": {"kind": "gaussian", "mean": [1.0, 0.0], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+            "count": 100,
+            "times": [0.5, 1.0],
+        },
     ),
 }
 
@@ -169,7 +180,9 @@ IDENTIFY = {
                 {"time": 0.5, "density": {"kind": "gaussian", "mean": [0.0, 0.5], "cov": [[0.2, 0.0], [0.0, 0.1]]}},
                 {"time": 1.5, "density": {"kind": "gaussian", "mean": [0.8, 0.0], "cov": [[0.1, 0.0], [0.0, 0.2]]}},
             ],
-            "grid": _G, "time_steps": 8, "frames_per_horizon": 3,
+            "grid": _G,
+            "time_steps": 8,
+            "frames_per_horizon": 3,
         },
     ),
 }
@@ -180,10 +193,16 @@ SIMULATE = {
         value={
             "model": {
                 "grid": {"lower": [0.0], "upper": [1.0], "shape": [4]},
-                "horizons": [{"start": 0.0, "end": 1.0, "frames": [
-                    {"time": 0.0, "velocity": [[0.2, 0.2, 0.2, 0.2]]},
-                    {"time": 1.0, "velocity": [[0.2, 0.2, 0.2, 0.2]]},
-                ]}],
+                "horizons": [
+                    {
+                        "start": 0.0,
+                        "end": 1.0,
+                        "frames": [
+                            {"time": 0.0, "velocity": [[0.2, 0.2, 0.2, 0.2]]},
+                            {"time": 1.0, "velocity": [[0.2, 0.2, 0.2, 0.2]]},
+                        ],
+                    }
+                ],
             },
             "points": [[0.2], [0.5]],
             "times": [0.5, 1.0],

@@ -14,13 +14,13 @@ graceful shutdown puts the jobs it interrupts back to ``queued``.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import json
 import logging
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Optional
 
 from models.limits import LimitExceeded
 from ocp.errors import DomainError
@@ -49,12 +49,12 @@ class KeyConflict(Exception):
 
 @dataclass
 class _Live:
-    task: Optional[asyncio.Task] = None
-    started: Optional[float] = None
-    progress: Optional[dict] = None
+    task: asyncio.Task | None = None
+    started: float | None = None
+    progress: dict | None = None
     timed_out: bool = False
     #: the store's write of the start
-    recorded: Optional[asyncio.Future] = None
+    recorded: asyncio.Future | None = None
     shutting_down: bool = False
     done: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -66,31 +66,55 @@ def _hash(kind: str, request: bytes, time_limit: float) -> str:
 def _error(exc: BaseException) -> dict:
     """The problem details a job's failure is reported with."""
     if isinstance(exc, InvalidRequest):  # a stored request that no longer validates (limits lowered)
-        return {"type": "urn:densitrack:problem:validation-error", "title": "Invalid request", "status": 422,
-                "detail": "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors[:5])}
+        return {
+            "type": "urn:densitrack:problem:validation-error",
+            "title": "Invalid request",
+            "status": 422,
+            "detail": "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors[:5]),
+        }
     if isinstance(exc, DomainError):
         return {"type": "urn:densitrack:problem:no-solution", "title": exc.title, "status": 422, "detail": exc.detail}
     if isinstance(exc, LimitExceeded):
-        return {"type": "urn:densitrack:problem:limit-exceeded", "title": "Request over a server limit",
-                "status": 413, "detail": str(exc)}
+        return {
+            "type": "urn:densitrack:problem:limit-exceeded",
+            "title": "Request over a server limit",
+            "status": 413,
+            "detail": str(exc),
+        }
     if isinstance(exc, WorkerLost):
-        return {"type": "urn:densitrack:problem:worker-lost", "title": "Solver worker lost", "status": 503,
-                "detail": str(exc)}
+        return {
+            "type": "urn:densitrack:problem:worker-lost",
+            "title": "Solver worker lost",
+            "status": 503,
+            "detail": str(exc),
+        }
     incident = uuid.uuid4().hex
-    log.error("unexpected error %s in job %s: %s%s", incident, current_job.get(), exc,
-              f"\nin the worker:\n{exc.remote_traceback}" if isinstance(exc, RemoteError) else "", exc_info=exc)
-    return {"type": "urn:densitrack:problem:internal", "title": "Internal Server Error", "status": 500,
-            "detail": f"an unexpected error occurred; quote incident {incident} when reporting it", "id": incident}
+    log.error(
+        "unexpected error %s in job %s: %s%s",
+        incident,
+        current_job.get(),
+        exc,
+        f"\nin the worker:\n{exc.remote_traceback}" if isinstance(exc, RemoteError) else "",
+        exc_info=exc,
+    )
+    return {
+        "type": "urn:densitrack:problem:internal",
+        "title": "Internal Server Error",
+        "status": 500,
+        "detail": f"an unexpected error occurred; quote incident {incident} when reporting it",
+        "id": incident,
+    }
 
 
 class JobManager:
-    def __init__(self, store: st.JobStore, lanes: Lanes, settings, concurrency: int,
-                 endpoints: dict[str, Endpoint]) -> None:
+    def __init__(
+        self, store: st.JobStore, lanes: Lanes, settings, concurrency: int, endpoints: dict[str, Endpoint]
+    ) -> None:
         self.store, self.lanes, self.settings, self.endpoints = store, lanes, settings, endpoints
         self._gate = asyncio.Semaphore(concurrency)
         self._live: dict[str, _Live] = {}
         self._background: set[asyncio.Task] = set()
-        self._purger: Optional[asyncio.Task] = None
+        self._purger: asyncio.Task | None = None
         #: observers called with (kind, final state, seconds running) for metrics
         self.observers: list = []
 
@@ -100,9 +124,17 @@ class JobManager:
         await self.store.purge_expired()
         for rec in await self.store.unfinished():
             if rec.state == st.RUNNING and not self.settings.requeue_interrupted:
-                await self.store.finish(rec.id, st.FAILED, self.settings.job_retention, error={
-                    "type": "urn:densitrack:problem:interrupted", "title": "Interrupted", "status": 503,
-                    "detail": "the service stopped while the job was running; submit it again"})
+                await self.store.finish(
+                    rec.id,
+                    st.FAILED,
+                    self.settings.job_retention,
+                    error={
+                        "type": "urn:densitrack:problem:interrupted",
+                        "title": "Interrupted",
+                        "status": 503,
+                        "detail": "the service stopped while the job was running; submit it again",
+                    },
+                )
                 log.warning("job %s was running when the service stopped: marked failed", rec.id)
                 continue
             if rec.state == st.RUNNING:
@@ -131,12 +163,13 @@ class JobManager:
                 n = await self.store.purge_expired()
                 if n:
                     log.info("purged %d expired jobs", n)
-            except Exception:  # noqa: BLE001
+            except Exception:
                 log.exception("could not purge expired jobs")
 
     # -- submission ------------------------------------------------------------------------
-    async def submit(self, kind: str, request: bytes, time_limit: float | None,
-                     idempotency_key: str | None) -> tuple[st.JobRecord, bool]:
+    async def submit(
+        self, kind: str, request: bytes, time_limit: float | None, idempotency_key: str | None
+    ) -> tuple[st.JobRecord, bool]:
         """The job (new, or the one ``idempotency_key`` names) and whether it is new;
         ``request``: the validated request as normalised JSON."""
         limit = min(time_limit or self.settings.job_time_limit, self.settings.job_time_limit)
@@ -146,8 +179,11 @@ class JobManager:
             if existing is not None:
                 return self._same(existing, digest), False
         if len(self._live) >= self.settings.max_queued_jobs:
-            raise JobsFull(f"{len(self._live)} jobs are queued or running (limit max_queued_jobs = "
-                           f"{self.settings.max_queued_jobs}); retry later", retry_after=5)
+            raise JobsFull(
+                f"{len(self._live)} jobs are queued or running (limit max_queued_jobs = "
+                f"{self.settings.max_queued_jobs}); retry later",
+                retry_after=5,
+            )
         job_id = uuid.uuid4().hex
         try:
             rec = await self.store.insert(job_id, kind, request, limit, idempotency_key, digest)
@@ -175,7 +211,7 @@ class JobManager:
     # -- running ---------------------------------------------------------------------------
     async def _run(self, job_id: str, kind: str, request: bytes, time_limit: float, live: _Live) -> None:
         loop = asyncio.get_running_loop()
-        timer: Optional[asyncio.TimerHandle] = None
+        timer: asyncio.TimerHandle | None = None
 
         def on_start() -> None:
             nonlocal timer
@@ -186,7 +222,8 @@ class JobManager:
 
         def on_progress(part: int, data: dict) -> None:
             live.progress = {
-                "iteration": data.get("iteration"), "residual": data.get("residual"),
+                "iteration": data.get("iteration"),
+                "residual": data.get("residual"),
                 "objective": data.get("objective", data.get("squared_distance")),
                 "part": part if endpoint is not None and endpoint.split is not None else None,
             }
@@ -197,15 +234,28 @@ class JobManager:
             if endpoint is None:  # stored by a version of the service that had this kind
                 raise DomainError(f"this service has no solve kind {kind!r}; submit the job again")
             async with self._gate:
-                result = await dispatch(endpoint, request, self.lanes, time_limit + SOLVER_BACKSTOP,
-                                        self.settings.limits, on_progress, on_start, bounded=False, store=self.store)
+                result = await dispatch(
+                    endpoint,
+                    request,
+                    self.lanes,
+                    time_limit + SOLVER_BACKSTOP,
+                    self.settings.limits,
+                    on_progress,
+                    on_start,
+                    bounded=False,
+                    store=self.store,
+                )
             state = st.SUCCEEDED
         except asyncio.CancelledError:
             state = st.TIMED_OUT if live.timed_out else st.CANCELLED
             if state == st.TIMED_OUT:
-                error = {"type": "urn:densitrack:problem:timed-out", "title": "Timed out", "status": 504,
-                         "detail": f"the job ran past its wall-time limit of {time_limit:g} s and was stopped"}
-        except Exception as exc:  # noqa: BLE001 - every failure is the job's state
+                error = {
+                    "type": "urn:densitrack:problem:timed-out",
+                    "title": "Timed out",
+                    "status": 504,
+                    "detail": f"the job ran past its wall-time limit of {time_limit:g} s and was stopped",
+                }
+        except Exception as exc:
             error = _error(exc)
         finally:
             if timer is not None:
@@ -216,8 +266,9 @@ class JobManager:
             await self.store.requeue(job_id)  # not the job's fault: run it after the restart
             log.info("job %s interrupted by the shutdown; queued again", job_id)
         else:
-            await self.store.finish(job_id, state, self.settings.job_retention, result=result, error=error,
-                                    progress=self._progress(live))
+            await self.store.finish(
+                job_id, state, self.settings.job_retention, result=result, error=error, progress=self._progress(live)
+            )
             log.info("job %s %s", job_id, state)
             for observe in self.observers:
                 observe(kind, state, 0.0 if live.started is None else time.time() - live.started)
@@ -250,8 +301,14 @@ class JobManager:
                 state, started = st.RUNNING, live.started
             progress = self._progress(live)
         return JobStatus(
-            id=rec.id, kind=rec.kind, state=state, created=rec.created, started=started, finished=rec.finished,
-            time_limit=rec.time_limit, progress=None if progress is None else JobProgress(**progress),
+            id=rec.id,
+            kind=rec.kind,
+            state=state,
+            created=rec.created,
+            started=started,
+            finished=rec.finished,
+            time_limit=rec.time_limit,
+            progress=None if progress is None else JobProgress(**progress),
             error=None if rec.error is None else JobError(**rec.error),
         )
 
@@ -261,10 +318,8 @@ class JobManager:
     async def wait(self, job_id: str, timeout: float) -> None:
         live = self._live.get(job_id)
         if live is not None and timeout > 0:
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(asyncio.shield(live.done.wait()), timeout)
-            except asyncio.TimeoutError:
-                pass
 
     async def cancel(self, job_id: str) -> bool:
         """Cancel an unfinished job; False if it has already finished."""

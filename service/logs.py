@@ -16,11 +16,10 @@ import os
 import re
 import time
 from contextvars import ContextVar
-from typing import Optional
 
-current_request: ContextVar[Optional[str]] = ContextVar("densitrack_request", default=None)
+current_request: ContextVar[str | None] = ContextVar("densitrack_request", default=None)
 #: the job a log line belongs to (set by :mod:`service.jobs` for each job's task)
-current_job: ContextVar[Optional[str]] = ContextVar("densitrack_job", default=None)
+current_job: ContextVar[str | None] = ContextVar("densitrack_job", default=None)
 _SANE_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 #: fresh request ids: random per process, then a counter (unique without a syscall per request)
 _PREFIX = os.urandom(10).hex()
@@ -47,13 +46,21 @@ class JsonFormatter(logging.Formatter):
 
 def logging_config(level: str, fmt: str) -> dict:
     """A ``logging.config.dictConfig`` for the service and uvicorn (``log_config=``)."""
-    formatter = {"()": JsonFormatter} if fmt == "json" else {
-        "format": "%(asctime)s %(levelname)s %(name)s: %(message)s"}
+    formatter = (
+        {"()": JsonFormatter} if fmt == "json" else {"format": "%(asctime)s %(levelname)s %(name)s: %(message)s"}
+    )
     handler = {"class": "logging.StreamHandler", "formatter": "default", "stream": "ext://sys.stderr"}
-    loggers = {name: {"handlers": ["default"], "level": level.upper(), "propagate": False}
-               for name in ("densitrack", "uvicorn", "uvicorn.error", "uvicorn.access")}
-    return {"version": 1, "disable_existing_loggers": False, "formatters": {"default": formatter},
-            "handlers": {"default": handler}, "loggers": loggers}
+    loggers = {
+        name: {"handlers": ["default"], "level": level.upper(), "propagate": False}
+        for name in ("densitrack", "uvicorn", "uvicorn.error", "uvicorn.access")
+    }
+    return {
+        "version": 1,
+        "disable_existing_loggers": False,
+        "formatters": {"default": formatter},
+        "handlers": {"default": handler},
+        "loggers": loggers,
+    }
 
 
 class RequestIds:

@@ -19,34 +19,56 @@ class Metrics:
     def __init__(self, lanes, jobs) -> None:
         self.registry = CollectorRegistry()
         self.requests = Counter(
-            "densitrack_http_requests", "HTTP requests by route template, method and status",
-            ["route", "method", "status"], registry=self.registry,
+            "densitrack_http_requests",
+            "HTTP requests by route template, method and status",
+            ["route", "method", "status"],
+            registry=self.registry,
         )
         self.latency = Histogram(
-            "densitrack_http_request_duration_seconds", "HTTP request latency by route template",
-            ["route", "method"], buckets=LATENCY_BUCKETS, registry=self.registry,
+            "densitrack_http_request_duration_seconds",
+            "HTTP request latency by route template",
+            ["route", "method"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
         )
         self.solve = Histogram(
-            "densitrack_solve_seconds", "Wall time of solves in worker processes, by kind and outcome",
-            ["kind", "outcome"], buckets=LATENCY_BUCKETS, registry=self.registry,
+            "densitrack_solve_seconds",
+            "Wall time of solves in worker processes, by kind and outcome",
+            ["kind", "outcome"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
         )
         self.jobs_finished = Counter(
-            "densitrack_jobs_finished", "Jobs finished, by kind and final state", ["kind", "state"],
+            "densitrack_jobs_finished",
+            "Jobs finished, by kind and final state",
+            ["kind", "state"],
             registry=self.registry,
         )
         self.job_seconds = Histogram(
-            "densitrack_job_run_seconds", "Running time of finished jobs, by kind", ["kind"],
-            buckets=LATENCY_BUCKETS + (300, 900, 3600), registry=self.registry,
+            "densitrack_job_run_seconds",
+            "Running time of finished jobs, by kind",
+            ["kind"],
+            buckets=(*LATENCY_BUCKETS, 300, 900, 3600),
+            registry=self.registry,
         )
-        depth = Gauge("densitrack_solver_queue_depth", "Solves waiting for a worker, by lane", ["lane"],
-                      registry=self.registry)
-        alive = Gauge("densitrack_solver_workers_alive", "Solver worker processes alive, by lane", ["lane"],
-                      registry=self.registry)
-        busy = Gauge("densitrack_solver_workers_busy", "Solver workers running a task, by lane", ["lane"],
-                     registry=self.registry)
-        restarts = Gauge("densitrack_solver_worker_restarts",
-                         "Solver workers replaced after dying on their own, since start, by lane", ["lane"],
-                         registry=self.registry)
+        depth = Gauge(
+            "densitrack_solver_queue_depth", "Solves waiting for a worker, by lane", ["lane"], registry=self.registry
+        )
+        alive = Gauge(
+            "densitrack_solver_workers_alive",
+            "Solver worker processes alive, by lane",
+            ["lane"],
+            registry=self.registry,
+        )
+        busy = Gauge(
+            "densitrack_solver_workers_busy", "Solver workers running a task, by lane", ["lane"], registry=self.registry
+        )
+        restarts = Gauge(
+            "densitrack_solver_worker_restarts",
+            "Solver workers replaced after dying on their own, since start, by lane",
+            ["lane"],
+            registry=self.registry,
+        )
         for lane in LANES:
             executor = lanes[lane]
             depth.labels(lane).set_function(lambda e=executor: e.queue_depth())

@@ -11,7 +11,7 @@ import json
 import logging
 import uuid
 from http import HTTPStatus
-from typing import Any, Optional, Union
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -29,7 +29,7 @@ log = logging.getLogger("densitrack")
 
 
 class ProblemItem(BaseModel):
-    loc: list[Union[str, int]] = Field(description="where in the request, as a path of keys and indices")
+    loc: list[str | int] = Field(description="where in the request, as a path of keys and indices")
     msg: str
 
 
@@ -40,8 +40,8 @@ class Problem(BaseModel):
     title: str
     status: int
     detail: str
-    errors: Optional[list[ProblemItem]] = None
-    id: Optional[str] = Field(None, description="incident id of an unexpected error, also in the log")
+    errors: list[ProblemItem] | None = None
+    id: str | None = Field(None, description="incident id of an unexpected error, also in the log")
 
     model_config = {
         "json_schema_extra": {
@@ -90,9 +90,7 @@ def problem_response(
 
 def problem_bytes(status: int, detail: str, type_: str) -> bytes:
     """A problem body for code below FastAPI (the ASGI middleware)."""
-    return json.dumps(
-        {"type": type_, "title": HTTPStatus(status).phrase, "status": status, "detail": detail}
-    ).encode()
+    return json.dumps({"type": type_, "title": HTTPStatus(status).phrase, "status": status, "detail": detail}).encode()
 
 
 def _invalid(items: list[dict[str, Any]]) -> JSONResponse:
@@ -129,8 +127,10 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ServiceUnavailable)
     async def _unavailable(request: Request, exc: ServiceUnavailable):
         return problem_response(
-            503, str(exc), type_="urn:densitrack:problem:unavailable",
-            headers={"Retry-After": str(getattr(exc, "retry_after", 1))}
+            503,
+            str(exc),
+            type_="urn:densitrack:problem:unavailable",
+            headers={"Retry-After": str(getattr(exc, "retry_after", 1))},
         )
 
     @app.exception_handler(StarletteHTTPException)
@@ -147,7 +147,10 @@ def install(app: FastAPI) -> None:
         incident = uuid.uuid4().hex
         log.error(
             "unexpected error %s on %s %s: %s%s",
-            incident, request.method, request.url.path, exc,
+            incident,
+            request.method,
+            request.url.path,
+            exc,
             f"\nin the worker:\n{exc.remote_traceback}" if hasattr(exc, "remote_traceback") else "",
             exc_info=exc,
         )

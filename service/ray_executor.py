@@ -19,7 +19,8 @@ import itertools
 import logging
 import os
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from .workers import BLAS_ENV, QueueFull, RemoteError, WorkerLost, _is_expected
 
@@ -39,7 +40,7 @@ def _run_task(fn, args, key, board):
     started = time.time()
     try:
         return "ok", run_checked(fn, args), os.getpid(), started, time.time()
-    except Exception as exc:  # noqa: BLE001 - carried back to the service
+    except Exception as exc:
         return "error", (exc, traceback.format_exc()), os.getpid(), started, time.time()
     finally:
         worker._sink = None
@@ -59,8 +60,9 @@ class _Board:
 
 
 class RayExecutor:
-    def __init__(self, address: str | None, task_cpus: float, local_cpus: int, *, blas_threads: int = 1,
-                 max_pending: int = 0) -> None:
+    def __init__(
+        self, address: str | None, task_cpus: float, local_cpus: int, *, blas_threads: int = 1, max_pending: int = 0
+    ) -> None:
         self.address, self.task_cpus, self.local_cpus = address, task_cpus, local_cpus
         self.blas_threads, self.max_pending = blas_threads, max_pending
         self.workers = local_cpus
@@ -83,8 +85,13 @@ class RayExecutor:
         import ray
 
         env = {name: str(self.blas_threads) for name in BLAS_ENV}
-        kwargs = dict(runtime_env={"env_vars": env}, log_to_driver=False, include_dashboard=False,
-                      ignore_reinit_error=True, configure_logging=False)
+        kwargs = {
+            "runtime_env": {"env_vars": env},
+            "log_to_driver": False,
+            "include_dashboard": False,
+            "ignore_reinit_error": True,
+            "configure_logging": False,
+        }
         if self.address:
             ray.init(address=self.address, **kwargs)
         else:
@@ -140,7 +147,7 @@ class RayExecutor:
                 continue
             try:
                 reports = await self._board.take.remote(watched)
-            except Exception:  # noqa: BLE001 - progress is best effort
+            except Exception:
                 log.exception("could not read progress from Ray")
                 continue
             for key, data in reports.items():
@@ -154,12 +161,21 @@ class RayExecutor:
         estimated work in flight over the slots."""
         return sum(self._costs.values()) / max(self.workers, 1)
 
-    async def run(self, fn: Callable[..., Any], *args: Any, on_progress=None, on_start=None, bounded=True,
-                  label: Any = None, cost: float = 0.0) -> Any:
+    async def run(
+        self,
+        fn: Callable[..., Any],
+        *args: Any,
+        on_progress=None,
+        on_start=None,
+        bounded=True,
+        label: Any = None,
+        cost: float = 0.0,
+    ) -> Any:
         await self.start()
         if bounded and self.max_pending and self.queue_depth() >= self.max_pending:
-            raise QueueFull(f"{self.queue_depth()} solves are waiting for a Ray task slot (limit "
-                            f"{self.max_pending}); retry later")
+            raise QueueFull(
+                f"{self.queue_depth()} solves are waiting for a Ray task slot (limit {self.max_pending}); retry later"
+            )
         key = str(next(self._keys))
         ref = self._remote.remote(fn, args, key, self._board if on_progress is not None else None)
         self._inflight[key] = on_progress

@@ -9,8 +9,10 @@ limits), so the loop stays free whatever arrives. A body that does not validate 
 
 from __future__ import annotations
 
+import functools
+import operator
 from contextlib import contextmanager
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
@@ -24,8 +26,10 @@ def _job_model(kind: str, model: type[BaseModel]) -> type[BaseModel]:
         __doc__=f"A `{kind}` job: `request` is the body of its endpoint.",
         kind=(Literal[kind], ...),
         request=(model, ...),
-        time_limit=(Optional[Annotated[float, Field(gt=0, allow_inf_nan=False)]],
-                    Field(None, description="wall-time limit of the run, seconds (at most the server's job_time_limit)")),
+        time_limit=(
+            Annotated[float, Field(gt=0, allow_inf_nan=False)] | None,
+            Field(None, description="wall-time limit of the run, seconds (at most the server's job_time_limit)"),
+        ),
     )
 
 
@@ -38,7 +42,8 @@ def job_submission(requests: dict[str, type[BaseModel]]) -> Any:
     key = tuple(requests.items())
     if key not in _SUBMISSIONS:
         models = tuple(_job_model(kind, model) for kind, model in requests.items())
-        _SUBMISSIONS[key] = Annotated[Union[models], Field(discriminator="kind")] if len(models) > 1 else models[0]
+        union = functools.reduce(operator.or_, models)  # Union[...] of a tuple built at run time
+        _SUBMISSIONS[key] = Annotated[union, Field(discriminator="kind")] if len(models) > 1 else models[0]
     return _SUBMISSIONS[key]
 
 
@@ -110,11 +115,9 @@ def request_errors(model: Any, raw: bytes, errors: list[dict[str, Any]]) -> list
             if isinstance(value, dict) and value.get("kind") == p and _tags(node, value):
                 node = _member(node, value)  # the tag pydantic puts before a discriminated union member's fields
                 continue
-            if isinstance(value, dict) and p in value:
-                parent = (node, value)
-                loc.append(p)
-                node, value = _child(node, value, p), value[p]
-            elif isinstance(value, list) and isinstance(p, int) and 0 <= p < len(value):
+            if (isinstance(value, dict) and p in value) or (
+                isinstance(value, list) and isinstance(p, int) and 0 <= p < len(value)
+            ):
                 parent = (node, value)
                 loc.append(p)
                 node, value = _child(node, value, p), value[p]
@@ -131,13 +134,17 @@ def request_errors(model: Any, raw: bytes, errors: list[dict[str, Any]]) -> list
 
             allowed = sorted(_properties(*parent))
             close = difflib.get_close_matches(loc[-1], allowed, n=1, cutoff=0.6)
-            msg = f"unknown field {loc[-1]!r}" + (f"; did you mean {close[0]!r}?" if close else "") + (
-                f" (allowed here: {', '.join(allowed)})" if allowed else "")
+            msg = (
+                f"unknown field {loc[-1]!r}"
+                + (f"; did you mean {close[0]!r}?" if close else "")
+                + (f" (allowed here: {', '.join(allowed)})" if allowed else "")
+            )
         elif kind in ("union_tag_not_found", "union_tag_invalid"):
             tags = _tags(node, value)
             found = value.get("kind") if isinstance(value, dict) else None
             msg = (f"unknown kind {found!r}" if kind == "union_tag_invalid" else "kind is required") + (
-                f": one of {', '.join(repr(t) for t in tags)}" if tags else "")
+                f": one of {', '.join(repr(t) for t in tags)}" if tags else ""
+            )
         items.append({"loc": ["body", *loc], "msg": msg})
     return items
 

@@ -8,15 +8,16 @@ from __future__ import annotations
 import base64
 from contextlib import contextmanager
 from contextvars import ContextVar
-from enum import Enum
-from typing import Annotated, Any, Literal, Optional, Union
+from enum import StrEnum
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, Field, PlainSerializer, WithJsonSchema
 
 from models.arrays import ENCODED_ARRAY_SCHEMA
 from models.densities import Grid
-from ocp.distances import BrenierResult, DiscreteMap as OcpDiscreteMap, DistanceResult
+from ocp.distances import BrenierResult, DistanceResult
+from ocp.distances import DiscreteMap as OcpDiscreteMap
 from ocp.feedback import FeedbackHorizon
 from ocp.gaussian import GaussianMap, PathPoint
 from ocp.refinement import Refinement
@@ -29,7 +30,7 @@ def _l(a: np.ndarray) -> list:
     return np.asarray(a, dtype=float).tolist()
 
 
-class ArrayEncoding(str, Enum):
+class ArrayEncoding(StrEnum):
     """How grid arrays are written: nested JSON lists, or base64 of their float64 bytes (exact), or
     of their float32 bytes (``base64_float32``: 7 significant digits, half the size)."""
 
@@ -74,7 +75,7 @@ def _grid_array(description: str) -> Any:
     ]
 
 
-class WassersteinMethod(str, Enum):
+class WassersteinMethod(StrEnum):
     """How the distance was computed."""
 
     gaussian_closed_form = "gaussian_closed_form"
@@ -90,7 +91,7 @@ class WassersteinResponse(BaseModel):
     method: WassersteinMethod
 
     @classmethod
-    def of(cls, r: DistanceResult) -> "WassersteinResponse":
+    def of(cls, r: DistanceResult) -> WassersteinResponse:
         return cls(distance=r.distance, squared_distance=r.squared_distance, method=r.method)
 
 
@@ -102,7 +103,7 @@ class AffineMap(BaseModel):
     offset: Vector
 
     @classmethod
-    def of(cls, matrix: np.ndarray, offset: np.ndarray) -> "AffineMap":
+    def of(cls, matrix: np.ndarray, offset: np.ndarray) -> AffineMap:
         return cls(matrix=_l(matrix), offset=_l(offset))
 
 
@@ -116,7 +117,7 @@ class DiscreteMap(BaseModel):
     weights: Vector
 
     @classmethod
-    def of(cls, m: OcpDiscreteMap) -> "DiscreteMap":
+    def of(cls, m: OcpDiscreteMap) -> DiscreteMap:
         return cls(points=_l(m.points), images=_l(m.images), weights=_l(m.weights))
 
 
@@ -129,10 +130,10 @@ class GridMap(BaseModel):
     kind: Literal["grid"] = "grid"
     grid: Grid
     images: _grid_array("d arrays nested following grid.shape")
-    potential: Optional[_grid_array("the convex Brenier potential u at the cell centres")] = None
+    potential: _grid_array("the convex Brenier potential u at the cell centres") | None = None
 
 
-Map = Annotated[Union[AffineMap, DiscreteMap, GridMap], Field(discriminator="kind")]
+Map = Annotated[AffineMap | DiscreteMap | GridMap, Field(discriminator="kind")]
 
 
 class PathEntry(BaseModel):
@@ -141,11 +142,11 @@ class PathEntry(BaseModel):
     s: float
     distance_from_source: float
     distance_to_target: float
-    mean: Optional[Vector] = None
-    cov: Optional[Matrix] = None
+    mean: Vector | None = None
+    cov: Matrix | None = None
 
     @classmethod
-    def of(cls, p) -> "PathEntry":
+    def of(cls, p) -> PathEntry:
         if isinstance(p, PathPoint):
             return cls(
                 s=p.s,
@@ -157,7 +158,7 @@ class PathEntry(BaseModel):
         return cls(s=p.s, distance_from_source=p.distance_from_source, distance_to_target=p.distance_to_target)
 
 
-def _map_of(m) -> Union[AffineMap, DiscreteMap]:
+def _map_of(m) -> AffineMap | DiscreteMap:
     return AffineMap.of(m.matrix, m.offset) if isinstance(m, GaussianMap) else DiscreteMap.of(m)
 
 
@@ -167,11 +168,11 @@ class BrenierMapResponse(BaseModel):
     squared_distance: float
     method: WassersteinMethod
     path: list[PathEntry]
-    evaluated: Optional[Matrix] = Field(None, description="the map at the request's `evaluate` points, n × d")
-    convergence: Optional["GeodesicConvergence"] = Field(None, description="static: the solver's convergence")
+    evaluated: Matrix | None = Field(None, description="the map at the request's `evaluate` points, n × d")
+    convergence: GeodesicConvergence | None = Field(None, description="static: the solver's convergence")
 
     @classmethod
-    def of(cls, r: BrenierResult, evaluate=None) -> "BrenierMapResponse":
+    def of(cls, r: BrenierResult, evaluate=None) -> BrenierMapResponse:
         evaluated = None
         if evaluate is not None:  # the request allows it for the affine map only
             x = np.asarray(evaluate, float)
@@ -186,7 +187,7 @@ class BrenierMapResponse(BaseModel):
         )
 
     @classmethod
-    def of_grid(cls, r, grid: Grid, steps: list[float], evaluate=None) -> "BrenierMapResponse":
+    def of_grid(cls, r, grid: Grid, steps: list[float], evaluate=None) -> BrenierMapResponse:
         """From an :class:`ocp.static.StaticTransportResult`; the path gives W₂(ρ₀, ρ(s)) = s W₂."""
         w = float(np.sqrt(max(r.squared_distance, 0.0)))
         return cls(
@@ -207,7 +208,9 @@ class FeedbackHorizonResult(BaseModel):
     gain: Matrix = Field(description="K_j, m×d: u_j = gain @ x_j + feedforward")
     feedforward: Vector = Field(description="κ_j, length m")
     transport_map: AffineMap = Field(description="the closed loop x_{j+1} = (A + BK) x_j + Bκ")
-    residual: float = Field(description="W₂ between the closed loop's push-forward of η_j and η_{j+1}; 0 up to rounding when exists")
+    residual: float = Field(
+        description="W₂ between the closed loop's push-forward of η_j and η_{j+1}; 0 up to rounding when exists"
+    )
     gain_residual: float = Field(description="‖(I − BB⁺)(G − A)‖_F, the part of the map B cannot reach")
     feedforward_residual: float = Field(description="‖(I − BB⁺) g‖")
     cost: float = Field(description="the objective's value under the returned feedback")
@@ -215,7 +218,7 @@ class FeedbackHorizonResult(BaseModel):
     control_energy: float = Field(description="E‖u_j‖²")
 
     @classmethod
-    def of(cls, h: FeedbackHorizon) -> "FeedbackHorizonResult":
+    def of(cls, h: FeedbackHorizon) -> FeedbackHorizonResult:
         return cls(
             index=h.index,
             exists=h.exists,
@@ -245,13 +248,13 @@ class RefineResponse(BaseModel):
     map: Map
     distance_before: float = Field(description="W₂(prediction, measurement)")
     distance_after: float = Field(description="W₂(β♯prediction, measurement): 0 up to rounding for Gaussians")
-    refined_output_map: Optional[OutputMapResult] = Field(
+    refined_output_map: OutputMapResult | None = Field(
         None, description="β∘h: y = (Γ C) x + offset, when an output map was given"
     )
     path: list[PathEntry]
 
     @classmethod
-    def of(cls, r: Refinement) -> "RefineResponse":
+    def of(cls, r: Refinement) -> RefineResponse:
         return cls(
             map=_map_of(r.brenier.map),
             distance_before=r.distance_before,
@@ -281,14 +284,14 @@ class SolverReport(BaseModel):
     status: str
     iterations: int
     seconds: float = Field(description="solve time, after any build")
-    build_seconds: Optional[float] = Field(None, description="time to build the symbolic problem (0 when cached)")
-    cached: Optional[bool] = Field(None, description="the built problem came from this worker's cache")
-    passes: Optional[int] = Field(None, description="NLP solves (a bounded terminal may first try exact)")
-    duality_gap: Optional[float] = Field(
+    build_seconds: float | None = Field(None, description="time to build the symbolic problem (0 when cached)")
+    cached: bool | None = Field(None, description="the built problem came from this worker's cache")
+    passes: int | None = Field(None, description="NLP solves (a bounded terminal may first try exact)")
+    duality_gap: float | None = Field(
         None, description="(cost − dual bound)/cost of the covariance part; ≈ 0 certifies a global optimum"
     )
-    certified: Optional[bool] = None
-    mean: Optional["SolverReport"] = Field(None, description="the mean part's QP solver")
+    certified: bool | None = None
+    mean: SolverReport | None = Field(None, description="the mean part's QP solver")
 
 
 class CovarianceSteeringResponse(BaseModel):
@@ -304,16 +307,28 @@ class CovarianceSteeringResponse(BaseModel):
     solver: SolverReport
 
     @classmethod
-    def of(cls, r) -> "CovarianceSteeringResponse":
+    def of(cls, r) -> CovarianceSteeringResponse:
         c, m = r.covariance, r.mean
         return cls(
-            gains=_l(r.gains), feedforward=_l(r.feedforward), means=_l(r.means), covariances=_l(r.covariances),
-            cost=r.cost, mean_cost=r.mean_cost, covariance_cost=r.covariance_cost, status=r.status,
+            gains=_l(r.gains),
+            feedforward=_l(r.feedforward),
+            means=_l(r.means),
+            covariances=_l(r.covariances),
+            cost=r.cost,
+            mean_cost=r.mean_cost,
+            covariance_cost=r.covariance_cost,
+            status=r.status,
             converged=r.converged,
             solver=SolverReport(
-                name=c.solver, status=c.status, iterations=c.iterations, seconds=c.seconds,
-                build_seconds=c.build_seconds, cached=c.cached, passes=c.passes,
-                duality_gap=c.duality_gap, certified=c.certified,
+                name=c.solver,
+                status=c.status,
+                iterations=c.iterations,
+                seconds=c.seconds,
+                build_seconds=c.build_seconds,
+                cached=c.cached,
+                passes=c.passes,
+                duality_gap=c.duality_gap,
+                certified=c.certified,
                 mean=SolverReport(name="osqp", status=m.status, iterations=m.iterations, seconds=m.seconds),
             ),
         )
@@ -328,11 +343,16 @@ class GeodesicConvergence(BaseModel):
         "consistent with the centred variables; ipopt: relative continuity residual; static: the push-forward's "
         "mismatch ½∫|T#ρ₀ − ρ₁| (mass units)"
     )
-    energy_change: Optional[float] = Field(None, description="relative change of W₂² over the solver's last check "
-                                           "(static: relative gap between the map's cost and the dual W₂²)")
+    energy_change: float | None = Field(
+        None,
+        description="relative change of W₂² over the solver's last check "
+        "(static: relative gap between the map's cost and the dual W₂²)",
+    )
     negative_mass: float = Field(description="largest mass below 0 in any time face before the frames were clipped")
     seconds: float = Field(description="solve time, including any build")
-    build_seconds: float = Field(0.0, description="ipopt: time to build the symbolic problem (0 when cached in the worker)")
+    build_seconds: float = Field(
+        0.0, description="ipopt: time to build the symbolic problem (0 when cached in the worker)"
+    )
 
 
 BrenierMapResponse.model_rebuild()  # its convergence field refers to GeodesicConvergence
@@ -349,20 +369,24 @@ class GeodesicResponse(BaseModel):
     distance: float = Field(description="W₂")
     method: str
     grid: Grid = Field(description="the grid of the frames")
-    time_steps: Optional[int] = Field(description="the synthetic time steps of a dynamic method (null for static)")
-    density_floor: float = Field(description="velocity is 0 where ρ < density_floor · max ρ(·, s) (static: 0, "
-                                 "the velocity is the mean displacement of whatever mass reaches a cell)")
+    time_steps: int | None = Field(description="the synthetic time steps of a dynamic method (null for static)")
+    density_floor: float = Field(
+        description="velocity is 0 where ρ < density_floor · max ρ(·, s) (static: 0, "
+        "the velocity is the mean displacement of whatever mass reaches a cell)"
+    )
     frames: list[GeodesicFrame]
     convergence: GeodesicConvergence
 
     @classmethod
-    def of(cls, r, grid, frames: list[float]) -> "GeodesicResponse":
+    def of(cls, r, grid, frames: list[float]) -> GeodesicResponse:
         from ocp.geodesic import DENSITY_FLOOR
 
         out = []
         for s in frames:
             f = r.frame(s)
-            out.append(GeodesicFrame(s=f.s, density=np.asarray(f.density, float), velocity=np.asarray(f.velocity, float)))
+            out.append(
+                GeodesicFrame(s=f.s, density=np.asarray(f.density, float), velocity=np.asarray(f.velocity, float))
+            )
         return cls(
             squared_distance=r.squared_distance,
             distance=float(np.sqrt(max(r.squared_distance, 0.0))),
@@ -378,8 +402,14 @@ class GeodesicResponse(BaseModel):
     def convergence_of(r) -> GeodesicConvergence:
         change = r.energy_change if np.isfinite(r.energy_change) else None
         return GeodesicConvergence(
-            converged=r.converged, status=r.status, iterations=r.iterations, residual=r.residual,
-            energy_change=change, negative_mass=r.negative_mass, seconds=r.seconds, build_seconds=r.build_seconds,
+            converged=r.converged,
+            status=r.status,
+            iterations=r.iterations,
+            residual=r.residual,
+            energy_change=change,
+            negative_mass=r.negative_mass,
+            seconds=r.seconds,
+            build_seconds=r.build_seconds,
         )
 
 
@@ -394,11 +424,15 @@ class PropagateResponse(BaseModel):
     times: list[PropagatedSamples]
 
     @classmethod
-    def of(cls, snapshots) -> "PropagateResponse":
-        return cls(times=[
-            PropagatedSamples(time=s.time, points=_l(s.points), density=_l(np.exp(s.log_density)), outputs=_l(s.outputs))
-            for s in snapshots
-        ])
+    def of(cls, snapshots) -> PropagateResponse:
+        return cls(
+            times=[
+                PropagatedSamples(
+                    time=s.time, points=_l(s.points), density=_l(np.exp(s.log_density)), outputs=_l(s.outputs)
+                )
+                for s in snapshots
+            ]
+        )
 
 
 class IdentifyFrame(BaseModel):
@@ -415,13 +449,18 @@ class IdentifyHorizon(BaseModel):
     convergence: GeodesicConvergence
 
     @classmethod
-    def of(cls, r, start: float, end: float, frames: int) -> "IdentifyHorizon":
+    def of(cls, r, start: float, end: float, frames: int) -> IdentifyHorizon:
         dt = end - start
         out = []
         for s in np.linspace(0.0, 1.0, frames):
             f = r.frame(float(s))
-            out.append(IdentifyFrame(time=start + float(s) * dt, density=np.asarray(f.density, float),
-                                     velocity=np.asarray(f.velocity, float) / dt))
+            out.append(
+                IdentifyFrame(
+                    time=start + float(s) * dt,
+                    density=np.asarray(f.density, float),
+                    velocity=np.asarray(f.velocity, float) / dt,
+                )
+            )
         geo = GeodesicResponse.convergence_of(r)
         return cls(start=start, end=end, squared_distance=r.squared_distance, frames=out, convergence=geo)
 
@@ -441,7 +480,7 @@ class SimulateResponse(BaseModel):
     velocities: list[Vector] = Field(description="v at each query (time, point), in its order")
 
 
-class JobState(str, Enum):
+class JobState(StrEnum):
     queued = "queued"
     running = "running"
     succeeded = "succeeded"
@@ -456,10 +495,10 @@ class JobProgress(BaseModel):
     horizon) sent it. ``elapsed`` counts from the start of the run."""
 
     elapsed: float = Field(description="seconds since the job started running")
-    iteration: Optional[int] = None
-    residual: Optional[float] = Field(None, description="the solver's convergence residual")
-    objective: Optional[float] = Field(None, description="the solver's objective (geodesics: W₂²)")
-    part: Optional[int] = None
+    iteration: int | None = None
+    residual: float | None = Field(None, description="the solver's convergence residual")
+    objective: float | None = Field(None, description="the solver's objective (geodesics: W₂²)")
+    part: int | None = None
 
 
 class JobError(BaseModel):
@@ -469,7 +508,7 @@ class JobError(BaseModel):
     title: str
     status: int
     detail: str
-    id: Optional[str] = Field(None, description="incident id of an unexpected error, also in the log")
+    id: str | None = Field(None, description="incident id of an unexpected error, also in the log")
 
 
 class JobStatus(BaseModel):
@@ -477,16 +516,16 @@ class JobStatus(BaseModel):
     kind: str
     state: JobState
     created: float = Field(description="Unix time the job was accepted")
-    started: Optional[float] = None
-    finished: Optional[float] = None
+    started: float | None = None
+    finished: float | None = None
     time_limit: float = Field(description="wall-time limit of the run, seconds")
-    progress: Optional[JobProgress] = None
-    error: Optional[JobError] = None
-    result: Optional[dict] = Field(
+    progress: JobProgress | None = None
+    error: JobError | None = None
+    result: dict | None = Field(
         None, description="the result, inline, only in the answer to a POST with `wait` that saw the job succeed"
     )
 
 
 class JobList(BaseModel):
     items: list[JobStatus]
-    next: Optional[str] = Field(None, description="cursor of the next page (`before=`), absent on the last page")
+    next: str | None = Field(None, description="cursor of the next page (`before=`), absent on the last page")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -41,68 +41,98 @@ class Settings(BaseSettings):
         description="Batch-lane worker processes, for solves that may take long (default: the CPUs this process may use, cgroup quota included).",
     )
     interactive_workers: int = Field(
-        2, ge=1, description="Interactive-lane worker processes: closed forms, and the validation of every request (they never wait behind a batch solve)."
+        2,
+        ge=1,
+        description="Interactive-lane worker processes: closed forms, and the validation of every request (they never wait behind a batch solve).",
     )
     quick_workers: int = Field(
-        1, ge=1, description="Quick-lane worker processes: solves estimated to take at most `quick_cost` seconds, which never wait behind a long one."
+        1,
+        ge=1,
+        description="Quick-lane worker processes: solves estimated to take at most `quick_cost` seconds, which never wait behind a long one.",
     )
     quick_nice: int = Field(
-        5, ge=0, le=19, description="CPU niceness of quick workers (between the interactive lane's 0 and the batch lane's)."
+        5,
+        ge=0,
+        le=19,
+        description="CPU niceness of quick workers (between the interactive lane's 0 and the batch lane's).",
     )
     inline_cost: float = Field(
-        0.02, ge=0, description="Requests estimated to cost at most this many seconds are solved in the interactive worker that validates them."
+        0.02,
+        ge=0,
+        description="Requests estimated to cost at most this many seconds are solved in the interactive worker that validates them.",
     )
     quick_cost: float = Field(
-        3.0, ge=0, description="Requests estimated to cost at most this many seconds (all parts together) go to the quick lane; longer ones to the batch lane, whose workers run a split request's parts in parallel."
+        3.0,
+        ge=0,
+        description="Requests estimated to cost at most this many seconds (all parts together) go to the quick lane; longer ones to the batch lane, whose workers run a split request's parts in parallel.",
     )
     max_sync_wait: float = Field(
-        60.0, gt=0, description="A synchronous request whose lane has more estimated work queued than this many seconds is refused (503 with Retry-After; submit it as a job instead)."
+        60.0,
+        gt=0,
+        description="A synchronous request whose lane has more estimated work queued than this many seconds is refused (503 with Retry-After; submit it as a job instead).",
     )
     batch_nice: int = Field(
-        19, ge=0, le=19, description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane (they run at full speed when the CPU is otherwise idle)."
+        19,
+        ge=0,
+        le=19,
+        description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane (they run at full speed when the CPU is otherwise idle).",
     )
     blas_threads: int = Field(
         1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
     )
     worker_max_tasks: int = Field(
-        1000, ge=0, description="A batch worker is replaced after this many tasks (0: never); its successor starts while it serves on. Interactive workers (closed forms) are not recycled."
+        1000,
+        ge=0,
+        description="A batch worker is replaced after this many tasks (0: never); its successor starts while it serves on. Interactive workers (closed forms) are not recycled.",
     )
     max_pending_solves: int = Field(
         256, ge=1, description="Most solves waiting for a worker, per lane; beyond it 503 with Retry-After."
     )
     cancel_grace: float = Field(
-        0.5, gt=0, description="Seconds a cancelled solve has to stop at its next progress report before its worker is killed."
+        0.5,
+        gt=0,
+        description="Seconds a cancelled solve has to stop at its next progress report before its worker is killed.",
     )
     executor: Literal["local", "ray"] = Field(
-        "local", description="Where batch solves and jobs run: `local` worker processes, or `ray` tasks (extra densitrack[ray])."
+        "local",
+        description="Where batch solves and jobs run: `local` worker processes, or `ray` tasks (extra densitrack[ray]).",
     )
-    ray_address: Optional[str] = Field(
-        None, description="Ray cluster to join with executor=ray (e.g. `ray://head:10001` or `auto`); unset: a local Ray instance."
+    ray_address: str | None = Field(
+        None,
+        description="Ray cluster to join with executor=ray (e.g. `ray://head:10001` or `auto`); unset: a local Ray instance.",
     )
     ray_task_cpus: float = Field(1.0, gt=0, description="num_cpus Ray reserves for each solve task.")
     jobs_db: Path = Field(
-        default_factory=lambda: Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "densitrack" / "jobs.sqlite3",
+        default_factory=lambda: (
+            Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "densitrack" / "jobs.sqlite3"
+        ),
         description="SQLite file of the job store (requests, states, results); created if missing.",
     )
-    max_queued_jobs: int = Field(100, ge=1, description="Most jobs queued or running; beyond it POST /v1/jobs gets 503 with Retry-After.")
+    max_queued_jobs: int = Field(
+        100, ge=1, description="Most jobs queued or running; beyond it POST /v1/jobs gets 503 with Retry-After."
+    )
     job_time_limit: float = Field(
-        3600.0, gt=0, description="Wall-time limit of a running job, seconds (a job may ask for less); then `timed_out`."
+        3600.0,
+        gt=0,
+        description="Wall-time limit of a running job, seconds (a job may ask for less); then `timed_out`.",
     )
-    job_retention: float = Field(
-        7 * 24 * 3600.0, gt=0, description="Seconds a finished job and its result are kept."
-    )
+    job_retention: float = Field(7 * 24 * 3600.0, gt=0, description="Seconds a finished job and its result are kept.")
     requeue_interrupted: bool = Field(
-        False, description="On restart, run again the jobs that were running when the service stopped (default: mark them failed)."
+        False,
+        description="On restart, run again the jobs that were running when the service stopped (default: mark them failed).",
     )
     max_wait: float = Field(60.0, ge=0, description="Longest `wait` a job request may ask for, seconds.")
     cors_origins: list[str] = Field(
-        default_factory=list, description="Origins allowed to call the API from a browser (CORS), as a JSON list, e.g. `[\"https://app.example.org\"]`; `[\"*\"]` for any. Empty: no CORS headers (browsers refuse cross-origin calls)."
+        default_factory=list,
+        description='Origins allowed to call the API from a browser (CORS), as a JSON list, e.g. `["https://app.example.org"]`; `["*"]` for any. Empty: no CORS headers (browsers refuse cross-origin calls).',
     )
-    api_keys_file: Optional[Path] = Field(
+    api_keys_file: Path | None = Field(
         None, description="File of bearer API keys, one per line (# comments); when set every /v1 route requires one."
     )
     max_body_bytes: int = Field(
-        32 * 1024 * 1024, ge=1024, description="Largest request body accepted; larger ones get 413 (32 MiB: an identified model sent back to /v1/models/simulate is ~10 MB at 64², 9 horizons)."
+        32 * 1024 * 1024,
+        ge=1024,
+        description="Largest request body accepted; larger ones get 413 (32 MiB: an identified model sent back to /v1/models/simulate is ~10 MB at 64², 9 horizons).",
     )
     max_dimension: int = Field(64, ge=1, description="Largest dimension d of a state, output or point.")
     max_samples: int = Field(5000, ge=1, description="Most sample points in one density.")
@@ -117,20 +147,28 @@ class Settings(BaseSettings):
         16_384, ge=1, description="Most grid cells × time steps of one geodesic solved by IPOPT."
     )
     max_response_values: int = Field(
-        4_194_304, ge=1, description="Most numbers in the arrays of one response (geodesic frames × cells × (1 + d); propagated samples × times × (2n + p), and the like)."
+        4_194_304,
+        ge=1,
+        description="Most numbers in the arrays of one response (geodesic frames × cells × (1 + d); propagated samples × times × (2n + p), and the like).",
     )
     max_simulation_steps: int = Field(
-        1_000_000, ge=1, description="Most points × integration intervals (frame and output times) of one simulate request."
+        1_000_000,
+        ge=1,
+        description="Most points × integration intervals (frame and output times) of one simulate request.",
     )
     solver_time_limit: float = Field(
-        60.0, gt=0, description="Wall-time limit of one solve (IPOPT, or one geodesic / identify horizon), seconds; then the best iterate, with its status."
+        60.0,
+        gt=0,
+        description="Wall-time limit of one solve (IPOPT, or one geodesic / identify horizon), seconds; then the best iterate, with its status.",
     )
     log_level: str = Field("info", description="Log level of the service (debug, info, warning, error).")
     opentelemetry: bool = Field(
-        False, description="FastAPI's native OpenTelemetry spans, metrics and logs (global OTel providers); off: the service's metrics are Prometheus (/metrics), and the check costs every request."
+        False,
+        description="FastAPI's native OpenTelemetry spans, metrics and logs (global OTel providers); off: the service's metrics are Prometheus (/metrics), and the check costs every request.",
     )
     log_format: Literal["json", "text"] = Field(
-        "json", description="`json`: one JSON object per line with request and job ids; `text`: for reading in a terminal."
+        "json",
+        description="`json`: one JSON object per line with request and job ids; `text`: for reading in a terminal.",
     )
 
     @property
@@ -154,7 +192,11 @@ def markdown_table() -> str:
     rows = ["| variable | default | meaning |", "|---|---|---|"]
     for name, field in Settings.model_fields.items():
         if field.default_factory is not None:
-            default = {"workers": "CPUs available", "cors_origins": "`[]`", "jobs_db": "`$XDG_STATE_HOME/densitrack/jobs.sqlite3` (`~/.local/state/…` if unset)"}[name]
+            default = {
+                "workers": "CPUs available",
+                "cors_origins": "`[]`",
+                "jobs_db": "`$XDG_STATE_HOME/densitrack/jobs.sqlite3` (`~/.local/state/…` if unset)",
+            }[name]
         else:
             default = "unset" if field.default is None else str(field.default)
         rows.append(f"| `DENSITRACK_{name.upper()}` | {default} | {field.description} |")

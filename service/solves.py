@@ -44,25 +44,31 @@ def wasserstein_json(body: problems.WassersteinRequest, time_limit: float) -> by
 def brenier_map_json(body: problems.BrenierMapRequest, time_limit: float) -> bytes:
     if body.method is problems.BrenierMethod.static:
         result = _solve_geodesic(StaticTransportProblem(*body.grid_values()), body, time_limit, "static")
-        return BrenierMapResponse.of_grid(result, body.resolved_grid(), body.steps, body.evaluate).model_dump_json().encode()
+        return (
+            BrenierMapResponse.of_grid(result, body.resolved_grid(), body.steps, body.evaluate)
+            .model_dump_json()
+            .encode()
+        )
     result = finite(distances.brenier(body.source.to_ocp(), body.target.to_ocp(), body.steps))
     return BrenierMapResponse.of(result, body.evaluate).model_dump_json().encode()
 
 
 def density_feedback_json(body: problems.DensityFeedbackRequest, time_limit: float) -> bytes:
-    horizons = finite(density_feedback(
-        [s.to_ocp() for s in body.systems], [t.to_ocp() for t in body.targets], body.objective.value
-    ))
+    horizons = finite(
+        density_feedback([s.to_ocp() for s in body.systems], [t.to_ocp() for t in body.targets], body.objective.value)
+    )
     return DensityFeedbackResponse(horizons=[FeedbackHorizonResult.of(h) for h in horizons]).model_dump_json().encode()
 
 
 def refine_json(body: problems.RefineRequest, time_limit: float) -> bytes:
-    result = finite(refine(
-        body.prediction.to_ocp(),
-        body.measurement.to_ocp(),
-        None if body.output_map is None else body.output_map.to_ocp(),
-        body.steps,
-    ))
+    result = finite(
+        refine(
+            body.prediction.to_ocp(),
+            body.measurement.to_ocp(),
+            None if body.output_map is None else body.output_map.to_ocp(),
+            body.steps,
+        )
+    )
     return RefineResponse.of(result).model_dump_json().encode()
 
 
@@ -118,12 +124,19 @@ def simulate_json(body: problems.SimulateRequest, model_json: bytes | None, time
     t0 = field.span[0] if body.t0 is None else body.t0
     paths = finite(field.integrate(body.start_points(), t0, body.times, time_limit=time_limit))
     velocities = [finite(field.velocity(np.asarray([q.point], float), q.time)[0]).tolist() for q in body.queries]
-    return SimulateResponse(
-        times=[SimulatedPoints(time=t, points=p.tolist()) for t, p in zip(body.times, paths)], velocities=velocities
-    ).model_dump_json().encode()
+    return (
+        SimulateResponse(
+            times=[SimulatedPoints(time=t, points=p.tolist()) for t, p in zip(body.times, paths, strict=True)],
+            velocities=velocities,
+        )
+        .model_dump_json()
+        .encode()
+    )
 
 
 def propagate_json(body: problems.PropagateRequest, time_limit: float) -> bytes:
     points, log_pdf = body.initial_samples()
-    snapshots = finite(liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit))
+    snapshots = finite(
+        liouville.propagate(body.system.to_ocp(), points, log_pdf, body.t0, body.times, time_limit=time_limit)
+    )
     return PropagateResponse.of(snapshots).model_dump_json().encode()

@@ -19,10 +19,15 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED, TIMED_OUT = (
-    "queued", "running", "succeeded", "failed", "cancelled", "timed_out")
+    "queued",
+    "running",
+    "succeeded",
+    "failed",
+    "cancelled",
+    "timed_out",
+)
 FINAL = frozenset({SUCCEEDED, FAILED, CANCELLED, TIMED_OUT})
 
 _SCHEMA = """
@@ -50,7 +55,9 @@ CREATE TABLE IF NOT EXISTS payloads (
 );
 """
 
-_COLUMNS = "seq, id, kind, state, created, started, finished, time_limit, idempotency_key, request_hash, progress, error"
+_COLUMNS = (
+    "seq, id, kind, state, created, started, finished, time_limit, idempotency_key, request_hash, progress, error"
+)
 
 
 @dataclass
@@ -60,16 +67,16 @@ class JobRecord:
     kind: str
     state: str
     created: float
-    started: Optional[float]
-    finished: Optional[float]
+    started: float | None
+    finished: float | None
     time_limit: float
-    idempotency_key: Optional[str]
+    idempotency_key: str | None
     request_hash: str
-    progress: Optional[dict] = None
-    error: Optional[dict] = None
+    progress: dict | None = None
+    error: dict | None = None
 
     @classmethod
-    def of_row(cls, row: tuple) -> "JobRecord":
+    def of_row(cls, row: tuple) -> JobRecord:
         *head, progress, error = row
         return cls(*head, json.loads(progress) if progress else None, json.loads(error) if error else None)
 
@@ -124,19 +131,24 @@ class JobStore:
         self._io.shutdown(wait=True)
 
     # -- writes ----------------------------------------------------------------------------
-    async def insert(self, job_id: str, kind: str, request: bytes, time_limit: float,
-                     idempotency_key: str | None, request_hash: str) -> JobRecord:
+    async def insert(
+        self, job_id: str, kind: str, request: bytes, time_limit: float, idempotency_key: str | None, request_hash: str
+    ) -> JobRecord:
         """A new queued job; :class:`DuplicateKey` if ``idempotency_key`` is taken."""
 
         def insert():
             now = time.time()
             try:
-                self._tx([
-                    ("INSERT INTO jobs (id, kind, state, created, time_limit, idempotency_key, request_hash) "
-                     "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                     (job_id, kind, QUEUED, now, time_limit, idempotency_key, request_hash)),
-                    ("INSERT INTO payloads (id, request) VALUES (?, ?)", (job_id, request)),
-                ])
+                self._tx(
+                    [
+                        (
+                            "INSERT INTO jobs (id, kind, state, created, time_limit, idempotency_key, request_hash) "
+                            "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                            (job_id, kind, QUEUED, now, time_limit, idempotency_key, request_hash),
+                        ),
+                        ("INSERT INTO payloads (id, request) VALUES (?, ?)", (job_id, request)),
+                    ]
+                )
             except sqlite3.IntegrityError as exc:
                 if idempotency_key is not None and "idempotency_key" in str(exc):
                     raise DuplicateKey(idempotency_key) from None
@@ -148,18 +160,34 @@ class JobStore:
     async def started(self, job_id: str, at: float) -> None:
         await self._call(self._tx, [("UPDATE jobs SET state = ?, started = ? WHERE id = ?", (RUNNING, at, job_id))])
 
-    async def finish(self, job_id: str, state: str, retention: float, *, result: bytes | None = None,
-                     error: dict | None = None, progress: dict | None = None) -> None:
+    async def finish(
+        self,
+        job_id: str,
+        state: str,
+        retention: float,
+        *,
+        result: bytes | None = None,
+        error: dict | None = None,
+        progress: dict | None = None,
+    ) -> None:
         assert state in FINAL
 
         def finish():
             now = time.time()
-            statements = [(
-                "UPDATE jobs SET state = ?, finished = ?, expires = ?, error = ?, progress = COALESCE(?, progress) "
-                "WHERE id = ?",
-                (state, now, now + retention, None if error is None else json.dumps(error),
-                 None if progress is None else json.dumps(progress), job_id),
-            )]
+            statements = [
+                (
+                    "UPDATE jobs SET state = ?, finished = ?, expires = ?, error = ?, progress = COALESCE(?, progress) "
+                    "WHERE id = ?",
+                    (
+                        state,
+                        now,
+                        now + retention,
+                        None if error is None else json.dumps(error),
+                        None if progress is None else json.dumps(progress),
+                        job_id,
+                    ),
+                )
+            ]
             if result is not None:
                 statements.append(("UPDATE payloads SET result = ? WHERE id = ?", (result, job_id)))
             self._tx(statements)
@@ -167,8 +195,9 @@ class JobStore:
         await self._call(finish)
 
     async def requeue(self, job_id: str) -> None:
-        await self._call(self._tx, [("UPDATE jobs SET state = ?, started = NULL, progress = NULL WHERE id = ?",
-                                     (QUEUED, job_id))])
+        await self._call(
+            self._tx, [("UPDATE jobs SET state = ?, started = NULL, progress = NULL WHERE id = ?", (QUEUED, job_id))]
+        )
 
     async def purge_expired(self, now: float | None = None) -> int:
         def purge():

@@ -86,7 +86,7 @@ def report_progress(data: dict) -> None:
     """Send progress of the running task to the service (at most every
     ``PROGRESS_INTERVAL`` seconds) and raise :class:`TaskCancelled` if the service has
     cancelled it. A no-op outside a worker."""
-    global _last_progress
+    global _last_progress  # noqa: PLW0603 (a worker process's one task state: module globals by design)
     now = time.monotonic()
     if _sink is not None:
         if now - _last_progress >= PROGRESS_INTERVAL:
@@ -108,7 +108,7 @@ def _silence_stdout() -> None:
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
     os.close(devnull)
-    sys.stdout = open(os.devnull, "w")
+    sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (open for the process's life)
 
 
 def _die_with_parent() -> None:
@@ -125,15 +125,15 @@ def _die_with_parent() -> None:
 
 
 def main(fd: int, nice: int = 0) -> None:
-    global _channel, _task, _last_progress
+    global _channel, _task, _last_progress  # noqa: PLW0603 (see report_progress)
     _die_with_parent()
     if nice:
         os.nice(nice)
     _silence_stdout()
     sock = socket.socket(fileno=fd)
     _channel = sock
-    from service.calls import run_checked  # imports the solvers once, before "ready"
     from ocp.static import warm_up
+    from service.calls import run_checked  # imports the solvers once, before "ready"
 
     warm_up()  # the static engine's compiled kernels, loaded before the first request needs them
 
@@ -157,7 +157,7 @@ def main(fd: int, nice: int = 0) -> None:
             _task, _last_progress = task_id, 0.0
             result = run_checked(fn, args)
             reply = ("ok", task_id, result)
-        except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller
+        except BaseException as exc:
             reply = ("error", task_id, exc, traceback.format_exc())
         finally:
             _task = None
@@ -171,6 +171,6 @@ def main(fd: int, nice: int = 0) -> None:
 if __name__ == "__main__":
     # run as ``service.worker``, not ``__main__``: the solvers' report_progress is that
     # module's, and its globals must be the ones main() sets
-    from service.worker import main as _main
+    from service.worker import main as _main  # noqa: PLW0406 (on purpose, see above)
 
     _main(int(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 0)

@@ -19,14 +19,16 @@ microseconds, so even closed forms that take 50 µs are worth sending to a worke
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import pickle
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from .problems import ServiceUnavailable
 from .worker import HEADER
@@ -63,7 +65,7 @@ class _Task:
     future: asyncio.Future
     on_progress: Callable[[dict], None] | None = None
     on_start: Callable[[], None] | None = None
-    worker: "_Worker | None" = field(default=None, repr=False)
+    worker: _Worker | None = field(default=None, repr=False)
     #: estimated seconds (:mod:`service.endpoints`), and when a worker took it
     cost: float = 0.0
     started: float | None = None
@@ -79,9 +81,9 @@ class _Worker:
     current: _Task | None = field(default=None, repr=False)
     killed_by_pool: bool = False
     #: the worker starting to take this one's place once it has done ``max_tasks``
-    successor: "asyncio.Task | None" = field(default=None, repr=False)
+    successor: asyncio.Task | None = field(default=None, repr=False)
     #: done when the process has exited
-    exited: "asyncio.Future | None" = field(default=None, repr=False)
+    exited: asyncio.Future | None = field(default=None, repr=False)
 
     async def read(self):
         header = await self.reader.readexactly(HEADER.size)
@@ -164,7 +166,7 @@ class SolverPool:
             w.writer.close()
             try:
                 await asyncio.wait_for(w.process.wait(), 5)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 w.kill()
                 await w.process.wait()
         self._live.clear()
@@ -182,8 +184,11 @@ class SolverPool:
         plus what remains of the running tasks' estimates, spread over the workers."""
         now = time.monotonic()
         queued = sum(t.cost for t in self._queue._queue if not t.future.done()) if self._queue is not None else 0.0  # type: ignore[attr-defined]
-        running = sum(max(0.0, w.current.cost - (now - (w.current.started or now)))
-                      for w in self._live.values() if w.current is not None)
+        running = sum(
+            max(0.0, w.current.cost - (now - (w.current.started or now)))
+            for w in self._live.values()
+            if w.current is not None
+        )
         return (queued + running) / max(self.workers, 1)
 
     @property
@@ -203,9 +208,16 @@ class SolverPool:
         parent, child = socket.socketpair()
         try:
             process = await asyncio.create_subprocess_exec(
-                sys.executable, "-P", "-m", "service.worker", str(child.fileno()), str(self.nice),
-                pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
-                stdout=asyncio.subprocess.DEVNULL, env=self._child_env(),
+                sys.executable,
+                "-P",
+                "-m",
+                "service.worker",
+                str(child.fileno()),
+                str(self.nice),
+                pass_fds=(child.fileno(),),
+                stdin=asyncio.subprocess.DEVNULL,
+                stdout=asyncio.subprocess.DEVNULL,
+                env=self._child_env(),
             )
         finally:
             child.close()
@@ -214,7 +226,7 @@ class SolverPool:
         worker.exited = asyncio.ensure_future(process.wait())
         try:
             hello = await asyncio.wait_for(worker.read(), self.start_timeout)
-        except (asyncio.TimeoutError, asyncio.IncompleteReadError, ConnectionError) as exc:
+        except (TimeoutError, asyncio.IncompleteReadError, ConnectionError) as exc:
             worker.kill()
             raise RuntimeError(f"solver worker {process.pid} did not start: {exc!r}") from None
         assert hello[0] == "ready"
@@ -304,7 +316,7 @@ class SolverPool:
         worker.writer.close()  # the worker exits on EOF
         try:
             await asyncio.wait_for(worker.process.wait(), 5)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             worker.kill()
         self.recycled += 1
         return fresh
@@ -362,15 +374,17 @@ class SolverPool:
         worker = task.worker
         if worker is None:
             return  # still queued: ``_serve`` skips tasks whose future is done
-        try:
+        with contextlib.suppress(ConnectionError, RuntimeError):
             worker.send_nowait(("cancel", id(task)))
-        except (ConnectionError, RuntimeError):
-            pass
 
         def kill_if_still_running() -> None:
             if worker.current is task:
-                log.info("%s worker %s did not stop within %.1fs of a cancel; killing it",
-                         self.name, worker.pid, self.cancel_grace)
+                log.info(
+                    "%s worker %s did not stop within %.1fs of a cancel; killing it",
+                    self.name,
+                    worker.pid,
+                    self.cancel_grace,
+                )
                 worker.killed_by_pool = True
                 worker.kill()
 
@@ -394,8 +408,10 @@ class SolverPool:
         await self.start()
         assert self._queue is not None
         if bounded and self.max_pending and self._queue.qsize() >= self.max_pending:
-            raise QueueFull(f"{self._queue.qsize()} solves are waiting for a {self.name} worker (limit "
-                            f"{self.max_pending}); retry later")
+            raise QueueFull(
+                f"{self._queue.qsize()} solves are waiting for a {self.name} worker (limit "
+                f"{self.max_pending}); retry later"
+            )
         future = asyncio.get_running_loop().create_future()
         task = _Task(fn, args, future, on_progress, on_start, cost=cost)
         self._queue.put_nowait(task)

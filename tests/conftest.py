@@ -72,7 +72,7 @@ def start_server(command: list[str], env: dict | None = None, cwd: str | None = 
     command = [*command, "--host", "127.0.0.1", "--port", str(port)]
     # the log goes to a file, not a pipe: nobody reads a pipe while the server runs, and a
     # full pipe (64 KiB of access log) would block the server's event loop on its next write
-    log = tempfile.TemporaryFile()
+    log = tempfile.TemporaryFile()  # noqa: SIM115 (closed with the process, by stop_server)
     proc = subprocess.Popen(command, env=full_env, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, **popen)
     proc.log = log
     url = f"http://127.0.0.1:{port}"
@@ -81,7 +81,7 @@ def start_server(command: list[str], env: dict | None = None, cwd: str | None = 
     except Exception:
         proc.kill()
         proc.wait()
-        raise RuntimeError(f"server did not start:\n{_read_log(proc)}")
+        raise RuntimeError(f"server did not start:\n{_read_log(proc)}") from None
     return proc, url
 
 

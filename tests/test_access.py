@@ -19,8 +19,9 @@ def guarded(tmp_path_factory):
     keys = tmp_path_factory.mktemp("keys") / "keys.txt"
     keys.write_text("# densitrack keys\nalpha-key-1\n\n  beta-key-2  \n")
     exe = Path(sys.executable).with_name("densitrack")
-    proc, url = start_server([str(exe), "serve"], env={"DENSITRACK_API_KEYS_FILE": str(keys),
-                                                        "DENSITRACK_LOG_FORMAT": "json"})
+    proc, url = start_server(
+        [str(exe), "serve"], env={"DENSITRACK_API_KEYS_FILE": str(keys), "DENSITRACK_LOG_FORMAT": "json"}
+    )
     yield proc, url
     stop_server(proc)
 
@@ -42,7 +43,10 @@ def test_with_keys_on_every_v1_route_needs_one_and_health_stays_open(guarded):
             assert c.get(path).status_code == 200, path
         spec = c.get("/openapi.json").json()
         assert spec["components"]["securitySchemes"]["HTTPBearer"] == {
-            "type": "http", "scheme": "bearer", "description": "An API key from the server's api_keys_file"}
+            "type": "http",
+            "scheme": "bearer",
+            "description": "An API key from the server's api_keys_file",
+        }
         for path, ops in spec["paths"].items():
             for op in ops.values():
                 assert ("security" in op) == path.startswith("/v1"), path

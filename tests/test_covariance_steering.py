@@ -120,8 +120,14 @@ def test_random_stable_systems_match_the_sdp(seed, method):
     Sf = spd(r, n, floor=0.5)
     systems = tuple(StochasticSystem(A, B, D) for _ in range(N))
     problem = CovarianceSteeringProblem(
-        systems, r.normal(size=n), spd(r, n, floor=0.5), r.normal(size=n), Sf, "exact",
-        control_weight=spd(r, m, floor=0.5), state_weight=0.1 * spd(r, n),
+        systems,
+        r.normal(size=n),
+        spd(r, n, floor=0.5),
+        r.normal(size=n),
+        Sf,
+        "exact",
+        control_weight=spd(r, m, floor=0.5),
+        state_weight=0.1 * spd(r, n),
     )
     assert_matches_sdp(problem, method)
 
@@ -140,8 +146,14 @@ def test_mean_qp_matches_the_exact_kkt_solution():
     n, m, N = 4, 2, 15
     systems = tuple(StochasticSystem(*random_stable(r, n, m, radius=1.1), np.zeros((n, 1))) for _ in range(N))
     problem = CovarianceSteeringProblem(
-        systems, r.normal(size=n), np.eye(n), r.normal(size=n), np.eye(n), "exact",
-        control_weight=spd(r, m), state_weight=spd(r, n),
+        systems,
+        r.normal(size=n),
+        np.eye(n),
+        r.normal(size=n),
+        np.eye(n),
+        "exact",
+        control_weight=spd(r, m),
+        state_weight=spd(r, n),
     )
     P, E, e = mean_qp(problem)
     P, E = P.toarray(), E.toarray()
@@ -246,8 +258,10 @@ def test_one_step_with_r_equal_btb_is_the_papers_closed_form(client):
     )
     fb = client.post(
         "/v1/control/density-feedback",
-        json={"systems": [{"A": np.eye(n).tolist(), "B": B.tolist()}],
-              "targets": [gaussian_json(mu0, S0, kind=False), gaussian_json(mu1, S1, kind=False)]},
+        json={
+            "systems": [{"A": np.eye(n).tolist(), "B": B.tolist()}],
+            "targets": [gaussian_json(mu0, S0, kind=False), gaussian_json(mu1, S1, kind=False)],
+        },
     ).json()["horizons"][0]
     K = np.asarray(out["gains"][0])
     np.testing.assert_allclose(np.eye(n) + B @ K, np.asarray(fb["transport_map"]["matrix"]), atol=1e-6)
@@ -289,7 +303,11 @@ DI = {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.0], [0.1]]}
         ({"system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.0, 1.0]]}}, 422, ["B has 1 rows"]),
         ({"initial": {"mean": [0.0], "cov": [[1.0]]}}, 422, ["initial"]),
         ({"initial": {"mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 0.0]]}}, 422, ["positive definite"]),
-        ({"system": {**DI, "D": [[1.0, 0.0], [0.0, 1.0]]}, "target": {"mean": [0, 0], "cov": [[0.5, 0], [0, 0.5]]}}, 422, ["noise of the last step"]),
+        (
+            {"system": {**DI, "D": [[1.0, 0.0], [0.0, 1.0]]}, "target": {"mean": [0, 0], "cov": [[0.5, 0], [0, 0.5]]}},
+            422,
+            ["noise of the last step"],
+        ),
         ({"systems": [DI, DI]}, 422, ["either system"]),
         ({"terminal": "loose"}, 422, ["terminal"]),
     ],

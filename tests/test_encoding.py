@@ -38,7 +38,7 @@ def test_base64_arrays_decode_to_the_json_lists(responses):
     for q, dtype in (("base64", np.float64), ("base64_float32", np.float32)):
         enc = responses[q, "identity"].json()
         assert enc["squared_distance"] == plain["squared_distance"]
-        for fp, fe in zip(plain["frames"], enc["frames"]):
+        for fp, fe in zip(plain["frames"], enc["frames"], strict=True):
             for key in ("density", "velocity"):
                 decoded = decode(fe[key])
                 assert decoded.dtype == dtype and list(decoded.shape) == list(np.shape(fp[key]))
@@ -58,18 +58,23 @@ def test_compact_responses_are_smaller_by_what_the_encoding_allows(responses):
 
 def test_a_grid_map_and_a_job_result_are_encoded_too(client):
     grid = {"lower": [0.0, 0.0], "upper": [1.0, 1.0], "shape": [8, 8]}
-    body = {"source": {"kind": "gaussian", "mean": [0.4, 0.4], "cov": [[0.02, 0.0], [0.0, 0.02]]},
-            "target": {"kind": "gaussian", "mean": [0.6, 0.5], "cov": [[0.03, 0.0], [0.0, 0.02]]},
-            "method": "static", "grid": grid}
+    body = {
+        "source": {"kind": "gaussian", "mean": [0.4, 0.4], "cov": [[0.02, 0.0], [0.0, 0.02]]},
+        "target": {"kind": "gaussian", "mean": [0.6, 0.5], "cov": [[0.03, 0.0], [0.0, 0.02]]},
+        "method": "static",
+        "grid": grid,
+    }
     plain = client.post("/v1/brenier-map", json=body).json()["map"]
     enc = client.post("/v1/brenier-map?arrays=base64", json=body).json()["map"]
     np.testing.assert_array_equal(decode(enc["images"]), np.asarray(plain["images"]))
     np.testing.assert_array_equal(decode(enc["potential"]), np.asarray(plain["potential"]))
-    job = client.post("/v1/jobs?wait=30", json={"kind": "geodesic", "request": GEODESIC["gaussians_2d"]["value"]}).json()
+    job = client.post(
+        "/v1/jobs?wait=30", json={"kind": "geodesic", "request": GEODESIC["gaussians_2d"]["value"]}
+    ).json()
     assert job["state"] == "succeeded"
     stored = client.get(f"/v1/jobs/{job['id']}/result").json()
     encoded = client.get(f"/v1/jobs/{job['id']}/result?arrays=base64").json()
-    for fs, fe in zip(stored["frames"], encoded["frames"]):
+    for fs, fe in zip(stored["frames"], encoded["frames"], strict=True):
         np.testing.assert_array_equal(decode(fe["velocity"]), np.asarray(fs["velocity"]))
     assert client.get(f"/v1/jobs/{job['id']}/result?arrays=hex").status_code == 422
     bad = client.post("/v1/transport/geodesic?arrays=hex", json=GEODESIC["gaussians_2d"]["value"])
@@ -83,7 +88,11 @@ def test_an_encoded_identify_result_simulates_as_the_plain_one(client):
     enc = client.post("/v1/models/identify?arrays=base64", json=body).json()
     assert isinstance(enc["horizons"][0]["frames"][0]["velocity"], dict)
     start = plain["horizons"][0]["start"]
-    sim = {"points": [[0.1, -0.2], [0.5, 0.3]], "times": [start + 0.1], "queries": [{"time": start, "point": [0.0, 0.0]}]}
+    sim = {
+        "points": [[0.1, -0.2], [0.5, 0.3]],
+        "times": [start + 0.1],
+        "queries": [{"time": start, "point": [0.0, 0.0]}],
+    }
     a = client.post("/v1/models/simulate", json={**sim, "model": plain})
     b = client.post("/v1/models/simulate", json={**sim, "model": enc})
     assert a.status_code == b.status_code == 200, b.text

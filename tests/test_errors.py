@@ -36,8 +36,12 @@ def test_an_unexpected_error_is_a_500_problem_whose_id_is_logged(caplog):
 
 
 GAUSS = {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}
-GEO = {"source": GAUSS, "target": {**GAUSS, "mean": [1.0, 0.0]},
-       "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [8, 8]}, "time_steps": 4}
+GEO = {
+    "source": GAUSS,
+    "target": {**GAUSS, "mean": [1.0, 0.0]},
+    "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [8, 8]},
+    "time_steps": 4,
+}
 
 
 def errors_of(r) -> list[tuple[list, str]]:
@@ -47,31 +51,35 @@ def errors_of(r) -> list[tuple[list, str]]:
 
 def test_an_error_is_located_by_the_path_in_the_requests_own_json(client):
     bad = {**GAUSS, "cov": [[1.0, 2.0], [0.0, 1.0]]}
-    (loc, msg), = errors_of(client.post("/v1/wasserstein", json={"source": bad, "target": GAUSS}))
+    ((loc, msg),) = errors_of(client.post("/v1/wasserstein", json={"source": bad, "target": GAUSS}))
     assert loc == ["body", "source", "cov"] and "symmetric" in msg  # no union tag ("gaussian") in it
     grid = {"kind": "grid", "grid": {"lower": [0.0], "upper": [1.0], "shape": [2]}, "values": [1.0, -1.0]}
     good = {**grid, "values": [1.0, 1.0]}
-    (loc, msg), = errors_of(client.post("/v1/wasserstein", json={"source": grid, "target": good}))
+    ((loc, msg),) = errors_of(client.post("/v1/wasserstein", json={"source": grid, "target": good}))
     assert loc == ["body", "source"] and msg.startswith("values[1] must be finite and ≥ 0")  # the member's check
     job = {"kind": "wasserstein", "request": {"source": bad, "target": GAUSS}}
-    (loc, _), = errors_of(client.post("/v1/jobs", json=job))
+    ((loc, _),) = errors_of(client.post("/v1/jobs", json=job))
     assert loc == ["body", "request", "source", "cov"]  # nor the job's kind
 
 
 def test_an_unknown_field_names_the_closest_valid_one(client):
-    (loc, msg), = errors_of(client.post("/v1/transport/geodesic", json={**GEO, "time_step": 4}))
+    ((loc, msg),) = errors_of(client.post("/v1/transport/geodesic", json={**GEO, "time_step": 4}))
     assert loc == ["body", "time_step"] and "did you mean 'time_steps'?" in msg
-    (loc, msg), = errors_of(client.post("/v1/wasserstein", json={"source": {**GAUSS, "covariance": 1}, "target": GAUSS}))
+    ((loc, msg),) = errors_of(
+        client.post("/v1/wasserstein", json={"source": {**GAUSS, "covariance": 1}, "target": GAUSS})
+    )
     assert loc == ["body", "source", "covariance"] and "allowed here: cov, kind, mean" in msg
 
 
 def test_a_missing_or_unknown_kind_lists_the_kinds(client):
     plain = {k: v for k, v in GAUSS.items() if k != "kind"}
-    (loc, msg), = errors_of(client.post("/v1/wasserstein", json={"source": plain, "target": GAUSS}))
+    ((loc, msg),) = errors_of(client.post("/v1/wasserstein", json={"source": plain, "target": GAUSS}))
     assert loc == ["body", "source"] and msg == "kind is required: one of 'gaussian', 'grid', 'samples'"
-    (loc, msg), = errors_of(client.post("/v1/wasserstein", json={"source": {**GAUSS, "kind": "gauss"}, "target": GAUSS}))
+    ((loc, msg),) = errors_of(
+        client.post("/v1/wasserstein", json={"source": {**GAUSS, "kind": "gauss"}, "target": GAUSS})
+    )
     assert msg.startswith("unknown kind 'gauss': one of") and "'samples'" in msg
-    (loc, msg), = errors_of(client.post("/v1/jobs", json={"request": {}}))
+    ((loc, msg),) = errors_of(client.post("/v1/jobs", json={"request": {}}))
     assert loc == ["body"] and "'covariance_steering'" in msg and "'identify'" in msg
 
 
@@ -79,11 +87,17 @@ def test_one_gaussian_shape_everywhere(client):
     system = {"A": [[1.0]], "B": [[1.0]]}
     one = {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]}
     for initial in (one, {"mean": [0.0], "cov": [[1.0]]}):  # kind optional where the context fixes it
-        r = client.post("/v1/control/covariance-steering",
-                        json={"system": system, "steps": 2, "initial": initial, "target": {**one, "cov": [[0.5]]}})
+        r = client.post(
+            "/v1/control/covariance-steering",
+            json={"system": system, "steps": 2, "initial": initial, "target": {**one, "cov": [[0.5]]}},
+        )
         assert r.status_code == 200, r.text
-    (loc, msg), = errors_of(client.post("/v1/control/covariance-steering", json={
-        "system": system, "steps": 2, "initial": {**one, "kind": "samples"}, "target": one}))
+    ((loc, _msg),) = errors_of(
+        client.post(
+            "/v1/control/covariance-steering",
+            json={"system": system, "steps": 2, "initial": {**one, "kind": "samples"}, "target": one},
+        )
+    )
     assert loc == ["body", "initial", "kind"]
 
 
@@ -92,8 +106,12 @@ def test_parameter_errors_of_the_jobs_api_are_declared_and_sent_as_problems(clie
     assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
     assert r.json()["errors"][0]["loc"] == ["query", "wait"]
     spec = client.get("/openapi.json").json()
-    for path, method in (("/v1/jobs", "get"), ("/v1/jobs/{job_id}", "get"), ("/v1/jobs/{job_id}", "delete"),
-                         ("/v1/jobs/{job_id}/result", "get")):
+    for path, method in (
+        ("/v1/jobs", "get"),
+        ("/v1/jobs/{job_id}", "get"),
+        ("/v1/jobs/{job_id}", "delete"),
+        ("/v1/jobs/{job_id}/result", "get"),
+    ):
         declared = spec["paths"][path][method]["responses"]["422"]["content"]
         assert declared == {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
     assert "HTTPValidationError" not in spec["components"]["schemas"]

@@ -74,12 +74,14 @@ def test_duffing_field_is_parsed_exactly():
     F = ca.Function("f", [X], [f])
     r = np.random.default_rng(0)
     for x in r.normal(size=(20, 2)):
-        np.testing.assert_allclose(float(F(x)), -x[0] ** 3 + x[0] - 0.5 * x[1], rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(float(F(x)), -(x[0] ** 3) + x[0] - 0.5 * x[1], rtol=1e-14, atol=1e-14)
 
 
 def test_functions_constants_and_time():
     f = parse("exp(-t) * sin(pi * x1) + sqrt(abs(x2)) - tanh(x1) / cosh(x2) ** 2 + atan(x1)", SYMBOLS)
     F = ca.Function("f", [X, SYMBOLS["t"]], [f])
     x, t = np.array([0.3, -0.7]), 0.4
-    expected = np.exp(-t) * np.sin(np.pi * x[0]) + np.sqrt(abs(x[1])) - np.tanh(x[0]) / np.cosh(x[1]) ** 2 + np.arctan(x[0])
+    expected = (
+        np.exp(-t) * np.sin(np.pi * x[0]) + np.sqrt(abs(x[1])) - np.tanh(x[0]) / np.cosh(x[1]) ** 2 + np.arctan(x[0])
+    )
     np.testing.assert_allclose(float(F(x, t)), expected, rtol=1e-14)

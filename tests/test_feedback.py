@@ -37,7 +37,7 @@ def test_full_rank_feedback_solves_the_corrected_equations(client, d, horizons):
     assert len(out) == horizons
     for j, h in enumerate(out):
         (A, B), (mu, S), (mu1, S1) = systems[j], targets[j], targets[j + 1]
-        gamma, offset = potg.bures_wasserstein_mapping(mu, mu1, S, S1)  # independent Γ, μ1 − Γμ
+        gamma, _offset = potg.bures_wasserstein_mapping(mu, mu1, S, S1)  # independent Γ, μ1 − Γμ
         K, kappa = np.asarray(h["gain"]), np.asarray(h["feedforward"])
         assert h["exists"] and h["unique"] and h["index"] == j
         np.testing.assert_allclose(A + B @ K, gamma, atol=1e-8)
@@ -104,7 +104,7 @@ def test_perturbed_target_is_reported_infeasible_with_its_residual(client):
     h = feedback(client, [(A, B)], [eta0, (mu1, S1_bad)])[0]
     assert h["exists"] is False
     K, kappa = np.asarray(h["gain"]), np.asarray(h["feedforward"])
-    gamma, offset = potg.bures_wasserstein_mapping(eta0[0], mu1, eta0[1], S1_bad)
+    gamma, _offset = potg.bures_wasserstein_mapping(eta0[0], mu1, eta0[1], S1_bad)
     # least squares: K = B⁺(Γ − A)
     np.testing.assert_allclose(K, np.linalg.pinv(B) @ (gamma - A), atol=1e-10)
     # the residual is the W₂ miss of the closed loop, recomputed independently

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import ot.gaussian as potg
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from ocp.errors import NoBrenierMap
-from ocp.gaussian import Gaussian, bures_squared, brenier_map, geodesic
+from ocp.gaussian import Gaussian, brenier_map, bures_squared, geodesic
 
 from .factories import rng, spd
 

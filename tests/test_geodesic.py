@@ -4,6 +4,8 @@ properties on the returned frames."""
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import ot
 import pytest
@@ -32,8 +34,11 @@ def solved32():
 
 # -- the discretisation -------------------------------------------------------------------
 
+
 def _random_U(disc, r):
-    U = [r.normal(size=(disc.time_steps + 1, *disc.shape))] + [r.normal(size=disc.face_shape(i)) for i in range(disc.dim)]
+    U = [r.normal(size=(disc.time_steps + 1, *disc.shape))] + [
+        r.normal(size=disc.face_shape(i)) for i in range(disc.dim)
+    ]
     for i in range(disc.dim):  # no flux through the boundary
         m = np.moveaxis(U[1 + i], i + 1, 0)
         m[0] = m[-1] = 0.0
@@ -71,10 +76,10 @@ def test_projections_are_orthogonal_projections(shape, T):
     assert np.abs(disc.divergence(P)).max() < 1e-9 * max(1.0, np.abs(disc.divergence(U)).max())
     np.testing.assert_allclose(P[0][[0, -1]], U[0][[0, -1]])  # ends kept
     # orthogonality: U − P(U) ⟂ (P(U) − Q) for another feasible Q
-    Q = [u + 0.3 * v for u, v in zip(U, _random_U(disc, r))]
+    Q = [u + 0.3 * v for u, v in zip(U, _random_U(disc, r), strict=True)]
     Q[0][[0, -1]] = U[0][[0, -1]]
     Q = disc.project_continuity(Q)
-    inner = sum(float(np.sum((u - p) * (p - q))) for u, p, q in zip(U, P, Q))
+    inner = sum(float(np.sum((u - p) * (p - q))) for u, p, q in zip(U, P, Q, strict=True))
     assert abs(inner) < 1e-8 * sum(float(np.sum(u**2)) for u in U)
     V = r.normal(size=disc.centred_shape)
     GU, GV = disc.project_graph(U, V)
@@ -83,7 +88,9 @@ def test_projections_are_orthogonal_projections(shape, T):
     # optimality of the graph projection: perturbing along the graph does not get closer
     dU = _random_U(disc, r)
     dU[0][[0, -1]] = 0.0
-    grad = sum(float(np.sum((gu - u) * du)) for gu, u, du in zip(GU, U, dU)) + float(np.sum((GV - V) * disc.interpolate(dU)))
+    grad = sum(float(np.sum((gu - u) * du)) for gu, u, du in zip(GU, U, dU, strict=True)) + float(
+        np.sum((GV - V) * disc.interpolate(dU))
+    )
     assert abs(grad) < 1e-8 * (1 + sum(float(np.sum(u**2)) for u in U))
 
 
@@ -94,20 +101,25 @@ def test_prox_of_the_energy_minimises_its_objective():
         gamma = float(r.choice([0.1, 1.0, 3.0]))
         P = prox_energy(V, gamma)[:, 0]
 
-        def objective(z):
+        def objective(z, V=V, gamma=gamma):
             if z[0] > 0:
                 return 0.5 * np.sum((z - V[:, 0]) ** 2) + gamma * (z[1] ** 2 + z[2] ** 2) / z[0]
             return 0.5 * np.sum(V[:, 0] ** 2) if not z[1:].any() and z[0] == 0 else np.inf
 
         best = min(
-            (minimize(objective, x0, method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-14, "maxiter": 20000})
-             for x0 in (np.r_[abs(V[0, 0]) + 1.0, V[1:, 0]], np.r_[1e-3, 0.0, 0.0])),
+            (
+                minimize(
+                    objective, x0, method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-14, "maxiter": 20000}
+                )
+                for x0 in (np.r_[abs(V[0, 0]) + 1.0, V[1:, 0]], np.r_[1e-3, 0.0, 0.0])
+            ),
             key=lambda res: res.fun,
         )
         assert objective(P) <= min(best.fun, objective(np.zeros(3))) + 1e-9 * max(1.0, abs(best.fun))
 
 
 # -- accuracy -----------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", GEODESIC_CASES)
 def test_proximal_matches_ipopt_on_the_same_discretisation(name):
@@ -147,10 +159,13 @@ def test_3d_geodesic_against_the_exact_lp():
     problem = _problem("translate", 16, 8, d=3)
     result = ProximalSolver()(problem)
     assert result.converged
-    np.testing.assert_allclose(result.squared_distance, grid_lp(problem.grid, problem.source, problem.target), rtol=1e-2)
+    np.testing.assert_allclose(
+        result.squared_distance, grid_lp(problem.grid, problem.source, problem.target), rtol=1e-2
+    )
 
 
 # -- the geodesic's properties on the returned frames -------------------------------------
+
 
 @pytest.mark.parametrize("name", GEODESIC_CASES)
 def test_frames_conserve_mass_and_meet_the_ends(solved32, name):
@@ -220,8 +235,10 @@ def test_velocity_transports_source_samples_onto_the_target(solved32, name):
 
     def v(points, k):
         vel = frames[k]
-        return np.stack([RegularGridInterpolator(axes, vel[i], bounds_error=False, fill_value=None)(points)
-                         for i in range(2)], axis=1)
+        return np.stack(
+            [RegularGridInterpolator(axes, vel[i], bounds_error=False, fill_value=None)(points) for i in range(2)],
+            axis=1,
+        )
 
     h = 1.0 / steps
     for k in range(0, steps, 2):  # RK4 with the half step at frame k + 1
@@ -277,7 +294,7 @@ def test_ipopt_time_limit_is_per_call_and_reported():
 def test_progress_is_reported():
     seen = []
     ProximalSolver()(_problem("translate", 16, 8), progress=seen.append)
-    assert seen and all(b.iteration > a.iteration for a, b in zip(seen, seen[1:]))
+    assert seen and all(b.iteration > a.iteration for a, b in pairwise(seen))
     seen = []
     IpoptSolver()(_problem("translate", 8, 4), progress=seen.append)
     assert len(seen) > 3

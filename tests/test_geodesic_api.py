@@ -23,8 +23,13 @@ def _post(client, body):
 def test_gaussians_geodesic_matches_the_closed_form(client):
     g0 = og.Gaussian(np.array([-0.7, -0.5]), np.array([[0.1, 0.02], [0.02, 0.08]]))
     g1 = og.Gaussian(np.array([0.6, 0.7]), np.array([[0.15, -0.03], [-0.03, 0.1]]))
-    body = {"source": gaussian_json(g0.mean, g0.cov), "target": gaussian_json(g1.mean, g1.cov),
-            "grid": GRID, "time_steps": 16, "frames": [0.0, 0.5, 1.0]}
+    body = {
+        "source": gaussian_json(g0.mean, g0.cov),
+        "target": gaussian_json(g1.mean, g1.cov),
+        "grid": GRID,
+        "time_steps": 16,
+        "frames": [0.0, 0.5, 1.0],
+    }
     out = _post(client, body)
     assert out["method"] == "proximal" and out["grid"] == GRID and out["time_steps"] == 16
     assert out["convergence"]["converged"] and out["convergence"]["iterations"] > 0
@@ -48,9 +53,13 @@ def test_samples_are_binned_and_pdf_values_interpolated(client):
     weights = r.random(400)
     scattered = r.uniform(-1.5, 1.5, size=(300, 2))
     pdf = np.exp(-np.sum((scattered - 0.5) ** 2, axis=1) / 0.3)
-    body = {"source": {"kind": "samples", "points": points.tolist(), "weights": weights.tolist()},
-            "target": {"kind": "samples", "points": scattered.tolist(), "density": pdf.tolist()},
-            "grid": GRID, "time_steps": 8, "frames": [0.0, 1.0]}
+    body = {
+        "source": {"kind": "samples", "points": points.tolist(), "weights": weights.tolist()},
+        "target": {"kind": "samples", "points": scattered.tolist(), "density": pdf.tolist()},
+        "grid": GRID,
+        "time_steps": 8,
+        "frames": [0.0, 1.0],
+    }
     out = _post(client, body)
     grid = Grid(tuple(GRID["lower"]), tuple(GRID["upper"]), tuple(GRID["shape"]))
     binned = samples_on_grid(points, weights / weights.sum(), grid).values
@@ -69,8 +78,9 @@ def test_samples_are_binned_and_pdf_values_interpolated(client):
     dropped = np.flatnonzero(longest > SUPPORT_EDGE_FACTOR * np.median(longest))
     values[np.isin(tri.find_simplex(grid.centres), dropped)] = 0.0
     values = values.reshape(grid.shape)
-    np.testing.assert_allclose(out["frames"][1]["density"], values / (values.sum() * grid.cell_volume),
-                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        out["frames"][1]["density"], values / (values.sum() * grid.cell_volume), rtol=1e-9, atol=1e-12
+    )
 
 
 def test_pdf_values_are_interpolated_on_the_samples_support_not_their_hull():
@@ -97,10 +107,13 @@ def test_pdf_values_are_interpolated_on_the_samples_support_not_their_hull():
 def test_ipopt_1d_geodesic_is_exact(client):
     grid = {"lower": [0.0], "upper": [1.0], "shape": [32]}
     x = (np.arange(32) + 0.5) / 32
-    a, b = np.exp(-((x - 0.3) / 0.1) ** 2), np.exp(-((x - 0.7) / 0.05) ** 2)
-    body = {"source": {"kind": "grid", "grid": grid, "values": a.tolist()},
-            "target": {"kind": "grid", "grid": grid, "values": b.tolist()},
-            "time_steps": 16, "method": "ipopt"}
+    a, b = np.exp(-(((x - 0.3) / 0.1) ** 2)), np.exp(-(((x - 0.7) / 0.05) ** 2))
+    body = {
+        "source": {"kind": "grid", "grid": grid, "values": a.tolist()},
+        "target": {"kind": "grid", "grid": grid, "values": b.tolist()},
+        "time_steps": 16,
+        "method": "ipopt",
+    }
     out = _post(client, body)
     assert out["method"] == "ipopt" and out["convergence"]["converged"]
     exact = ot.wasserstein_1d(x, x, a / a.sum(), b / b.sum(), p=2)
@@ -110,8 +123,12 @@ def test_ipopt_1d_geodesic_is_exact(client):
 
 
 def test_iteration_limit_is_a_result_not_an_error(client):
-    body = {"source": gaussian_json([-1.0, 0.0], np.eye(2) * 0.1), "target": gaussian_json([1.0, 0.0], np.eye(2) * 0.1),
-            "grid": GRID, "max_iterations": 3}
+    body = {
+        "source": gaussian_json([-1.0, 0.0], np.eye(2) * 0.1),
+        "target": gaussian_json([1.0, 0.0], np.eye(2) * 0.1),
+        "grid": GRID,
+        "max_iterations": 3,
+    }
     out = _post(client, body)
     assert out["convergence"]["converged"] is False
     assert out["convergence"]["status"] == "max_iterations"

@@ -87,7 +87,9 @@ def test_a_job_gives_the_endpoints_result_and_is_listed_in_pages():
         # one reference geodesic through the endpoint: the job ran the same solve
         np.testing.assert_allclose(
             c.get(f"/v1/jobs/{ids[0]}/result").json()["squared_distance"],
-            c.post("/v1/transport/geodesic", json=geodesic(16)).json()["squared_distance"], rtol=1e-12)
+            c.post("/v1/transport/geodesic", json=geodesic(16)).json()["squared_distance"],
+            rtol=1e-12,
+        )
 
         seen, cursor = [], None
         while True:
@@ -97,7 +99,7 @@ def test_a_job_gives_the_endpoints_result_and_is_listed_in_pages():
             cursor = page.get("next")
             if cursor is None:
                 break
-        created_order = [ids[4]] + ids[:4]  # the waited job was submitted first
+        created_order = [ids[4], *ids[:4]]  # the waited job was submitted first
         assert seen == created_order[::-1]  # newest first, each once
         only = c.get("/v1/jobs", params={"state": "succeeded"}).json()["items"]
         assert {j["id"] for j in only} == set(ids)
@@ -174,7 +176,8 @@ def test_a_solve_that_ignores_cancellation_loses_its_worker_which_is_replaced():
         # does not report at all: the pool must kill it
         n = 24
         steering = {
-            "system": {"A": np.eye(n).tolist(), "B": np.eye(n).tolist()}, "steps": 128,
+            "system": {"A": np.eye(n).tolist(), "B": np.eye(n).tolist()},
+            "steps": 128,
             "initial": {"mean": [1.0] * n, "cov": np.eye(n).tolist()},
             "target": {"mean": [0.0] * n, "cov": (0.5 * np.eye(n)).tolist()},
         }
@@ -237,8 +240,11 @@ def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path):
     try:
         with httpx.Client(base_url=url, timeout=30) as c:
             for i in range(20):
-                body = ({"kind": "wasserstein", "request": GAUSS} if i % 2 == 0
-                        else {"kind": "geodesic", "request": geodesic(48)})
+                body = (
+                    {"kind": "wasserstein", "request": GAUSS}
+                    if i % 2 == 0
+                    else {"kind": "geodesic", "request": geodesic(48)}
+                )
                 r = c.post("/v1/jobs", json=body)
                 assert r.status_code == 202
                 ids.append(r.json()["id"])
@@ -261,7 +267,7 @@ def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path):
     proc, url = start_server([str(exe), "serve"], env=env)
     try:
         with httpx.Client(base_url=url, timeout=30) as c:
-            before = {i: s for i, s in zip(ids, states)}
+            before = dict(zip(ids, states, strict=True))
             listed = {j["id"]: j for j in c.get("/v1/jobs", params={"limit": 100}).json()["items"]}
             assert set(listed) == set(ids)  # every accepted job is still there
             for i in ids:
@@ -308,8 +314,11 @@ def test_simulate_takes_the_model_of_an_identify_job():
         job = c.post("/v1/jobs?wait=30", json={"kind": "identify", "request": identify}).json()
         assert job["state"] == "succeeded", job
         model = job["result"]
-        request = {"points": [[-0.8, 0.0], [-0.6, 0.1]], "times": [0.25, 0.5, 1.5],
-                   "queries": [{"time": 0.7, "point": [0.1, 0.2]}]}
+        request = {
+            "points": [[-0.8, 0.0], [-0.6, 0.1]],
+            "times": [0.25, 0.5, 1.5],
+            "queries": [{"time": 0.7, "point": [0.1, 0.2]}],
+        }
         inline = c.post("/v1/models/simulate", json={**request, "model": model})
         by_id = c.post("/v1/models/simulate", json={**request, "model_job": job["id"]})
         assert inline.status_code == 200 and by_id.status_code == 200, by_id.text
@@ -318,8 +327,12 @@ def test_simulate_takes_the_model_of_an_identify_job():
         assert as_job.json()["result"] == inline.json()
 
         other = c.post("/v1/jobs?wait=10", json={"kind": "wasserstein", "request": GAUSS}).json()["id"]
-        slow = {**identify, "grid": {**identify["grid"], "shape": [128, 128]}, "tolerance": 1e-9,
-                "max_iterations": 100_000}
+        slow = {
+            **identify,
+            "grid": {**identify["grid"], "shape": [128, 128]},
+            "tolerance": 1e-9,
+            "max_iterations": 100_000,
+        }
         running = submit(c, "identify", slow)["id"]
         for job_id, says in ((other, "of another kind"), ("0" * 32, "unknown"), (running, "it has no model")):
             r = c.post("/v1/models/simulate", json={**request, "model_job": job_id})
@@ -429,7 +442,7 @@ def test_events_stream_a_jobs_progress_until_its_final_state():
         job = submit(c, "geodesic", geodesic(32))
         with c.stream("GET", f"/v1/jobs/{job['id']}/events") as r:
             assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
-            events = [json.loads(line[len("data: "):]) for line in r.iter_lines() if line.startswith("data: ")]
+            events = [json.loads(line[len("data: ") :]) for line in r.iter_lines() if line.startswith("data: ")]
         assert events and all(e["id"] == job["id"] for e in events)
         assert events[-1]["state"] == "succeeded" and all(e["state"] != "succeeded" for e in events[:-1])
         # a finished job gives its final state at once; an unknown one is a 404 problem

@@ -25,8 +25,13 @@ def test_linear_gaussian_propagation_has_the_exact_pdf(client):
     A = np.array([[0.0, 1.0], [-2.0, -0.3]])
     C = np.array([[1.0, 0.5]])
     m0, P0 = np.array([1.0, -0.5]), np.array([[0.2, 0.05], [0.05, 0.1]])
-    body = {"system": {"kind": "linear", "A": A.tolist(), "C": C.tolist()}, "initial": gaussian_json(m0, P0),
-            "count": 300, "seed": 3, "times": [0.0, 0.4, 1.3]}
+    body = {
+        "system": {"kind": "linear", "A": A.tolist(), "C": C.tolist()},
+        "initial": gaussian_json(m0, P0),
+        "count": 300,
+        "seed": 3,
+        "times": [0.0, 0.4, 1.3],
+    }
     out = _post(client, "/v1/models/propagate", body)
     for snap in out["times"]:
         Phi = expm(A * snap["time"])
@@ -37,8 +42,13 @@ def test_linear_gaussian_propagation_has_the_exact_pdf(client):
 
 
 def test_duffing_pdf_grows_as_exp_delta_t_along_characteristics(client):
-    body = {"system": DUFFING, "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
-            "count": 500, "seed": 0, "times": [0.5 * j for j in range(1, 11)]}
+    body = {
+        "system": DUFFING,
+        "initial": {"kind": "uniform", "lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
+        "count": 500,
+        "seed": 0,
+        "times": [0.5 * j for j in range(1, 11)],
+    }
     out = _post(client, "/v1/models/propagate", body)
     assert len(out["times"]) == 10 and len(out["times"][0]["points"]) == 500
     for snap in out["times"]:
@@ -47,19 +57,21 @@ def test_duffing_pdf_grows_as_exp_delta_t_along_characteristics(client):
     from scipy.integrate import solve_ivp
 
     x0 = np.random.default_rng(0).random((500, 2)) * 4 - 2
-    sol = solve_ivp(lambda t, x: [x[1], -x[0] ** 3 + x[0] - 0.5 * x[1]], (0, 5), x0[7], rtol=1e-11, atol=1e-12)
+    sol = solve_ivp(lambda t, x: [x[1], -(x[0] ** 3) + x[0] - 0.5 * x[1]], (0, 5), x0[7], rtol=1e-11, atol=1e-12)
     np.testing.assert_allclose(out["times"][-1]["points"][7], sol.y[:, -1], rtol=1e-6, atol=1e-8)
 
 
 def test_propagated_samples_carry_their_given_pdf(client):
     pts = rng(1).normal(size=(50, 1))
-    body = {"system": {"kind": "ode", "states": ["x"], "rhs": ["-x"]},
-            "initial": {"kind": "samples", "points": pts.tolist(), "density": np.exp(-pts[:, 0] ** 2 / 2).tolist()},
-            "times": [1.0]}
+    body = {
+        "system": {"kind": "ode", "states": ["x"], "rhs": ["-x"]},
+        "initial": {"kind": "samples", "points": pts.tolist(), "density": np.exp(-(pts[:, 0] ** 2) / 2).tolist()},
+        "times": [1.0],
+    }
     snap = _post(client, "/v1/models/propagate", body)["times"][0]
     # ẋ = −x: x(1) = x0/e and ∇·f = −1, so ξ(1) = ξ0 · e
     np.testing.assert_allclose(np.array(snap["points"])[:, 0], pts[:, 0] / np.e, rtol=1e-9)
-    np.testing.assert_allclose(snap["density"], np.e * np.exp(-pts[:, 0] ** 2 / 2), rtol=1e-8)
+    np.testing.assert_allclose(snap["density"], np.e * np.exp(-(pts[:, 0] ** 2) / 2), rtol=1e-8)
 
 
 GRID = {"lower": [-2.5, -2.5], "upper": [2.5, 2.5], "shape": [40, 40]}
@@ -71,8 +83,13 @@ GAUSSIANS = [
 
 
 def _identify(client, **over):
-    body = {"observations": [{"time": t, "density": gaussian_json(g.mean, g.cov)} for t, g in GAUSSIANS],
-            "grid": GRID, "time_steps": 16, "frames_per_horizon": 5, **over}
+    body = {
+        "observations": [{"time": t, "density": gaussian_json(g.mean, g.cov)} for t, g in GAUSSIANS],
+        "grid": GRID,
+        "time_steps": 16,
+        "frames_per_horizon": 5,
+        **over,
+    }
     return _post(client, "/v1/models/identify", body)
 
 
@@ -103,8 +120,11 @@ def test_simulate_pushes_samples_of_each_observation_onto_the_next(client):
         pushed = np.array(_post(client, "/v1/models/simulate", body)["times"][0]["points"])
         target = r.multivariate_normal(g1.mean, g1.cov, size=400)
         moved = ot.emd2(np.full(400, 1 / 400), np.full(400, 1 / 400), ot.dist(pushed, target))
-        floor = ot.emd2(np.full(400, 1 / 400), np.full(400, 1 / 400),
-                        ot.dist(r.multivariate_normal(g1.mean, g1.cov, size=400), target))
+        floor = ot.emd2(
+            np.full(400, 1 / 400),
+            np.full(400, 1 / 400),
+            ot.dist(r.multivariate_normal(g1.mean, g1.cov, size=400), target),
+        )
         assert moved < 0.25 * h["squared_distance"] + 2 * floor, (moved, h["squared_distance"], floor)
 
 
@@ -120,12 +140,25 @@ def test_simulate_through_a_known_field_is_exact(client):
 def test_kernel_rasterisation_is_scipys_kde(client):
     pts = rng(2).normal(scale=0.5, size=(200, 2))
     obs = [{"time": t, "density": {"kind": "samples", "points": (pts + t).tolist()}} for t in (0.0, 1.0)]
-    out = _post(client, "/v1/models/identify", {"observations": obs, "grid": GRID, "time_steps": 8,
-                                                 "frames_per_horizon": 2, "rasterise": "kernel", "bandwidth": 0.3})
+    out = _post(
+        client,
+        "/v1/models/identify",
+        {
+            "observations": obs,
+            "grid": GRID,
+            "time_steps": 8,
+            "frames_per_horizon": 2,
+            "rasterise": "kernel",
+            "bandwidth": 0.3,
+        },
+    )
     grid = Grid(tuple(GRID["lower"]), tuple(GRID["upper"]), tuple(GRID["shape"]))
     from scipy.stats import gaussian_kde
 
     kde = gaussian_kde(pts.T, bw_method=0.3)(grid.centres.T).reshape(grid.shape)
-    np.testing.assert_allclose(out["horizons"][0]["frames"][0]["density"], kde / (kde.sum() * grid.cell_volume), rtol=1e-9)
-    np.testing.assert_allclose(kernel_on_grid(pts, np.full(200, 1 / 200), grid, 0.3).values,
-                               kde / (kde.sum() * grid.cell_volume), rtol=1e-12)
+    np.testing.assert_allclose(
+        out["horizons"][0]["frames"][0]["density"], kde / (kde.sum() * grid.cell_volume), rtol=1e-9
+    )
+    np.testing.assert_allclose(
+        kernel_on_grid(pts, np.full(200, 1 / 200), grid, 0.3).values, kde / (kde.sum() * grid.cell_volume), rtol=1e-12
+    )

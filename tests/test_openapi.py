@@ -32,7 +32,7 @@ def test_every_operation_has_a_snake_case_id_a_tag_and_a_summary(spec, app):
 
     route_names = {r.name for r in api_routes(app.routes) if getattr(r, "include_in_schema", False)}
     ids = []
-    for path, method, op in operations(spec):
+    for _path, _method, op in operations(spec):
         assert re.fullmatch(r"[a-z][a-z0-9_]*", op["operationId"]), op["operationId"]
         assert len(op["tags"]) == 1 and op["summary"]
         ids.append(op["operationId"])
@@ -60,7 +60,7 @@ def test_schemas_are_shared_and_enums_named(spec):
 
 
 def test_error_responses_are_declared_as_problem_json(spec):
-    for path, method, op in operations(spec):
+    for path, _method, op in operations(spec):
         for status, response in op["responses"].items():
             if status.startswith(("4", "5")):
                 assert list(response["content"]) == ["application/problem+json"], (path, status)
@@ -79,8 +79,10 @@ def test_docs_are_served_with_no_internet(client, page):
         r = client.get(url)
         assert r.status_code == 200, url
     assert "fonts.googleapis" not in html.text
-    assert client.get("/static/vendor/swagger-ui-bundle.js").headers["content-type"].startswith(
-        ("application/javascript", "text/javascript")
+    assert (
+        client.get("/static/vendor/swagger-ui-bundle.js")
+        .headers["content-type"]
+        .startswith(("application/javascript", "text/javascript"))
     )
 
 
@@ -94,9 +96,20 @@ def generated_client(url: str, where: Path, package: str):
     config.write_text(json.dumps({"post_hooks": [], "package_name_override": package}))
     exe = Path(sys.executable).with_name("openapi-python-client")
     subprocess.run(
-        [str(exe), "generate", "--path", str(spec_file), "--meta", "none", "--config", str(config),
-         "--output-path", str(where / package)],
-        check=True, capture_output=True,
+        [
+            str(exe),
+            "generate",
+            "--path",
+            str(spec_file),
+            "--meta",
+            "none",
+            "--config",
+            str(config),
+            "--output-path",
+            str(where / package),
+        ],
+        check=True,
+        capture_output=True,
     )
     sys.path.insert(0, str(where))
     try:

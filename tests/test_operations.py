@@ -24,8 +24,10 @@ def metric(text: str, name: str, **labels) -> float:
 
 def test_metrics_count_requests_by_route_template_and_solves_by_kind(client):
     before = client.get("/metrics").text
-    body = {"source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]},
-            "target": {"kind": "gaussian", "mean": [2.0], "cov": [[1.0]]}}
+    body = {
+        "source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]},
+        "target": {"kind": "gaussian", "mean": [2.0], "cov": [[1.0]]},
+    }
     for _ in range(3):
         assert client.post("/v1/wasserstein", json=body).status_code == 200
     client.post("/v1/wasserstein", json={"source": {}})  # a 422
@@ -33,7 +35,7 @@ def test_metrics_count_requests_by_route_template_and_solves_by_kind(client):
     r = client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
     after = r.text
-    d = lambda name, **l: metric(after, name, **l) - metric(before, name, **l)  # noqa: E731
+    d = lambda name, **labels: metric(after, name, **labels) - metric(before, name, **labels)  # noqa: E731
     assert d("densitrack_http_requests_total", route="/v1/wasserstein", method="POST", status="200") == 3
     assert d("densitrack_http_requests_total", route="/v1/wasserstein", method="POST", status="422") == 1
     assert d("densitrack_http_requests_total", route="unmatched", method="GET", status="404") == 1
@@ -41,7 +43,11 @@ def test_metrics_count_requests_by_route_template_and_solves_by_kind(client):
     assert d("densitrack_http_request_duration_seconds_count", route="/v1/wasserstein", method="POST") == 4
     assert metric(after, "densitrack_solver_workers_alive", lane="batch") == 2
     assert metric(after, "densitrack_solver_workers_alive", lane="interactive") == 2
-    for name in ("densitrack_solver_queue_depth", "densitrack_solver_worker_restarts", "densitrack_solver_workers_busy"):
+    for name in (
+        "densitrack_solver_queue_depth",
+        "densitrack_solver_worker_restarts",
+        "densitrack_solver_workers_busy",
+    ):
         assert f'{name}{{lane="interactive"}}' in after and f'{name}{{lane="batch"}}' in after
     assert 'densitrack_jobs{state="queued"}' in after and 'densitrack_jobs{state="running"}' in after
 
@@ -58,7 +64,7 @@ def test_version_and_cors():
     from service.settings import Settings
 
     exe = Path(sys.executable).with_name("densitrack")
-    out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0 and out.stdout.strip() == f"densitrack {__version__}"
     app = create_app(Settings(workers=1, cors_origins=["https://app.example.org"]))
     with TestClient(app) as c:
@@ -67,7 +73,12 @@ def test_version_and_cors():
         assert ok.status_code == 200 and ok.headers["access-control-allow-origin"] == "https://app.example.org"
         other = c.options("/v1/wasserstein", headers={"Origin": "https://elsewhere.example", **pre})
         assert other.status_code == 400 and "access-control-allow-origin" not in other.headers
-        assert c.get("/healthz", headers={"Origin": "https://app.example.org"}).headers[
-            "access-control-allow-origin"] == "https://app.example.org"
+        assert (
+            c.get("/healthz", headers={"Origin": "https://app.example.org"}).headers["access-control-allow-origin"]
+            == "https://app.example.org"
+        )
     with TestClient(create_app(Settings(workers=1))) as c:  # by default: no CORS headers at all
-        assert "access-control-allow-origin" not in c.get("/healthz", headers={"Origin": "https://app.example.org"}).headers
+        assert (
+            "access-control-allow-origin"
+            not in c.get("/healthz", headers={"Origin": "https://app.example.org"}).headers
+        )

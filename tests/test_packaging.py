@@ -79,14 +79,16 @@ def test_the_wheel_serves_from_a_fresh_venv_as_a_non_root_user():
         os.chmod(work, 0o755)  # readable by the non-root user, writable only by us
         subprocess.run(
             [sys.executable, "-m", "build", "--wheel", "--outdir", str(work / "dist"), str(ROOT)],
-            check=True, capture_output=True,
+            check=True,
+            capture_output=True,
         )
         wheel = next((work / "dist").glob("densitrack-*.whl"))
         python, as_nobody = base_interpreter()
         subprocess.run([python, "-m", "venv", "--without-pip", str(work / "venv")], check=True)
         subprocess.run(
             [sys.executable, "-m", "pip", "--python", str(work / "venv/bin/python"), "install", "--quiet", str(wheel)],
-            check=True, capture_output=True,
+            check=True,
+            capture_output=True,
         )
         elsewhere = work / "elsewhere"
         elsewhere.mkdir()
@@ -105,13 +107,15 @@ def test_the_wheel_serves_from_a_fresh_venv_as_a_non_root_user():
         }
         (elsewhere / "data").mkdir()
         os.chmod(elsewhere / "data", 0o777)
-        log_file = tempfile.TemporaryFile()  # a file, not a pipe nobody reads (see conftest.start_server)
-        proc = subprocess.Popen(final["CMD"], env=env, cwd=elsewhere, stdout=log_file, stderr=subprocess.STDOUT, **as_nobody)
+        log_file = tempfile.TemporaryFile()  # noqa: SIM115 (a file, not a pipe nobody reads; see conftest.start_server)
+        proc = subprocess.Popen(
+            final["CMD"], env=env, cwd=elsewhere, stdout=log_file, stderr=subprocess.STDOUT, **as_nobody
+        )
         proc.log = log_file
         url = f"http://127.0.0.1:{port}"
         try:
             wait_healthy(url, proc, timeout=90)
-            health = subprocess.run(final["HEALTHCHECK"], env=env, cwd=elsewhere, **as_nobody)
+            health = subprocess.run(final["HEALTHCHECK"], env=env, cwd=elsewhere, check=False, **as_nobody)
             assert health.returncode == 0
             assert httpx.get(f"{url}/readyz").json()["solvers"]["ipopt"]
             docs = httpx.get(f"{url}/docs").text
@@ -125,15 +129,25 @@ def test_the_wheel_serves_from_a_fresh_venv_as_a_non_root_user():
                 },
             )
             assert r.status_code == 200 and abs(r.json()["squared_distance"] - 4.0) < 1e-12
-            job = httpx.post(f"{url}/v1/jobs?wait=30", json={"kind": "wasserstein", "request": {
-                "source": {"kind": "samples", "points": [[0.0], [1.0]]},
-                "target": {"kind": "samples", "points": [[2.0], [3.0]]}}})
+            job = httpx.post(
+                f"{url}/v1/jobs?wait=30",
+                json={
+                    "kind": "wasserstein",
+                    "request": {
+                        "source": {"kind": "samples", "points": [[0.0], [1.0]]},
+                        "target": {"kind": "samples", "points": [[2.0], [3.0]]},
+                    },
+                },
+            )
             assert job.status_code == 200 and job.json()["result"]["squared_distance"] == r.json()["squared_distance"]
             assert (elsewhere / "data" / "jobs.sqlite3").stat().st_size > 0
         finally:
             log = stop_server(proc)
         assert "Traceback" not in log, log
         # the health check fails once the service is gone
-        assert subprocess.run(final["HEALTHCHECK"], env=env, cwd=elsewhere, capture_output=True).returncode == 1
+        assert (
+            subprocess.run(final["HEALTHCHECK"], env=env, cwd=elsewhere, capture_output=True, check=False).returncode
+            == 1
+        )
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import time
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -20,20 +21,27 @@ from .test_jobs import GAUSS, finished, geodesic, submit, wait_for
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 
-
 def duffing_identify(client) -> dict:
     """The Duffing example's identify request (examples/duffing.py at 32², T = 16)."""
     spec = importlib.util.spec_from_file_location("duffing_example", ROOT / "examples" / "duffing.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     times = [0.5 * j for j in range(1, 11)]
-    data = client.post("/v1/models/propagate", json={"system": example.DUFFING, "initial": example.BOX, "count": 500,
-                                                     "seed": 0, "times": times})
+    data = client.post(
+        "/v1/models/propagate",
+        json={"system": example.DUFFING, "initial": example.BOX, "count": 500, "seed": 0, "times": times},
+    )
     assert data.status_code == 200, data.text
-    observations = [{"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
-                    for s in data.json()["times"]]
-    return {"observations": observations, "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [32, 32]},
-            "time_steps": 16, "frames_per_horizon": 3}
+    observations = [
+        {"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
+        for s in data.json()["times"]
+    ]
+    return {
+        "observations": observations,
+        "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [32, 32]},
+        "time_steps": 16,
+        "frames_per_horizon": 3,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +68,7 @@ def test_the_duffing_horizons_run_as_parallel_ray_tasks_with_the_local_pools_res
     assert len(tasks) == 9
     assert len({pid for _, pid, _, _ in tasks}) >= 2  # more than one Ray worker process
     spans = sorted((start, end) for _, _, start, end in tasks)
-    assert any(later[0] < earlier[1] for earlier, later in zip(spans, spans[1:]))  # they overlapped
+    assert any(later[0] < earlier[1] for earlier, later in pairwise(spans))  # they overlapped
 
 
 def test_a_ray_job_reports_progress_and_is_cancelled_by_force(ray_client):

@@ -34,7 +34,7 @@ def test_paper_section_v_refinement(client, j):
     # β∘h for h(x) = Ĉ x: y = (Γ Ĉ) x + (μ − Γ μ̂)
     np.testing.assert_allclose(out["refined_output_map"]["C"], gamma @ C_hat, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(out["refined_output_map"]["offset"], mu - gamma @ mu_hat, rtol=1e-8, atol=1e-10)
-    for entry, s in zip(out["path"], STEPS):
+    for entry, s in zip(out["path"], STEPS, strict=True):
         # the paper's Theorem 2: mean and covariance of the s-th synthetic-time PDF
         Ts = (1 - s) * np.eye(2) + s * gamma
         np.testing.assert_allclose(entry["mean"], (1 - s) * mu_hat + s * mu, rtol=1e-8, atol=1e-10)

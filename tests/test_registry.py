@@ -50,7 +50,8 @@ def test_the_openapi_document_follows_the_registry(app):
     assert set(submission["discriminator"]["mapping"]) == kinds
     result = spec["paths"]["/v1/jobs/{job_id}/result"]["get"]["responses"]["200"]["content"]["application/json"]
     assert {r["$ref"].rsplit("/", 1)[1] for r in result["schema"]["anyOf"]} == {
-        ep.response.__name__ for ep in ENDPOINTS.values()}
+        ep.response.__name__ for ep in ENDPOINTS.values()
+    }
 
 
 @pytest.mark.parametrize("kind", sorted(ENDPOINTS))
@@ -80,7 +81,7 @@ def test_a_request_is_validated_once_and_a_part_carries_only_its_horizon():
     body = parse(ep.request, raw)
     assert len(parts) == body.horizons >= 2
     for j, part in enumerate(parts):  # the validated model itself, cut to its two observations
-        assert part.observations == body.observations[j:j + 2] and part._first == j
+        assert part.observations == body.observations[j : j + 2] and part._first == j
     with pytest.raises(InvalidRequest):
         prepare(ep, raw.replace(b'"grid"', b'"grd"', 1), Settings().limits, 0.0, 10.0)
 
@@ -125,8 +126,15 @@ def echo_cost(body: EchoRequest) -> float:
 
 
 ECHO = Endpoint(
-    "echo", "/v1/echo", "transport", "Sum of the values", "The sum, from a worker process.",
-    EchoRequest, EchoResponse, echo_json, {"two": {"summary": "Two values", "value": {"values": [1.0, 2.0]}}},
+    "echo",
+    "/v1/echo",
+    "transport",
+    "Sum of the values",
+    "The sum, from a worker process.",
+    EchoRequest,
+    EchoResponse,
+    echo_json,
+    {"two": {"summary": "Two values", "value": {"values": [1.0, 2.0]}}},
     echo_cost,
 )
 

@@ -23,9 +23,7 @@ pytestmark = pytest.mark.slow
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 OPERATION_IDS = [
-    op["operationId"]
-    for path in create_app(Settings(workers=1)).openapi()["paths"].values()
-    for op in path.values()
+    op["operationId"] for path in create_app(Settings(workers=1)).openapi()["paths"].values() for op in path.values()
 ]
 
 

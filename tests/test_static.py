@@ -60,6 +60,7 @@ def test_the_2d_push_kernel_is_the_general_one():
 
 # -- Gaussian → Gaussian on 256²: the closed forms ------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def gaussians_256():
     grid = Grid((-4.0, -4.0), (4.0, 4.0), (256, 256))
@@ -70,7 +71,7 @@ def gaussians_256():
 
 
 def test_gaussians_w2_within_0_3_percent_of_bures(gaussians_256):
-    grid, a, b, r = gaussians_256
+    _grid, a, b, r = gaussians_256
     assert r.converged
     np.testing.assert_allclose(r.squared_distance, bures_squared(a, b), rtol=3e-3)
 
@@ -106,6 +107,7 @@ def test_gaussian_interpolant_is_mccanns_and_w_is_linear_in_s(gaussians_256, s):
 
 
 # -- against the exact LP: zero densities, disjoint supports ---------------------------------------
+
 
 @pytest.mark.parametrize("name", GEODESIC_CASES)
 def test_w2_within_0_5_percent_of_the_lp_at_32(name):
@@ -187,8 +189,10 @@ def test_samples_moved_by_the_velocity_field_land_where_the_map_sends_them():
     r = StaticSolver()(StaticTransportProblem(grid, a, b))
     frames = np.linspace(0, 1, 17)
     fields = [r.frame(s).velocity for s in frames]
-    interps = [[RegularGridInterpolator(grid.axes(), f[k], bounds_error=False, fill_value=None) for k in range(2)]
-               for f in fields]
+    interps = [
+        [RegularGridInterpolator(grid.axes(), f[k], bounds_error=False, fill_value=None) for k in range(2)]
+        for f in fields
+    ]
 
     def v(x, s):
         i = min(int(s * 16), 15)

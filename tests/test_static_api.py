@@ -32,8 +32,12 @@ def _keys(d):
 def test_static_geodesic_has_the_proximal_shape_and_the_lp_distance(client):
     grid, a, b = geodesic_case("split", 32)
     g = _grid_json(grid)
-    body = {"source": {"kind": "grid", "grid": g, "values": a.tolist()},
-            "target": {"kind": "grid", "grid": g, "values": b.tolist()}, "time_steps": 8, "frames": [0, 0.5, 1]}
+    body = {
+        "source": {"kind": "grid", "grid": g, "values": a.tolist()},
+        "target": {"kind": "grid", "grid": g, "values": b.tolist()},
+        "time_steps": 8,
+        "frames": [0, 0.5, 1],
+    }
     dynamic = client.post("/v1/transport/geodesic", json=body)
     static = client.post("/v1/transport/geodesic", json={**body, "method": "static"})
     assert dynamic.status_code == static.status_code == 200, static.text
@@ -55,9 +59,10 @@ def test_static_identify_and_simulate_on_its_model(client):
     times = [0.0, 0.5, 2.0]
     means = [np.array([-0.8, 0.0]), np.array([0.0, 0.2]), np.array([0.7, -0.2])]
     cov = np.array([[0.08, 0.01], [0.01, 0.06]])
-    obs = [{"time": t, "density": gaussian_json(m, cov)} for t, m in zip(times, means)]
-    r = client.post("/v1/models/identify", json={"observations": obs, "grid": GRID, "method": "static",
-                                                  "frames_per_horizon": 5})
+    obs = [{"time": t, "density": gaussian_json(m, cov)} for t, m in zip(times, means, strict=True)]
+    r = client.post(
+        "/v1/models/identify", json={"observations": obs, "grid": GRID, "method": "static", "frames_per_horizon": 5}
+    )
     assert r.status_code == 200, r.text
     model = r.json()
     x = Grid(tuple(GRID["lower"]), tuple(GRID["upper"]), tuple(GRID["shape"])).centres
@@ -76,9 +81,14 @@ def test_static_identify_and_simulate_on_its_model(client):
 
 
 def test_static_brenier_map_is_a_grid_map_and_evaluates_like_the_affine_one(client):
-    body = {"source": gaussian_json(G0.mean, G0.cov), "target": gaussian_json(G1.mean, G1.cov),
-            "method": "static", "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [96, 96]},
-            "evaluate": [[-0.7, -0.5], [-0.5, -0.3], [-0.9, -0.6]], "steps": [0.0, 0.5, 1.0]}
+    body = {
+        "source": gaussian_json(G0.mean, G0.cov),
+        "target": gaussian_json(G1.mean, G1.cov),
+        "method": "static",
+        "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [96, 96]},
+        "evaluate": [[-0.7, -0.5], [-0.5, -0.3], [-0.9, -0.6]],
+        "steps": [0.0, 0.5, 1.0],
+    }
     r = client.post("/v1/brenier-map", json=body)
     assert r.status_code == 200, r.text
     out = r.json()
@@ -95,14 +105,23 @@ def test_static_brenier_map_is_a_grid_map_and_evaluates_like_the_affine_one(clie
     np.testing.assert_allclose(closed.json()["evaluated"], exact, atol=1e-12)
 
 
-@pytest.mark.parametrize("body, field", [
-    ({"method": "static"}, "grid"),  # Gaussians need a grid to be put on
-    ({"method": "static", "grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [16, 1]}}, "grid"),
-    ({"evaluate": [[0.0, 0.0, 1.0]], "method": "static", "grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [8, 8]}},
-     "evaluate"),
-    ({"grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [8, 8]}}, "grid"),
-    ({"method": "monge"}, "method"),
-])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"method": "static"}, "grid"),  # Gaussians need a grid to be put on
+        ({"method": "static", "grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [16, 1]}}, "grid"),
+        (
+            {
+                "evaluate": [[0.0, 0.0, 1.0]],
+                "method": "static",
+                "grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [8, 8]},
+            },
+            "evaluate",
+        ),
+        ({"grid": {"lower": [-3, -3], "upper": [3, 3], "shape": [8, 8]}}, "grid"),
+        ({"method": "monge"}, "method"),
+    ],
+)
 def test_static_brenier_map_bad_input_is_a_422(client, body, field):
     base = {"source": gaussian_json(G0.mean, G0.cov), "target": gaussian_json(G1.mean, G1.cov)}
     r = client.post("/v1/brenier-map", json={**base, **body})
@@ -114,6 +133,12 @@ def test_static_brenier_map_bad_input_is_a_422(client, body, field):
 
 def test_evaluate_of_a_sample_map_is_refused(client):
     pts = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]
-    r = client.post("/v1/brenier-map", json={"source": {"kind": "samples", "points": pts},
-                                              "target": {"kind": "samples", "points": pts}, "evaluate": [[0.0, 0.0]]})
+    r = client.post(
+        "/v1/brenier-map",
+        json={
+            "source": {"kind": "samples", "points": pts},
+            "target": {"kind": "samples", "points": pts},
+            "evaluate": [[0.0, 0.0]],
+        },
+    )
     assert r.status_code == 422 and "evaluate" in r.text

@@ -6,6 +6,9 @@ import numpy as np
 import ot
 import ot.gaussian as potg
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from scipy.optimize import linear_sum_assignment
 
 from .factories import gaussian_json, rng, samples_json, spd
@@ -101,7 +104,7 @@ def test_gaussian_brenier_map_and_path(client):
     np.testing.assert_allclose(out["map"]["offset"], b, rtol=1e-9, atol=1e-11)
     w = potg.bures_wasserstein_distance(m0, m1, S0, S1)
     np.testing.assert_allclose(out["distance"], w, rtol=1e-10)
-    for entry, s in zip(out["path"], steps):
+    for entry, s in zip(out["path"], steps, strict=True):
         T = (1 - s) * np.eye(3) + s * A
         np.testing.assert_allclose(entry["mean"], (1 - s) * m0 + s * m1, atol=1e-12)
         np.testing.assert_allclose(entry["cov"], T @ S0 @ T, rtol=1e-10, atol=1e-12)
@@ -112,7 +115,7 @@ def test_discrete_map_and_its_displacement_interpolation(client):
     """The barycentric map of a permutation plan is that permutation; the interpolant of the
     plan at s is at LP distance s·W from the source (checked by an independent LP)."""
     r = rng(8)
-    x, y = r.normal(size=(40, 2)), r.normal(size=(40, 2)) + [3.0, 0.0]
+    x, y = r.normal(size=(40, 2)), r.normal(size=(40, 2)) + [3.0, 0.0]  # noqa: RUF005 (a numpy shift)
     out = post_ok(
         client, "/v1/brenier-map", {"source": samples_json(x), "target": samples_json(y), "steps": [0.0, 0.3, 1.0]}
     )
@@ -133,8 +136,6 @@ def test_discrete_map_and_its_displacement_interpolation(client):
 
 # ---- properties of the discrete distance (hypothesis, against the service's ocp layer) -----
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
-from hypothesis.extra.numpy import arrays  # noqa: E402
 
 from ocp.discrete import Empirical  # noqa: E402
 from ocp.distances import wasserstein  # noqa: E402

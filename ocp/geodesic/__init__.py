@@ -12,21 +12,22 @@ only to the dynamic methods.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
+from ..static import StaticSolver
 from .ipopt import IpoptSolver
 from .problem import DENSITY_FLOOR, BenamouBrenierProblem, Frame, GeodesicResult, Progress
 from .proximal import ProximalSolver
-from ..static import StaticSolver
 
 METHODS = {"proximal": ProximalSolver, "ipopt": IpoptSolver, "static": StaticSolver}
 
 
 def solver(
     method: str = "proximal",
-    tolerance: Optional[float] = None,
-    max_iterations: Optional[int] = None,
-    time_limit: Optional[float] = None,
+    tolerance: float | None = None,
+    max_iterations: int | None = None,
+    time_limit: float | None = None,
 ) -> Callable[..., Any]:
     """A solver for ``method`` with the given options (its defaults where None)."""
     options = {
@@ -42,6 +43,14 @@ def solve(problem: BenamouBrenierProblem, method: str = "proximal", progress=Non
 
 
 __all__ = [
-    "BenamouBrenierProblem", "DENSITY_FLOOR", "Frame", "GeodesicResult", "IpoptSolver",
-    "METHODS", "ProximalSolver", "Progress", "solve", "solver",
+    "DENSITY_FLOOR",
+    "METHODS",
+    "BenamouBrenierProblem",
+    "Frame",
+    "GeodesicResult",
+    "IpoptSolver",
+    "Progress",
+    "ProximalSolver",
+    "solve",
+    "solver",
 ]

@@ -31,6 +31,7 @@ DENOMINATOR_SHIFT = 1e-12
 """|m̄|²/(f̄ + 1e-12) in normalised units (mean density 1): keeps the energy and its
 derivatives finite where the density vanishes (there the optimal m̄ is 0 as well)."""
 
+
 def _dm(a) -> ca.DM:
     a = a.tocsc()
     a.sort_indices()
@@ -63,16 +64,18 @@ def _solver(shape, time_steps, spacing, tolerance, max_iterations):
     nlp, nf, nm = _nlp(shape, time_steps, spacing)
     relay = IterationWatch("bb_progress", nf + nm, nlp["g"].numel(), nlp["p"].numel())
     opts = dict(SILENT)
-    opts.update({
-        "expand": True,
-        "iteration_callback": relay,
-        "ipopt.tol": tolerance,
-        "ipopt.dual_inf_tol": tolerance,
-        "ipopt.compl_inf_tol": tolerance,
-        "ipopt.constr_viol_tol": min(tolerance, 1e-9),
-        "ipopt.max_iter": max_iterations,
-        "ipopt.bound_relax_factor": 0.0,  # f ≥ 0 exactly: f̄ is a denominator
-    })
+    opts.update(
+        {
+            "expand": True,
+            "iteration_callback": relay,
+            "ipopt.tol": tolerance,
+            "ipopt.dual_inf_tol": tolerance,
+            "ipopt.compl_inf_tol": tolerance,
+            "ipopt.constr_viol_tol": min(tolerance, 1e-9),
+            "ipopt.max_iter": max_iterations,
+            "ipopt.bound_relax_factor": 0.0,  # f ≥ 0 exactly: f̄ is a denominator
+        }
+    )
     return ca.nlpsol("benamou_brenier", "ipopt", nlp, opts), relay, nf, nm
 
 
@@ -94,8 +97,9 @@ class IpoptSolver:
     def staggered(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> StaggeredSolution:
         start = time.perf_counter()
         disc = Staggered.of(problem)
-        solver, relay, nf, nm = _solver(disc.shape, disc.time_steps, disc.spacing, float(self.tolerance),
-                                        int(self.max_iterations))
+        solver, relay, nf, nm = _solver(
+            disc.shape, disc.time_steps, disc.spacing, float(self.tolerance), int(self.max_iterations)
+        )
         build_seconds = time.perf_counter() - start
         history: list[Progress] = []
 
@@ -108,10 +112,15 @@ class IpoptSolver:
         f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
         U0 = disc.linear_path(f0, f1)
         sol, stats = relay.solve(
-            solver, self.time_limit, report,
+            solver,
+            self.time_limit,
+            report,
             x0=np.r_[U0[0][1:-1].ravel(), np.zeros(nm)],
             p=np.r_[f0.ravel(), f1.ravel()],
-            lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)], ubx=np.inf, lbg=0.0, ubg=0.0,
+            lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)],
+            ubx=np.inf,
+            lbg=0.0,
+            ubg=0.0,
         )
         x = np.asarray(sol["x"]).ravel()
         status = stats.get("return_status", "unknown")
@@ -121,10 +130,20 @@ class IpoptSolver:
         V = disc.interpolate(U)
         residual = float(np.linalg.norm(disc.divergence(U)) * disc.ds / max(np.linalg.norm(V[0]), 1e-300))
         energies = [h.squared_distance for h in history[-2:]]
-        change = abs(energies[-1] - energies[0]) / max(abs(energies[-1]), 1e-300) if len(energies) == 2 else float("nan")
+        change = (
+            abs(energies[-1] - energies[0]) / max(abs(energies[-1]), 1e-300) if len(energies) == 2 else float("nan")
+        )
         return StaggeredSolution(
-            disc, U, disc.squared_distance(V), bool(stats.get("success", False)), status,
-            int(stats.get("iter_count", 0)), residual, change, history, build_seconds,
+            disc,
+            U,
+            disc.squared_distance(V),
+            bool(stats.get("success", False)),
+            status,
+            int(stats.get("iter_count", 0)),
+            residual,
+            change,
+            history,
+            build_seconds,
         )
 
 
@@ -144,7 +163,7 @@ def _unpack(disc: Staggered, x: np.ndarray, nf: int, f0: np.ndarray, f1: np.ndar
         m = np.zeros(shape)
         sl = [slice(None)] * m.ndim
         sl[i + 1] = slice(1, -1)
-        m[tuple(sl)] = x[offset:offset + k].reshape(inner)
+        m[tuple(sl)] = x[offset : offset + k].reshape(inner)
         offset += k
         U.append(m)
     return U

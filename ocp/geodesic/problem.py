@@ -17,8 +17,8 @@ return a :class:`GeodesicResult`; both use the staggered discretisation of
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -115,7 +115,7 @@ class GeodesicResult:
         dense = rho > DENSITY_FLOOR * float(rho.max())
         return np.where(dense, self.momentum_at(s) / np.where(dense, rho, 1.0), 0.0)
 
-    def frame(self, s: float) -> "Frame":
+    def frame(self, s: float) -> Frame:
         """ρ(·, s) made non-negative (values below 0, solver noise, set to 0 and the frame
         renormalised to unit mass) and v(·, s)."""
         rho = self.density_at(s)

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 from scipy.ndimage import map_coordinates
@@ -44,7 +43,7 @@ from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCa
 from .staggered import Staggered, StaggeredSolution
 
 
-def prox_energy(V: np.ndarray, gamma: float, out: Optional[np.ndarray] = None) -> np.ndarray:
+def prox_energy(V: np.ndarray, gamma: float, out: np.ndarray | None = None) -> np.ndarray:
     """prox of γ·|m|²/f per cell: argmin ½|f − f̃|² + ½|m − m̃|² + γ|m|²/f.
 
     With β = 2γ and g = f + β the optimality conditions are m = f m̃/g and the cubic
@@ -137,7 +136,7 @@ class ProximalSolver:
             tol = self.tolerance if last else self.tolerance * self.coarse_tolerance_ratio
             state, info = self._iterate(disc, level, state, tol, start, history, progress, total)
             total += info["iterations"]
-        zU, zV, energy, residual, converged, status, change = info["z"]
+        zU, _zV, energy, residual, converged, status, change = info["z"]
         return StaggeredSolution(disc, zU, energy, converged, status, total, residual, change, history)
 
     def _iterate(self, disc, problem, state, tol, start, history, progress, offset):
@@ -146,11 +145,11 @@ class ProximalSolver:
         wU, wV = layout.views(w)
         if state is None:
             f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
-            for dst, src in zip(wU, disc.linear_path(f0, f1)):
+            for dst, src in zip(wU, disc.linear_path(f0, f1), strict=True):
                 dst[...] = src
             disc.interpolate(wU, out=wV)
         else:
-            for dst, src in zip(wU, state[0]):
+            for dst, src in zip(wU, state[0], strict=True):
                 dst[...] = src
             wV[...] = state[1]
         z, r, y = (layout.empty(self.dtype) for _ in range(3))
@@ -194,8 +193,7 @@ class ProximalSolver:
         zU = disc.project_continuity(wU)
         zV = prox_energy(wV, gamma)
         energy = disc.squared_distance(zV)
-        return (wU, wV), {
-            "iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
+        return (wU, wV), {"iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
 
 
 class _Layout:
@@ -213,8 +211,8 @@ class _Layout:
 
     def views(self, x: np.ndarray):
         parts, o = [], 0
-        for shape, n in zip(self.shapes, self.sizes):
-            parts.append(x[o:o + n].reshape(shape))
+        for shape, n in zip(self.shapes, self.sizes, strict=True):
+            parts.append(x[o : o + n].reshape(shape))
             o += n
         return parts[:-1], parts[-1]
 

@@ -43,7 +43,7 @@ class Staggered:
     volume: float  # the box's volume in the grid's units
 
     @classmethod
-    def of(cls, problem: BenamouBrenierProblem, time_steps: int | None = None) -> "Staggered":
+    def of(cls, problem: BenamouBrenierProblem, time_steps: int | None = None) -> Staggered:
         grid = problem.grid
         extent = np.asarray(grid.upper, float) - np.asarray(grid.lower, float)
         length = float(extent.max())
@@ -126,7 +126,7 @@ class Staggered:
         sizes = [self.time_steps, *self.shape]
         steps = [self.ds, *self.spacing]
         lam = np.zeros(sizes)
-        for a, (n, h) in enumerate(zip(sizes, steps)):
+        for a, (n, h) in enumerate(zip(sizes, steps, strict=True)):
             k = np.arange(n)
             shape = [1] * len(sizes)
             shape[a] = n
@@ -144,7 +144,7 @@ class Staggered:
         p = sfft.idctn(r, type=2, norm="ortho", overwrite_x=True)
         out = [np.empty_like(u) for u in U] if out is None else out
         # D* p on interior faces is minus the difference quotient of p across the face
-        for v, (u, o) in enumerate(zip(U, out)):
+        for v, (u, o) in enumerate(zip(U, out, strict=True)):
             a = 0 if v == 0 else v
             h = self.ds if v == 0 else self.spacing[v - 1]
             if o is not u:
@@ -160,7 +160,7 @@ class Staggered:
         basis with eigenvalues 3/2 + ½ cos(π j / n), j = 1 … n − 1."""
         outU, outV = ([np.empty_like(u) for u in U], np.empty_like(V)) if out is None else out
         R = np.subtract(V, self.interpolate(U, out=outV), out=outV)
-        for v, (u, o) in enumerate(zip(U, outU)):
+        for v, (u, o) in enumerate(zip(U, outU, strict=True)):
             a = 0 if v == 0 else v  # the staggered axis of this variable
             if o is not u:
                 o[...] = u
@@ -239,8 +239,10 @@ class Staggered:
         interior = np.arange(cells, T * cells)
         boundary = np.r_[np.arange(cells), np.arange(T * cells, (T + 1) * cells)]
         ops = {
-            "I_f": At[:, interior], "E_f": At[:, boundary],
-            "D_f": Dt[:, interior], "E_c": Dt[:, boundary],
+            "I_f": At[:, interior],
+            "E_f": At[:, boundary],
+            "D_f": Dt[:, interior],
+            "E_c": Dt[:, boundary],
         }
         I_m, D_m = [], []
         for i in range(self.dim):

@@ -14,7 +14,6 @@ __all__ = ["Displacement", "StaticProgress", "StaticSolver", "StaticTransportPro
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels of every grid dimension by a tiny solve,
     so that a worker's first real request does not pay for it."""
-    import numpy as np
 
     from ..grid import Grid
 

@@ -48,7 +48,6 @@ and disk → ring at 64²), so both are reported, not tested. Whatever stops it,
 from __future__ import annotations
 
 import time
-from typing import Optional
 
 import numpy as np
 from scipy import fft
@@ -86,7 +85,7 @@ class _Grid:
         self.x = np.stack(mesh)  # (d, *shape)
         self.half_sq = 0.5 * sum(m * m for m in mesh)
         eig = 0.0
-        for a, (n, h) in enumerate(zip(self.shape, self.spacing)):
+        for a, (n, h) in enumerate(zip(self.shape, self.spacing, strict=True)):
             k = np.arange(n)
             lam = (2.0 / h**2) * (1.0 - np.cos(np.pi * k / n))
             eig = eig + lam.reshape([-1 if b == a else 1 for b in range(self.d)])
@@ -144,8 +143,16 @@ class _Grid:
         mom = np.zeros((self.d, density.size)) if momentum else np.zeros((self.d, 0))
         kernel = kernels.push_2d if self.d == 2 else kernels.push
         kernel(
-            (density * self.cell).ravel(), corners.reshape(self.d, -1), self.shape_arr, self.lower, self.spacing,
-            float(s), MAX_SPLIT, rho, mom, momentum,
+            (density * self.cell).ravel(),
+            corners.reshape(self.d, -1),
+            self.shape_arr,
+            self.lower,
+            self.spacing,
+            float(s),
+            MAX_SPLIT,
+            rho,
+            mom,
+            momentum,
         )
         rho = rho.reshape(self.shape) / self.cell
         if momentum:
@@ -177,21 +184,32 @@ class StaticSolver:
     ``warm_start``: a convex source potential on the problem's grid to start from.
     """
 
-    def __init__(self, tolerance: float = 1e-4, max_iterations: int = 300, time_limit: Optional[float] = None,
-                 coarsest: Optional[int] = None, start: str = "moments") -> None:
+    def __init__(
+        self,
+        tolerance: float = 1e-4,
+        max_iterations: int = 300,
+        time_limit: float | None = None,
+        coarsest: int | None = None,
+        start: str = "moments",
+    ) -> None:
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)
         self.time_limit = time_limit
         self.coarsest = coarsest
         self.start = start
 
-    def __call__(self, problem, progress: Optional[StaticProgressCallback] = None, warm_start=None) -> StaticTransportResult:
+    def __call__(
+        self, problem, progress: StaticProgressCallback | None = None, warm_start=None
+    ) -> StaticTransportResult:
         t0 = time.perf_counter()
         if not isinstance(problem, StaticTransportProblem):
             problem = StaticTransportProblem(problem.grid, problem.source, problem.target)
         levels = [(problem.grid, problem.source, problem.target)]
-        while (warm_start is None and self.coarsest is not None
-               and all(n % 2 == 0 and n // 2 >= self.coarsest for n in levels[-1][0].shape)):
+        while (
+            warm_start is None
+            and self.coarsest is not None
+            and all(n % 2 == 0 and n // 2 >= self.coarsest for n in levels[-1][0].shape)
+        ):
             levels.append(_restrict(*levels[-1]))
         levels = [(_Grid(grid), mu, nu) for grid, mu, nu in reversed(levels)]
         psi = None if warm_start is None else np.asarray(warm_start, float)
@@ -234,7 +252,7 @@ class _Level:
         conjugate = g.conjugate(u)
         return g.conjugate(conjugate), conjugate, g.integral(step * (pushed - density))
 
-    def run(self, psi, progress, history, done: int, t0: float) -> "_Level":
+    def run(self, psi, progress, history, done: int, t0: float) -> _Level:
         g, mu, nu, tol = self.g, self.mu, self.nu, self.tolerance
         if psi is None:
             psi = g.half_sq.copy()
@@ -285,9 +303,19 @@ class _Level:
             return _displacement(g, mu, nu, corners_src, corners_tgt, s, with_velocity)
 
         return StaticTransportResult(
-            problem=problem, source_potential=self.psi, target_potential=self.phi, map=T, inverse_map=S,
-            squared_distance=2 * self.value, primal_squared_distance=primal, converged=self.status == "converged",
-            status=self.status, iterations=iterations, residual=mismatch, seconds=seconds, interpolate=interpolate,
+            problem=problem,
+            source_potential=self.psi,
+            target_potential=self.phi,
+            map=T,
+            inverse_map=S,
+            squared_distance=2 * self.value,
+            primal_squared_distance=primal,
+            converged=self.status == "converged",
+            status=self.status,
+            iterations=iterations,
+            residual=mismatch,
+            seconds=seconds,
+            interpolate=interpolate,
             history=history,
         )
 
@@ -296,8 +324,8 @@ def _moment_potential(g: _Grid, mu: np.ndarray, nu: np.ndarray) -> np.ndarray:
     """The convex potential ½ xᵀΓx + bᵀx of the Brenier map x ↦ m₁ + Γ(x − m₀) between the
     Gaussians with the means and covariances of μ and ν (their linear part: exact for Gaussians),
     or ½|x|² (the identity) when a covariance is singular on the grid."""
-    from ..gaussian import brenier_matrix
     from ..errors import DomainError
+    from ..gaussian import brenier_matrix
 
     X = g.x.reshape(g.d, -1)
     moments = []

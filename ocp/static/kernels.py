@@ -93,7 +93,7 @@ def legendre(u: np.ndarray, shape: np.ndarray, axes_flat: np.ndarray, offsets: n
     for a in range(d - 1, -1, -1):
         if a != d - 1:
             cur = -cur
-        _legendre_axis(cur, shape, a, axes_flat[offsets[a]:offsets[a + 1]], tmp)
+        _legendre_axis(cur, shape, a, axes_flat[offsets[a] : offsets[a + 1]], tmp)
         cur, tmp = tmp, cur
     return cur
 
@@ -242,10 +242,10 @@ def push_2d(
             x0, x1 = l0 + i * h0, l0 + (i + 1) * h0
             y0, y1 = l1 + j * h1, l1 + (j + 1) * h1
             # displaced corners: (1 − s) corner + s T(corner)
-            a00 = (1 - s) * x0 + s * X[q00]; b00 = (1 - s) * y0 + s * Y[q00]
-            a01 = (1 - s) * x0 + s * X[q01]; b01 = (1 - s) * y1 + s * Y[q01]
-            a10 = (1 - s) * x1 + s * X[q10]; b10 = (1 - s) * y0 + s * Y[q10]
-            a11 = (1 - s) * x1 + s * X[q11]; b11 = (1 - s) * y1 + s * Y[q11]
+            a00, b00 = (1 - s) * x0 + s * X[q00], (1 - s) * y0 + s * Y[q00]
+            a01, b01 = (1 - s) * x0 + s * X[q01], (1 - s) * y1 + s * Y[q01]
+            a10, b10 = (1 - s) * x1 + s * X[q10], (1 - s) * y0 + s * Y[q10]
+            a11, b11 = (1 - s) * x1 + s * X[q11], (1 - s) * y1 + s * Y[q11]
             # stretch along axis 0 (edges q0· → q1·) and axis 1 (edges q·0 → q·1), in cells
             st0 = max(abs(a10 - a00) / h0, abs(b10 - b00) / h1, abs(a11 - a01) / h0, abs(b11 - b01) / h1)
             st1 = max(abs(a01 - a00) / h0, abs(b01 - b00) / h1, abs(a11 - a10) / h0, abs(b11 - b10) / h1)

@@ -19,8 +19,8 @@ v(T_s(x), s) = T(x) − x (the paper's Section II.E).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

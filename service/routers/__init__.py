@@ -16,13 +16,20 @@ from pydantic import BaseModel, TypeAdapter
 from ..problems import Problem
 from ..schemas import ArrayEncoding
 
-_ARRAYS_DOC = ("`base64`: every numeric array of a grid (densities, velocities, map images, potentials) as "
-               "`{dtype, shape, data}` with data the base64 of its little-endian C-order float64 bytes (exact); "
-               "`base64_float32`: of float32 bytes (7 digits, half the size)")
+_ARRAYS_DOC = (
+    "`base64`: every numeric array of a grid (densities, velocities, map images, potentials) as "
+    "`{dtype, shape, data}` with data the base64 of its little-endian C-order float64 bytes (exact); "
+    "`base64_float32`: of float32 bytes (7 digits, half the size)"
+)
 #: the ``arrays`` query parameter as the solve routes declare it: they read it themselves
 #: (:func:`array_encoding`), which costs the event loop less than FastAPI's parameter machinery
-ARRAYS_PARAMETER = {"name": "arrays", "in": "query", "required": False, "description": _ARRAYS_DOC,
-                    "schema": {"$ref": "#/components/schemas/ArrayEncoding"}}
+ARRAYS_PARAMETER = {
+    "name": "arrays",
+    "in": "query",
+    "required": False,
+    "description": _ARRAYS_DOC,
+    "schema": {"$ref": "#/components/schemas/ArrayEncoding"},
+}
 
 
 def array_encoding(request: Request) -> ArrayEncoding:
@@ -35,15 +42,21 @@ def array_encoding(request: Request) -> ArrayEncoding:
     except ValueError:
         from ..requests import InvalidRequest
 
-        raise InvalidRequest([{"loc": ["query", "arrays"], "msg": "Input should be "
-                               + ", ".join(repr(e.value) for e in ArrayEncoding)}]) from None
+        raise InvalidRequest(
+            [{"loc": ["query", "arrays"], "msg": "Input should be " + ", ".join(repr(e.value) for e in ArrayEncoding)}]
+        ) from None
 
 
 #: the ``arrays`` query parameter of the other routes returning grid arrays (job results)
-ARRAYS = Annotated[ArrayEncoding, Query(description="`base64`: every numeric array of a grid (densities, velocities, "
-                                                    "map images, potentials) as `{dtype, shape, data}` with data the "
-                                                    "base64 of its little-endian C-order float64 bytes (exact); "
-                                                    "`base64_float32`: of float32 bytes (7 digits, half the size)")]
+ARRAYS = Annotated[
+    ArrayEncoding,
+    Query(
+        description="`base64`: every numeric array of a grid (densities, velocities, "
+        "map images, potentials) as `{dtype, shape, data}` with data the "
+        "base64 of its little-endian C-order float64 bytes (exact); "
+        "`base64_float32`: of float32 bytes (7 digits, half the size)"
+    ),
+]
 
 _REF = "#/components/schemas/{model}"
 #: the component schemas the declared bodies refer to
@@ -58,7 +71,9 @@ def request_body(tp: Any, examples: dict) -> dict:
     if isinstance(tp, type) and issubclass(tp, BaseModel):
         _COMPONENTS[tp.__name__] = schema
         schema = {"$ref": _REF.format(model=tp.__name__)}
-    return {"requestBody": {"required": True, "content": {"application/json": {"schema": schema, "examples": examples}}}}
+    return {
+        "requestBody": {"required": True, "content": {"application/json": {"schema": schema, "examples": examples}}}
+    }
 
 
 def add_body_schemas(openapi: dict) -> None:
@@ -86,7 +101,9 @@ def accepts_gzip(request: Request) -> bool:
     return bool(_GZIP.search(request.headers.get("accept-encoding", "").lower()))
 
 
-async def json_response(request: Request, content: bytes, status_code: int = 200, headers: dict | None = None) -> Response:
+async def json_response(
+    request: Request, content: bytes, status_code: int = 200, headers: dict | None = None
+) -> Response:
     """``content`` (JSON) as the answer, gzip-compressed when the client accepts it and it is long
     enough to gain. Only the routes with large answers use this (solves, job results): a
     middleware would cost every small answer its pass."""

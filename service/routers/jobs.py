@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Annotated, Optional
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
@@ -36,17 +36,27 @@ def _status_response(status: JobStatus, code: int, result: bytes | None = None) 
 
 
 def _missing(job_id: str) -> JSONResponse:
-    return problem_response(404, f"no job {job_id} (unknown, or expired after the retention time)",
-                            type_="urn:densitrack:problem:no-such-job")
+    return problem_response(
+        404,
+        f"no job {job_id} (unknown, or expired after the retention time)",
+        type_="urn:densitrack:problem:no-such-job",
+    )
 
 
 async def submit_job(
     request: Request,
-    wait: Annotated[Optional[float], Query(ge=0, description="seconds to wait for the job to finish (capped by "
-                                                          "the server's max_wait); a finished job answers 200 with "
-                                                          "its result")] = None,
-    idempotency_key: Annotated[Optional[str], Header(max_length=200, description="a retried submission with the "
-                                                                                  "same key returns the same job")] = None,
+    wait: Annotated[
+        float | None,
+        Query(
+            ge=0,
+            description="seconds to wait for the job to finish (capped by "
+            "the server's max_wait); a finished job answers 200 with "
+            "its result",
+        ),
+    ] = None,
+    idempotency_key: Annotated[
+        str | None, Header(max_length=200, description="a retried submission with the same key returns the same job")
+    ] = None,
 ) -> Response:
     """``{"kind", "request", "time_limit"?}`` with ``request`` the body of that kind's endpoint
     → 202, ``Location: /v1/jobs/{id}``. States: queued, running, then succeeded, failed,
@@ -55,7 +65,8 @@ async def submit_job(
     settings = request.app.state.settings
     # validated in an interactive worker, like every request body
     kind, body, time_limit = await request.app.state.lanes.interactive.run(
-        parse_job, await request.body(), settings.limits, request.app.state.job_requests, label="job_validation")
+        parse_job, await request.body(), settings.limits, request.app.state.job_requests, label="job_validation"
+    )
     try:
         rec, new = await jobs.submit(kind, body, time_limit, idempotency_key)
     except KeyConflict as exc:
@@ -73,12 +84,16 @@ async def submit_job(
 
 async def list_jobs(
     request: Request,
-    state: Optional[JobState] = None,
+    state: JobState | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    before: Annotated[Optional[str], Query(pattern=r"^[0-9]{1,18}$", description="the `next` cursor of the previous page")] = None,
+    before: Annotated[
+        str | None, Query(pattern=r"^[0-9]{1,18}$", description="the `next` cursor of the previous page")
+    ] = None,
 ) -> JobList:
     jobs = _manager(request)
-    records = await jobs.store.list(None if state is None else state.value, None if before is None else int(before), limit + 1)
+    records = await jobs.store.list(
+        None if state is None else state.value, None if before is None else int(before), limit + 1
+    )
     more = len(records) > limit
     records = records[:limit]
     return JobList(items=[jobs.status(r) for r in records], next=str(records[-1].seq) if more else None)
@@ -87,8 +102,13 @@ async def list_jobs(
 async def get_job(
     job_id: str,
     request: Request,
-    wait: Annotated[Optional[float], Query(ge=0, description="seconds to wait for the job to finish before "
-                                                          "answering (long polling; capped by max_wait)")] = None,
+    wait: Annotated[
+        float | None,
+        Query(
+            ge=0,
+            description="seconds to wait for the job to finish before answering (long polling; capped by max_wait)",
+        ),
+    ] = None,
 ) -> Response:
     jobs = _manager(request)
     if wait:
@@ -107,14 +127,18 @@ async def get_job_result(job_id: str, request: Request, arrays: ARRAYS = ArrayEn
     status = jobs.status(rec)
     if status.state.value != SUCCEEDED:
         why = f": {status.error.detail}" if status.error is not None else ""
-        return problem_response(409, f"job {job_id} is {status.state.value}, it has no result{why}",
-                                type_="urn:densitrack:problem:no-result",
-                                headers={"Retry-After": "1"} if status.state.value not in FINAL else None)
+        return problem_response(
+            409,
+            f"job {job_id} is {status.state.value}, it has no result{why}",
+            type_="urn:densitrack:problem:no-result",
+            headers={"Retry-After": "1"} if status.state.value not in FINAL else None,
+        )
     result = await jobs.store.result(job_id)
     endpoint = request.app.state.endpoints.get(rec.kind)
     if arrays is not ArrayEncoding.json and endpoint is not None:  # stored as JSON lists: encoded in a worker
-        result = await request.app.state.lanes.interactive.run(reencode, endpoint, result, arrays,
-                                                               label="result_encoding")
+        result = await request.app.state.lanes.interactive.run(
+            reencode, endpoint, result, arrays, label="result_encoding"
+        )
     return await json_response(request, result)
 
 
@@ -126,8 +150,9 @@ async def cancel_job(job_id: str, request: Request) -> Response:
     if rec is None:
         return _missing(job_id)
     if not await jobs.cancel(job_id):
-        return problem_response(409, f"job {job_id} has already finished ({rec.state})",
-                                type_="urn:densitrack:problem:job-finished")
+        return problem_response(
+            409, f"job {job_id} has already finished ({rec.state})", type_="urn:densitrack:problem:job-finished"
+        )
     return _status_response(jobs.status(await jobs.get(job_id)), 200)
 
 
@@ -163,8 +188,9 @@ async def job_events(job_id: str, request: Request) -> Response:
             await jobs.wait(job_id, EVENT_INTERVAL)
             quiet += time.monotonic() - t0
 
-    return StreamingResponse(stream(), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    return StreamingResponse(
+        stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+    )
 
 
 def router(endpoints: dict[str, Endpoint]) -> APIRouter:
@@ -174,11 +200,19 @@ def router(endpoints: dict[str, Endpoint]) -> APIRouter:
     results = [{"$ref": f"#/components/schemas/{ep.response.__name__}"} for ep in endpoints.values()]
     r = APIRouter(prefix="/v1/jobs", tags=["jobs"])
     r.add_api_route(
-        "", submit_job, methods=["POST"], name="submit_job", summary="Submit a solve of any kind as a job",
-        status_code=202, response_model=JobStatus,
+        "",
+        submit_job,
+        methods=["POST"],
+        name="submit_job",
+        summary="Submit a solve of any kind as a job",
+        status_code=202,
+        response_model=JobStatus,
         responses={
-            200: {"model": JobStatus, "description": "Finished within `wait` (the result inline), or the job an "
-                                                      "Idempotency-Key already names"},
+            200: {
+                "model": JobStatus,
+                "description": "Finished within `wait` (the result inline), or the job an "
+                "Idempotency-Key already names",
+            },
             409: {"model": Problem, "description": "The Idempotency-Key names a job with a different request"},
             413: {"model": Problem, "description": "Request over a server limit"},
             422: {"model": Problem, "description": "Invalid request"},
@@ -186,30 +220,61 @@ def router(endpoints: dict[str, Endpoint]) -> APIRouter:
         },
         openapi_extra=request_body(submission, examples.JOBS),
     )
-    r.add_api_route("", list_jobs, methods=["GET"], name="list_jobs", summary="List jobs, newest first",
-                    response_model_exclude_none=True)
-    r.add_api_route("/{job_id}", get_job, methods=["GET"], name="get_job", summary="A job's state and progress",
-                    response_model=JobStatus, responses=NOT_FOUND)
     r.add_api_route(
-        "/{job_id}/result", get_job_result, methods=["GET"], name="get_job_result",
+        "",
+        list_jobs,
+        methods=["GET"],
+        name="list_jobs",
+        summary="List jobs, newest first",
+        response_model_exclude_none=True,
+    )
+    r.add_api_route(
+        "/{job_id}",
+        get_job,
+        methods=["GET"],
+        name="get_job",
+        summary="A job's state and progress",
+        response_model=JobStatus,
+        responses=NOT_FOUND,
+    )
+    r.add_api_route(
+        "/{job_id}/result",
+        get_job_result,
+        methods=["GET"],
+        name="get_job_result",
         summary="The result of a succeeded job",
         responses={
-            200: {"content": {"application/json": {"schema": {"anyOf": results}}},
-                  "description": "The response body the kind's endpoint would have given (the job's `kind` says which)"},
+            200: {
+                "content": {"application/json": {"schema": {"anyOf": results}}},
+                "description": "The response body the kind's endpoint would have given (the job's `kind` says which)",
+            },
             409: {"model": Problem, "description": "The job has not succeeded (yet)"},
             **NOT_FOUND,
         },
         response_class=Response,
     )
     r.add_api_route(
-        "/{job_id}/events", job_events, methods=["GET"], name="job_events",
+        "/{job_id}/events",
+        job_events,
+        methods=["GET"],
+        name="job_events",
         summary="A job's progress as server-sent events, until it finishes",
-        responses={200: {"content": {"text/event-stream": {"schema": {"type": "string"}}},
-                         "description": "`data: {JobStatus}` events; the last carries the final state"},
-                   **NOT_FOUND},
+        responses={
+            200: {
+                "content": {"text/event-stream": {"schema": {"type": "string"}}},
+                "description": "`data: {JobStatus}` events; the last carries the final state",
+            },
+            **NOT_FOUND,
+        },
         response_class=StreamingResponse,
     )
-    r.add_api_route("/{job_id}", cancel_job, methods=["DELETE"], name="cancel_job", summary="Cancel a job",
-                    response_model=JobStatus,
-                    responses={409: {"model": Problem, "description": "The job has already finished"}, **NOT_FOUND})
+    r.add_api_route(
+        "/{job_id}",
+        cancel_job,
+        methods=["DELETE"],
+        name="cancel_job",
+        summary="Cancel a job",
+        response_model=JobStatus,
+        responses={409: {"model": Problem, "description": "The job has already finished"}, **NOT_FOUND},
+    )
     return r

@@ -6,10 +6,10 @@ from fastapi.responses import HTMLResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from .. import __version__
-from ..problems import Problem, ServiceUnavailable
-from ..schemas import Health, Readiness
 from ..calls import solver_versions
 from ..dispatch import LANES
+from ..problems import Problem, ServiceUnavailable
+from ..schemas import Health, Readiness
 
 router = APIRouter(tags=["operations"])
 
@@ -33,16 +33,25 @@ async def readyz(request: Request) -> Readiness:
         if lanes[lane].started and lanes[lane].alive == 0:
             raise ServiceUnavailable(f"no {lane} solver worker is alive; they are being restarted")
     versions = await lanes.interactive.run(solver_versions)
-    return Readiness(version=__version__, workers=lanes.batch.workers,
-                     interactive_workers=lanes.interactive.workers, executor=request.app.state.settings.executor,
-                     solvers=versions)
+    return Readiness(
+        version=__version__,
+        workers=lanes.batch.workers,
+        interactive_workers=lanes.interactive.workers,
+        executor=request.app.state.settings.executor,
+        solvers=versions,
+    )
 
 
 @router.get(
     "/metrics",
     summary="Prometheus metrics",
     response_class=Response,
-    responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}}, "description": "Prometheus text format"}},
+    responses={
+        200: {
+            "content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}},
+            "description": "Prometheus text format",
+        }
+    },
 )
 async def metrics(request: Request) -> Response:
     """Requests by route and status, latency histograms, solve seconds by kind, per lane the

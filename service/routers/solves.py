@@ -7,7 +7,7 @@ examples all come from the entry.
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 from fastapi import APIRouter, Request, Response
 
@@ -20,8 +20,15 @@ def _handler(ep: Endpoint):
     async def handler(request: Request) -> Response:
         app = request.app
         settings = app.state.settings
-        content = await dispatch(ep, await request.body(), app.state.lanes, settings.solver_time_limit,
-                                 settings.limits, store=app.state.jobs.store, arrays=array_encoding(request))
+        content = await dispatch(
+            ep,
+            await request.body(),
+            app.state.lanes,
+            settings.solver_time_limit,
+            settings.limits,
+            store=app.state.jobs.store,
+            arrays=array_encoding(request),
+        )
         return await json_response(request, content)
 
     handler.__name__ = ep.kind
@@ -33,7 +40,15 @@ def router(endpoints: Iterable[Endpoint]) -> APIRouter:
     """A router with one ``POST`` route per endpoint."""
     r = APIRouter(responses=ERRORS)
     for ep in endpoints:
-        r.add_api_route(ep.path, _handler(ep), methods=["POST"], name=ep.kind, summary=ep.summary,
-                        description=ep.description, tags=[ep.tag], response_model=ep.response,
-                        openapi_extra={**request_body(ep.request, ep.examples), "parameters": [ARRAYS_PARAMETER]})
+        r.add_api_route(
+            ep.path,
+            _handler(ep),
+            methods=["POST"],
+            name=ep.kind,
+            summary=ep.summary,
+            description=ep.description,
+            tags=[ep.tag],
+            response_model=ep.response,
+            openapi_extra={**request_body(ep.request, ep.examples), "parameters": [ARRAYS_PARAMETER]},
+        )
     return r
