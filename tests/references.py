@@ -41,6 +41,7 @@ def covariance_sdp(problem, accuracy: float = 1e-10):
     S = [cp.Variable((n, n), symmetric=True) for _ in range(N + 1)]
     U = [cp.Variable((m, n)) for _ in range(N)]
     Y = [cp.Variable((m, m), symmetric=True) for _ in range(N)]
+
     def sym_eq(E):  # a symmetric equality, once per entry: n² rows would be rank deficient
         return [cp.diag(E) == 0, cp.upper_tri(E) == 0]
 
@@ -48,7 +49,10 @@ def covariance_sdp(problem, accuracy: float = 1e-10):
     cost = 0
     for k, s in enumerate(problem.systems):
         cons.append(cp.bmat([[S[k], U[k].T], [U[k], Y[k]]]) >> 0)
-        cons += sym_eq(S[k + 1] - (s.A @ S[k] @ s.A.T + s.B @ U[k] @ s.A.T + s.A @ U[k].T @ s.B.T + s.B @ Y[k] @ s.B.T + s.D @ s.D.T))
+        cons += sym_eq(
+            S[k + 1]
+            - (s.A @ S[k] @ s.A.T + s.B @ U[k] @ s.A.T + s.A @ U[k].T @ s.B.T + s.B @ Y[k] @ s.B.T + s.D @ s.D.T)
+        )
         cost += cp.trace(problem.R @ Y[k])
         if problem.state_weight is not None:
             cost += cp.trace(problem.state_weight @ S[k])
