@@ -110,7 +110,7 @@ def decode_array(value: Any) -> Any:
     import base64
     import binascii
 
-    dtype = {"float64": "<f8", "float32": "<f4"}.get(value.get("dtype"))
+    dtype = {"float64": "<f8", "float32": "<f4"}.get(str(value.get("dtype")))
     shape = value.get("shape")
     if dtype is None or not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
         raise ValueError("an encoded array needs dtype float64 or float32, shape (non-negative integers) and data")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import ast
 import math
 from collections.abc import Mapping
+from typing import NoReturn
 
 import casadi as ca
 
@@ -76,7 +77,7 @@ class _Translator:
         self.symbols = symbols
         self.where = where
 
-    def fail(self, node: ast.AST, why: str):
+    def fail(self, node: ast.AST, why: str) -> NoReturn:
         col = getattr(node, "col_offset", None)
         at = f" at column {col + 1}" if col is not None else ""
         raise ExpressionError(f"{self.where}: {why}{at}")
@@ -108,10 +109,10 @@ class _Translator:
                 self.fail(node, f"operator {type(node.op).__name__} is not allowed (only + - * / **)")
             return op(self.visit(node.left, depth + 1), self.visit(node.right, depth + 1))
         if isinstance(node, ast.UnaryOp):
-            op = _UNARY.get(type(node.op))
-            if op is None:
+            unary = _UNARY.get(type(node.op))
+            if unary is None:
                 self.fail(node, f"unary operator {type(node.op).__name__} is not allowed")
-            return op(self.visit(node.operand, depth + 1))
+            return unary(self.visit(node.operand, depth + 1))
         if isinstance(node, ast.Call):
             if not isinstance(node.func, ast.Name):
                 self.fail(node, "only the allowed functions may be called, by name")

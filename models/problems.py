@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from enum import StrEnum
 from itertools import pairwise
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, model_validator
@@ -47,6 +47,11 @@ def _same_dim(a, b, a_name: str, b_name: str) -> None:
 
 class _GridPair(_Problem):
     """Two densities (``source``, ``target``) and an optional ``grid`` to put them on."""
+
+    if TYPE_CHECKING:  # the fields of the requests that use it
+        source: Any
+        target: Any
+        grid: Grid | None
 
     def resolved_grid(self) -> Grid:
         if self.grid is not None:
@@ -271,7 +276,7 @@ class CovarianceSteeringRequest(_Problem):
         limits.check("max_steering_steps", self.steps, "number of steps")
         if (self.system is None) == (self.systems is None):
             raise ValueError("give either system (one for all steps) or systems (one per step)")
-        systems = self.systems or [self.system]
+        systems = self.systems or ([self.system] if self.system is not None else [])
         if self.systems is not None and len(self.systems) != self.steps:
             raise ValueError(f"systems: {len(self.systems)} systems for {self.steps} steps")
         n, m = systems[0].dim, len(systems[0].B[0])
@@ -293,7 +298,11 @@ class CovarianceSteeringRequest(_Problem):
     def to_ocp(self):
         from ocp.covariance_steering import CovarianceSteeringProblem
 
-        systems = [s.to_ocp() for s in self.systems] if self.systems else [self.system.to_ocp()] * self.steps
+        if self.systems:
+            systems = [s.to_ocp() for s in self.systems]
+        else:
+            assert self.system is not None  # the validator requires one of the two
+            systems = [self.system.to_ocp()] * self.steps
         g0, gf = self.initial.to_ocp(), self.target.to_ocp()
         sym = lambda W: None if W is None else 0.5 * (as_array(W) + as_array(W).T)  # noqa: E731
         return CovarianceSteeringProblem(
@@ -371,7 +380,8 @@ class GeodesicRequest(_GridPair):
         """The :class:`ocp.geodesic.BenamouBrenierProblem` (rasterising as documented)."""
         from ocp.geodesic import BenamouBrenierProblem
 
-        return BenamouBrenierProblem(*self.grid_values(), self.time_steps)
+        grid, source, target = self.grid_values()
+        return BenamouBrenierProblem(grid, source, target, self.time_steps)
 
 
 class UniformBox(_Problem):
@@ -449,6 +459,8 @@ def initial_samples(init, count: int | None, seed: int) -> tuple[np.ndarray, np.
             density = as_array(init.density) if init.density is not None else np.full(len(init.points), np.nan)
             return as_array(init.points), np.log(density)
     r = np.random.default_rng(seed)
+    if count is None:  # the request's validator requires a count for these
+        raise ValueError("count is required to draw points of a gaussian or uniform initial density")
     if init.kind == "uniform":
         lo, hi = as_array(init.lower), as_array(init.upper)
         return lo + (hi - lo) * r.random((count, len(lo))), np.full(count, -np.sum(np.log(hi - lo)))
@@ -678,17 +690,19 @@ class SimulateRequest(_Problem):
     def _check_against_model(self) -> None:
         from . import limits
 
+        assert self.model is not None
         d = self.model.grid.dim
         if self.points is not None:
             if any(len(p) != d for p in self.points):
                 raise ValueError(f"points must be {d}-dimensional, like the model's grid")
             n = len(self.points)
         else:
+            assert self.initial is not None  # points or initial: the validator requires one
             if self.initial.dim != d:
                 raise ValueError(f"initial is {self.initial.dim}-dimensional, the model's grid {d}-dimensional")
             if self.initial.kind != "samples" and self.count is None:
                 raise ValueError("count is required to draw points of a gaussian or uniform initial density")
-            n = len(self.initial.points) if self.initial.kind == "samples" else self.count
+            n = len(self.initial.points) if isinstance(self.initial, SamplesDensity) else int(self.count or 0)
             limits.check("max_samples", n, "number of points")
         for i, q in enumerate(self.queries):
             if len(q.point) != d:

@@ -131,5 +131,5 @@ def brenier(source: Measure, target: Measure, steps: list[float]) -> BrenierResu
     plan = discrete.exact_plan(a, b)
     w = float(np.sqrt(max(plan.squared_distance, 0.0)))
     dmap = DiscreteMap(a.points, discrete.barycentric_images(a, b, plan.plan), a.weights, plan.squared_distance)
-    path = [DiscretePathPoint(s, s * w, (1.0 - s) * w) for s in steps]
-    return BrenierResult(dmap, w, path, EXACT_LP if method == QUANTILE_1D else method)
+    discrete_path = [DiscretePathPoint(s, s * w, (1.0 - s) * w) for s in steps]
+    return BrenierResult(dmap, w, discrete_path, EXACT_LP if method == QUANTILE_1D else method)

@@ -48,13 +48,13 @@ class PiecewiseField:
         lo, hi = self.span
         if not lo <= t <= hi:
             raise DomainError(f"t = {t} is outside the model's time span [{lo}, {hi}]")
-        return int(min(max(np.searchsorted(self.starts, t, side="right") - 1, 0), len(self.horizons) - 1))
+        return int(np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.horizons) - 1))
 
     def velocity(self, x: np.ndarray, t: float, horizon: int | None = None) -> np.ndarray:
         """v(x, t) for points x (N, d), from ``horizon`` (by default the one containing t)."""
         j = self.horizon_of(t) if horizon is None else horizon
         times = self.horizons[j].times
-        k = int(min(max(np.searchsorted(times, t, side="right") - 1, 0), len(times) - 2))
+        k = int(np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2))
         w = float(np.clip((t - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0))
         xc = np.clip(x, self._lo, self._hi)
         at = lambda f: np.stack([g(xc) for g in self._interp[j][f]], axis=1)  # noqa: E731

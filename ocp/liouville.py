@@ -107,7 +107,9 @@ def propagate(
             out[float(t)] = sol.y[:, k]
     snapshots = []
     for t in times:
-        y = out.get(t, y0)
+        y = out.get(t)
+        if y is None:  # a time not after t0: the initial state
+            y = y0
         X = y[: n * N].reshape(n, N, order="F")
         Y = np.asarray(Hm(X, np.full((1, N), t)))
         snapshots.append(Snapshot(t, X.T.copy(), np.where(zero, -np.inf, y[n * N :]), Y.T.copy()))

@@ -7,6 +7,7 @@ import inspect
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -15,7 +16,7 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from . import __version__, auth, problems
-from .dispatch import Lanes
+from .dispatch import Executor, Lanes
 from .endpoints import ENDPOINTS, Endpoint
 from .jobs import JobManager
 from .logs import RequestIds
@@ -103,7 +104,7 @@ def _openapi(app: FastAPI):
 def _lanes(settings: Settings) -> Lanes:
     """The interactive and quick lanes are always local worker processes; the batch lane local
     ones or Ray."""
-    common = {
+    common: dict[str, Any] = {
         "blas_threads": settings.blas_threads,
         "max_pending": settings.max_pending_solves,
         "cancel_grace": settings.cancel_grace,
@@ -114,6 +115,7 @@ def _lanes(settings: Settings) -> Lanes:
     quick = SolverPool(
         settings.quick_workers, name="quick", nice=settings.quick_nice, max_tasks=settings.worker_max_tasks, **common
     )
+    batch: Executor
     if settings.executor == "ray":
         from .ray_executor import RayExecutor
 
@@ -167,7 +169,7 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
         finally:
             await lanes.close()
 
-    extra = {}
+    extra: dict[str, Any] = {}
     if "telemetry" in inspect.signature(FastAPI).parameters:  # FastAPI ≥ 0.16x: native OpenTelemetry
         on = settings.opentelemetry
         extra["telemetry"] = {"tracing": on, "metrics": on, "logs": on}
@@ -189,7 +191,8 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     #: kind → request model, what a job submission is validated against
     app.state.job_requests = {kind: ep.request for kind, ep in endpoints.items()}
     problems.install(app)
-    guarded, auth_errors = [], {}
+    guarded: list[Any] = []
+    auth_errors: dict[int | str, dict[str, Any]] = {}
     if settings.api_keys_file is not None:
         guarded, auth_errors = [Depends(auth.require_key(auth.read_keys(settings.api_keys_file)))], auth.ERRORS
     for router in (solves.router(endpoints.values()), jobs.router(endpoints)):
@@ -209,7 +212,7 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     app.add_middleware(BodyLimit, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # counts 413s too
     app.add_middleware(RequestIds)  # outermost: every log line of a request carries its id
-    app.openapi = _openapi(app)
+    app.openapi = _openapi(app)  # type: ignore[method-assign]  # FastAPI's documented way to customise it
     logging.getLogger("densitrack").setLevel(settings.log_level.upper())
     return app
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hmac
 from pathlib import Path
+from typing import Any
 
 from fastapi import Depends, HTTPException
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -17,7 +18,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from .problems import Problem
 
 bearer = HTTPBearer(auto_error=False, description="An API key from the server's api_keys_file")
-ERRORS = {
+ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"model": Problem, "description": "No API key (send Authorization: Bearer <key>)"},
     403: {"model": Problem, "description": "The API key is not valid"},
 }

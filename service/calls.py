@@ -69,9 +69,9 @@ def solver_versions() -> dict[str, str]:
     libs = sorted(glob.glob(os.path.join(os.path.dirname(casadi.__file__), "libipopt.so.*.*.*")))
     ipopt = libs[-1].rsplit("libipopt.so.", 1)[1] if libs else "bundled" if casadi.has_nlpsol("ipopt") else "missing"
     return {
-        "casadi": casadi.__version__,
+        "casadi": getattr(casadi, "__version__", "unknown"),
         "ipopt": ipopt,
-        "osqp": osqp.__version__,
+        "osqp": getattr(osqp, "__version__", "unknown"),
         "pot": ot.__version__,
         "numpy": np.__version__,
         "scipy": scipy.__version__,

@@ -141,6 +141,7 @@ class JobManager:
                 await self.store.requeue(rec.id)
             # the stored request is validated again in the worker when the job runs
             raw = await self.store.request(rec.id)
+            assert raw is not None  # an unfinished job's request is kept until it ends
             self._launch(rec.id, rec.kind, raw, rec.time_limit, f"job {rec.id} queued again after a restart")
         self._purger = asyncio.create_task(self._purge_periodically())
 
@@ -188,7 +189,10 @@ class JobManager:
         try:
             rec = await self.store.insert(job_id, kind, request, limit, idempotency_key, digest)
         except st.DuplicateKey:  # a concurrent request with the same key won
-            return self._same(await self.store.by_key(idempotency_key), digest), False
+            assert idempotency_key is not None
+            other = await self.store.by_key(idempotency_key)
+            assert other is not None
+            return self._same(other, digest), False
         self._launch(job_id, kind, request, limit, f"job {job_id} accepted ({kind})")
         return rec, True
 

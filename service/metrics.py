@@ -7,12 +7,31 @@ Each app has its own registry, so apps built side by side (tests) do not share c
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from .dispatch import LANES
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
+
+
+def _reader(executor: Any, attribute: str) -> Callable[[], float]:
+    """A gauge's reading of ``executor.attribute`` (a value, or a method to call)."""
+
+    def read() -> float:
+        value = getattr(executor, attribute)
+        return float(value() if callable(value) else value)
+
+    return read
+
+
+def _job_count(jobs: Any, state: str) -> Callable[[], float]:
+    def read() -> float:
+        return float(jobs.counts()[state])
+
+    return read
 
 
 class Metrics:
@@ -70,15 +89,15 @@ class Metrics:
             registry=self.registry,
         )
         for lane in LANES:
-            executor = lanes[lane]
-            depth.labels(lane).set_function(lambda e=executor: e.queue_depth())
-            alive.labels(lane).set_function(lambda e=executor: e.alive)
-            busy.labels(lane).set_function(lambda e=executor: e.busy)
-            restarts.labels(lane).set_function(lambda e=executor: e.restarts)
+            executor: Any = lanes[lane]
+            depth.labels(lane).set_function(_reader(executor, "queue_depth"))
+            alive.labels(lane).set_function(_reader(executor, "alive"))
+            busy.labels(lane).set_function(_reader(executor, "busy"))
+            restarts.labels(lane).set_function(_reader(executor, "restarts"))
             executor.observers.append(self.observe_solve)
         jobs_gauge = Gauge("densitrack_jobs", "Jobs queued or running", ["state"], registry=self.registry)
         for state in ("queued", "running"):
-            jobs_gauge.labels(state).set_function(lambda s=state: jobs.counts()[s])
+            jobs_gauge.labels(state).set_function(_job_count(jobs, state))
         jobs.observers.append(self.observe_job)
 
     def observe_solve(self, kind: str, seconds: float, outcome: str) -> None:

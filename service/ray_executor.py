@@ -70,9 +70,9 @@ class RayExecutor:
         self.observers: list[Callable[[str, float, str], None]] = []
         #: (label, pid, start, end) of the latest tasks, newest last
         self.recent: collections.deque = collections.deque(maxlen=256)
-        self._ray = None
-        self._remote = None
-        self._board = None
+        self._ray: Any = None
+        self._remote: Any = None
+        self._board: Any = None
         self._inflight: dict[str, Callable[[dict], None] | None] = {}
         #: estimated seconds of each call in flight (for :meth:`backlog`)
         self._costs: dict[str, float] = {}
@@ -85,7 +85,7 @@ class RayExecutor:
         import ray
 
         env = {name: str(self.blas_threads) for name in BLAS_ENV}
-        kwargs = {
+        kwargs: dict[str, Any] = {
             "runtime_env": {"env_vars": env},
             "log_to_driver": False,
             "include_dashboard": False,
@@ -206,4 +206,4 @@ class RayExecutor:
             if name is None and not callable(label):
                 name = label
             for observe in self.observers:
-                observe(name or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
+                observe(str(name or getattr(fn, "__name__", "call")), time.perf_counter() - t0, outcome)

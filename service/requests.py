@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import operator
+from collections.abc import Sequence
 from contextlib import contextmanager
 from typing import Annotated, Any, Literal
 
@@ -24,7 +25,7 @@ def _job_model(kind: str, model: type[BaseModel]) -> type[BaseModel]:
         "".join(w.capitalize() for w in kind.split("_")) + "Job",
         __config__=ConfigDict(extra="forbid"),
         __doc__=f"A `{kind}` job: `request` is the body of its endpoint.",
-        kind=(Literal[kind], ...),
+        kind=(Literal[kind], ...),  # type: ignore[arg-type]  # a literal made at run time
         request=(model, ...),
         time_limit=(
             Annotated[float, Field(gt=0, allow_inf_nan=False)] | None,
@@ -58,7 +59,7 @@ class InvalidRequest(Exception):
         return (type(self), (self.errors,))
 
 
-def error_items(errors: list[dict[str, Any]], prefix: tuple = ()) -> list[dict[str, Any]]:
+def error_items(errors: Sequence[Any], prefix: tuple = ()) -> list[dict[str, Any]]:
     """pydantic's error dicts as problem items: a location path of keys and indices, a message."""
     items = []
     for err in errors:
@@ -93,7 +94,7 @@ def parse(model: Any, raw: bytes) -> Any:
         raise InvalidRequest(request_errors(model, raw, errors)) from None
 
 
-def request_errors(model: Any, raw: bytes, errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def request_errors(model: Any, raw: bytes, errors: Sequence[Any]) -> list[dict[str, Any]]:
     """pydantic's errors as problem items whose ``loc`` is the path in the request's own JSON:
     without the tags pydantic inserts for union members (``source.gaussian.cov`` is
     ``source.cov``); an unknown field names the closest valid one; a missing or unknown ``kind``
@@ -120,7 +121,7 @@ def request_errors(model: Any, raw: bytes, errors: list[dict[str, Any]]) -> list
             ):
                 parent = (node, value)
                 loc.append(p)
-                node, value = _child(node, value, p), value[p]
+                node, value = _child(node, value, p), value[p]  # type: ignore[index]  # the test above
             elif last or not isinstance(p, str):
                 parent = (node, value)
                 loc.append(p)

@@ -65,14 +65,12 @@ def _dump_grid_array(value: Any) -> Any:
     return value
 
 
-def _grid_array(description: str) -> Any:
-    """A numeric array on a grid: an ndarray (or nested lists) dumped as nested lists, or encoded."""
-    return Annotated[
-        Any,
-        PlainSerializer(_dump_grid_array),
-        WithJsonSchema({"anyOf": [{"type": "array", "items": {}}, ENCODED_ARRAY_SCHEMA], "description": description}),
-        Field(description=description),
-    ]
+#: a numeric array on a grid: an ndarray (or nested lists) dumped as nested lists, or encoded
+GridArray = Annotated[
+    Any,
+    PlainSerializer(_dump_grid_array),
+    WithJsonSchema({"anyOf": [{"type": "array", "items": {}}, ENCODED_ARRAY_SCHEMA]}),
+]
 
 
 class WassersteinMethod(StrEnum):
@@ -129,8 +127,8 @@ class GridMap(BaseModel):
 
     kind: Literal["grid"] = "grid"
     grid: Grid
-    images: _grid_array("d arrays nested following grid.shape")
-    potential: _grid_array("the convex Brenier potential u at the cell centres") | None = None
+    images: GridArray = Field(description="d arrays nested following grid.shape")
+    potential: GridArray | None = Field(None, description="the convex Brenier potential u at the cell centres")
 
 
 Map = Annotated[AffineMap | DiscreteMap | GridMap, Field(discriminator="kind")]
@@ -175,6 +173,7 @@ class BrenierMapResponse(BaseModel):
     def of(cls, r: BrenierResult, evaluate=None) -> BrenierMapResponse:
         evaluated = None
         if evaluate is not None:  # the request allows it for the affine map only
+            assert isinstance(r.map, GaussianMap)
             x = np.asarray(evaluate, float)
             evaluated = _l(x @ r.map.matrix.T + r.map.offset)
         return cls(
@@ -329,7 +328,9 @@ class CovarianceSteeringResponse(BaseModel):
                 passes=c.passes,
                 duality_gap=c.duality_gap,
                 certified=c.certified,
-                mean=SolverReport(name="osqp", status=m.status, iterations=m.iterations, seconds=m.seconds),
+                mean=SolverReport(
+                    name="osqp", status=m.status, iterations=m.iterations, seconds=m.seconds, cached=m.cached
+                ),
             ),
         )
 
@@ -360,8 +361,10 @@ BrenierMapResponse.model_rebuild()  # its convergence field refers to GeodesicCo
 
 class GeodesicFrame(BaseModel):
     s: float
-    density: _grid_array("ρ(·, s) at the cell centres, nested following grid.shape, unit mass")
-    velocity: _grid_array("v(·, s): d arrays nested following grid.shape; 0 where ρ is below the floor")
+    density: GridArray = Field(description="ρ(·, s) at the cell centres, nested following grid.shape, unit mass")
+    velocity: GridArray = Field(
+        description="v(·, s): d arrays nested following grid.shape; 0 where ρ is below the floor"
+    )
 
 
 class GeodesicResponse(BaseModel):
@@ -437,8 +440,10 @@ class PropagateResponse(BaseModel):
 
 class IdentifyFrame(BaseModel):
     time: float = Field(description="physical time t_j + s Δt_j")
-    density: _grid_array("ρ(·, t), nested following grid.shape, unit mass")
-    velocity: _grid_array("v_j(·, t) in physical time (the geodesic's velocity / Δt_j), d nested arrays")
+    density: GridArray = Field(description="ρ(·, t), nested following grid.shape, unit mass")
+    velocity: GridArray = Field(
+        description="v_j(·, t) in physical time (the geodesic's velocity / Δt_j), d nested arrays"
+    )
 
 
 class IdentifyHorizon(BaseModel):

@@ -120,6 +120,7 @@ def simulate_json(body: problems.SimulateRequest, model_json: bytes | None, time
         except ValidationError as exc:  # the limits changed since the job ran, say
             raise SolverFailure(f"the model of job {body.model_job} no longer validates: {exc}") from None
         body = body.with_model(model)
+    assert body.model is not None  # given, or resolved from model_job above
     field = body.model.to_ocp()
     t0 = field.span[0] if body.t0 is None else body.t0
     paths = finite(field.integrate(body.start_points(), t0, body.times, time_limit=time_limit))

@@ -19,6 +19,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED, TIMED_OUT = (
     "queued",
@@ -78,7 +79,7 @@ class JobRecord:
     @classmethod
     def of_row(cls, row: tuple) -> JobRecord:
         *head, progress, error = row
-        return cls(*head, json.loads(progress) if progress else None, json.loads(error) if error else None)
+        return cls(*head, json.loads(progress) if progress else None, json.loads(error) if error else None)  # type: ignore[call-arg]  # a row in column order
 
 
 class DuplicateKey(Exception):
@@ -174,7 +175,7 @@ class JobStore:
 
         def finish():
             now = time.time()
-            statements = [
+            statements: list[tuple[str, tuple]] = [
                 (
                     "UPDATE jobs SET state = ?, finished = ?, expires = ?, error = ?, progress = COALESCE(?, progress) "
                     "WHERE id = ?",
@@ -238,12 +239,13 @@ class JobStore:
 
         return await self._call(read)
 
-    async def list(self, state: str | None = None, before: int | None = None, limit: int = 50) -> list[JobRecord]:
+    async def page(self, state: str | None = None, before: int | None = None, limit: int = 50) -> list[JobRecord]:
         """Newest first; ``before``: a ``seq`` cursor from a previous page."""
 
         def list_():
             assert self._db is not None
-            where, params = [], []
+            where: list[str] = []
+            params: list[Any] = []
             if state is not None:
                 where.append("state = ?")
                 params.append(state)

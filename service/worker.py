@@ -32,6 +32,7 @@ import struct
 import sys
 import time
 import traceback
+from collections.abc import Callable
 
 HEADER = struct.Struct("!I")
 #: least seconds between two progress frames of one task (the cancel check runs every call)
@@ -68,7 +69,7 @@ _task: int | None = None
 _last_progress = 0.0
 _cancelled: set[int] = set()
 #: where progress goes when the task runs elsewhere than in a pool worker (a Ray task)
-_sink = None
+_sink: Callable[[dict], None] | None = None
 
 
 def _poll_cancel() -> None:
@@ -156,7 +157,7 @@ def main(fd: int, nice: int = 0) -> None:
             _, task_id, fn, args = frame
             _task, _last_progress = task_id, 0.0
             result = run_checked(fn, args)
-            reply = ("ok", task_id, result)
+            reply: tuple = ("ok", task_id, result)
         except BaseException as exc:
             reply = ("error", task_id, exc, traceback.format_exc())
         finally:

@@ -247,6 +247,7 @@ class SolverPool:
         assert self._queue is not None
         if self._queue.empty():
             getting = asyncio.ensure_future(self._queue.get())
+            assert worker.exited is not None
             await asyncio.wait({getting, worker.exited}, return_when=asyncio.FIRST_COMPLETED)
             if not getting.done():
                 getting.cancel()
@@ -274,6 +275,7 @@ class SolverPool:
         or idle."""
         while True:
             batch = await self._next_batch(worker)
+            assert worker.exited is not None
             if batch is None or worker.exited.done():  # died idle: the batch goes to its replacement
                 worker = await self._replace(worker)
                 if batch is None:
@@ -363,8 +365,8 @@ class SolverPool:
                     if message[0] == "ok":
                         task.future.set_result(message[2])
                     else:
-                        _, _, exc, tb = message
-                        task.future.set_exception(exc if _is_expected(exc) else RemoteError(exc, tb))
+                        _, _, error, tb = message
+                        task.future.set_exception(error if _is_expected(error) else RemoteError(error, tb))
                     break
             finally:
                 worker.current, task.worker = None, None
@@ -428,9 +430,9 @@ class SolverPool:
             self._abandon(task)
             raise
         finally:
-            name = label(result) if callable(label) else label
+            name = str((label(result) if callable(label) else label) or getattr(fn, "__name__", "call"))
             for observe in self.observers:
-                observe(name or getattr(fn, "__name__", "call"), time.perf_counter() - t0, outcome)
+                observe(name, time.perf_counter() - t0, outcome)
 
 
 def _is_expected(exc: BaseException) -> bool:

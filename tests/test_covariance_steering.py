@@ -88,11 +88,11 @@ def test_a_solve_stopped_early_is_not_certified(terminal):
 
 def test_a_build_is_reported_as_such_when_the_cache_is_full():
     """``cached`` must not be read off the cache's size, which stops growing once full."""
-    from ocp import covariance_steering as cs
+    from ocp.covariance_steering import transcription as cs
 
-    cs._build.cache_clear()
-    for N in range(2, 2 + cs._build.cache_info().maxsize):
-        cs._build(2, 1, 2, N, "exact", False)
+    cs.build.cache_clear()
+    for N in range(2, 2 + cs.build.cache_info().maxsize):
+        cs.build(2, 1, 2, N, "exact", False)
     sol = solve_covariance(chain_problem(1, 1, "exact", seed=4))  # N = 1: not among them
     assert not sol.cached and sol.build_seconds > 0
 
@@ -321,3 +321,27 @@ def test_bad_steering_requests_are_refused_with_reasons(client, change, status, 
     assert r.headers["content-type"] == "application/problem+json"
     for w in words:
         assert w in r.text, r.text
+
+
+def test_the_mean_qp_is_set_up_once_per_structure_and_updated_with_the_data():
+    from ocp.covariance_steering import mean as mean_module
+
+    mean_module._SOLVERS.clear()
+    r = rng(7)
+    n, m, N = 3, 1, 12
+    answers = []
+    for trial in range(3):  # same structure, new data each time, zeros in different places
+        A, B = random_stable(r, n, m, radius=1.05)
+        if trial == 1:
+            A[0, 1] = 0.0
+        systems = tuple(StochasticSystem(A, B, np.zeros((n, 1))) for _ in range(N))
+        problem = CovarianceSteeringProblem(systems, r.normal(size=n), np.eye(n), r.normal(size=n), np.eye(n))
+        sol = solve_mean(problem)
+        assert sol.status == "solved" and sol.cached == (trial > 0)
+        P, E, e = mean_qp(problem)
+        kkt = np.block([[2 * P.toarray(), E.toarray().T], [E.toarray(), np.zeros((E.shape[0], E.shape[0]))]])
+        z = np.linalg.solve(kkt, np.concatenate([np.zeros(P.shape[0]), e]))[: P.shape[0]]
+        np.testing.assert_allclose(sol.feedforward, z.reshape(N, m + n)[:, :m], atol=1e-8)
+        answers.append(sol.feedforward)
+    assert len(mean_module._SOLVERS) == 1
+    assert not np.allclose(answers[0], answers[1])  # it solved the new data, not the old

@@ -82,7 +82,11 @@ def same_json(doc, live, ids: dict[str, str], where: str = "") -> None:
                 continue
             same_json(doc[k], live[k], ids, f"{where}.{k}")
     elif isinstance(doc, list):
-        assert isinstance(live, list) and len(doc) == len(live), (where, len(doc), len(live) if isinstance(live, list) else live)
+        assert isinstance(live, list) and len(doc) == len(live), (
+            where,
+            len(doc),
+            len(live) if isinstance(live, list) else live,
+        )
         for i, (d, v) in enumerate(zip(doc, live, strict=True)):
             same_json(d, v, ids, f"{where}[{i}]")
     elif isinstance(doc, bool) or doc is None or isinstance(doc, str):
@@ -98,7 +102,7 @@ def same_json(doc, live, ids: dict[str, str], where: str = "") -> None:
 
 def same_text(doc: str, live: str, ids: dict[str, str]) -> None:
     for documented in set(_ID.findall(doc)):
-        found = _ID.search(live[doc.index(documented):]) if doc.index(documented) < len(live) else None
+        found = _ID.search(live[doc.index(documented) :]) if doc.index(documented) < len(live) else None
         if found is not None:
             ids.setdefault(documented, found.group())
     doc = _ID.sub(lambda m: ids.get(m.group(), m.group()), doc)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -63,7 +64,7 @@ def _nlp(shape: tuple[int, ...], time_steps: int, spacing: tuple[float, ...]):
 def _solver(shape, time_steps, spacing, tolerance, max_iterations):
     nlp, nf, nm = _nlp(shape, time_steps, spacing)
     relay = IterationWatch("bb_progress", nf + nm, nlp["g"].numel(), nlp["p"].numel())
-    opts = dict(SILENT)
+    opts: dict[str, Any] = dict(SILENT)
     opts.update(
         {
             "expand": True,
@@ -128,7 +129,7 @@ class IpoptSolver:
             raise SolverFailure(f"IPOPT ended with {status} and no usable iterate")
         U = _unpack(disc, x, nf, f0, f1)
         V = disc.interpolate(U)
-        residual = float(np.linalg.norm(disc.divergence(U)) * disc.ds / max(np.linalg.norm(V[0]), 1e-300))
+        residual = float(np.linalg.norm(disc.divergence(U)) * disc.ds / max(float(np.linalg.norm(V[0])), 1e-300))
         energies = [h.squared_distance for h in history[-2:]]
         change = (
             abs(energies[-1] - energies[0]) / max(abs(energies[-1]), 1e-300) if len(energies) == 2 else float("nan")

@@ -172,7 +172,7 @@ class ProximalSolver:
             step *= alpha
             w += step
             if it % self.check_every == 0:
-                residual = float(np.linalg.norm(step) / (alpha * max(np.linalg.norm(z), 1e-300)))
+                residual = float(np.linalg.norm(step) / (alpha * max(float(np.linalg.norm(z)), 1e-300)))
                 energy = disc.squared_distance(zV)
                 change = abs(energy - previous) / max(energy, 1e-300)
                 previous = energy
@@ -267,15 +267,14 @@ def _prolong(state, coarse: BenamouBrenierProblem, fine: BenamouBrenierProblem):
         coords = np.meshgrid(*positions(df, staggered_axis), indexing="ij")
         return map_coordinates(arr, coords, order=1, mode="nearest")
 
-    U = [interp(wU[0], 0)] + [interp(wU[1 + i], i + 1) for i in range(d)]
+    U: list[np.ndarray] = [interp(wU[0], 0)] + [interp(wU[1 + i], i + 1) for i in range(d)]
     U[0][0] = df.normalise(fine.source)
     U[0][-1] = df.normalise(fine.target)
     for i in range(d):
         m = U[1 + i]
-        sl = [slice(None)] * m.ndim
-        sl[i + 1] = 0
-        m[tuple(sl)] = 0.0
-        sl[i + 1] = -1
-        m[tuple(sl)] = 0.0
+        for end in (0, -1):  # no flux through the box's faces
+            sl: list[slice | int] = [slice(None)] * m.ndim
+            sl[i + 1] = end
+            m[tuple(sl)] = 0.0
     V = np.stack([interp(wV[v], None) for v in range(1 + d)])
     return U, V

@@ -84,7 +84,7 @@ class _Grid:
         mesh = np.meshgrid(*axes, indexing="ij")
         self.x = np.stack(mesh)  # (d, *shape)
         self.half_sq = 0.5 * sum(m * m for m in mesh)
-        eig = 0.0
+        eig = np.zeros(self.shape)
         for a, (n, h) in enumerate(zip(self.shape, self.spacing, strict=True)):
             k = np.arange(n)
             lam = (2.0 / h**2) * (1.0 - np.cos(np.pi * k / n))
@@ -221,6 +221,7 @@ class StaticSolver:
         for k, (g, mu, nu) in enumerate(levels):
             fine = k == len(levels) - 1
             if previous is not None:
+                assert psi is not None  # the coarser level's result
                 psi = _prolong(previous, psi, g)
             level = _Level(g, mu, nu, self.tolerance if fine else 10 * self.tolerance, self.max_iterations, deadline)
             out = level.run(psi, progress if fine else None, history, iterations, t0)

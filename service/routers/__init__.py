@@ -83,7 +83,7 @@ def add_body_schemas(openapi: dict) -> None:
 
 
 #: Error responses every solve route can give (problem+json; see ``service.app.openapi``).
-ERRORS = {
+ERRORS: dict[int | str, dict[str, Any]] = {
     413: {"model": Problem, "description": "Request over a server limit"},
     422: {"model": Problem, "description": "Invalid input, or input for which no solution exists"},
     503: {"model": Problem, "description": "Solver workers unavailable or busy; retry after the given delay"},

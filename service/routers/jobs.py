@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
@@ -18,7 +18,7 @@ from ..schemas import ArrayEncoding, JobList, JobState, JobStatus
 from ..store import FINAL, SUCCEEDED
 from . import ARRAYS, json_response, request_body
 
-NOT_FOUND = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
 
 
 def _manager(request: Request) -> JobManager:
@@ -91,7 +91,7 @@ async def list_jobs(
     ] = None,
 ) -> JobList:
     jobs = _manager(request)
-    records = await jobs.store.list(
+    records = await jobs.store.page(
         None if state is None else state.value, None if before is None else int(before), limit + 1
     )
     more = len(records) > limit
@@ -139,6 +139,7 @@ async def get_job_result(job_id: str, request: Request, arrays: ARRAYS = ArrayEn
         result = await request.app.state.lanes.interactive.run(
             reencode, endpoint, result, arrays, label="result_encoding"
         )
+    assert result is not None  # a succeeded job keeps its result until it expires
     return await json_response(request, result)
 
 
@@ -153,7 +154,7 @@ async def cancel_job(job_id: str, request: Request) -> Response:
         return problem_response(
             409, f"job {job_id} has already finished ({rec.state})", type_="urn:densitrack:problem:job-finished"
         )
-    return _status_response(jobs.status(await jobs.get(job_id)), 200)
+    return _status_response(jobs.status(await jobs.get(job_id) or rec), 200)
 
 
 #: seconds between two looks at a running job's progress; a comment keeps idle streams open

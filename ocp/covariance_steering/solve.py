@@ -1,0 +1,167 @@
+"""Orchestration: the passes that solve the covariance part by either method, certified by the
+dual, and both parts together."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+
+from .dual import dual_ascent, dual_pass, duality_gap
+from .mean import MeanSolution, solve_mean
+from .passes import Pass
+from .problem import (
+    CERTIFICATE_TOLERANCE,
+    TERMINAL_TOLERANCE,
+    CovarianceSteeringProblem,
+    covariance_cost,
+    propagate_covariances,
+    terminal_violation,
+)
+from .transcription import solve_nlp
+
+
+@dataclass(frozen=True)
+class CovarianceSolution:
+    gains: np.ndarray  # (N, m, n)
+    covariances: np.ndarray  # (N+1, n, n), propagated exactly with the gains
+    cost: float
+    status: str
+    success: bool
+    iterations: int
+    seconds: float
+    build_seconds: float
+    cached: bool
+    passes: int = 1  # a bounded terminal may take an exact pass and a slack pass
+    duality_gap: float | None = None  # (cost − dual bound)/cost at IPOPT's multiplier; None: not dual feasible
+    certified: bool = False  # the gap certifies a global optimum
+    solver: str = "ipopt"
+
+
+Method = Literal["ipopt", "dual"]
+
+
+def solve_covariance(
+    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt"
+) -> CovarianceSolution:
+    """The covariance part, by ``method``:
+
+    ``ipopt``
+        IPOPT on the Cholesky-factor NLP, its answer certified by the dual; an uncertified
+        KKT point is replaced by Newton ascent on the dual, polished by IPOPT.
+    ``dual``
+        Newton ascent on the concave dual of the convex relaxation (:func:`~.dual.dual_ascent`),
+        which is global by convexity and needs no symbolic build: about 10× faster than
+        IPOPT at n = 8, N = 80 and 40× at n = 16, N = 128 (``bench/covariance_steering.py``).
+
+    A bounded terminal is first tried as exact: if the multiplier Λ of Σ_N = Σ_f is PSD, that
+    point satisfies the KKT conditions of Σ_N ⪯ Σ_f too (the problem is convex in (Σ, KΣ)), so
+    it is the optimum — the common case, where the bound is active in every direction. Only
+    otherwise is the slack form Σ_f − Σ_N = S Sᵀ solved, which is degenerate where the bound
+    is active (S loses rank) and takes many more iterations.
+    """
+    exact_feasible = problem.last_step_slack() > 0
+    passes: list[Pass] = []
+
+    def remaining() -> float:
+        """The time limit bounds the solves together (builds apart)."""
+        return time_limit - sum(p.seconds for p in passes)
+
+    def run(pass_: Pass) -> Pass:
+        passes.append(pass_)
+        return pass_
+
+    if method == "dual" and problem.terminal == "bounded":
+        best = run(dual_pass(problem, "bounded"))
+        accept = best.success
+    elif problem.terminal == "exact" or exact_feasible:
+        best = run(dual_pass(problem) if method == "dual" else solve_nlp(problem, "exact", remaining()))
+        scale = max(1.0, float(np.abs(best.multiplier).max()))
+        accept = problem.terminal == "exact" or (
+            best.success and np.linalg.eigvalsh(best.multiplier).min() >= -1e-7 * scale
+        )
+    else:
+        accept = False
+    if not accept:
+        best = run(solve_nlp(problem, "bounded", remaining()))
+    covs = propagate_covariances(problem, best.gains)
+    cost = covariance_cost(problem, best.gains, covs)
+    gap = duality_gap(problem, cost, best.multiplier)
+    if (gap is None or gap > CERTIFICATE_TOLERANCE) and problem.terminal == "exact" and method == "ipopt":
+        # a KKT point of the nonconvex NLP that the dual does not certify: climb the concave
+        # dual to its maximum and let IPOPT polish from the gains it gives
+        t0 = time.perf_counter()
+        start = dual_ascent(problem)[1]
+        dual_seconds = time.perf_counter() - t0
+        polished = solve_nlp(problem, "exact", remaining(), start)
+        run(replace(polished, seconds=polished.seconds + dual_seconds))
+        cost2 = covariance_cost(problem, polished.gains)
+        gap2 = duality_gap(problem, cost2, polished.multiplier)
+        if polished.success and cost2 < cost:
+            best, cost, gap = polished, cost2, gap2
+            covs = propagate_covariances(problem, best.gains)
+    # a point that misses the terminal constraint (IPOPT stopped early, say) is not certified
+    # whatever its gap: its cost may lie below the optimum
+    feasible = terminal_violation(problem, covs[-1]) <= TERMINAL_TOLERANCE
+    certified = feasible and gap is not None and gap <= CERTIFICATE_TOLERANCE
+    return CovarianceSolution(
+        gains=best.gains,
+        covariances=covs,
+        cost=cost,
+        status=best.status,
+        success=best.success,
+        iterations=sum(p.iterations for p in passes),
+        seconds=sum(p.seconds for p in passes),
+        build_seconds=sum(p.build_seconds for p in passes if not p.cached),
+        cached=all(p.cached for p in passes),
+        passes=len(passes),
+        duality_gap=gap,
+        certified=certified,
+        solver="ipopt" if method == "ipopt" or len(passes) > 1 else "dual_newton",
+    )
+
+
+@dataclass(frozen=True)
+class CovarianceSteeringResult:
+    gains: np.ndarray  # (N, m, n)
+    feedforward: np.ndarray  # (N, m)
+    means: np.ndarray  # (N+1, n)
+    covariances: np.ndarray  # (N+1, n, n)
+    cost: float
+    mean_cost: float
+    covariance_cost: float
+    status: str
+    converged: bool
+    covariance: CovarianceSolution
+    mean: MeanSolution
+
+
+def steer(
+    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt"
+) -> CovarianceSteeringResult:
+    """Solve both parts; ``converged`` when both succeeded and the covariance is certified."""
+    problem.validate()
+    mean = solve_mean(problem)
+    cov = solve_covariance(problem, time_limit, method)
+    converged = cov.success and cov.certified and mean.status == "solved"
+    if converged:
+        status = "solved"
+    elif cov.success and not cov.certified:
+        status = "local_optimum: IPOPT converged but the duality gap does not certify a global optimum"
+    else:
+        status = f"covariance: {cov.status}; mean: {mean.status}"
+    return CovarianceSteeringResult(
+        gains=cov.gains,
+        feedforward=mean.feedforward,
+        means=mean.means,
+        covariances=cov.covariances,
+        cost=mean.cost + cov.cost,
+        mean_cost=mean.cost,
+        covariance_cost=cov.cost,
+        status=status,
+        converged=converged,
+        covariance=cov,
+        mean=mean,
+    )
