@@ -14,19 +14,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 from _harness import machine, table
 
+from ocp.cases import spring_chain
 from ocp.covariance_steering import CovarianceSteeringProblem, StochasticSystem, solve_covariance
-from tests.references import covariance_sdp, spring_chain
+from ocp.references import covariance_sdp
 
 
 def problem(masses: int, N: int, terminal: str) -> CovarianceSteeringProblem:

@@ -16,19 +16,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import ot
 from _harness import machine, table
 
+from ocp.cases import GEODESIC_CASES, geodesic_case
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
-from tests.factories import GEODESIC_CASES, geodesic_case
 
 
 def exact(grid, a, b):

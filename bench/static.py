@@ -24,41 +24,27 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
-import ot
 from _harness import machine, table
 
+from ocp.cases import GEODESIC_CASES, geodesic_case
 from ocp.gaussian import Gaussian, bures_squared
 from ocp.geodesic import BenamouBrenierProblem, ProximalSolver
 from ocp.grid import Grid, gaussian_on_grid
+from ocp.references import grid_lp
 from ocp.static import StaticSolver, StaticTransportProblem, warm_up
 
 A = Gaussian(np.array([-0.8, 0.3]), np.array([[0.6, 0.25], [0.25, 0.35]]))
 B = Gaussian(np.array([0.9, -0.4]), np.array([[0.3, -0.15], [-0.15, 0.8]]))
 
 
-def _bump(grid, mean, sd):
-    x = grid.centres
-    return np.exp(-0.5 * np.sum(((x - mean) / sd) ** 2, axis=1)).reshape(grid.shape)
-
-
 def cases(n: int, d: int = 2):
-    """(name, grid, source, target) on [0, 1]^d (the same cases as bench/geodesic.py)."""
-    grid = Grid((0.0,) * d, (1.0,) * d, (n,) * d)
-    r = np.linalg.norm(grid.centres - 0.5, axis=1).reshape(grid.shape)
-    a, b = np.full(d, 0.25), np.full(d, 0.75)
-    a[1:], b[1:] = 0.75, 0.25
-    return [
-        ("translate", grid, _bump(grid, np.full(d, 0.3), 0.08), _bump(grid, np.full(d, 0.7), 0.08)),
-        ("rescale", grid, _bump(grid, np.full(d, 0.3), 0.06), _bump(grid, np.full(d, 0.65), 0.12)),
-        ("split", grid, _bump(grid, np.full(d, 0.5), 0.1), _bump(grid, a, 0.07) + _bump(grid, b, 0.07)),
-        ("disk_ring", grid, (r < 0.2).astype(float), ((r > 0.3) & (r < 0.4)).astype(float)),
-    ]
+    """(name, grid, source, target) of the shared cases (``ocp.cases``), as bench/geodesic.py runs them."""
+    return [(name, *geodesic_case(name, n, d)) for name in GEODESIC_CASES]
 
 
 def lp(grid, a, b):
     t0 = time.perf_counter()
-    x = grid.centres
-    value = float(ot.emd2(a.ravel() / a.sum(), b.ravel() / b.sum(), ot.dist(x, x), numItermax=10**8))
+    value = grid_lp(grid, a, b)
     return value, time.perf_counter() - t0
 
 

@@ -15,6 +15,8 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
+from models.arrays import ENCODED_ARRAY_SCHEMA
+
 from . import __version__, auth, problems
 from .dispatch import Executor, Lanes
 from .endpoints import ENDPOINTS, Endpoint
@@ -76,6 +78,7 @@ def _openapi(app: FastAPI):
                         response["description"] = "Invalid input, or input for which no solution exists"
                         content[PROBLEM_MEDIA_TYPE] = {"schema": problem}
         components = schema["components"]["schemas"]
+        components["EncodedArray"] = ENCODED_ARRAY_SCHEMA
         for unused in ("HTTPValidationError", "ValidationError"):
             components.pop(unused, None)
         # a job's kind is one of the registry's, and its inline result that kind's response
@@ -89,10 +92,7 @@ def _openapi(app: FastAPI):
         status = components["JobStatus"]["properties"]
         status["kind"] = {"$ref": "#/components/schemas/JobKind"}
         status["result"] = {
-            "anyOf": [
-                *({"$ref": f"#/components/schemas/{ep.response.__name__}"} for ep in endpoints.values()),
-                {"type": "null"},
-            ],
+            "anyOf": [*jobs.result_schemas(endpoints), {"type": "null"}],
             "description": status["result"].get("description", ""),
         }
         app.openapi_schema = schema

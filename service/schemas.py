@@ -14,7 +14,6 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, Field, PlainSerializer, WithJsonSchema
 
-from models.arrays import ENCODED_ARRAY_SCHEMA
 from models.densities import Grid
 from ocp.distances import BrenierResult, DistanceResult
 from ocp.distances import DiscreteMap as OcpDiscreteMap
@@ -69,7 +68,9 @@ def _dump_grid_array(value: Any) -> Any:
 GridArray = Annotated[
     Any,
     PlainSerializer(_dump_grid_array),
-    WithJsonSchema({"anyOf": [{"type": "array", "items": {}}, ENCODED_ARRAY_SCHEMA]}),
+    # the encoded form by reference: a generated client makes it a model (the component is added
+    # to the OpenAPI document by service.app)
+    WithJsonSchema({"anyOf": [{"type": "array", "items": {}}, {"$ref": "#/components/schemas/EncodedArray"}]}),
 ]
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import ot.gaussian as potg
 import pytest
 
+from ocp.cases import random_stable, spring_chain
 from ocp.covariance_steering import (
     CERTIFICATE_TOLERANCE,
     CovarianceSteeringProblem,
@@ -15,9 +16,9 @@ from ocp.covariance_steering import (
     solve_covariance,
     solve_mean,
 )
+from ocp.references import covariance_sdp
 
 from .factories import gaussian_json, rng, spd
-from .references import covariance_sdp, random_stable, spring_chain
 
 
 def chain_problem(masses, N, terminal, target_cov=None, seed=0, noise=0.05):

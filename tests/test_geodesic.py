@@ -13,12 +13,14 @@ from scipy.interpolate import RegularGridInterpolator
 from scipy.optimize import minimize
 
 from ocp import gaussian as og
+from ocp.cases import GEODESIC_CASES, geodesic_case
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
 from ocp.geodesic.proximal import prox_energy
 from ocp.geodesic.staggered import Staggered
 from ocp.grid import Grid, gaussian_on_grid
+from ocp.references import grid_lp
 
-from .factories import GEODESIC_CASES, geodesic_case, grid_lp, rng
+from .factories import rng
 
 
 def _problem(name, n, T, d=2):

@@ -10,9 +10,10 @@ from scipy.stats import multivariate_normal
 
 from ocp import gaussian as og
 from ocp.grid import Grid, gaussian_on_grid, kernel_on_grid
+from ocp.references import grid_lp
 from service.examples import DUFFING
 
-from .factories import gaussian_json, grid_lp, rng
+from .factories import gaussian_json, rng
 
 
 def _post(client, path, body):

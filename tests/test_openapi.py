@@ -162,3 +162,31 @@ def test_a_generated_python_client_calls_the_live_service(live_server, tmp_path)
         )
         problem = wasserstein.sync(client=client, body=bad)
         assert isinstance(problem, m.Problem) and problem.status == 422
+
+
+def test_a_generated_client_gets_a_typed_result_for_a_job_of_each_kind_and_every_4xx_as_a_problem(live_server, tmp_path):
+    from service.endpoints import ENDPOINTS
+
+    with generated_client(live_server, tmp_path, "typed_client") as load:
+        pkg, m = load(), load("models")
+        submit, get_job = load("api.jobs.submit_job"), load("api.jobs.get_job")
+        get_result, cancel = load("api.jobs.get_job_result"), load("api.jobs.cancel_job")
+        client = pkg.Client(base_url=live_server, timeout=httpx.Timeout(120))
+        for kind, ep in ENDPOINTS.items():
+            example = next(iter(ep.examples.values()))["value"]
+            job_model = getattr(m, "".join(w.capitalize() for w in kind.split("_")) + "Job")
+            status = submit.sync(client=client, body=job_model.from_dict({"kind": kind, "request": example}), wait=60)
+            assert isinstance(status, m.JobStatus) and status.kind == m.JobKind(kind), (kind, status)
+            assert status.state == m.JobState.SUCCEEDED, (kind, status)
+            result = get_result.sync(client=client, job_id=status.id)
+            assert type(result).__name__ == ep.response.__name__, (kind, type(result))
+        # every 4xx of the jobs API comes back as a Problem
+        missing = "0" * 32
+        for problem in (
+            get_job.sync(client=client, job_id="abc", wait=-1),  # 422
+            get_job.sync(client=client, job_id=missing),  # 404
+            get_result.sync(client=client, job_id=missing),  # 404
+            cancel.sync(client=client, job_id=status.id),  # 409: finished
+            cancel.sync(client=client, job_id=missing),  # 404
+        ):
+            assert isinstance(problem, m.Problem) and 400 <= problem.status < 500, problem

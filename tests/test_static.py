@@ -8,11 +8,13 @@ import numpy as np
 import ot
 import pytest
 
+from ocp.cases import GEODESIC_CASES, geodesic_case
 from ocp.gaussian import Gaussian, brenier_map, bures_squared, mccann
 from ocp.grid import Grid, gaussian_on_grid
+from ocp.references import grid_lp
 from ocp.static import StaticSolver, StaticTransportProblem, kernels
 from ocp.static.bfm import _Grid
-from tests.factories import GEODESIC_CASES, geodesic_case, grid_lp, rng
+from tests.factories import rng
 
 
 def _moments(grid: Grid, rho: np.ndarray):

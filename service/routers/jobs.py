@@ -194,11 +194,22 @@ async def job_events(job_id: str, request: Request) -> Response:
     )
 
 
+def result_schemas(endpoints: dict[str, Endpoint]) -> list[dict]:
+    """The responses a job's result can be, by reference, those with the most required fields first:
+    a client trying them in order (as generated clients parse a union) meets the right one before
+    any whose required fields are a subset of its own (a Brenier map has W₂'s three, and more)."""
+    models = sorted(
+        {ep.response for ep in endpoints.values()},
+        key=lambda model: (-sum(f.is_required() for f in model.model_fields.values()), model.__name__),
+    )
+    return [{"$ref": f"#/components/schemas/{model.__name__}"} for model in models]
+
+
 def router(endpoints: dict[str, Endpoint]) -> APIRouter:
     """The jobs API for the kinds of ``endpoints``: submissions validated as their requests, results
     declared as their responses."""
     submission = job_submission({kind: ep.request for kind, ep in endpoints.items()})
-    results = [{"$ref": f"#/components/schemas/{ep.response.__name__}"} for ep in endpoints.values()]
+    results = result_schemas(endpoints)
     r = APIRouter(prefix="/v1/jobs", tags=["jobs"])
     r.add_api_route(
         "",

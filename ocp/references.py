@@ -1,32 +1,13 @@
-"""Independent references used by tests and benchmarks (never by the service)."""
+"""Independent references for tests and benchmarks, never used by the service: the convex
+relaxation of covariance steering as an SDP (cvxpy + Clarabel, of the dev extra) and the exact
+discrete W₂² of two grid densities (POT's network simplex)."""
 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
-from scipy.linalg import expm
-
-
-def spring_chain(masses: int, dt: float = 0.1, stiffness: float = 1.0, damping: float = 0.1):
-    """A chain of unit masses coupled by springs (fixed ends), force on every mass, ZOH at dt.
-
-    State (positions, velocities), n = 2·masses, m = masses."""
-    n = 2 * masses
-    lap = 2 * np.eye(masses) - np.eye(masses, k=1) - np.eye(masses, k=-1)
-    Ac = np.zeros((n, n))
-    Ac[:masses, masses:] = np.eye(masses)
-    Ac[masses:, :masses] = -stiffness * lap
-    Ac[masses:, masses:] = -damping * np.eye(masses)
-    Bc = np.vstack([np.zeros((masses, masses)), np.eye(masses)])
-    M = expm(np.block([[Ac, Bc], [np.zeros((masses, n + masses))]]) * dt)
-    return M[:n, :n], M[:n, n:]
-
-
-def random_stable(rng: np.random.Generator, n: int, m: int, radius: float = 0.95):
-    A = rng.normal(size=(n, n))
-    A *= radius / max(abs(np.linalg.eigvals(A)))
-    return A, rng.normal(size=(n, m))
 
 
 def covariance_sdp(problem, accuracy: float = 1e-10):
@@ -37,6 +18,7 @@ def covariance_sdp(problem, accuracy: float = 1e-10):
     Returns (covariance cost, gains K_k = U_k Σ_k⁻¹, solver seconds, status)."""
     import cvxpy as cp
 
+    cost: Any = 0
     N, n, m = problem.steps, problem.n, problem.m
     S = [cp.Variable((n, n), symmetric=True) for _ in range(N + 1)]
     U = [cp.Variable((m, n)) for _ in range(N)]
@@ -46,7 +28,6 @@ def covariance_sdp(problem, accuracy: float = 1e-10):
         return [cp.diag(E) == 0, cp.upper_tri(E) == 0]
 
     cons = sym_eq(S[0] - problem.initial_cov)
-    cost = 0
     for k, s in enumerate(problem.systems):
         cons.append(cp.bmat([[S[k], U[k].T], [U[k], Y[k]]]) >> 0)
         cons += sym_eq(
@@ -71,5 +52,13 @@ def covariance_sdp(problem, accuracy: float = 1e-10):
             if tol == tolerances[-1]:
                 raise
     seconds = time.perf_counter() - t0
-    gains = [U[k].value @ np.linalg.inv(S[k].value) for k in range(N)]
+    gains = [np.asarray(U[k].value) @ np.linalg.inv(np.asarray(S[k].value)) for k in range(N)]
     return float(prob.value), np.stack(gains), seconds, prob.status, prob.solver_stats.solve_time
+
+
+def grid_lp(grid, a: np.ndarray, b: np.ndarray) -> float:
+    """Exact discrete W₂² between two densities on ``grid`` as masses on the cell centres."""
+    import ot
+
+    x = grid.centres
+    return float(ot.emd2(a.ravel() / a.sum(), b.ravel() / b.sum(), ot.dist(x, x), numItermax=10**8))

@@ -1,0 +1,57 @@
+"""Problems the tests and the benchmarks share: a spring-coupled chain of masses, random stable
+systems, and densities on grids (translate, rescale, one bump into two, disk into ring)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+
+from .grid import Grid
+
+
+def spring_chain(masses: int, dt: float = 0.1, stiffness: float = 1.0, damping: float = 0.1):
+    """A chain of unit masses coupled by springs (fixed ends), force on every mass, ZOH at dt.
+
+    State (positions, velocities), n = 2·masses, m = masses."""
+    n = 2 * masses
+    lap = 2 * np.eye(masses) - np.eye(masses, k=1) - np.eye(masses, k=-1)
+    Ac = np.zeros((n, n))
+    Ac[:masses, masses:] = np.eye(masses)
+    Ac[masses:, :masses] = -stiffness * lap
+    Ac[masses:, masses:] = -damping * np.eye(masses)
+    Bc = np.vstack([np.zeros((masses, masses)), np.eye(masses)])
+    M = expm(np.block([[Ac, Bc], [np.zeros((masses, n + masses))]]) * dt)
+    return M[:n, :n], M[:n, n:]
+
+
+def random_stable(rng: np.random.Generator, n: int, m: int, radius: float = 0.95):
+    A = rng.normal(size=(n, n))
+    A *= radius / max(abs(np.linalg.eigvals(A)))
+    return A, rng.normal(size=(n, m))
+
+
+def _bump(grid, mean, sd):
+    x = grid.centres
+    return np.exp(-0.5 * np.sum(((x - mean) / sd) ** 2, axis=1)).reshape(grid.shape)
+
+
+def geodesic_case(name: str, n: int, d: int = 2):
+    """(grid, source, target) on [0, 1]^d with n cells per axis: ``translate`` and ``rescale``
+    (Gaussians), ``split`` (one bump into two), ``disk_ring`` (indicators, zero-density
+    regions)."""
+    grid = Grid((0.0,) * d, (1.0,) * d, (n,) * d)
+    if name == "translate":
+        return grid, _bump(grid, np.full(d, 0.3), 0.08), _bump(grid, np.full(d, 0.7), 0.08)
+    if name == "rescale":
+        return grid, _bump(grid, np.full(d, 0.3), 0.06), _bump(grid, np.full(d, 0.65), 0.12)
+    if name == "split":
+        a, b = np.full(d, 0.25), np.full(d, 0.75)
+        a[1:], b[1:] = 0.75, 0.25
+        return grid, _bump(grid, np.full(d, 0.5), 0.1), _bump(grid, a, 0.07) + _bump(grid, b, 0.07)
+    if name == "disk_ring":
+        r = np.linalg.norm(grid.centres - 0.5, axis=1).reshape(grid.shape)
+        return grid, (r < 0.2).astype(float), ((r > 0.3) & (r < 0.4)).astype(float)
+    raise KeyError(name)
+
+
+GEODESIC_CASES = ("translate", "rescale", "split", "disk_ring")
