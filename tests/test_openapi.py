@@ -164,7 +164,9 @@ def test_a_generated_python_client_calls_the_live_service(live_server, tmp_path)
         assert isinstance(problem, m.Problem) and problem.status == 422
 
 
-def test_a_generated_client_gets_a_typed_result_for_a_job_of_each_kind_and_every_4xx_as_a_problem(live_server, tmp_path):
+def test_a_generated_client_gets_a_typed_result_for_a_job_of_each_kind_and_every_4xx_as_a_problem(
+    live_server, tmp_path
+):
     from service.endpoints import ENDPOINTS
 
     with generated_client(live_server, tmp_path, "typed_client") as load:
