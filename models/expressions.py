@@ -64,7 +64,7 @@ def parse(text: str, symbols: Mapping[str, ca.SX], where: str = "expression") ->
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as exc:
         raise ExpressionError(f"{where}: not an expression ({exc.msg} at column {exc.offset})") from None
-    except (ValueError, RecursionError, MemoryError):
+    except (ValueError, RecursionError, MemoryError, SystemError):  # SystemError: CPython's AST depth guard
         raise ExpressionError(f"{where}: cannot be parsed (too deeply nested?)") from None
     count = sum(1 for _ in ast.walk(tree))
     if count > MAX_NODES:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import asyncio
 import math
 import pickle
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -44,6 +44,8 @@ class Executor(Protocol):
     async def close(self) -> None: ...
 
     def backlog(self) -> float: ...
+
+    def idle(self) -> int: ...
 
     async def run(
         self,
@@ -80,6 +82,10 @@ class Lanes:
 
     async def close(self) -> None:
         await asyncio.gather(*(self[lane].close() for lane in LANES), return_exceptions=True)
+
+
+class Abandoned(Exception):
+    """Nobody waits for the answer any more (the client of a synchronous request left)."""
 
 
 # -- in the interactive worker -----------------------------------------------------------------
@@ -166,10 +172,14 @@ async def dispatch(
     bounded: bool = True,
     store: Any = None,
     arrays: ArrayEncoding = ArrayEncoding.json,
+    abandoned: Callable[[], Awaitable[None]] | None = None,
 ) -> bytes:
     """The response JSON of the request ``raw`` to ``ep``, grid arrays as ``arrays`` says.
     ``bounded=False`` for accepted work (jobs): neither the lanes' queue bounds nor
-    ``max_sync_wait`` refuse it."""
+    ``max_sync_wait`` refuse it. ``abandoned()`` returns when nobody waits for the answer any
+    more (the client disconnected): the lane's calls are then cancelled, which frees their
+    workers, and :class:`Abandoned` is raised. It is watched only for work sent to a lane: an
+    inline solve is over before a disconnect could matter."""
 
     def label(prep: Any) -> str:
         return ep.kind if isinstance(prep, bytes) else f"{ep.kind}_validation"
@@ -193,6 +203,8 @@ async def dispatch(
     extra = () if ep.inputs is None else await ep.inputs.fetch(prep.key, store)
     # by the whole request's work: a split one that is long in sum runs its parts in parallel
     lane = lanes.for_cost(prep.cost * len(prep.parts))
+    if lane == QUICK and lanes.quick.idle() == 0 and lanes.batch.idle() > 0:
+        lane = BATCH  # the quick worker is taken (an estimate can be short): an idle batch worker is quicker
     executor = lanes[lane]
     if bounded:
         from .workers import Busy  # HTTP-side: workers import this module without FastAPI
@@ -226,13 +238,23 @@ async def dispatch(
         )
         for i, part in enumerate(prep.parts)
     ]
-    if len(calls) == 1:
-        return _join(prep.frame, [await calls[0]])
     tasks = [asyncio.ensure_future(c) for c in calls]
+    together: asyncio.Future[list[bytes]] = asyncio.gather(*tasks)
+    watcher = asyncio.ensure_future(abandoned()) if abandoned is not None else None
     try:
-        return _join(prep.frame, list(await asyncio.gather(*tasks)))
+        if watcher is not None:
+            waited: set[asyncio.Future[Any]] = {together, watcher}
+            await asyncio.wait(waited, return_when=asyncio.FIRST_COMPLETED)
+            if not together.done():
+                raise Abandoned(f"the client of a {ep.kind} request left before its answer")
+        return _join(prep.frame, list(await together))
     except BaseException:
-        for t in tasks:  # one part failed or the whole was cancelled: stop the others
+        for t in tasks:  # one part failed, the client left, or the whole was cancelled: stop the others
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+        if together.done() and not together.cancelled():
+            together.exception()  # retrieved: it is the one being raised, or a sibling's
         raise
+    finally:
+        if watcher is not None:
+            watcher.cancel()

@@ -117,18 +117,21 @@ def _geodesic_cost(
     tolerance: float | None = None,
     max_iterations: int | None = None,
 ) -> float:
-    """Seconds of one geodesic. Proximal: ≈ 3e-4 s + 1e-8 s per space-time cell per iteration, and
-    ≈ 1000 iterations at the default tolerance (16² × 32: 0.4 s, 64² × 32: 1.7 s, 128² × 32: 5.6 s
-    measured), or the iteration bound when a tighter tolerance is asked for; IPOPT ≈ 2e-3 s per
-    space-time cell (32² × 16: 32 s); static ≈ 3e-6 s per cell and frame (256²: 0.1 s, 1024²: 3 s)."""
+    """Seconds of one geodesic. Proximal at its default tolerance: ≈ 0.2 s + 1e-5 s per space-time
+    cell (16² × 32: 0.4 s, 64² × 32: 1.7 s, 128² × 32: 5.6 s measured; most iterations run on
+    the coarse levels); asked for a tighter tolerance, it runs to its iteration bound on the fine
+    grid at ≈ 3e-4 s + 1e-7 s per space-time cell an iteration (96² × 16, 2000 iterations: 28 s).
+    IPOPT ≈ 2e-3 s per space-time cell (32² × 16: 32 s); static ≈ 3e-6 s per cell and frame
+    (256²: 0.1 s, 1024²: 3 s)."""
     name = getattr(method, "value", method)
     if name == "static":
         return 0.02 + 3e-6 * cells * (1 + frames) * (1 if max_iterations is None else max(1.0, max_iterations / 300))
     if name == "ipopt":
         return 2e-3 * cells * time_steps
     bound = max_iterations or 5000
-    iterations = bound if tolerance is not None and tolerance < 3e-4 else min(bound, 1000)
-    return iterations * (3e-4 + 1e-8 * cells * time_steps)
+    if tolerance is not None and tolerance < 3e-4:
+        return bound * (3e-4 + 1e-7 * cells * time_steps)
+    return (0.2 + 1e-5 * cells * time_steps) * min(1.0, bound / 1000)
 
 
 def wasserstein_cost(body: problems.WassersteinRequest) -> float:

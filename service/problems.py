@@ -13,7 +13,7 @@ import uuid
 from http import HTTPStatus
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
@@ -67,6 +67,18 @@ class ServiceUnavailable(Exception):
         self.retry_after = retry_after
 
 
+def _methods_for(routes, path: str) -> set[str]:
+    """The methods of every route whose path matches ``path`` (included routers too)."""
+    methods: set[str] = set()
+    for route in routes:
+        inner = getattr(getattr(route, "original_router", None), "routes", None) or getattr(route, "routes", None)
+        if inner is not None and not hasattr(route, "path_regex"):
+            methods |= _methods_for(inner, path)
+        elif getattr(route, "methods", None) and route.path_regex.match(path):
+            methods |= set(route.methods)
+    return methods
+
+
 def problem_response(
     status: int,
     detail: str,
@@ -103,6 +115,8 @@ def _invalid(items: list[dict[str, Any]]) -> JSONResponse:
 
 
 def install(app: FastAPI) -> None:
+    from .dispatch import Abandoned  # not at the top: dispatch is imported by workers, this by HTTP
+
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
         return _invalid(error_items(exc.errors()))
@@ -124,6 +138,11 @@ def install(app: FastAPI) -> None:
             422, exc.detail, title=exc.title, type_="urn:densitrack:problem:no-solution", errors=errors
         )
 
+    @app.exception_handler(Abandoned)
+    async def _abandoned(request: Request, exc: Abandoned):
+        # the client has gone: nobody reads this; 499 (nginx's "client closed request") in the logs
+        return Response(status_code=499)
+
     @app.exception_handler(ServiceUnavailable)
     async def _unavailable(request: Request, exc: ServiceUnavailable):
         return problem_response(
@@ -138,9 +157,14 @@ def install(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).description
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no resource at {request.url.path}"
-        elif exc.status_code == 405:
-            detail = f"{request.method} is not allowed on {request.url.path}"
-        return problem_response(exc.status_code, detail, headers=getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            # every route of the path, not only the first one Starlette matched (GET and POST
+            # /v1/jobs are two routes)
+            allowed = sorted(_methods_for(request.app.router.routes, request.url.path))
+            detail = f"{request.method} is not allowed on {request.url.path}; allowed: {', '.join(allowed)}"
+            headers["Allow"] = ", ".join(allowed)
+        return problem_response(exc.status_code, detail, headers=headers or None)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):

@@ -156,6 +156,10 @@ class RayExecutor:
                     callback(data)
 
     # -- calls -----------------------------------------------------------------------------
+    def idle(self) -> int:
+        """Task slots free now, as far as this service's own calls tell."""
+        return max(0, self.workers - len(self._inflight))
+
     def backlog(self) -> float:
         """Estimated seconds until a slot is free: Ray's own queue is not visible here, so the
         estimated work in flight over the slots."""

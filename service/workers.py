@@ -179,6 +179,10 @@ class SolverPool:
     def queue_depth(self) -> int:
         return self._queue.qsize() if self._queue is not None else 0
 
+    def idle(self) -> int:
+        """Workers free for a new task now (none taken, none promised to a queued task)."""
+        return max(0, self.alive - self.busy - self.queue_depth())
+
     def backlog(self) -> float:
         """Estimated seconds until a worker is free for a new task: the estimated work queued,
         plus what remains of the running tasks' estimates, spread over the workers."""

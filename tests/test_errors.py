@@ -17,6 +17,10 @@ def test_unknown_route_and_method_are_problems(client):
     r = client.get("/v1/wasserstein")
     assert r.status_code == 405 and r.headers["content-type"] == "application/problem+json"
     assert r.json()["status"] == 405 and "GET" in r.json()["detail"]
+    assert r.headers["allow"] == "POST"
+    r = client.request("OPTIONS", "/v1/jobs")  # two routes share the path: both methods are allowed
+    assert r.status_code == 405 and r.headers["allow"] == "GET, POST"
+    assert client.request("PUT", "/v1/jobs/" + "0" * 32).headers["allow"] == "DELETE, GET"
 
 
 def test_an_unexpected_error_is_a_500_problem_whose_id_is_logged(caplog):

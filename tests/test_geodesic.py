@@ -310,3 +310,16 @@ def test_one_time_step_is_refused():
     grid, a, b = geodesic_case("translate", 8, 1)
     with pytest.raises(DomainError, match="at least 2"):
         BenamouBrenierProblem(grid, a, b, 1)
+
+
+def test_a_density_to_itself_is_the_constant_path_at_once():
+    from ocp.geodesic import ProximalSolver
+
+    grid = Grid((0.0, 0.0), (1.0, 1.0), (16, 16))
+    f = np.zeros(grid.shape)
+    f[3, 4], f[10, 12] = 0.25, 0.75  # concentrated: two point masses
+    result = ProximalSolver()(BenamouBrenierProblem(grid, f, f, 8))
+    assert result.converged and result.iterations == 0 and result.squared_distance == 0.0
+    frame = result.frame(0.5)
+    np.testing.assert_allclose(frame.density, f / (f.sum() * np.prod(grid.spacing)), rtol=1e-12)
+    assert np.abs(frame.velocity).max() == 0.0

@@ -451,3 +451,24 @@ def test_events_stream_a_jobs_progress_until_its_final_state():
         assert len(again) == 1 and json.loads(again[0][6:])["state"] == "succeeded"
         missing = c.get("/v1/jobs/" + "0" * 32 + "/events")
         assert missing.status_code == 404 and missing.headers["content-type"] == "application/problem+json"
+
+
+def test_a_client_that_leaves_stops_its_solve_and_frees_the_worker():
+    # a live server: the in-process client cannot hang up
+    proc, url = start_server(
+        [str(Path(sys.executable).with_name("densitrack")), "serve"], env={"DENSITRACK_WORKERS": "1"}
+    )
+    try:
+        with pytest.raises(httpx.ReadTimeout):  # a long solve, given up after a second
+            httpx.post(f"{url}/v1/transport/geodesic", json=geodesic(128, long=True), timeout=1.0)
+        # the one batch worker is free again: the next batch solve (estimated 3.6 s: over the quick
+        # lane's 3 s) is not queued behind the abandoned one, which had minutes to go
+        t0 = time.monotonic()
+        body = {**geodesic(96), "tolerance": 1e-9, "max_iterations": 2000}
+        r = httpx.post(f"{url}/v1/transport/geodesic", json=body, timeout=120)
+        assert r.status_code == 200, r.text
+        assert time.monotonic() - t0 < 40.0
+        metrics = httpx.get(f"{url}/metrics").text
+        assert 'densitrack_solve_seconds_count{kind="geodesic",outcome="cancelled"} 1.0' in metrics
+    finally:
+        stop_server(proc)

@@ -47,3 +47,42 @@ def test_operation_conforms(api_schema, operation_id):
         case.call_and_validate(checks=CHECKS)
 
     check()
+
+
+def test_the_whole_api_under_the_schemathesis_cli_for_two_minutes(tmp_path):
+    """Every phase (examples, coverage, fuzzing, stateful) at schemathesis' default timeouts, two
+    workers, two minutes, against a server with default settings: no failure, no network error
+    (a request over 10 s would be one). The two departures from its checks' defaults are in
+    tests/schemathesis.toml, with their reasons."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.conftest import ROOT, start_server, stop_server
+
+    proc, url = start_server([str(Path(sys.executable).with_name("densitrack")), "serve"])
+    try:
+        exe = Path(sys.executable).with_name("schemathesis")
+        done = subprocess.run(
+            [
+                str(exe),
+                "--config-file",
+                str(ROOT / "tests" / "schemathesis.toml"),
+                "run",
+                f"{url}/openapi.json",
+                "--workers",
+                "2",
+                "--max-time",
+                "120",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=400,
+            cwd=tmp_path,
+            check=False,
+        )
+    finally:
+        stop_server(proc)
+    report = f"exit {done.returncode}\n{done.stdout[-6000:]}\n{done.stderr[-2000:]}"
+    assert done.returncode == 0, report
+    assert "Network Error" not in done.stdout and "errored" not in done.stdout, report

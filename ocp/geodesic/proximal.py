@@ -125,6 +125,8 @@ class ProximalSolver:
         """The solution in the staggered (normalised) variables, before conversion to the grid's units."""
         start = time.perf_counter()
         levels = _levels(problem, self.coarsest_cells)
+        if np.array_equal(problem.source, problem.target):
+            levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
         state = None
         total = 0
         history: list[Progress] = []
@@ -157,11 +159,18 @@ class ProximalSolver:
         rU, rV = layout.views(r)
         yU, yV = layout.views(y)
         gamma, alpha = self.gamma, self.alpha
+        # W² is relative to its own size, down to 1e-10 of the box's squared diameter (W² ≤ that):
+        # source = target has W² = 0, whose rounding-level wiggles must not count as change
+        floor = 1e-10 * float(np.sum((np.asarray(problem.grid.upper) - np.asarray(problem.grid.lower)) ** 2))
         previous = np.inf
         residual = change = np.inf
         status, converged = "max_iterations", False
         it = 0
-        while it < self.max_iterations:
+        if state is None and np.array_equal(disc.normalise(problem.source), disc.normalise(problem.target)):
+            # source = target: the constant path with no momentum is the geodesic (W² = 0); the
+            # splitting would only wander around it (on concentrated data, for thousands of steps)
+            residual, change, status, converged = 0.0, 0.0, "converged", True
+        while it < self.max_iterations and not converged:
             it += 1
             disc.project_continuity(wU, out=zU)
             prox_energy(wV, gamma, out=zV)
@@ -174,7 +183,7 @@ class ProximalSolver:
             if it % self.check_every == 0:
                 residual = float(np.linalg.norm(step) / (alpha * max(float(np.linalg.norm(z)), 1e-300)))
                 energy = disc.squared_distance(zV)
-                change = abs(energy - previous) / max(energy, 1e-300)
+                change = abs(energy - previous) / max(energy, floor)
                 previous = energy
                 seconds = time.perf_counter() - start
                 p = Progress(offset + it, residual, energy, seconds)

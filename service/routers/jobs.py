@@ -273,7 +273,22 @@ def router(endpoints: dict[str, Endpoint]) -> APIRouter:
         summary="A job's progress as server-sent events, until it finishes",
         responses={
             200: {
-                "content": {"text/event-stream": {"schema": {"type": "string"}}},
+                # each event (OpenAPI 3.2's itemSchema for sequential media): data is a JobStatus as JSON
+                "content": {
+                    "text/event-stream": {
+                        "itemSchema": {
+                            "type": "object",
+                            "required": ["data"],
+                            "properties": {
+                                "data": {
+                                    "type": "string",
+                                    "contentMediaType": "application/json",
+                                    "contentSchema": {"$ref": "#/components/schemas/JobStatus"},
+                                }
+                            },
+                        }
+                    }
+                },
                 "description": "`data: {JobStatus}` events; the last carries the final state",
             },
             **NOT_FOUND,

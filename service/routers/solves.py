@@ -20,20 +20,31 @@ def _handler(ep: Endpoint):
     async def handler(request: Request) -> Response:
         app = request.app
         settings = app.state.settings
+        raw = await request.body()
         content = await dispatch(
             ep,
-            await request.body(),
+            raw,
             app.state.lanes,
             settings.solver_time_limit,
             settings.limits,
             store=app.state.jobs.store,
             arrays=array_encoding(request),
+            abandoned=lambda: _disconnected(request),
         )
         return await json_response(request, content)
 
     handler.__name__ = ep.kind
     handler.__doc__ = ep.description
     return handler
+
+
+async def _disconnected(request: Request) -> None:
+    """Returns when the client has gone (its body is read already: the next message is the
+    disconnect), so that a solve nobody waits for stops and frees its worker."""
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            return
 
 
 def router(endpoints: Iterable[Endpoint]) -> APIRouter:
