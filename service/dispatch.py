@@ -158,7 +158,9 @@ def reencode(ep: Endpoint, result: bytes, arrays: ArrayEncoding) -> bytes:
 
 # -- on the event loop -------------------------------------------------------------------------
 
-Progress = Callable[[int, dict], None]
+#: ``(part, parts, data)``: a solver's report for one of the request's parts; ``data`` None when
+#: that part has finished
+Progress = Callable[[int, int, "dict | None"], None]
 
 
 async def dispatch(
@@ -218,8 +220,16 @@ async def dispatch(
                 retry_after=max(1, math.ceil(wait)),
             )
 
+    parts = len(prep.parts)
+
     def relay(i: int):
-        return None if on_progress is None else (lambda data: on_progress(i, data))
+        return None if on_progress is None else (lambda data: on_progress(i, parts, data))
+
+    async def part_done(i: int, call: Awaitable[bytes]) -> bytes:
+        out = await call
+        if on_progress is not None:
+            on_progress(i, parts, None)  # this part is finished
+        return out
 
     calls = [
         executor.run(
@@ -238,7 +248,7 @@ async def dispatch(
         )
         for i, part in enumerate(prep.parts)
     ]
-    tasks = [asyncio.ensure_future(c) for c in calls]
+    tasks = [asyncio.ensure_future(part_done(i, c)) for i, c in enumerate(calls)]
     together: asyncio.Future[list[bytes]] = asyncio.gather(*tasks)
     watcher = asyncio.ensure_future(abandoned()) if abandoned is not None else None
     try:

@@ -53,6 +53,8 @@ class _Live:
     started: float | None = None
     progress: dict | None = None
     timed_out: bool = False
+    #: per part of the request, the share of its work done (as far as its solver can tell)
+    shares: list[float] = field(default_factory=list)
     #: the store's write of the start
     recorded: asyncio.Future | None = None
     shutting_down: bool = False
@@ -224,13 +226,22 @@ class JobManager:
                 live.recorded = asyncio.ensure_future(self.store.started(job_id, live.started))
                 timer = loop.call_later(time_limit, self._time_out, live)
 
-        def on_progress(part: int, data: dict) -> None:
-            live.progress = {
-                "iteration": data.get("iteration"),
-                "residual": data.get("residual"),
-                "objective": data.get("objective", data.get("squared_distance")),
-                "part": part if endpoint is not None and endpoint.split is not None else None,
-            }
+        def on_progress(part: int, parts: int, data: dict | None) -> None:
+            if len(live.shares) != parts:
+                live.shares = [0.0] * parts
+            if data is None:  # the part has finished
+                live.shares[part] = 1.0
+            else:
+                bound, iteration = data.get("bound"), data.get("iteration")
+                if bound and iteration is not None:  # iterations of the bound: a lower bound on the share done
+                    live.shares[part] = max(live.shares[part], min(1.0, iteration / bound))
+                live.progress = {
+                    "iteration": iteration,
+                    "residual": data.get("residual"),
+                    "objective": data.get("objective", data.get("squared_distance")),
+                    "part": part if endpoint is not None and endpoint.split is not None else None,
+                }
+            live.progress = {**(live.progress or {}), "fraction": sum(live.shares) / parts, "parts": parts}
 
         endpoint = self.endpoints.get(kind)
         state, result, error = st.FAILED, None, None

@@ -505,6 +505,12 @@ class JobProgress(BaseModel):
     residual: float | None = Field(None, description="the solver's convergence residual")
     objective: float | None = Field(None, description="the solver's objective (geodesics: W₂²)")
     part: int | None = None
+    parts: int | None = Field(None, description="how many parts the request has (identify: its horizons)")
+    fraction: float | None = Field(
+        None,
+        description="a lower bound on the share of the work done: parts finished, and of the running "
+        "parts their iterations over their iteration bound (solvers usually converge before it)",
+    )
 
 
 class JobError(BaseModel):

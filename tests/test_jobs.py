@@ -472,3 +472,18 @@ def test_a_client_that_leaves_stops_its_solve_and_frees_the_worker():
         assert 'densitrack_solve_seconds_count{kind="geodesic",outcome="cancelled"} 1.0' in metrics
     finally:
         stop_server(proc)
+
+
+def test_progress_reports_a_lower_bound_on_the_share_done():
+    with jobs_client(workers=2) as c:
+        identify = submit(c, "identify", examples.IDENTIFY["gaussians"]["value"])
+        long = submit(c, "geodesic", geodesic(128, long=True))
+        running = wait_for(c, long["id"], lambda s: (s.get("progress") or {}).get("iteration"))
+        share = running["progress"]["fraction"]
+        assert 0.0 < share < 0.5 and running["progress"]["parts"] == 1  # 100 000 iterations bound it
+        done = wait_for(c, identify["id"], finished)
+        assert done["state"] == "succeeded"
+        assert done["progress"]["parts"] == 2 and done["progress"]["fraction"] == 1.0
+        later = c.get(f"/v1/jobs/{long['id']}").json()["progress"]["fraction"]
+        assert later >= share  # it never goes back
+        c.delete(f"/v1/jobs/{long['id']}")

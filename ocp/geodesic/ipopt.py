@@ -105,7 +105,13 @@ class IpoptSolver:
         history: list[Progress] = []
 
         def report(objective: float, violation: float) -> None:
-            p = Progress(len(history) + 1, violation, objective * disc.energy_scale, time.perf_counter() - start)
+            p = Progress(
+                len(history) + 1,
+                violation,
+                objective * disc.energy_scale,
+                time.perf_counter() - start,
+                int(self.max_iterations),
+            )
             history.append(p)
             if progress is not None:
                 progress(p)

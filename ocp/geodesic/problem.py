@@ -60,6 +60,9 @@ class Progress:
     residual: float
     squared_distance: float
     seconds: float
+    #: the iterations it may take at most (all levels together): ``iteration / bound`` is a lower
+    #: bound on the share done
+    bound: int | None = None
 
 
 ProgressCallback = Callable[[Progress], None]

@@ -136,12 +136,12 @@ class ProximalSolver:
             if state is not None:
                 state = _prolong(state, levels[depth - 1], level)
             tol = self.tolerance if last else self.tolerance * self.coarse_tolerance_ratio
-            state, info = self._iterate(disc, level, state, tol, start, history, progress, total)
+            state, info = self._iterate(disc, level, state, tol, start, history, progress, total, len(levels))
             total += info["iterations"]
         zU, _zV, energy, residual, converged, status, change = info["z"]
         return StaggeredSolution(disc, zU, energy, converged, status, total, residual, change, history)
 
-    def _iterate(self, disc, problem, state, tol, start, history, progress, offset):
+    def _iterate(self, disc, problem, state, tol, start, history, progress, offset, levels=1):
         layout = _Layout(disc)
         w = layout.empty(self.dtype)
         wU, wV = layout.views(w)
@@ -186,7 +186,7 @@ class ProximalSolver:
                 change = abs(energy - previous) / max(energy, floor)
                 previous = energy
                 seconds = time.perf_counter() - start
-                p = Progress(offset + it, residual, energy, seconds)
+                p = Progress(offset + it, residual, energy, seconds, self.max_iterations * levels)
                 history.append(p)
                 if progress is not None:
                     progress(p)

@@ -279,7 +279,9 @@ class _Level:
             rho = g.push(mu, g.corner_map(psi))
             seconds = time.perf_counter() - t0
             if progress is not None:
-                report = StaticProgress(done + it, 0.5 * g.integral(np.abs(rho - nu)), 2 * value, seconds)
+                report = StaticProgress(
+                    done + it, 0.5 * g.integral(np.abs(rho - nu)), 2 * value, seconds, done + self.max_iterations
+                )
                 history.append(report)
                 progress(report)
             bests.append(best[0])

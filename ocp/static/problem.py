@@ -51,6 +51,7 @@ class StaticProgress:
     residual: float  # the push-forward's mismatch ½ ∫ |T#μ − ν| (total variation, mass units)
     squared_distance: float  # W₂² of the current map
     seconds: float
+    bound: int | None = None  # the iterations it may take at most, all levels together
 
 
 StaticProgressCallback = Callable[[StaticProgress], None]
