@@ -49,6 +49,11 @@ def test_dockerfile_is_multi_stage_non_root_and_exec_form():
     assert "curl" not in text and "wget" not in text
     assert final["ENV"]["DENSITRACK_JOBS_DB"].startswith("/data/")  # the job store on the volume
     assert re.search(r"^VOLUME /data$", text, re.M) and re.search(r"chown densitrack:densitrack /data", text)
+    # every source the build copies exists (LICENSE and README go into the wheel's metadata)
+    for line in re.findall(r"^COPY (?!--from)(.+)$", text, re.M):
+        for source in line.split()[:-1]:
+            assert (ROOT / source).exists(), source
+    assert "LICENSE" in text
 
 
 def world_usable(path: str) -> bool:
