@@ -20,6 +20,7 @@ from ocp.distances import DiscreteMap as OcpDiscreteMap
 from ocp.feedback import FeedbackHorizon
 from ocp.gaussian import GaussianMap, PathPoint
 from ocp.refinement import Refinement
+from ocp.report import Outcome
 
 Matrix = list[list[float]]
 Vector = list[float]
@@ -282,6 +283,9 @@ class Readiness(BaseModel):
 class SolverReport(BaseModel):
     name: str
     status: str
+    outcome: Outcome | None = Field(
+        None, description="how the solve ended, in the one vocabulary every solver shares (`status`: its own words)"
+    )
     iterations: int
     seconds: float = Field(description="solve time, after any build")
     build_seconds: float | None = Field(None, description="time to build the symbolic problem (0 when cached)")
@@ -322,6 +326,7 @@ class CovarianceSteeringResponse(BaseModel):
             solver=SolverReport(
                 name=c.solver,
                 status=c.status,
+                outcome=c.report.outcome,
                 iterations=c.iterations,
                 seconds=c.seconds,
                 build_seconds=c.build_seconds,
@@ -330,7 +335,12 @@ class CovarianceSteeringResponse(BaseModel):
                 duality_gap=c.duality_gap,
                 certified=c.certified,
                 mean=SolverReport(
-                    name="osqp", status=m.status, iterations=m.iterations, seconds=m.seconds, cached=m.cached
+                    name="osqp",
+                    status=m.status,
+                    outcome=m.report.outcome,
+                    iterations=m.iterations,
+                    seconds=m.seconds,
+                    cached=m.cached,
                 ),
             ),
         )
@@ -339,6 +349,9 @@ class CovarianceSteeringResponse(BaseModel):
 class GeodesicConvergence(BaseModel):
     converged: bool
     status: str = Field(description="the solver's status (converged, max_iterations, time_limit, IPOPT's status)")
+    outcome: Outcome | None = Field(
+        None, description="how the solve ended, in the one vocabulary every solver shares (`status`: its own words)"
+    )
     iterations: int
     residual: float = Field(
         description="proximal: relative distance between the iterate satisfying continuity and the one "
@@ -408,6 +421,7 @@ class GeodesicResponse(BaseModel):
         return GeodesicConvergence(
             converged=r.converged,
             status=r.status,
+            outcome=r.report.outcome,
             iterations=r.iterations,
             residual=r.residual,
             energy_change=change,

@@ -10,6 +10,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from ..report import SolverReport
 from .problem import CovarianceSteeringProblem
 
 
@@ -22,6 +23,11 @@ class MeanSolution:
     iterations: int
     seconds: float
     cached: bool = False  # the OSQP setup of this structure was reused (updated with the data)
+
+    @property
+    def report(self) -> SolverReport:
+        """The solve in the shared vocabulary (:mod:`ocp.report`)."""
+        return SolverReport.of("osqp", self.status, self.iterations, self.seconds)
 
 
 def mean_qp(problem: CovarianceSteeringProblem) -> tuple[sp.csc_matrix, sp.csc_matrix, np.ndarray]:

@@ -9,6 +9,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..report import SolverReport
 from .dual import dual_ascent, dual_pass, duality_gap
 from .mean import MeanSolution, solve_mean
 from .passes import Pass
@@ -38,6 +39,11 @@ class CovarianceSolution:
     duality_gap: float | None = None  # (cost − dual bound)/cost at IPOPT's multiplier; None: not dual feasible
     certified: bool = False  # the gap certifies a global optimum
     solver: str = "ipopt"
+
+    @property
+    def report(self) -> SolverReport:
+        """The solve in the shared vocabulary (:mod:`ocp.report`): the pass the answer came from."""
+        return SolverReport.of(self.solver, self.status, self.iterations, self.seconds, self.build_seconds)
 
 
 Method = Literal["ipopt", "dual"]

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import DomainError
 from ..grid import Grid, check_box, unit_density
+from ..report import SolverReport
 
 DENSITY_FLOOR = 1e-4
 """Relative density floor: where ρ(·, s) < DENSITY_FLOOR · max ρ(·, s) the velocity is
@@ -92,6 +93,13 @@ class GeodesicResult:
     energy_change: float = float("nan")  # relative change of W₂² over the solver's last check
     build_seconds: float = 0.0  # time to build a symbolic problem (IPOPT; 0 when cached)
     history: list[Progress] = field(default_factory=list, repr=False)
+
+    @property
+    def report(self) -> SolverReport:
+        """The solve in the shared vocabulary (:mod:`ocp.report`)."""
+        return SolverReport.of(
+            self.method, self.status, self.iterations, self.seconds - self.build_seconds, self.build_seconds
+        )
 
     def density_at(self, s: float) -> np.ndarray:
         """ρ(·, s) by linear interpolation between time faces."""

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..grid import Grid, check_box, unit_density
+from ..report import SolverReport
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,14 @@ class StaticTransportResult:
     method: str = "static"
     history: list[StaticProgress] = field(default_factory=list, repr=False)
     build_seconds: float = 0.0
+
+    @property
+    def report(self) -> SolverReport:
+        """The solve in the shared vocabulary (:mod:`ocp.report`)."""
+        return SolverReport.of(
+            self.method, self.status, self.iterations, self.seconds - self.build_seconds, self.build_seconds
+        )
+
     negative_mass: float = 0.0
     density_floor: float = 0.0  # velocities are 0 only where ρ(s) = 0 (cf. the dynamic solvers' floor)
 
