@@ -53,6 +53,8 @@ class _Live:
     started: float | None = None
     progress: dict | None = None
     timed_out: bool = False
+    #: the solve is over and its end is being stored: nothing left to cancel
+    finishing: bool = False
     #: per part of the request, the share of its work done (as far as its solver can tell)
     shares: list[float] = field(default_factory=list)
     #: the store's write of the start
@@ -152,7 +154,7 @@ class JobManager:
             self._purger.cancel()
         for live in self._live.values():
             live.shutting_down = True
-            if live.task is not None:
+            if live.task is not None and not live.finishing:
                 live.task.cancel()
         tasks = [live.task for live in self._live.values() if live.task is not None]
         await asyncio.gather(*tasks, return_exceptions=True)
@@ -275,22 +277,34 @@ class JobManager:
         finally:
             if timer is not None:
                 timer.cancel()
-            if live.recorded is not None:  # the start is stored before the end, however quick the solve
-                await asyncio.gather(live.recorded, return_exceptions=True)
+        # from here a cancel has nothing left to stop: the bookkeeping runs to its end (a cancel
+        # arriving now used to interrupt the store's write, leaving the job running forever and
+        # its DELETE waiting)
+        live.finishing = True
+        try:
+            await asyncio.shield(self._settle(job_id, kind, live, state, result, error))
+        finally:
+            self._live.pop(job_id, None)
+            live.done.set()
+
+    async def _settle(self, job_id: str, kind: str, live: _Live, state: str, result, error) -> None:
+        """Store how the job ended (or queue it again after a shutdown), then tell the observers."""
+        if live.recorded is not None:  # the start is stored before the end, however quick the solve
+            await asyncio.gather(live.recorded, return_exceptions=True)
         if live.shutting_down and state == st.CANCELLED:
             await self.store.requeue(job_id)  # not the job's fault: run it after the restart
             log.info("job %s interrupted by the shutdown; queued again", job_id)
-        else:
-            await self.store.finish(
-                job_id, state, self.settings.job_retention, result=result, error=error, progress=self._progress(live)
-            )
-            log.info("job %s %s", job_id, state)
-            for observe in self.observers:
-                observe(kind, state, 0.0 if live.started is None else time.time() - live.started)
-        self._live.pop(job_id, None)
-        live.done.set()
+            return
+        await self.store.finish(
+            job_id, state, self.settings.job_retention, result=result, error=error, progress=self._progress(live)
+        )
+        log.info("job %s %s", job_id, state)
+        for observe in self.observers:
+            observe(kind, state, 0.0 if live.started is None else time.time() - live.started)
 
     def _time_out(self, live: _Live) -> None:
+        if live.finishing:
+            return
         live.timed_out = True
         if live.task is not None:
             live.task.cancel()
@@ -340,6 +354,9 @@ class JobManager:
         """Cancel an unfinished job; False if it has already finished."""
         live = self._live.get(job_id)
         if live is None or live.task is None:
+            return False
+        if live.finishing:  # it ended on its own just now: wait for its end to be stored
+            await asyncio.shield(live.done.wait())
             return False
         live.task.cancel()
         await asyncio.shield(live.done.wait())

@@ -487,3 +487,25 @@ def test_progress_reports_a_lower_bound_on_the_share_done():
         later = c.get(f"/v1/jobs/{long['id']}").json()["progress"]["fraction"]
         assert later >= share  # it never goes back
         c.delete(f"/v1/jobs/{long['id']}")
+
+
+@pytest.mark.timeout(60)  # before the fix the DELETE never answered
+def test_a_cancel_that_meets_a_job_storing_its_end_waits_for_it_and_says_it_finished():
+    with jobs_client() as c:
+        store = c.app.state.jobs.store
+        real_finish = store.finish
+
+        async def slow_finish(*args, **kwargs):  # the end takes a while to store
+            import asyncio
+
+            await asyncio.sleep(1.0)
+            return await real_finish(*args, **kwargs)
+
+        store.finish = slow_finish
+        job = submit(c, "wasserstein", GAUSS)
+        time.sleep(0.3)  # solved inline in a few ms: it is storing its end now
+        t0 = time.monotonic()
+        r = c.delete(f"/v1/jobs/{job['id']}")
+        assert time.monotonic() - t0 < 5.0
+        assert r.status_code == 409 and "already finished" in r.json()["detail"]
+        assert c.get(f"/v1/jobs/{job['id']}").json()["state"] == "succeeded"
