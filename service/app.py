@@ -26,6 +26,7 @@ from .metrics import Metrics, RequestMetrics
 from .middleware import BodyLimit
 from .problems import PROBLEM_MEDIA_TYPE
 from .routers import add_body_schemas, jobs, ops, solves
+from .schemas import ArrayEncoding
 from .settings import Settings
 from .store import JobStore
 from .workers import SolverPool
@@ -79,6 +80,12 @@ def _openapi(app: FastAPI):
                         content[PROBLEM_MEDIA_TYPE] = {"schema": problem}
         components = schema["components"]["schemas"]
         components["EncodedArray"] = ENCODED_ARRAY_SCHEMA
+        components["ArrayEncoding"] = {
+            "type": "string",
+            "enum": [e.value for e in ArrayEncoding],
+            "title": "ArrayEncoding",
+            "default": ArrayEncoding.json.value,
+        }
         for unused in ("HTTPValidationError", "ValidationError"):
             components.pop(unused, None)
         # a job's kind is one of the registry's, and its inline result that kind's response

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
@@ -23,13 +24,6 @@ def _reader(executor: Any, attribute: str) -> Callable[[], float]:
     def read() -> float:
         value = getattr(executor, attribute)
         return float(value() if callable(value) else value)
-
-    return read
-
-
-def _job_count(jobs: Any, state: str) -> Callable[[], float]:
-    def read() -> float:
-        return float(jobs.counts()[state])
 
     return read
 
@@ -97,7 +91,7 @@ class Metrics:
             executor.observers.append(self.observe_solve)
         jobs_gauge = Gauge("densitrack_jobs", "Jobs queued or running", ["state"], registry=self.registry)
         for state in ("queued", "running"):
-            jobs_gauge.labels(state).set_function(_job_count(jobs, state))
+            jobs_gauge.labels(state).set_function(partial(lambda s: float(jobs.counts()[s]), state))
         jobs.observers.append(self.observe_job)
 
     def observe_solve(self, kind: str, seconds: float, outcome: str) -> None:

@@ -8,9 +8,9 @@ its schemas are added to the components by :func:`add_body_schemas`.
 import asyncio
 import gzip
 import re
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import Query, Request, Response
+from fastapi import Request, Response
 from pydantic import BaseModel, TypeAdapter
 
 from ..problems import Problem
@@ -21,7 +21,7 @@ _ARRAYS_DOC = (
     "`{dtype, shape, data}` with data the base64 of its little-endian C-order float64 bytes (exact); "
     "`base64_float32`: of float32 bytes (7 digits, half the size)"
 )
-#: the ``arrays`` query parameter as the solve routes declare it: they read it themselves
+#: the ``arrays`` query parameter as the routes with grid arrays declare it: they read it themselves
 #: (:func:`array_encoding`), which costs the event loop less than FastAPI's parameter machinery
 ARRAYS_PARAMETER = {
     "name": "arrays",
@@ -46,17 +46,6 @@ def array_encoding(request: Request) -> ArrayEncoding:
             [{"loc": ["query", "arrays"], "msg": "Input should be " + ", ".join(repr(e.value) for e in ArrayEncoding)}]
         ) from None
 
-
-#: the ``arrays`` query parameter of the other routes returning grid arrays (job results)
-ARRAYS = Annotated[
-    ArrayEncoding,
-    Query(
-        description="`base64`: every numeric array of a grid (densities, velocities, "
-        "map images, potentials) as `{dtype, shape, data}` with data the "
-        "base64 of its little-endian C-order float64 bytes (exact); "
-        "`base64_float32`: of float32 bytes (7 digits, half the size)"
-    ),
-]
 
 _REF = "#/components/schemas/{model}"
 #: the component schemas the declared bodies refer to

@@ -16,7 +16,7 @@ from ..problems import Problem, problem_response
 from ..requests import job_submission
 from ..schemas import ArrayEncoding, JobList, JobState, JobStatus
 from ..store import FINAL, SUCCEEDED
-from . import ARRAYS, json_response, request_body
+from . import ARRAYS_PARAMETER, array_encoding, json_response, request_body
 
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
 
@@ -119,7 +119,7 @@ async def get_job(
     return _status_response(jobs.status(rec), 200)
 
 
-async def get_job_result(job_id: str, request: Request, arrays: ARRAYS = ArrayEncoding.json) -> Response:
+async def get_job_result(job_id: str, request: Request) -> Response:
     jobs = _manager(request)
     rec = await jobs.get(job_id)
     if rec is None:
@@ -133,6 +133,7 @@ async def get_job_result(job_id: str, request: Request, arrays: ARRAYS = ArrayEn
             type_="urn:densitrack:problem:no-result",
             headers={"Retry-After": "1"} if status.state.value not in FINAL else None,
         )
+    arrays = array_encoding(request)
     result = await jobs.store.result(job_id)
     endpoint = request.app.state.endpoints.get(rec.kind)
     if arrays is not ArrayEncoding.json and endpoint is not None:  # stored as JSON lists: encoded in a worker
@@ -264,6 +265,7 @@ def router(endpoints: dict[str, Endpoint]) -> APIRouter:
             **NOT_FOUND,
         },
         response_class=Response,
+        openapi_extra={"parameters": [ARRAYS_PARAMETER]},
     )
     r.add_api_route(
         "/{job_id}/events",
