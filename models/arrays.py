@@ -18,6 +18,19 @@ from . import limits
 SYMMETRY_TOL = 1e-9
 PSD_TOL = 1e-9
 
+
+class FieldError(ValueError):
+    """A model validator's complaint about one of its fields: ``loc`` (relative to the model) is
+    appended to the error's location, so the problem names the field, not the whole object."""
+
+    def __init__(self, loc: tuple[str | int, ...], message: str) -> None:
+        super().__init__(message)
+        self.loc = tuple(loc)
+
+    def __reduce__(self):
+        return (type(self), (self.loc, self.args[0]))
+
+
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
 

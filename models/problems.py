@@ -9,15 +9,25 @@ from __future__ import annotations
 import math
 from enum import StrEnum
 from itertools import pairwise
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr, model_validator
 
-from ocp.refinement import OutputMap as OcpOutputMap
-
-from .arrays import FiniteFloat, Matrix, Vector, _cap_length, as_array, check_symmetric, decode_array, symmetric_array
+from . import limits
+from .arrays import (
+    FieldError,
+    FiniteFloat,
+    Matrix,
+    Vector,
+    _cap_length,
+    as_array,
+    check_symmetric,
+    decode_array,
+    symmetric_array,
+)
 from .densities import Density, Gaussian, GaussianDensity, Grid, SamplesDensity
+from .output_maps import AnyOutputMap, OutputMap
 from .systems import ContinuousSystemModel, LinearSystem
 
 DEFAULT_STEPS = [0.0, 0.25, 0.5, 0.75, 1.0]
@@ -46,41 +56,59 @@ def _same_dim(a, b, a_name: str, b_name: str) -> None:
 
 
 class _GridPair(_Problem):
-    """Two densities (``source``, ``target``) and an optional ``grid`` to put them on."""
+    """Two densities (``source``, ``target``, or the fields ``_pair`` names) and an optional
+    ``grid`` to put them on."""
 
+    _pair: ClassVar[tuple[str, str]] = ("source", "target")
     if TYPE_CHECKING:  # the fields of the requests that use it
-        source: Any
-        target: Any
         grid: Grid | None
+
+    def _densities(self):
+        return tuple(getattr(self, name) for name in self._pair)
+
+    def has_grid(self) -> bool:
+        try:
+            self.resolved_grid()
+        except ValueError:
+            return False
+        return True
 
     def resolved_grid(self) -> Grid:
         if self.grid is not None:
             return self.grid
-        grids = [d.grid for d in (self.source, self.target) if d.kind == "grid"]
+        grids = [d.grid for d in self._densities() if d.kind == "grid"]
         if len(grids) == 2 and grids[0] == grids[1]:
             return grids[0]
-        raise ValueError("grid is required unless source and target are grid densities on the same grid")
+        a, b = self._pair
+        raise ValueError(f"grid is required unless {a} and {b} are grid densities on the same grid")
 
     def _check_grid(self) -> Grid:
-        _same_dim(self.source, self.target, "source", "target")
+        a, b = self._densities()
+        _same_dim(a, b, *self._pair)
         grid = self.resolved_grid()
         _grid_axes(grid, "grid")
-        if grid.dim != self.source.dim:
-            raise ValueError(f"the grid is {grid.dim}-dimensional but the densities are {self.source.dim}-dimensional")
+        if grid.dim != a.dim:
+            raise ValueError(f"the grid is {grid.dim}-dimensional but the densities are {a.dim}-dimensional")
         return grid
 
     def grid_values(self):
-        """(ocp grid, source values, target values), each density put on the grid as documented."""
+        """(ocp grid, first values, second values), each density put on the grid as documented."""
         from ocp.errors import DomainError
 
         grid = self.resolved_grid().to_ocp()
         values = {}
-        for name in ("source", "target"):
+        for name in self._pair:
             try:
                 values[name] = getattr(self, name).on_grid(grid).values
             except DomainError as exc:
                 raise type(exc)(f"{name}: {exc.detail}", (name, *exc.loc)) from None
-        return grid, values["source"], values["target"]
+        return grid, values[self._pair[0]], values[self._pair[1]]
+
+    def grid_problem(self):
+        """The pair on the grid as a :class:`~ocp.static.StaticTransportProblem`."""
+        from ocp.static import StaticTransportProblem
+
+        return StaticTransportProblem(*self.grid_values())
 
 
 class WassersteinRequest(_Problem):
@@ -95,10 +123,15 @@ class WassersteinRequest(_Problem):
 
 class BrenierMethod(StrEnum):
     """How the Brenier map is computed when not by default (the closed form for two Gaussians,
-    the exact LP's barycentric projection for samples): ``static``, the back-and-forth method on
-    a grid (the densities put on ``grid`` as for geodesics), giving a map defined everywhere."""
+    the exact LP's barycentric projection for samples); the densities are put on ``grid`` as for
+    geodesics and the map is a ``GridMap``, defined everywhere (the paper's Table I):
+    ``lp`` the exact LP between the cell masses (without a grid, between the samples as by
+    default), ``static`` the back-and-forth method, ``monge_ampere`` Newton on the Monge–Ampère
+    equation (2-D, square cells, positive smooth densities)."""
 
+    lp = "lp"
     static = "static"
+    monge_ampere = "monge_ampere"
 
 
 EvaluatePoints = Annotated[
@@ -108,38 +141,89 @@ EvaluatePoints = Annotated[
 ]
 
 
-class BrenierMapRequest(_GridPair):
+class _MapRequest(_GridPair):
+    """A Brenier map between the pair, by ``method`` (see :class:`BrenierMethod`)."""
+
+    if TYPE_CHECKING:
+        method: BrenierMethod | None
+        grid: Grid | None
+
+    def on_grid(self) -> bool:
+        """Whether the map is computed on a grid (a ``GridMap``)."""
+        if self.method in (BrenierMethod.static, BrenierMethod.monge_ampere):
+            return True
+        return self.method is BrenierMethod.lp and self.has_grid()
+
+    def _check_method(self) -> None:
+        a, b = self._densities()
+        _same_dim(a, b, *self._pair)
+        if not self.on_grid():
+            if self.grid is not None:
+                raise FieldError(("grid",), "grid is used by the grid methods only (lp, static, monge_ampere)")
+            return
+        grid = self._check_grid()
+        if self.method is BrenierMethod.monge_ampere:
+            _check_monge_ampere(grid)
+        if self.method is BrenierMethod.lp:
+            for name, d in zip(self._pair, (a, b), strict=True):
+                limits.check("max_samples", _positive_cells_bound(d, grid), f"number of {name}'s cells with mass (lp)")
+
+
+def _check_monge_ampere(grid: Grid) -> None:
+    if grid.dim != 2:
+        raise FieldError(
+            ("method",), f"method monge_ampere is implemented on 2-D grids, not {grid.dim}-D (use static or lp)"
+        )
+    if min(grid.shape) < 4:
+        raise FieldError(("grid", "shape"), "method monge_ampere needs at least 4 cells along each axis")
+    h = [(hi - lo) / n for lo, hi, n in zip(grid.lower, grid.upper, grid.shape, strict=True)]
+    if not math.isclose(h[0], h[1], rel_tol=1e-9):
+        raise FieldError(
+            ("grid",),
+            f"method monge_ampere needs square cells; grid's are {h[0]:g} × {h[1]:g} (make shape proportional to the box)",
+        )
+
+
+def _positive_cells_bound(density, grid: Grid) -> int:
+    """At most how many cells of ``grid`` the density puts mass in (cheap: no gridding)."""
+    if density.kind == "grid" and density.grid == grid:
+        return int(np.count_nonzero(as_array(density.values)))
+    if density.kind == "samples":
+        return min(math.prod(grid.shape), len(density.points))
+    return math.prod(grid.shape)
+
+
+class BrenierMapRequest(_MapRequest):
     source: Density
     target: Density
     steps: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS))
     method: BrenierMethod | None = Field(None, description="unset: closed form (Gaussians) or exact LP (samples)")
     grid: Grid | None = Field(
-        None, description="static: the grid (required unless both are grid densities on one grid)"
+        None, description="grid methods: the grid (required unless both are grid densities on one grid)"
     )
     evaluate: EvaluatePoints | None = None
-    tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(None, description="static: as for geodesics")
+    tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(
+        None, description="static, monge_ampere: the stopping tolerance (each method's default when unset)"
+    )
     max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = Field(
-        None, description="static: as for geodesics"
+        None, description="static, monge_ampere: the iteration bound"
     )
 
     @model_validator(mode="after")
     def _consistent(self):
-        if self.method is BrenierMethod.static:
-            self._check_grid()  # the densities' dimensions, and the grid's
-        else:
-            _same_dim(self.source, self.target, "source", "target")
-            if self.grid is not None:
-                raise ValueError("grid is used by method 'static' only")
-            if self.evaluate is not None and not (self.source.kind == self.target.kind == "gaussian"):
-                raise ValueError(
-                    "evaluate needs a map defined everywhere: the affine map of two Gaussians, or method 'static' "
-                    "on a grid (the exact LP's map is defined at the source samples only)"
-                )
+        self._check_method()
         if self.evaluate is not None:
+            if not self.on_grid() and not (self.source.kind == self.target.kind == "gaussian"):
+                raise FieldError(
+                    ("evaluate",),
+                    "evaluate needs a map defined everywhere: the affine map of two Gaussians, or a grid method "
+                    "(lp, static, monge_ampere) on a grid (the exact LP's map is defined at the source samples only)",
+                )
             bad = [i for i, p in enumerate(self.evaluate) if len(p) != self.source.dim]
             if bad:
-                raise ValueError(
-                    f"evaluate[{bad[0]}] has {len(self.evaluate[bad[0]])} coordinates, the densities {self.source.dim}"
+                raise FieldError(
+                    ("evaluate", bad[0]),
+                    f"evaluate[{bad[0]}] has {len(self.evaluate[bad[0]])} coordinates, the densities {self.source.dim}",
                 )
         return self
 
@@ -176,36 +260,65 @@ class DensityFeedbackRequest(_Problem):
         return self
 
 
-class OutputMap(_Problem):
-    """Linear output map ``y = C x + offset``; ``C`` p×n."""
+class RefineRequest(_MapRequest):
+    _pair: ClassVar[tuple[str, str]] = ("prediction", "measurement")
 
-    C: Matrix
-    offset: Vector | None = None
-
-    @model_validator(mode="after")
-    def _shapes(self):
-        if self.offset is not None and len(self.offset) != len(self.C):
-            raise ValueError(f"offset has length {len(self.offset)} but C has {len(self.C)} rows")
-        return self
-
-    def to_ocp(self) -> OcpOutputMap:
-        C = as_array(self.C)
-        offset = as_array(self.offset) if self.offset is not None else as_array([0.0] * C.shape[0])
-        return OcpOutputMap(C, offset)
-
-
-class RefineRequest(_Problem):
     prediction: Density = Field(description="the nominal model's predicted output PDF")
     measurement: Density = Field(description="the measured output PDF, at the same physical time")
-    output_map: OutputMap | None = None
+    output_map: OutputMap | None = Field(
+        None, description="h: linear {C, offset} or an expression map; the response gives β∘h"
+    )
     steps: Steps = Field(default_factory=lambda: list(DEFAULT_STEPS))
+    method: BrenierMethod | None = Field(
+        None, description="unset: closed form (Gaussians) or exact LP (samples); a grid method gives a GridMap"
+    )
+    grid: Grid | None = Field(None, description="grid methods: the grid (as for /v1/brenier-map)")
+    tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(None, description="as for /v1/brenier-map")
+    max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = Field(
+        None, description="as for /v1/brenier-map"
+    )
 
     @model_validator(mode="after")
     def _dims(self):
-        _same_dim(self.prediction, self.measurement, "prediction", "measurement")
-        if self.output_map is not None and len(self.output_map.C) != self.prediction.dim:
-            raise ValueError(
-                f"output_map.C has {len(self.output_map.C)} rows but the outputs are {self.prediction.dim}-dimensional"
+        self._check_method()
+        p = self.prediction.dim
+        if self.output_map is not None:
+            if self.output_map.output_dim != p:
+                what = "C has" if self.output_map.kind == "linear" else "outputs has"
+                raise FieldError(
+                    ("output_map", "C" if self.output_map.kind == "linear" else "outputs"),
+                    f"output_map: {what} {self.output_map.output_dim} rows but the outputs (prediction, "
+                    f"measurement) are {p}-dimensional",
+                )
+            gaussians = self.prediction.kind == self.measurement.kind == "gaussian"
+            if not self.on_grid() and not gaussians:
+                raise FieldError(
+                    ("output_map",),
+                    "output_map: a refined output map β∘h needs β defined everywhere; for densities other than two "
+                    "Gaussians give a grid method (method lp, static or monge_ampere, with grid)",
+                )
+        return self
+
+
+States = Annotated[
+    list[Annotated[list[FiniteFloat], Field(min_length=1)]],
+    Field(min_length=1, description="states x, n × d"),
+    _cap_length("max_samples", "number of states"),
+]
+
+
+class OutputsRequest(_Problem):
+    output_map: AnyOutputMap = Field(description="linear, expression, or composed (a refine's refined_output_map)")
+    states: States
+
+    @model_validator(mode="after")
+    def _dims(self):
+        d = self.output_map.input_dim
+        bad = [i for i, x in enumerate(self.states) if len(x) != d]
+        if bad:
+            raise FieldError(
+                ("states", bad[0]),
+                f"states[{bad[0]}] has {len(self.states[bad[0]])} coordinates, the output map takes {d}",
             )
         return self
 

@@ -9,7 +9,9 @@ the output: the refined model keeps its state equation and outputs
 .. math:: \beta\circ\hat h(x) = (\Gamma C)\,x + \mu + \Gamma(c-\hat\mu),
 
 and the synthetic-time path between prediction and measurement is McCann's interpolant
-(the paper's Theorem 2), along which :math:`W(s)=s\,W`.
+(the paper's Theorem 2), along which :math:`W(s)=s\,W`. For any other densities β is computed on a
+grid (:mod:`ocp.maps`) and the refined output map is the composition y = β(h(x)), evaluable at any
+state; the path's frames are the displacement interpolation of the grid map.
 """
 
 from __future__ import annotations
@@ -18,28 +20,43 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .distances import BrenierResult, Measure, brenier, wasserstein
+from .distances import BrenierResult, DiscreteMap, Measure, brenier, wasserstein
 from .errors import UnsupportedCombination
 from .gaussian import Gaussian, GaussianMap, bures_squared
+from .maps import GridMap
+from .outputs import AffineCorrection, ComposedOutput, FunctionOutput, GridCorrection, LinearOutput
+from .static import StaticSolver, StaticTransportProblem
+
+OutputMap = LinearOutput  # the name the first version had
 
 
 @dataclass(frozen=True)
-class OutputMap:
-    """``y = C x + offset``; ``C`` (p, n)."""
+class GridPathPoint:
+    """The displacement interpolant of a grid map at ``s`` (W(s) = s W)."""
 
-    C: np.ndarray
-    offset: np.ndarray
+    s: float
+    distance_from_source: float
+    distance_to_target: float
+    density: np.ndarray
 
 
 @dataclass(frozen=True)
 class Refinement:
-    brenier: BrenierResult
+    map: GaussianMap | DiscreteMap | GridMap
     distance_before: float
-    distance_after: float  # W(β♯prediction, measurement), 0 up to rounding
-    refined_output_map: OutputMap | None
+    distance_after: float  # W(β♯prediction, measurement): 0 up to rounding for Gaussians
+    refined_output_map: LinearOutput | ComposedOutput | None
+    path: list
+    brenier: BrenierResult | None = None  # the closed-form or sample result, when not on a grid
 
 
-def refine(prediction: Measure, measurement: Measure, output_map: OutputMap | None, steps: list[float]) -> Refinement:
+def refine(
+    prediction: Measure,
+    measurement: Measure,
+    output_map: LinearOutput | FunctionOutput | None,
+    steps: list[float],
+) -> Refinement:
+    """β by the closed form (Gaussians) or the exact LP between samples."""
     result = brenier(prediction, measurement, steps)
     if isinstance(result.map, GaussianMap):
         assert isinstance(prediction, Gaussian) and isinstance(measurement, Gaussian)
@@ -47,14 +64,36 @@ def refine(prediction: Measure, measurement: Measure, output_map: OutputMap | No
         after = float(np.sqrt(bures_squared(corrected, measurement)))
     else:
         after = wasserstein(result.map.pushforward(), measurement).distance
-    refined = None
-    if output_map is not None:
-        if not isinstance(result.map, GaussianMap):
-            raise UnsupportedCombination(
-                "a refined output map β∘h is returned only for Gaussian prediction and "
-                "measurement (β affine); for samples the map is given point by point",
-                loc=("output_map",),
-            )
-        gamma = result.map.matrix
-        refined = OutputMap(gamma @ output_map.C, result.map.offset + gamma @ output_map.offset)
-    return Refinement(result, result.distance, after, refined)
+    return Refinement(result.map, result.distance, after, _refined(result.map, output_map), result.path, result)
+
+
+def refine_on_grid(
+    problem: StaticTransportProblem, grid_map: GridMap, output_map: LinearOutput | FunctionOutput | None, steps
+) -> Refinement:
+    """The refinement by a map computed on a grid (``grid_map``, from :func:`ocp.maps.solve` on
+    ``problem``). ``distance_after`` is W₂ between the push-forward of the prediction on the grid
+    (:meth:`~ocp.maps.GridMap.pushforward`) and the measurement, by the back-and-forth method."""
+    w = float(np.sqrt(max(grid_map.squared_distance, 0.0)))
+    pushed = grid_map.pushforward()
+    after = StaticSolver()(StaticTransportProblem(problem.grid, pushed, problem.target))
+    path = [GridPathPoint(s, s * w, (1 - s) * w, grid_map.frame(s).density) for s in steps]
+    return Refinement(
+        grid_map, w, float(np.sqrt(max(after.squared_distance, 0.0))), _refined(grid_map, output_map), path
+    )
+
+
+def _refined(bmap, output_map):
+    if output_map is None:
+        return None
+    if isinstance(bmap, GaussianMap):
+        if isinstance(output_map, LinearOutput):
+            gamma = bmap.matrix
+            return LinearOutput(gamma @ output_map.C, bmap.offset + gamma @ output_map.offset)
+        return ComposedOutput(output_map, AffineCorrection(bmap.matrix, bmap.offset))
+    if isinstance(bmap, GridMap):
+        return ComposedOutput(output_map, GridCorrection(bmap.grid, bmap.images))
+    raise UnsupportedCombination(
+        "a refined output map β∘h needs β defined everywhere: the affine map of two Gaussians, or a map "
+        "on a grid (give method and grid); the exact LP between samples gives β at the samples only",
+        loc=("output_map",),
+    )

@@ -138,11 +138,20 @@ def wasserstein_cost(body: problems.WassersteinRequest) -> float:
     return BASE_COST + _lp_cost(_points(body.source), _points(body.target))
 
 
-def brenier_map_cost(body: problems.BrenierMapRequest) -> float:
+def _map_cost(body: Any) -> float:
+    """A grid method's map (``body.on_grid()``): static as its geodesic; lp the simplex on the
+    cells; monge_ampere ≈ 1.2e-4 s per cell (Newton with continuation: 64² 0.43 s, 128² 2.0 s)."""
+    cells = _cells(body.resolved_grid())
     if body.method is problems.BrenierMethod.static:
-        return _geodesic_cost(
-            "static", _cells(body.resolved_grid()), 0, len(body.steps), body.tolerance, body.max_iterations
-        )
+        return _geodesic_cost("static", cells, 0, len(body.steps), body.tolerance, body.max_iterations)
+    if body.method is problems.BrenierMethod.lp:
+        return BASE_COST + 2 * _lp_cost(cells, cells)
+    return BASE_COST + 1.2e-4 * cells * (1 + len(body.steps) / 20)
+
+
+def brenier_map_cost(body: problems.BrenierMapRequest) -> float:
+    if body.on_grid():
+        return _map_cost(body)
     return BASE_COST + _lp_cost(_points(body.source), _points(body.target))
 
 
@@ -152,7 +161,13 @@ def density_feedback_cost(body: problems.DensityFeedbackRequest) -> float:
 
 
 def refine_cost(body: problems.RefineRequest) -> float:
+    if body.on_grid():  # and a static solve for the distance after
+        return _map_cost(body) + _geodesic_cost("static", _cells(body.resolved_grid()), 0, 1)
     return BASE_COST + _lp_cost(_points(body.prediction), _points(body.measurement))
+
+
+def outputs_cost(body: problems.OutputsRequest) -> float:
+    return BASE_COST + 2e-6 * len(body.states)
 
 
 def covariance_steering_cost(body: problems.CovarianceSteeringRequest) -> float:
@@ -251,8 +266,9 @@ ENDPOINTS: dict[str, Endpoint] = {
             "transport",
             "Brenier map and displacement interpolation",
             "For Gaussians the affine map ``x ↦ μ1 + Γ(x − μ0)`` and McCann's interpolants (mean, cov) at "
-            "each ``s``; for samples the barycentric projection of the optimal plan; with ``method: static`` "
-            "the map on a grid (back-and-forth method), evaluable at any point.",
+            "each ``s``; for samples the barycentric projection of the optimal plan; with a grid method "
+            "(``lp``, ``static``, ``monge_ampere``: the paper's Table I) the map on a grid, evaluable at any "
+            "point, and the displacement interpolant's density at each ``s``.",
             problems.BrenierMapRequest,
             schemas.BrenierMapResponse,
             solves.brenier_map_json,
@@ -311,12 +327,27 @@ ENDPOINTS: dict[str, Endpoint] = {
             "models",
             "Refine a model's output map by the Brenier map (Problem 1.3)",
             "The Brenier map β from the predicted to the measured output PDF, the refined output map β∘h "
-            "(Gaussians with a linear output map) and the synthetic-time path between them.",
+            "and the synthetic-time path between them. Two Gaussians with a linear output map: β affine and "
+            "β∘h linear (the paper's Section V). Otherwise β is computed on a grid by ``method`` (lp, static, "
+            "monge_ampere) and β∘h is a composed map, evaluable by /v1/models/outputs.",
             problems.RefineRequest,
             schemas.RefineResponse,
             solves.refine_json,
             examples.REFINE,
             refine_cost,
+        ),
+        Endpoint(
+            "outputs",
+            "/v1/models/outputs",
+            "models",
+            "Evaluate an output map at states",
+            "y = h(x) at every state for a linear, expression or composed output map (the refined output map "
+            "/v1/models/refine returns, sent back as it is).",
+            problems.OutputsRequest,
+            schemas.OutputsResponse,
+            solves.outputs_json,
+            examples.OUTPUTS,
+            outputs_cost,
         ),
         Endpoint(
             "propagate",

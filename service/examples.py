@@ -54,6 +54,17 @@ BRENIER = {
             "target": {"kind": "samples", "points": [[0.0, 1.0], [1.0, 1.0]]},
         },
     ),
+    "monge_ampere": Example(
+        summary="Gaussians on a 16² grid by the Monge–Ampère equation, evaluated at two points",
+        value={
+            "source": {"kind": "gaussian", "mean": [-0.2, 0.0], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+            "target": {"kind": "gaussian", "mean": [0.2, 0.1], "cov": [[0.15, 0.03], [0.03, 0.08]]},
+            "method": "monge_ampere",
+            "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [16, 16]},
+            "steps": [0.0, 1.0],
+            "evaluate": [[0.0, 0.0], [-0.3, 0.2]],
+        },
+    ),
 }
 
 DENSITY_FEEDBACK = {
@@ -88,6 +99,42 @@ REFINE = {
             "measurement": {"kind": "gaussian", "mean": [0.014, 3.02], "cov": [[0.772, -4.6988], [-4.6988, 33.974]]},
             "output_map": {"C": _I2},
             "steps": [0.0, 0.5, 1.0],
+        },
+    ),
+    "expression_on_grid": Example(
+        summary="A nonlinear output map refined by the exact LP on a 12² grid",
+        value={
+            "prediction": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[0.2, 0.0], [0.0, 0.2]]},
+            "measurement": {"kind": "gaussian", "mean": [0.3, 0.1], "cov": [[0.25, 0.05], [0.05, 0.15]]},
+            "output_map": {"kind": "expression", "states": ["x1", "x2"], "outputs": ["x1 + 0.3*x2**2", "x2"]},
+            "method": "lp",
+            "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [12, 12]},
+            "steps": [0.0, 1.0],
+        },
+    ),
+}
+
+OUTPUTS = {
+    "expression": Example(
+        summary="An expression output map at two states",
+        value={
+            "output_map": {"kind": "expression", "states": ["x1", "x2"], "outputs": ["x1 + 0.3*x2**2", "x2"]},
+            "states": [[0.0, 1.0], [1.0, -1.0]],
+        },
+    ),
+    "composed": Example(
+        summary="A composed map y = β(h(x)) with a 2-cell grid correction",
+        value={
+            "output_map": {
+                "kind": "composed",
+                "output": {"C": [[1.0]]},
+                "correction": {
+                    "kind": "grid",
+                    "grid": {"lower": [0.0], "upper": [1.0], "shape": [2]},
+                    "images": [[0.3, 0.9]],
+                },
+            },
+            "states": [[0.25], [0.5], [2.0]],
         },
     ),
 }

@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
+from models.arrays import FieldError
 from models.limits import Limits, current_limits
 
 
@@ -127,6 +128,9 @@ def request_errors(model: Any, raw: bytes, errors: Sequence[Any]) -> list[dict[s
                 loc.append(p)
             # else: a member tag of a plain union (``list[float]``, ``function-after[…]``): not in the JSON
         msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        cause = (err.get("ctx") or {}).get("error")
+        if isinstance(cause, FieldError):  # a model's validator naming one of its fields
+            loc.extend(cause.loc)
         kind = err.get("type")
         if kind == "json_invalid":
             msg = f"request body is not valid JSON: {err.get('ctx', {}).get('error', msg)}"

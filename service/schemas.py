@@ -85,6 +85,18 @@ class WassersteinMethod(StrEnum):
     static = "static"
 
 
+class MapMethod(StrEnum):
+    """How a Brenier map was computed: as for distances, or by a grid method of Table I."""
+
+    gaussian_closed_form = "gaussian_closed_form"
+    exact_lp = "exact_lp"
+    quantile_1d = "quantile_1d"
+    grid = "grid"
+    lp = "lp"
+    static = "static"
+    monge_ampere = "monge_ampere"
+
+
 class WassersteinResponse(BaseModel):
     distance: float = Field(description="W₂")
     squared_distance: float = Field(description="W₂²")
@@ -123,14 +135,20 @@ class DiscreteMap(BaseModel):
 
 class GridMap(BaseModel):
     """A map known at the cell centres of ``grid``: ``images[a]`` is the a-th coordinate of T(x)
-    at every centre (nested following grid.shape); ``potential`` the convex u with T = ∇u. Between
-    centres T is interpolated multilinearly; beyond the centres' box it is the gradient of u's
-    convex extension (the target grid point maximising x·y − u*(y)), so it stays monotone."""
+    at every centre (nested following grid.shape); ``potential`` the convex u with T = ∇u where the
+    method has one. Between centres T is interpolated multilinearly; a point outside the box the
+    centres span takes the value at the nearest point of that box (coordinates clamped)."""
 
     kind: Literal["grid"] = "grid"
     grid: Grid
     images: GridArray = Field(description="d arrays nested following grid.shape")
     potential: GridArray | None = Field(None, description="the convex Brenier potential u at the cell centres")
+
+    @classmethod
+    def of(cls, m, grid: Grid) -> GridMap:
+        """From an :class:`ocp.maps.GridMap`."""
+        potential = None if m.potential is None else np.asarray(m.potential, float)
+        return cls(grid=grid, images=np.asarray(m.images, float), potential=potential)
 
 
 Map = Annotated[AffineMap | DiscreteMap | GridMap, Field(discriminator="kind")]
@@ -144,6 +162,9 @@ class PathEntry(BaseModel):
     distance_to_target: float
     mean: Vector | None = None
     cov: Matrix | None = None
+    density: GridArray | None = Field(
+        None, description="grid maps: the displacement interpolant ρ(s) at the cell centres (unit mass)"
+    )
 
     @classmethod
     def of(cls, p) -> PathEntry:
@@ -155,21 +176,32 @@ class PathEntry(BaseModel):
                 mean=_l(p.gaussian.mean),
                 cov=_l(p.gaussian.cov),
             )
-        return cls(s=p.s, distance_from_source=p.distance_from_source, distance_to_target=p.distance_to_target)
+        density = getattr(p, "density", None)
+        return cls(
+            s=p.s,
+            distance_from_source=p.distance_from_source,
+            distance_to_target=p.distance_to_target,
+            density=None if density is None else np.asarray(density, float),
+        )
 
 
-def _map_of(m) -> AffineMap | DiscreteMap:
-    return AffineMap.of(m.matrix, m.offset) if isinstance(m, GaussianMap) else DiscreteMap.of(m)
+def _map_of(m, grid: Grid | None = None) -> AffineMap | DiscreteMap | GridMap:
+    if isinstance(m, GaussianMap):
+        return AffineMap.of(m.matrix, m.offset)
+    if isinstance(m, OcpDiscreteMap):
+        return DiscreteMap.of(m)
+    assert grid is not None
+    return GridMap.of(m, grid)
 
 
 class BrenierMapResponse(BaseModel):
     map: Map
     distance: float = Field(description="W₂ between source and target")
     squared_distance: float
-    method: WassersteinMethod
+    method: MapMethod
     path: list[PathEntry]
     evaluated: Matrix | None = Field(None, description="the map at the request's `evaluate` points, n × d")
-    convergence: GeodesicConvergence | None = Field(None, description="static: the solver's convergence")
+    convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
 
     @classmethod
     def of(cls, r: BrenierResult, evaluate=None) -> BrenierMapResponse:
@@ -188,17 +220,20 @@ class BrenierMapResponse(BaseModel):
         )
 
     @classmethod
-    def of_grid(cls, r, grid: Grid, steps: list[float], evaluate=None) -> BrenierMapResponse:
-        """From an :class:`ocp.static.StaticTransportResult`; the path gives W₂(ρ₀, ρ(s)) = s W₂."""
-        w = float(np.sqrt(max(r.squared_distance, 0.0)))
+    def of_grid(cls, m, grid: Grid, steps: list[float], evaluate=None) -> BrenierMapResponse:
+        """From an :class:`ocp.maps.GridMap`; the path gives W₂(ρ₀, ρ(s)) = s W₂ and the frames."""
+        w = float(np.sqrt(max(m.squared_distance, 0.0)))
         return cls(
-            map=GridMap(grid=grid, images=np.asarray(r.map, float), potential=np.asarray(r.source_potential, float)),
+            map=GridMap.of(m, grid),
             distance=w,
-            squared_distance=r.squared_distance,
-            method=WassersteinMethod.static,
-            path=[PathEntry(s=s, distance_from_source=s * w, distance_to_target=(1 - s) * w) for s in steps],
-            evaluated=None if evaluate is None else _l(r.evaluate(np.asarray(evaluate, float))),
-            convergence=GeodesicResponse.convergence_of(r),
+            squared_distance=m.squared_distance,
+            method=MapMethod(m.method),
+            path=[
+                PathEntry(s=s, distance_from_source=s * w, distance_to_target=(1 - s) * w, density=m.frame(s).density)
+                for s in steps
+            ],
+            evaluated=None if evaluate is None else _l(m.evaluate(np.asarray(evaluate, float))),
+            convergence=GeodesicResponse.convergence_of(m),
         )
 
 
@@ -241,30 +276,82 @@ class DensityFeedbackResponse(BaseModel):
 
 
 class OutputMapResult(BaseModel):
+    """``y = C x + offset``."""
+
+    kind: Literal["linear"] = "linear"
     C: Matrix
     offset: Vector
+
+
+class ExpressionOutputMapResult(BaseModel):
+    """The expression map of the request, as given."""
+
+    kind: Literal["expression"] = "expression"
+    states: list[str]
+    outputs: list[str]
+    parameters: dict[str, float] = Field(default_factory=dict)
+
+
+class ComposedOutputMap(BaseModel):
+    """``y = β(h(x))``: ``output`` h followed by ``correction`` β; send it to /v1/models/outputs."""
+
+    kind: Literal["composed"] = "composed"
+    output: Annotated[OutputMapResult | ExpressionOutputMapResult, Field(discriminator="kind")]
+    correction: Annotated[AffineMap | GridMap, Field(discriminator="kind")]
 
 
 class RefineResponse(BaseModel):
     map: Map
     distance_before: float = Field(description="W₂(prediction, measurement)")
-    distance_after: float = Field(description="W₂(β♯prediction, measurement): 0 up to rounding for Gaussians")
-    refined_output_map: OutputMapResult | None = Field(
-        None, description="β∘h: y = (Γ C) x + offset, when an output map was given"
+    distance_after: float = Field(
+        description="W₂(β♯prediction, measurement): 0 up to rounding for Gaussians; grid maps: the push-forward "
+        "on the grid against the measurement (back-and-forth method)"
+    )
+    refined_output_map: Annotated[OutputMapResult | ComposedOutputMap, Field(discriminator="kind")] | None = Field(
+        None,
+        description="β∘h when an output map was given: linear y = (Γ C) x + offset for Gaussians and a linear h, "
+        "else composed",
     )
     path: list[PathEntry]
+    convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
 
     @classmethod
-    def of(cls, r: Refinement) -> RefineResponse:
+    def of(cls, r: Refinement, output_map=None, grid: Grid | None = None) -> RefineResponse:
+        """``output_map``: the request's (its expression map is returned as given)."""
         return cls(
-            map=_map_of(r.brenier.map),
+            map=_map_of(r.map, grid),
             distance_before=r.distance_before,
             distance_after=r.distance_after,
-            refined_output_map=None
-            if r.refined_output_map is None
-            else OutputMapResult(C=_l(r.refined_output_map.C), offset=_l(r.refined_output_map.offset)),
-            path=[PathEntry.of(p) for p in r.brenier.path],
+            refined_output_map=_refined_of(r.refined_output_map, output_map, grid),
+            path=[PathEntry.of(p) for p in r.path],
+            convergence=None if grid is None else GeodesicResponse.convergence_of(r.map),
         )
+
+
+def _refined_of(refined, output_map, grid):
+    from ocp.outputs import AffineCorrection, LinearOutput
+
+    if refined is None:
+        return None
+    if isinstance(refined, LinearOutput):
+        return OutputMapResult(C=_l(refined.C), offset=_l(refined.offset))
+    if output_map.kind == "linear":
+        h = output_map.to_ocp()
+        output = OutputMapResult(C=_l(h.C), offset=_l(h.offset))
+    else:
+        output = ExpressionOutputMapResult(
+            states=list(output_map.states), outputs=list(output_map.outputs), parameters=dict(output_map.parameters)
+        )
+    c = refined.correction
+    if isinstance(c, AffineCorrection):
+        correction = AffineMap.of(c.matrix, c.offset)
+    else:
+        correction = GridMap(grid=grid, images=np.asarray(c.images, float))
+    return ComposedOutputMap(output=output, correction=correction)
+
+
+class OutputsResponse(BaseModel):
+    outputs: Matrix = Field(description="n × p: y = h(x) at every state")
 
 
 class Health(BaseModel):
@@ -370,7 +457,8 @@ class GeodesicConvergence(BaseModel):
     )
 
 
-BrenierMapResponse.model_rebuild()  # its convergence field refers to GeodesicConvergence
+BrenierMapResponse.model_rebuild()  # their convergence fields refer to GeodesicConvergence
+RefineResponse.model_rebuild()
 
 
 class GeodesicFrame(BaseModel):

@@ -12,12 +12,11 @@ from dataclasses import asdict
 import numpy as np
 
 from models import problems
-from ocp import distances, geodesic, liouville
+from ocp import distances, geodesic, liouville, maps
 from ocp.covariance_steering import steer
-from ocp.errors import SolverFailure
+from ocp.errors import DomainError, SolverFailure
 from ocp.feedback import density_feedback
-from ocp.refinement import refine
-from ocp.static import StaticTransportProblem
+from ocp.refinement import refine, refine_on_grid
 
 from .calls import finite
 from .schemas import (
@@ -27,6 +26,7 @@ from .schemas import (
     FeedbackHorizonResult,
     GeodesicResponse,
     IdentifyHorizon,
+    OutputsResponse,
     PropagateResponse,
     RefineResponse,
     SimulatedPoints,
@@ -41,14 +41,31 @@ def wasserstein_json(body: problems.WassersteinRequest, time_limit: float) -> by
     return WassersteinResponse.of(result).model_dump_json().encode()
 
 
-def brenier_map_json(body: problems.BrenierMapRequest, time_limit: float) -> bytes:
-    if body.method is problems.BrenierMethod.static:
-        result = _solve_geodesic(StaticTransportProblem(*body.grid_values()), body, time_limit, "static")
-        return (
-            BrenierMapResponse.of_grid(result, body.resolved_grid(), body.steps, body.evaluate)
-            .model_dump_json()
-            .encode()
+def _grid_map(body, time_limit: float):
+    """The request's pair on its grid and the Brenier map between them by its grid method, refused
+    if the solver ended with non-finite numbers."""
+    problem = body.grid_problem()
+    result = maps.solve(
+        problem,
+        body.method.value,
+        progress=lambda p: report_progress(asdict(p)),
+        tolerance=body.tolerance,
+        max_iterations=body.max_iterations,
+        time_limit=time_limit,
+    )
+    if not (np.isfinite(result.squared_distance) and all(np.all(np.isfinite(a)) for a in result.arrays)):
+        raise SolverFailure(
+            f"the {body.method.value} solver ended ({result.status}) with non-finite values; "
+            "check the scales of the grid and the densities"
         )
+    return problem, result
+
+
+def brenier_map_json(body: problems.BrenierMapRequest, time_limit: float) -> bytes:
+    if body.on_grid():
+        _, result = _grid_map(body, time_limit)
+        response = BrenierMapResponse.of_grid(result, body.resolved_grid(), body.steps, body.evaluate)
+        return response.model_dump_json().encode()
     result = finite(distances.brenier(body.source.to_ocp(), body.target.to_ocp(), body.steps))
     return BrenierMapResponse.of(result, body.evaluate).model_dump_json().encode()
 
@@ -61,15 +78,24 @@ def density_feedback_json(body: problems.DensityFeedbackRequest, time_limit: flo
 
 
 def refine_json(body: problems.RefineRequest, time_limit: float) -> bytes:
-    result = finite(
-        refine(
-            body.prediction.to_ocp(),
-            body.measurement.to_ocp(),
-            None if body.output_map is None else body.output_map.to_ocp(),
-            body.steps,
+    output_map = None if body.output_map is None else body.output_map.to_ocp()
+    if body.on_grid():
+        problem, grid_map = _grid_map(body, time_limit)
+        result = refine_on_grid(problem, grid_map, output_map, body.steps)
+        return RefineResponse.of(result, body.output_map, body.resolved_grid()).model_dump_json().encode()
+    result = finite(refine(body.prediction.to_ocp(), body.measurement.to_ocp(), output_map, body.steps))
+    return RefineResponse.of(result, body.output_map).model_dump_json().encode()
+
+
+def outputs_json(body: problems.OutputsRequest, time_limit: float) -> bytes:
+    values = body.output_map.to_ocp()(np.asarray(body.states, float))
+    if not np.all(np.isfinite(values)):
+        bad = int(np.argmax(~np.all(np.isfinite(values), axis=1)))
+        raise DomainError(
+            f"the output map is not finite at states[{bad}] (a division by zero, log of a negative number?)",
+            ("states", bad),
         )
-    )
-    return RefineResponse.of(result).model_dump_json().encode()
+    return OutputsResponse(outputs=values.tolist()).model_dump_json().encode()
 
 
 def covariance_steering_json(body: problems.CovarianceSteeringRequest, time_limit: float) -> bytes:
@@ -77,10 +103,10 @@ def covariance_steering_json(body: problems.CovarianceSteeringRequest, time_limi
     return CovarianceSteeringResponse.of(result).model_dump_json().encode()
 
 
-def _solve_geodesic(problem, body, time_limit: float, method: str | None = None):
+def _solve_geodesic(problem, body, time_limit: float):
     """The geodesic (or, for ``static``, the Brenier map it interpolates), refused if the solver
     ended with non-finite numbers (the frames are interpolations of finite arrays)."""
-    method = method or body.method.value
+    method = body.method.value
     result = geodesic.solve(
         problem,
         method,

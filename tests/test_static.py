@@ -214,15 +214,17 @@ def test_samples_moved_by_the_velocity_field_land_where_the_map_sends_them():
     assert error.mean() < 1.0
 
 
-def test_evaluate_interpolates_inside_and_extends_monotonically_outside():
+def test_evaluate_interpolates_inside_and_clamps_outside():
     grid, a, b = geodesic_case("translate", 32)
     r = StaticSolver()(StaticTransportProblem(grid, a, b))
     centres = grid.centres[:5]
     np.testing.assert_allclose(r.evaluate(centres), r.map.reshape(2, -1).T[:5], atol=1e-12)
     far = np.array([[5.0, 0.5], [-3.0, 0.5]])
+    edge = np.array([[grid.axes()[0][-1], 0.5], [grid.axes()[0][0], 0.5]])  # their nearest points of the box
+    np.testing.assert_allclose(r.evaluate(far), r.evaluate(edge), atol=1e-12)
     images = r.evaluate(far)
-    assert np.all((images >= 0) & (images <= 1))  # never leaves the target's grid
-    assert (images[0] - images[1]) @ (far[0] - far[1]) >= 0  # monotone
+    assert np.all((images >= 0) & (images <= 1))  # never leaves the box
+    assert (images[0] - images[1]) @ (far[0] - far[1]) >= 0  # monotone along the line
 
 
 def test_a_stopped_solve_returns_its_best_iterate_unconverged():

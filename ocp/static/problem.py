@@ -129,26 +129,9 @@ class StaticTransportResult:
         return self.interpolate(float(np.clip(s, 0.0, 1.0)), False).density
 
     def evaluate(self, points: np.ndarray) -> np.ndarray:
-        """T at arbitrary points, (n, d). Inside the box spanned by the cell centres: multilinear
-        interpolation of ``map``. Outside it: the gradient of the source potential's convex
-        extension u(x) = max_y (x·y − u*(y)) over the grid's y — the target grid point that
-        maximises x·y − u*(y) — so the extended map is still the gradient of a convex function
-        (monotone) and never leaves the target's grid."""
-        from scipy.interpolate import RegularGridInterpolator
+        """T at arbitrary points, (n, d), by the rule every grid map follows
+        (:func:`ocp.maps.grid_map.evaluate_on_grid`: multilinear between the centres, clamped
+        beyond them)."""
+        from ..maps.grid_map import evaluate_on_grid
 
-        grid = self.problem.grid
-        points = np.asarray(points, float).reshape(-1, grid.dim)
-        axes = grid.axes()
-        lo = np.array([a[0] for a in axes])
-        hi = np.array([a[-1] for a in axes])
-        inside = np.all((points >= lo) & (points <= hi), axis=1)
-        out = np.empty_like(points)
-        if inside.any():
-            for a in range(grid.dim):
-                out[inside, a] = RegularGridInterpolator(axes, self.map[a])(points[inside])
-        if (~inside).any():
-            y = grid.centres
-            conj = self.target_potential.ravel()
-            for i in np.flatnonzero(~inside):  # one point at a time: memory O(cells)
-                out[i] = y[np.argmax(y @ points[i] - conj)]
-        return out
+        return evaluate_on_grid(self.problem.grid, self.map, points)

@@ -1,0 +1,203 @@
+"""Output maps as the user gives them: linear ``y = C x + offset``, written as expressions over
+the state names, or composed with a correction map ``y = β(h(x))`` (what ``/v1/models/refine``
+returns as ``refined_output_map``, so that it can be sent back to ``/v1/models/outputs``).
+
+A map without ``kind`` is linear (the first version of the contract had only that one).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import casadi as ca
+import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, model_validator
+
+from ocp import outputs
+
+from .arrays import FieldError, FiniteFloat, Matrix, Vector, as_array, decode_array
+from .densities import Grid
+from .expressions import RESERVED, parse
+
+_IDENT = r"^[A-Za-z_][A-Za-z0-9_]*$"
+Name = Annotated[str, Field(pattern=_IDENT, max_length=32)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LinearOutputMap(_Model):
+    """Linear output map ``y = C x + offset``; ``C`` p×n."""
+
+    kind: Literal["linear"] = "linear"
+    C: Matrix
+    offset: Vector | None = None
+
+    @model_validator(mode="after")
+    def _shapes(self):
+        if self.offset is not None and len(self.offset) != len(self.C):
+            raise ValueError(f"offset has length {len(self.offset)} but C has {len(self.C)} rows")
+        return self
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.C[0])
+
+    @property
+    def output_dim(self) -> int:
+        return len(self.C)
+
+    def to_ocp(self) -> outputs.LinearOutput:
+        C = as_array(self.C)
+        offset = as_array(self.offset) if self.offset is not None else np.zeros(C.shape[0])
+        return outputs.LinearOutput(C, offset)
+
+
+class ExpressionOutputMap(_Model):
+    """``y_i = outputs[i]`` written over the state names and parameters (the safe expressions of
+    systems: numbers, names, + − * / **, and the functions of :mod:`models.expressions`)."""
+
+    kind: Literal["expression"]
+    states: list[Name] = Field(min_length=1, max_length=64, description="the names of x's coordinates, in order")
+    outputs: list[str] = Field(min_length=1, max_length=64, description="one expression per output y_i")
+    parameters: dict[Name, FiniteFloat] = Field(default_factory=dict)
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"kind": "expression", "states": ["x1", "x2"], "outputs": ["x1 + 0.3*x2**2", "x2"]}]
+        },
+    )
+
+    @model_validator(mode="after")
+    def _parses(self):
+        names = list(self.states) + list(self.parameters)
+        reserved = [n for n in names if n in RESERVED]
+        if reserved:
+            raise ValueError(
+                f"{reserved[0]!r} is reserved (t, pi and the function names) and cannot name a state or parameter"
+            )
+        if len(set(names)) != len(names):
+            raise ValueError("state and parameter names must be distinct")
+        self._function()  # raises ExpressionError (a ValueError) naming the expression
+        return self
+
+    def _function(self) -> ca.Function:
+        x = ca.SX.sym("x", len(self.states))
+        symbols = {name: x[i] for i, name in enumerate(self.states)}
+        symbols.update({name: ca.SX(value) for name, value in self.parameters.items()})
+        y = ca.vertcat(*[parse(e, symbols, f"outputs[{i}]") for i, e in enumerate(self.outputs)])
+        return ca.Function("h", [x], [y])
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.states)
+
+    @property
+    def output_dim(self) -> int:
+        return len(self.outputs)
+
+    def to_ocp(self) -> outputs.FunctionOutput:
+        return outputs.FunctionOutput(self._function())
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return str(value.get("kind", "linear"))
+    return str(getattr(value, "kind", "linear"))
+
+
+OutputMap = Annotated[
+    Annotated[LinearOutputMap, Tag("linear")] | Annotated[ExpressionOutputMap, Tag("expression")],
+    Discriminator(_kind),
+]
+
+
+class GridCorrection(_Model):
+    """A map known at the cell centres of ``grid`` (a ``GridMap`` as responses give it)."""
+
+    kind: Literal["grid"]
+    grid: Grid
+    images: Annotated[list, BeforeValidator(decode_array)] = Field(
+        description="d arrays nested following grid.shape (or encoded, as `?arrays=base64` gives them)"
+    )
+    potential: Annotated[Any, BeforeValidator(decode_array)] = Field(None, description="ignored here")
+
+    @model_validator(mode="after")
+    def _shape(self):
+        shape = [self.grid.dim, *self.grid.shape]
+        try:
+            images = np.asarray(self.images, dtype=float)
+        except (ValueError, TypeError):
+            raise ValueError(f"images is not a numeric array of shape {shape}") from None
+        if list(images.shape) != shape or not np.all(np.isfinite(images)):
+            raise ValueError(f"images must be finite with shape {shape}, not {list(images.shape)}")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return self.grid.dim
+
+    def to_ocp(self) -> outputs.GridCorrection:
+        return outputs.GridCorrection(self.grid.to_ocp(), np.asarray(self.images, dtype=float))
+
+
+class AffineCorrection(_Model):
+    """``β(y) = matrix y + offset`` (an ``AffineMap`` as responses give it)."""
+
+    kind: Literal["affine"]
+    matrix: Matrix
+    offset: Vector
+
+    @model_validator(mode="after")
+    def _shape(self):
+        d = len(self.matrix)
+        if len(self.matrix[0]) != d or len(self.offset) != d:
+            raise ValueError(
+                f"matrix must be square and offset as long as it ({d}), got {len(self.matrix[0])}, {len(self.offset)}"
+            )
+        return self
+
+    @property
+    def dim(self) -> int:
+        return len(self.matrix)
+
+    def to_ocp(self) -> outputs.AffineCorrection:
+        return outputs.AffineCorrection(as_array(self.matrix), as_array(self.offset))
+
+
+class ComposedOutputMap(_Model):
+    """``y = β(h(x))``: ``output`` (linear or expression) followed by ``correction``."""
+
+    kind: Literal["composed"]
+    output: OutputMap
+    correction: Annotated[GridCorrection | AffineCorrection, Field(discriminator="kind")]
+
+    @model_validator(mode="after")
+    def _dims(self):
+        if self.output.output_dim != self.correction.dim:
+            raise FieldError(
+                ("correction",),
+                f"output gives {self.output.output_dim} outputs but correction acts on {self.correction.dim}",
+            )
+        return self
+
+    @property
+    def input_dim(self) -> int:
+        return self.output.input_dim
+
+    @property
+    def output_dim(self) -> int:
+        return self.correction.dim
+
+    def to_ocp(self) -> outputs.ComposedOutput:
+        return outputs.ComposedOutput(self.output.to_ocp(), self.correction.to_ocp())
+
+
+AnyOutputMap = Annotated[
+    Annotated[LinearOutputMap, Tag("linear")]
+    | Annotated[ExpressionOutputMap, Tag("expression")]
+    | Annotated[ComposedOutputMap, Tag("composed")],
+    Discriminator(_kind),
+]

@@ -1,0 +1,74 @@
+"""Brenier maps on regular grids, by the formulations of the paper's Table I.
+
+Every method takes a :class:`~ocp.static.StaticTransportProblem` (two densities on one grid) and
+returns a :class:`GridMap` — the map at the cell centres, evaluable anywhere, its potential where
+the method has one, W₂² and how the solve ended:
+
+==================  ========================================================  ==================
+method              computation                                               what it needs
+==================  ========================================================  ==================
+``lp``              the exact LP between the cell masses (POT), barycentric   ≤ ``max_samples``
+                    projection; empty cells by the dual's c-transform         positive cells each
+``static``          the back-and-forth method (Jacobs & Léger), dual ascent    1-, 2-, 3-D
+``monge_ampere``    Newton on the Monge–Ampère equation with the second        2-D, square cells,
+                    boundary condition (:mod:`.monge_ampere`)                 a smooth map
+==================  ========================================================  ==================
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..static import StaticSolver, StaticTransportProblem
+from .grid_map import GridMap, MapFrame, deposit, mismatch
+from .lp import solve_lp
+from .monge_ampere import MongeAmpereSolver
+
+METHODS = ("lp", "static", "monge_ampere")
+
+
+def solve(
+    problem: StaticTransportProblem,
+    method: str,
+    progress=None,
+    tolerance: float | None = None,
+    max_iterations: int | None = None,
+    time_limit: float | None = None,
+) -> GridMap:
+    """The Brenier map of ``problem`` by ``method`` (one of :data:`METHODS`)."""
+    options: dict[str, Any] = {
+        k: v
+        for k, v in {"tolerance": tolerance, "max_iterations": max_iterations, "time_limit": time_limit}.items()
+        if v is not None
+    }
+    if method == "lp":
+        return solve_lp(problem)
+    if method == "monge_ampere":
+        return MongeAmpereSolver(**options)(problem, progress)
+    if method == "static":
+        return of_static(StaticSolver(**options)(problem, progress))
+    raise ValueError(f"unknown method {method!r}")
+
+
+def of_static(r) -> GridMap:
+    """The :class:`GridMap` of a back-and-forth result: its dual W₂², its own push-forward mismatch
+    and its frames (pushed from both ends)."""
+    return GridMap(
+        grid=r.problem.grid,
+        source=r.problem.source,
+        target=r.problem.target,
+        images=r.map,
+        potential=r.source_potential,
+        squared_distance=r.squared_distance,
+        method=r.method,
+        status=r.status,
+        iterations=r.iterations,
+        seconds=r.seconds,
+        residual=r.residual,
+        build_seconds=r.build_seconds,
+        negative_mass=r.negative_mass,
+        interpolate=r.density_at,
+    )
+
+
+__all__ = ["METHODS", "GridMap", "MapFrame", "deposit", "mismatch", "of_static", "solve"]

@@ -1,0 +1,160 @@
+"""Brenier maps on grids (ocp.maps): every method against the closed form, the exact LP and each
+other; the push-forward, the frames and the evaluation rule every grid map shares."""
+
+from __future__ import annotations
+
+import numpy as np
+import ot
+import pytest
+
+from ocp import maps
+from ocp.cases import geodesic_case
+from ocp.gaussian import Gaussian, brenier_matrix, bures_squared
+from ocp.grid import Grid, gaussian_on_grid
+from ocp.maps.grid_map import deposit, evaluate_on_grid
+from ocp.maps.monge_ampere import MongeAmpereSolver
+from ocp.static import StaticTransportProblem
+
+G0 = Gaussian(np.array([-0.1, 0.05]), np.array([[0.04, 0.01], [0.01, 0.03]]))
+G1 = Gaussian(np.array([0.15, -0.1]), np.array([[0.03, -0.012], [-0.012, 0.05]]))
+
+
+def gaussian_pair(n: int):
+    grid = Grid((-1.0, -1.0), (1.0, 1.0), (n, n))
+    return StaticTransportProblem(
+        grid, gaussian_on_grid(G0.mean, G0.cov, grid).values, gaussian_on_grid(G1.mean, G1.cov, grid).values
+    )
+
+
+def bulk_error_in_cells(problem, result) -> float:
+    """Largest distance (in cells) from the affine Brenier map over the source's 2σ ellipse."""
+    x = problem.grid.centres
+    exact = G1.mean + (x - G0.mean) @ brenier_matrix(G0.cov, G1.cov).T
+    bulk = np.einsum("ni,ij,nj->n", x - G0.mean, np.linalg.inv(G0.cov), x - G0.mean) < 4
+    images = result.images.reshape(2, -1).T
+    return float(np.abs(images - exact)[bulk].max() / problem.grid.spacing[0])
+
+
+@pytest.mark.parametrize(
+    "method",
+    ["static", "monge_ampere", pytest.param("lp", marks=pytest.mark.slow)],  # lp: 4096² cells, ~15 s
+)
+def test_gaussian_maps_on_64_squared_match_the_affine_map_and_the_bures_distance(method):
+    problem = gaussian_pair(64)
+    r = maps.solve(problem, method)
+    assert r.converged, r.status
+    np.testing.assert_allclose(r.squared_distance, bures_squared(G0, G1), rtol=0.01)
+    assert bulk_error_in_cells(problem, r) <= 2.0
+
+
+def test_monge_ampere_converges_with_the_grid():
+    """Newton on the Monge–Ampère equation: W² and the map approach the closed form as h → 0
+    (with a floor of 1e-6, below the default's bias)."""
+    errors = []
+    for n in (32, 64, 128):
+        problem = gaussian_pair(n)
+        r = MongeAmpereSolver(floor=1e-6)(problem)
+        assert r.converged and r.continuation == 1.0
+        errors.append(abs(r.squared_distance / bures_squared(G0, G1) - 1))
+        assert bulk_error_in_cells(problem, r) < 0.1
+    assert errors[2] < errors[0] and errors[2] < 1e-3
+    # the potential is convex and its gradient is the map (centred differences in the interior)
+    u = r.potential
+    h = problem.grid.spacing[0]
+    np.testing.assert_allclose((u[2:, 1:-1] - u[:-2, 1:-1]) / (2 * h), r.images[0][1:-1, 1:-1], atol=1e-9)
+
+
+def _point_push(problem, result) -> float:
+    """W² between the map's push-forward (each cell's mass at its image) and the target, exactly."""
+    g = problem.grid
+    a, b = problem.source.ravel() * g.cell_volume, problem.target.ravel() * g.cell_volume
+    keep = a > 0
+    images = result.images.reshape(g.dim, -1).T
+    return float(ot.emd2(a[keep], b, ot.dist(images[keep], g.centres), numItermax=10**8))
+
+
+@pytest.mark.parametrize("case", ["split", "disk_ring"])
+def test_lp_and_static_agree_on_disjoint_supports_at_48_squared(case):
+    """W² within 1 % of the LP's, and the LP's map pushes the source to within 1 % of W² of the
+    target — or, where the optimal plan splits cells (one bump into two), as close as a map of the
+    cells can: the exact LP's own barycentric map misses the split target by 2.6 % of W² at 48²
+    (3.6 % at 32², 1.8 % at 64²)."""
+    problem = StaticTransportProblem(*geodesic_case(case, 48))
+    lp, static = maps.solve(problem, "lp"), maps.solve(problem, "static")
+    np.testing.assert_allclose(static.squared_distance, lp.squared_distance, rtol=0.01)
+    assert lp.primal_squared_distance <= lp.squared_distance * (1 + 1e-9)  # projection shortens moves
+    lp_push = _point_push(problem, lp) / lp.squared_distance
+    assert lp_push < (0.03 if case == "split" else 0.01)
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "split",
+        pytest.param(
+            "disk_ring",
+            marks=pytest.mark.xfail(
+                strict=True, reason="static's centre map misses the ring by 1.10 % of W² at 48² (the goal: 1 %)"
+            ),
+        ),
+    ],
+)
+def test_the_static_map_pushes_as_well_as_the_grid_allows(case):
+    """Within 1 % of W² of the target, or twice what the exact LP's own map achieves (split)."""
+    problem = StaticTransportProblem(*geodesic_case(case, 48))
+    lp, static = maps.solve(problem, "lp"), maps.solve(problem, "static")
+    lp_push = _point_push(problem, lp) / lp.squared_distance
+    assert _point_push(problem, static) / static.squared_distance < max(2 * lp_push, 0.01)
+
+
+@pytest.mark.parametrize("case", ["split", "disk_ring"])
+def test_monge_ampere_says_it_cannot_take_a_discontinuous_map(case):
+    """The centred scheme has no convex solution to continue to: the solve ends unconverged."""
+    r = maps.solve(StaticTransportProblem(*geodesic_case(case, 48)), "monge_ampere")
+    assert not r.converged and r.status == "stalled" and r.continuation < 1.0
+    assert np.all(np.isfinite(r.images))
+
+
+def test_lp_defines_the_map_on_empty_cells_by_its_dual():
+    """Cells without source mass get the c-transform's image: a target centre, monotone."""
+    grid, a, b = geodesic_case("disk_ring", 32)
+    r = maps.solve(StaticTransportProblem(grid, a, b), "lp")
+    images = r.images.reshape(2, -1).T
+    empty = a.ravel() == 0
+    target_cells = {tuple(c) for c in np.round(grid.centres[b.ravel() > 0], 12)}
+    assert all(tuple(p) in target_cells for p in np.round(images[empty], 12))
+    x = grid.centres
+    i, j = np.random.default_rng(0).integers(0, len(x), size=(2, 2000))
+    assert np.all(np.sum((images[i] - images[j]) * (x[i] - x[j]), axis=1) >= -1e-12)  # monotone
+
+
+def test_pushforward_and_frames_conserve_mass_and_end_at_the_densities():
+    problem = gaussian_pair(32)
+    r = maps.solve(problem, "monge_ampere")
+    cell = problem.grid.cell_volume
+    for s in (0.0, 0.25, 0.5, 1.0):
+        rho = r.frame(s).density
+        assert rho.min() >= 0
+        np.testing.assert_allclose(rho.sum() * cell, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(r.frame(0.0).density, problem.source)
+    np.testing.assert_allclose(r.frame(1.0).density, problem.target)
+    # the mean of the interpolant moves on the straight line between the means
+    mid = r.frame(0.5).density.ravel() * cell
+    np.testing.assert_allclose(mid @ problem.grid.centres, 0.5 * (G0.mean + G1.mean), atol=0.01)
+    assert r.residual < 0.02  # the push-forward's total variation from the target
+
+
+def test_deposit_is_multilinear_and_conserves_mass():
+    grid = Grid((0.0,), (1.0,), (4,))  # centres 0.125, 0.375, 0.625, 0.875
+    rho = deposit(grid, np.array([[0.25], [0.0], [2.0]]), np.array([1.0, 1.0, 2.0]))
+    np.testing.assert_allclose(rho * grid.cell_volume, [1.5, 0.5, 0.0, 2.0])
+
+
+def test_evaluation_interpolates_between_centres_and_clamps_outside_the_box():
+    grid = Grid((0.0, 0.0), (1.0, 2.0), (2, 2))  # centres x ∈ {0.25, 0.75}, y ∈ {0.5, 1.5}
+    images = np.array([[[0.0, 1.0], [2.0, 3.0]], [[5.0, 5.0], [7.0, 9.0]]])
+    points = np.array([[0.5, 1.0], [0.25, 0.5], [-3.0, 1.5], [0.5, 10.0]])
+    np.testing.assert_allclose(
+        evaluate_on_grid(grid, images, points),
+        [[1.5, 6.5], [0.0, 5.0], [1.0, 5.0], [2.0, 7.0]],
+    )
