@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, model_validator
 
-from ocp import outputs
+from ocp import outputs as ocp_outputs
 
 from .arrays import FieldError, FiniteFloat, Matrix, Vector, as_array, decode_array
 from .densities import Grid
@@ -48,10 +48,10 @@ class LinearOutputMap(_Model):
     def output_dim(self) -> int:
         return len(self.C)
 
-    def to_ocp(self) -> outputs.LinearOutput:
+    def to_ocp(self) -> ocp_outputs.LinearOutput:
         C = as_array(self.C)
         offset = as_array(self.offset) if self.offset is not None else np.zeros(C.shape[0])
-        return outputs.LinearOutput(C, offset)
+        return ocp_outputs.LinearOutput(C, offset)
 
 
 class ExpressionOutputMap(_Model):
@@ -98,8 +98,8 @@ class ExpressionOutputMap(_Model):
     def output_dim(self) -> int:
         return len(self.outputs)
 
-    def to_ocp(self) -> outputs.FunctionOutput:
-        return outputs.FunctionOutput(self._function())
+    def to_ocp(self) -> ocp_outputs.FunctionOutput:
+        return ocp_outputs.FunctionOutput(self._function())
 
 
 def _kind(value: Any) -> str:
@@ -139,8 +139,8 @@ class GridCorrection(_Model):
     def dim(self) -> int:
         return self.grid.dim
 
-    def to_ocp(self) -> outputs.GridCorrection:
-        return outputs.GridCorrection(self.grid.to_ocp(), np.asarray(self.images, dtype=float))
+    def to_ocp(self) -> ocp_outputs.GridCorrection:
+        return ocp_outputs.GridCorrection(self.grid.to_ocp(), np.asarray(self.images, dtype=float))
 
 
 class AffineCorrection(_Model):
@@ -163,8 +163,8 @@ class AffineCorrection(_Model):
     def dim(self) -> int:
         return len(self.matrix)
 
-    def to_ocp(self) -> outputs.AffineCorrection:
-        return outputs.AffineCorrection(as_array(self.matrix), as_array(self.offset))
+    def to_ocp(self) -> ocp_outputs.AffineCorrection:
+        return ocp_outputs.AffineCorrection(as_array(self.matrix), as_array(self.offset))
 
 
 class ComposedOutputMap(_Model):
@@ -191,8 +191,8 @@ class ComposedOutputMap(_Model):
     def output_dim(self) -> int:
         return self.correction.dim
 
-    def to_ocp(self) -> outputs.ComposedOutput:
-        return outputs.ComposedOutput(self.output.to_ocp(), self.correction.to_ocp())
+    def to_ocp(self) -> ocp_outputs.ComposedOutput:
+        return ocp_outputs.ComposedOutput(self.output.to_ocp(), self.correction.to_ocp())
 
 
 AnyOutputMap = Annotated[

@@ -55,6 +55,18 @@ def _same_dim(a, b, a_name: str, b_name: str) -> None:
         raise ValueError(f"{a_name} is {a.dim}-dimensional but {b_name} is {b.dim}-dimensional")
 
 
+class RasterMethod(StrEnum):
+    """How samples are put on the grid: ``auto`` (interpolate PDF values when the samples have
+    them, else bin), ``interpolate`` (linear interpolation of the PDF values on the samples'
+    support, as the paper), ``bin`` (each point's mass into its cell), ``kernel`` (Gaussian
+    kernel density estimate)."""
+
+    auto = "auto"
+    interpolate = "interpolate"
+    bin = "bin"
+    kernel = "kernel"
+
+
 class _GridPair(_Problem):
     """Two densities (``source``, ``target``, or the fields ``_pair`` names) and an optional
     ``grid`` to put them on."""
@@ -98,8 +110,11 @@ class _GridPair(_Problem):
         grid = self.resolved_grid().to_ocp()
         values = {}
         for name in self._pair:
+            rasterise = getattr(self, "rasterise", RasterMethod.auto)
             try:
-                values[name] = getattr(self, name).on_grid(grid).values
+                values[name] = (
+                    getattr(self, name).on_grid(grid, rasterise.value, getattr(self, "bandwidth", None)).values
+                )
             except DomainError as exc:
                 raise type(exc)(f"{name}: {exc.detail}", (name, *exc.loc)) from None
         return grid, values[self._pair[0]], values[self._pair[1]]
@@ -202,6 +217,10 @@ class BrenierMapRequest(_MapRequest):
         None, description="grid methods: the grid (required unless both are grid densities on one grid)"
     )
     evaluate: EvaluatePoints | None = None
+    rasterise: RasterMethod = Field(RasterMethod.auto, description="grid methods: how samples are put on the grid")
+    bandwidth: Annotated[FiniteFloat, Field(gt=0)] | None = Field(
+        None, description="kernel: factor on the data covariance (Scott's rule by default)"
+    )
     tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(
         None, description="static, monge_ampere: the stopping tolerance (each method's default when unset)"
     )
@@ -273,6 +292,10 @@ class RefineRequest(_MapRequest):
         None, description="unset: closed form (Gaussians) or exact LP (samples); a grid method gives a GridMap"
     )
     grid: Grid | None = Field(None, description="grid methods: the grid (as for /v1/brenier-map)")
+    rasterise: RasterMethod = Field(RasterMethod.auto, description="grid methods: how samples are put on the grid")
+    bandwidth: Annotated[FiniteFloat, Field(gt=0)] | None = Field(
+        None, description="kernel: factor on the data covariance (Scott's rule by default)"
+    )
     tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(None, description="as for /v1/brenier-map")
     max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = Field(
         None, description="as for /v1/brenier-map"
@@ -587,18 +610,6 @@ def initial_samples(init, count: int | None, seed: int) -> tuple[np.ndarray, np.
     x = mean + (z * np.sqrt(w)) @ V.T
     logpdf = -0.5 * np.sum(z**2, axis=1) - 0.5 * (len(mean) * np.log(2 * np.pi) + np.sum(np.log(w)))
     return x, logpdf
-
-
-class RasterMethod(StrEnum):
-    """How samples are put on the grid: ``auto`` (interpolate PDF values when the samples have
-    them, else bin), ``interpolate`` (linear interpolation of the PDF values on the samples'
-    support, as the paper), ``bin`` (each point's mass into its cell), ``kernel`` (Gaussian
-    kernel density estimate)."""
-
-    auto = "auto"
-    interpolate = "interpolate"
-    bin = "bin"
-    kernel = "kernel"
 
 
 class Observation(_Problem):

@@ -5,7 +5,7 @@ refined output map of Problem 1.3)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -42,7 +42,7 @@ class LinearOutput:
 class FunctionOutput:
     """``y = h(x)`` with ``h`` a CasADi function of one column input (n) and one output (p)."""
 
-    function: object  # casadi.Function
+    function: Any  # casadi.Function of one column input (n) and one output (p)
 
     @property
     def input_dim(self) -> int:

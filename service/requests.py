@@ -123,6 +123,8 @@ def request_errors(model: Any, raw: bytes, errors: Sequence[Any]) -> list[dict[s
                 parent = (node, value)
                 loc.append(p)
                 node, value = _child(node, value, p), value[p]  # type: ignore[index]  # the test above
+            elif isinstance(value, dict) and isinstance(p, str) and err.get("type") == "value_error":
+                continue  # a value error names present fields only: ``p`` is a union member's tag
             elif last or not isinstance(p, str):
                 parent = (node, value)
                 loc.append(p)

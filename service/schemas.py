@@ -335,6 +335,7 @@ def _refined_of(refined, output_map, grid):
         return None
     if isinstance(refined, LinearOutput):
         return OutputMapResult(C=_l(refined.C), offset=_l(refined.offset))
+    output: OutputMapResult | ExpressionOutputMapResult
     if output_map.kind == "linear":
         h = output_map.to_ocp()
         output = OutputMapResult(C=_l(h.C), offset=_l(h.offset))
@@ -343,6 +344,7 @@ def _refined_of(refined, output_map, grid):
             states=list(output_map.states), outputs=list(output_map.outputs), parameters=dict(output_map.parameters)
         )
     c = refined.correction
+    correction: AffineMap | GridMap
     if isinstance(c, AffineCorrection):
         correction = AffineMap.of(c.matrix, c.offset)
     else:
