@@ -384,9 +384,11 @@ class TerminalCondition(StrEnum):
 
 
 class SteeringMethod(StrEnum):
-    """``ipopt``: the Cholesky-factor NLP by IPOPT (certified by the dual); ``dual``: Newton
-    ascent on the dual of the convex relaxation (faster, no symbolic build)."""
+    """``auto`` (default): ``dual``, then ``ipopt`` only if the dual's answer is not certified;
+    ``ipopt``: the Cholesky-factor NLP by IPOPT (certified by the dual); ``dual``: Newton ascent
+    on the dual of the convex relaxation (no symbolic build: n = 16, N = 128 in about a second)."""
 
+    auto = "auto"
     ipopt = "ipopt"
     dual = "dual"
 
@@ -403,7 +405,7 @@ class CovarianceSteeringRequest(_Problem):
     terminal: TerminalCondition = TerminalCondition.exact
     control_weight: Matrix | None = Field(None, description="R, m×m positive definite; default I")
     state_weight: Matrix | None = Field(None, description="Q, n×n positive semidefinite; default none")
-    method: SteeringMethod = SteeringMethod.ipopt
+    method: SteeringMethod = SteeringMethod.auto
 
     @model_validator(mode="after")
     def _consistent(self):

@@ -171,9 +171,15 @@ def outputs_cost(body: problems.OutputsRequest) -> float:
 
 
 def covariance_steering_cost(body: problems.CovarianceSteeringRequest) -> float:
-    """The NLP's build and solve: ≈ 0.05 s + 2e-4 s × N·n³ (n = 8, N = 80: 8 s; n = 2, N = 10: 0.07 s)."""
+    """``ipopt``, the NLP's build and solve: ≈ 0.05 s + 2e-4 s × N·n³ (n = 8, N = 80: 8 s; n = 2,
+    N = 10: 0.07 s). ``dual`` and ``auto``: Newton on the dual, ≈ 0.02 s + 1.5e-6 s × N·n³ for an
+    exact terminal (n = 16, N = 128: 0.8 s) and 30× that for a bounded one whose bound is not
+    active in every direction (its barrier: n = 16, N = 128: 20 s)."""
     n = body.initial.dim
-    return 0.05 + 2e-4 * body.steps * n**3
+    if body.method is problems.SteeringMethod.ipopt:
+        return 0.05 + 2e-4 * body.steps * n**3
+    per = 1.5e-6 * (30 if body.terminal is problems.TerminalCondition.bounded else 1)
+    return 0.02 + per * body.steps * n**3
 
 
 def geodesic_cost(body: problems.GeodesicRequest) -> float:

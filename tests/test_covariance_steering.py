@@ -16,6 +16,7 @@ from ocp.covariance_steering import (
     solve_covariance,
     solve_mean,
 )
+from ocp.covariance_steering.passes import Pass
 from ocp.references import covariance_sdp
 
 from .factories import gaussian_json, rng, spd
@@ -71,7 +72,33 @@ def test_bounded_target_active_in_some_directions_only_matches_the_sdp(method):
     sol = assert_matches_sdp(problem, method)
     gap = np.linalg.eigvalsh(problem.target_cov - sol.covariances[-1])
     assert gap.min() > -1e-9 and gap.max() > 1.0  # PSD, and inactive in some direction
-    assert sol.passes == (2 if method == "ipopt" else 1)  # ipopt: exact pass, then the slack NLP
+    assert sol.passes == 2  # the exact terminal first (its multiplier is not PSD), then the bounded form
+
+
+def test_the_default_method_answers_n16_n128_by_the_dual_and_certified():
+    """``auto``: the dual, whose answer certifies here, so IPOPT (minutes of build at this size)
+    never runs; the answer is the dual method's own."""
+    problem = chain_problem(8, 128, "exact", seed=8 * 100 + 128)
+    default = solve_covariance(problem)
+    dual = solve_covariance(problem, method="dual")
+    assert default.certified and default.solver == "dual_newton" and default.build_seconds == 0
+    np.testing.assert_allclose(default.cost, dual.cost, rtol=1e-12)
+
+
+def test_the_default_method_falls_back_to_ipopt_when_the_dual_does_not_certify(monkeypatch):
+    import ocp.covariance_steering.solve as solve_module
+
+    problem = chain_problem(1, 10, "exact", seed=1)
+
+    def stalled(p, terminal="exact"):  # a dual pass that gives up at once: gains 0, multiplier 0
+        n, m = p.n, p.systems[0].B.shape[1]
+        return Pass(np.zeros((p.steps, m, n)), np.zeros((n, n)), "Dual_Newton_Stalled", False, 1, 0.0)
+
+    monkeypatch.setattr(solve_module, "dual_pass", stalled)
+    sol = solve_covariance(problem)
+    reference = solve_covariance(problem, method="ipopt")
+    assert sol.certified and sol.solver == "ipopt" and sol.passes == reference.passes + 1
+    np.testing.assert_allclose(sol.cost, reference.cost, rtol=1e-9)
 
 
 @pytest.mark.parametrize("terminal", ["exact", "bounded"])
@@ -80,7 +107,7 @@ def test_a_solve_stopped_early_is_not_certified(terminal):
     it costs nothing and its multiplier is 0, so its "gap" is 0 — weak duality bounds feasible
     costs only, and such a point must not be reported as a certified optimum."""
     problem = chain_problem(1, 10, terminal, seed=5)
-    sol = solve_covariance(problem, time_limit=1e-9)
+    sol = solve_covariance(problem, time_limit=1e-9, method="ipopt")
     assert not sol.success, sol.status
     assert np.abs(sol.covariances[-1] - problem.target_cov).max() > 1e-3
     assert not sol.certified
@@ -102,10 +129,10 @@ def test_the_time_limit_is_a_per_call_value_not_part_of_the_built_solver():
     """IPOPT's options are fixed at build time: were the limit one of them, every distinct
     limit (a job's own) would build the NLP again."""
     problem = chain_problem(1, 9, "exact", seed=3)
-    first = solve_covariance(problem, time_limit=30.0)
+    first = solve_covariance(problem, time_limit=30.0, method="ipopt")
     assert first.success and first.certified
     for limit in (31.0, 1e-9, 45.5):
-        again = solve_covariance(problem, time_limit=limit)
+        again = solve_covariance(problem, time_limit=limit, method="ipopt")
         assert again.cached and again.build_seconds == 0
         assert again.success == (limit > 1)  # the tiny limit still stops the solve
     np.testing.assert_allclose(again.gains, first.gains, rtol=1e-9, atol=1e-12)

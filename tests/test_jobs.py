@@ -180,6 +180,7 @@ def test_a_solve_that_ignores_cancellation_loses_its_worker_which_is_replaced():
             "steps": 128,
             "initial": {"mean": [1.0] * n, "cov": np.eye(n).tolist()},
             "target": {"mean": [0.0] * n, "cov": (0.5 * np.eye(n)).tolist()},
+            "method": "ipopt",
         }
         job = submit(c, "covariance_steering", steering)
         wait_for(c, job["id"], lambda s: s["state"] == "running")

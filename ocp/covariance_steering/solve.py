@@ -46,13 +46,18 @@ class CovarianceSolution:
         return SolverReport.of(self.solver, self.status, self.iterations, self.seconds, self.build_seconds)
 
 
-Method = Literal["ipopt", "dual"]
+Method = Literal["auto", "ipopt", "dual"]
 
 
 def solve_covariance(
-    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt"
+    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "auto"
 ) -> CovarianceSolution:
     """The covariance part, by ``method``:
+
+    ``auto`` (the default)
+        ``dual``, and ``ipopt`` only if the dual's answer is not certified (the better certified
+        answer of the two is returned). The dual needs no symbolic build, so a cold request of
+        n = 16, N = 128 answers in about a second where IPOPT's build alone took minutes.
 
     ``ipopt``
         IPOPT on the Cholesky-factor NLP, its answer certified by the dual; an uncertified
@@ -68,6 +73,18 @@ def solve_covariance(
     otherwise is the slack form Σ_f − Σ_N = S Sᵀ solved, which is degenerate where the bound
     is active (S loses rank) and takes many more iterations.
     """
+    if method == "auto":
+        first = solve_covariance(problem, time_limit, "dual")
+        if first.certified:
+            return first
+        second = solve_covariance(problem, max(time_limit - first.seconds, 1.0), "ipopt")
+        chosen = second if second.certified or not first.success else first
+        return replace(
+            chosen,
+            iterations=first.iterations + second.iterations,
+            seconds=first.seconds + second.seconds,
+            passes=first.passes + second.passes,
+        )
     exact_feasible = problem.last_step_slack() > 0
     passes: list[Pass] = []
 
@@ -79,15 +96,23 @@ def solve_covariance(
         passes.append(pass_)
         return pass_
 
+    def exact_multiplier_is_psd(p: Pass) -> bool:
+        scale = max(1.0, float(np.abs(p.multiplier).max()))
+        return p.success and np.linalg.eigvalsh(p.multiplier).min() >= -1e-7 * scale
+
     if method == "dual" and problem.terminal == "bounded":
-        best = run(dual_pass(problem, "bounded"))
-        accept = best.success
+        # as for IPOPT below: the exact terminal first, whose point is the bounded optimum when its
+        # multiplier is PSD (n = 16, N = 128: 0.6 s against 24 s for the barrier from the start)
+        accept = False
+        if exact_feasible:
+            best = run(dual_pass(problem))
+            accept = exact_multiplier_is_psd(best)
+        if not accept:
+            best = run(dual_pass(problem, "bounded"))
+            accept = best.success
     elif problem.terminal == "exact" or exact_feasible:
         best = run(dual_pass(problem) if method == "dual" else solve_nlp(problem, "exact", remaining()))
-        scale = max(1.0, float(np.abs(best.multiplier).max()))
-        accept = problem.terminal == "exact" or (
-            best.success and np.linalg.eigvalsh(best.multiplier).min() >= -1e-7 * scale
-        )
+        accept = problem.terminal == "exact" or exact_multiplier_is_psd(best)
     else:
         accept = False
     if not accept:
@@ -125,7 +150,7 @@ def solve_covariance(
         passes=len(passes),
         duality_gap=gap,
         certified=certified,
-        solver="ipopt" if method == "ipopt" or len(passes) > 1 else "dual_newton",
+        solver="dual_newton" if best.status.startswith("Dual_Newton") else "ipopt",
     )
 
 
@@ -145,7 +170,7 @@ class CovarianceSteeringResult:
 
 
 def steer(
-    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "ipopt"
+    problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "auto"
 ) -> CovarianceSteeringResult:
     """Solve both parts; ``converged`` when both succeeded and the covariance is certified."""
     problem.validate()
