@@ -125,7 +125,11 @@ def decode_array(value: Any) -> Any:
 
     dtype = {"float64": "<f8", "float32": "<f4"}.get(str(value.get("dtype")))
     shape = value.get("shape")
-    if dtype is None or not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+    if (
+        dtype is None
+        or not isinstance(shape, list)
+        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
+    ):
         raise ValueError("an encoded array needs dtype float64 or float32, shape (non-negative integers) and data")
     try:
         raw = base64.b64decode(value.get("data", ""), validate=True)

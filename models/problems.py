@@ -177,6 +177,9 @@ class _MapRequest(_GridPair):
                 raise FieldError(("grid",), "grid is used by the grid methods only (lp, static, monge_ampere)")
             return
         grid = self._check_grid()
+        cells = math.prod(grid.shape)
+        steps = len(getattr(self, "steps", ()))
+        limits.check("max_response_values", cells * (steps + 2 * grid.dim + 1), "numbers in the map and its path")
         if self.method is BrenierMethod.monge_ampere:
             _check_monge_ampere(grid)
         if self.method is BrenierMethod.lp:

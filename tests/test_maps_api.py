@@ -224,3 +224,24 @@ def test_the_lp_on_too_many_cells_is_refused_before_any_work(client):
     big = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [128, 128]}
     r = _refine(client, method="lp", grid=big)
     assert r.status_code == 413 and "max_samples" in r.text
+
+
+def test_a_path_too_large_to_answer_is_refused_before_any_work(client):
+    big = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [512, 512]}
+    r = _refine(client, method="static", grid=big, steps=[i / 20 for i in range(21)])
+    assert r.status_code == 413 and "max_response_values" in r.text
+
+
+def test_an_encoded_array_with_a_boolean_in_its_shape_is_a_422(client):
+    """Found by schemathesis: ``shape: [false]`` passed as an integer and numpy's reshape raised."""
+    correction = {
+        "kind": "grid",
+        "grid": {"lower": [0.0], "upper": [1.0], "shape": [2]},
+        "images": [[0.3, 0.9]],
+        "potential": {"dtype": "float64", "shape": [False], "data": ""},
+    }
+    body = {"output_map": {"kind": "composed", "output": {"C": [[1.0]]}, "correction": correction}, "states": [[0.5]]}
+    r = client.post("/v1/models/outputs", json=body)
+    assert r.status_code == 422 and "encoded array" in r.text
+    correction["potential"] = {"dtype": "float64", "shape": [2], "data": "AAAAAAAA8D8AAAAAAAAAQA=="}
+    assert client.post("/v1/models/outputs", json=body).status_code == 200
