@@ -41,13 +41,13 @@ def wasserstein_json(body: problems.WassersteinRequest, time_limit: float) -> by
     return WassersteinResponse.of(result).model_dump_json().encode()
 
 
-def _grid_map(body, time_limit: float):
-    """The request's pair on its grid and the Brenier map between them by its grid method, refused
-    if the solver ended with non-finite numbers."""
-    problem = body.grid_problem()
-    result = maps.solve(
+def _solve(solve, problem, body, time_limit: float):
+    """``solve(problem, method, progress=…, **options)`` with the request's method and options,
+    reporting progress; the result is refused if the solver ended with non-finite numbers."""
+    method = body.method.value
+    result = solve(
         problem,
-        body.method.value,
+        method,
         progress=lambda p: report_progress(asdict(p)),
         tolerance=body.tolerance,
         max_iterations=body.max_iterations,
@@ -55,10 +55,16 @@ def _grid_map(body, time_limit: float):
     )
     if not (np.isfinite(result.squared_distance) and all(np.all(np.isfinite(a)) for a in result.arrays)):
         raise SolverFailure(
-            f"the {body.method.value} solver ended ({result.status}) with non-finite values; "
+            f"the {method} solver ended ({result.status}) with non-finite values; "
             "check the scales of the grid and the densities"
         )
-    return problem, result
+    return result
+
+
+def _grid_map(body, time_limit: float):
+    """The request's pair on its grid and the Brenier map between them by its grid method."""
+    problem = body.grid_problem()
+    return problem, _solve(maps.solve, problem, body, time_limit)
 
 
 def brenier_map_json(body: problems.BrenierMapRequest, time_limit: float) -> bytes:
@@ -104,23 +110,9 @@ def covariance_steering_json(body: problems.CovarianceSteeringRequest, time_limi
 
 
 def _solve_geodesic(problem, body, time_limit: float):
-    """The geodesic (or, for ``static``, the Brenier map it interpolates), refused if the solver
-    ended with non-finite numbers (the frames are interpolations of finite arrays)."""
-    method = body.method.value
-    result = geodesic.solve(
-        problem,
-        method,
-        progress=lambda p: report_progress(asdict(p)),
-        tolerance=body.tolerance,
-        max_iterations=body.max_iterations,
-        time_limit=time_limit,
-    )
-    if not (np.isfinite(result.squared_distance) and all(np.all(np.isfinite(a)) for a in result.arrays)):
-        raise SolverFailure(
-            f"the {method} solver ended ({result.status}) with non-finite values; "
-            "check the scales of the grid and the densities"
-        )
-    return result
+    """The geodesic (or, for ``static``, the Brenier map it interpolates; its frames are
+    interpolations of finite arrays)."""
+    return _solve(geodesic.solve, problem, body, time_limit)
 
 
 def geodesic_json(body: problems.GeodesicRequest, time_limit: float) -> bytes:
