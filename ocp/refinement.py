@@ -27,8 +27,6 @@ from .maps import GridMap
 from .outputs import AffineCorrection, ComposedOutput, FunctionOutput, GridCorrection, LinearOutput
 from .static import StaticSolver, StaticTransportProblem
 
-OutputMap = LinearOutput  # the name the first version had
-
 
 @dataclass(frozen=True)
 class GridPathPoint:

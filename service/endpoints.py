@@ -140,13 +140,13 @@ def wasserstein_cost(body: problems.WassersteinRequest) -> float:
 
 def _map_cost(body: Any) -> float:
     """A grid method's map (``body.on_grid()``): static as its geodesic; lp the simplex on the
-    cells; monge_ampere ≈ 1.2e-4 s per cell (Newton with continuation: 64² 0.43 s, 128² 2.0 s)."""
+    cells; monge_ampere ≈ 1e-4 s per cell (Newton with continuation: 64² 0.22 s, 128² 1.2 s)."""
     cells = _cells(body.resolved_grid())
     if body.method is problems.BrenierMethod.static:
         return _geodesic_cost("static", cells, 0, len(body.steps), body.tolerance, body.max_iterations)
     if body.method is problems.BrenierMethod.lp:
         return BASE_COST + 2 * _lp_cost(cells, cells)
-    return BASE_COST + 1.2e-4 * cells * (1 + len(body.steps) / 20)
+    return BASE_COST + 1e-4 * cells * (1 + len(body.steps) / 20)
 
 
 def brenier_map_cost(body: problems.BrenierMapRequest) -> float:
