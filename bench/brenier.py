@@ -23,40 +23,13 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np
-import ot
 from _harness import machine, table
 
 from ocp import maps
-from ocp.cases import geodesic_case
-from ocp.gaussian import Gaussian, brenier_matrix, bures_squared
-from ocp.grid import Grid, gaussian_on_grid
+from ocp.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian_map_case, geodesic_case
+from ocp.gaussian import bures_squared
+from ocp.references import pushforward_lp
 from ocp.static import StaticTransportProblem, warm_up
-
-G0 = Gaussian(np.array([-0.1, 0.05]), np.array([[0.04, 0.01], [0.01, 0.03]]))
-G1 = Gaussian(np.array([0.15, -0.1]), np.array([[0.03, -0.012], [-0.012, 0.05]]))
-
-
-def gaussian_problem(n: int) -> StaticTransportProblem:
-    grid = Grid((-1.0, -1.0), (1.0, 1.0), (n, n))
-    return StaticTransportProblem(
-        grid, gaussian_on_grid(G0.mean, G0.cov, grid).values, gaussian_on_grid(G1.mean, G1.cov, grid).values
-    )
-
-
-def map_error_cells(problem, r) -> float:
-    x = problem.grid.centres
-    exact = G1.mean + (x - G0.mean) @ brenier_matrix(G0.cov, G1.cov).T
-    bulk = np.einsum("ni,ij,nj->n", x - G0.mean, np.linalg.inv(G0.cov), x - G0.mean) < 4
-    return float(np.abs(r.images.reshape(2, -1).T - exact)[bulk].max() / problem.grid.spacing[0])
-
-
-def push_ratio(problem, r, w2: float) -> float:
-    g = problem.grid
-    a, b = problem.source.ravel() * g.cell_volume, problem.target.ravel() * g.cell_volume
-    keep = a > 0
-    images = r.images.reshape(2, -1).T[keep]
-    return float(ot.emd2(a[keep], b, ot.dist(images, g.centres), numItermax=10**8)) / w2
 
 
 def main() -> None:
@@ -66,9 +39,9 @@ def main() -> None:
     warm_up()
     sizes = (32, 64) if args.quick else (32, 64, 128)
     rows = []
-    exact = bures_squared(G0, G1)
+    exact = bures_squared(MAP_SOURCE, MAP_TARGET)
     for n in sizes:
-        problem = gaussian_problem(n)
+        problem = StaticTransportProblem(*gaussian_map_case(n))
         for method in maps.METHODS:
             if method == "lp" and n > 64:
                 rows.append([f"Gaussians {n}²", method, "—", "not run (16 384² cost matrix, 2.1 GB)", "", "", ""])
@@ -83,7 +56,7 @@ def main() -> None:
                     r.status,
                     f"{seconds:.3f}",
                     f"{100 * (r.squared_distance / exact - 1):+.3f} % (closed form)",
-                    f"{map_error_cells(problem, r):.3f}",
+                    f"{affine_map_error_cells(problem.grid, r.images):.3f}",
                     "",
                 ]
             )
@@ -104,7 +77,7 @@ def main() -> None:
                     f"{seconds:.3f}",
                     f"{100 * (r.squared_distance / lp.squared_distance - 1):+.3f} % (LP)",
                     "",
-                    f"{100 * push_ratio(problem, r, lp.squared_distance):.2f} %",
+                    f"{100 * pushforward_lp(problem, r.images) / lp.squared_distance:.2f} %",
                 ]
             )
     print(f"bench/brenier.py — {machine()}, {time.strftime('%Y-%m-%d')}\n")

@@ -54,6 +54,18 @@ class ExpressionError(ValueError):
     """An expression that is not allowed; the message says why."""
 
 
+def check_names(states, parameters) -> None:
+    """State and parameter names must be distinct and none reserved (``t``, ``pi``, functions)."""
+    names = list(states) + list(parameters)
+    reserved = [n for n in names if n in RESERVED]
+    if reserved:
+        raise ValueError(
+            f"{reserved[0]!r} is reserved (t, pi and the function names) and cannot name a state or parameter"
+        )
+    if len(set(names)) != len(names):
+        raise ValueError("state and parameter names must be distinct")
+
+
 def parse(text: str, symbols: Mapping[str, ca.SX], where: str = "expression") -> ca.SX:
     """The CasADi expression of ``text`` over ``symbols`` (name → SX; include ``t``)."""
     if not isinstance(text, str) or not text.strip():

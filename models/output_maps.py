@@ -17,7 +17,7 @@ from ocp import outputs as ocp_outputs
 
 from .arrays import FieldError, FiniteFloat, Matrix, Vector, as_array, decode_array
 from .densities import Grid
-from .expressions import RESERVED, parse
+from .expressions import check_names, parse
 
 _IDENT = r"^[A-Za-z_][A-Za-z0-9_]*$"
 Name = Annotated[str, Field(pattern=_IDENT, max_length=32)]
@@ -72,14 +72,7 @@ class ExpressionOutputMap(_Model):
 
     @model_validator(mode="after")
     def _parses(self):
-        names = list(self.states) + list(self.parameters)
-        reserved = [n for n in names if n in RESERVED]
-        if reserved:
-            raise ValueError(
-                f"{reserved[0]!r} is reserved (t, pi and the function names) and cannot name a state or parameter"
-            )
-        if len(set(names)) != len(names):
-            raise ValueError("state and parameter names must be distinct")
+        check_names(self.states, self.parameters)
         self._function()  # raises ExpressionError (a ValueError) naming the expression
         return self
 

@@ -12,7 +12,7 @@ from ocp.feedback import LinearSystem as OcpLinearSystem
 from ocp.liouville import ContinuousSystem
 
 from .arrays import FiniteFloat, Matrix, SquareMatrix, as_array
-from .expressions import RESERVED, parse
+from .expressions import check_names, parse
 
 
 class LinearSystem(BaseModel):
@@ -70,14 +70,7 @@ class OdeSystem(BaseModel):
 
     @model_validator(mode="after")
     def _parses(self):
-        names = list(self.states) + list(self.parameters)
-        reserved = [n for n in names if n in RESERVED]
-        if reserved:
-            raise ValueError(
-                f"{reserved[0]!r} is reserved (t, pi and the function names) and cannot name a state or parameter"
-            )
-        if len(set(names)) != len(names):
-            raise ValueError("state and parameter names must be distinct")
+        check_names(self.states, self.parameters)
         if len(self.rhs) != len(self.states):
             raise ValueError(f"rhs: {len(self.rhs)} expressions for {len(self.states)} states")
         self.to_ocp()  # raises ExpressionError (a ValueError) naming the expression

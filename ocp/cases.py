@@ -1,12 +1,14 @@
 """Problems the tests and the benchmarks share: a spring-coupled chain of masses, random stable
-systems, and densities on grids (translate, rescale, one bump into two, disk into ring)."""
+systems, and densities on grids (translate, rescale, one bump into two, disk into ring, and an
+anisotropic Gaussian pair with its affine Brenier map)."""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import expm
 
-from .grid import Grid
+from .gaussian import Gaussian, brenier_matrix
+from .grid import Grid, gaussian_on_grid
 
 
 def spring_chain(masses: int, dt: float = 0.1, stiffness: float = 1.0, damping: float = 0.1):
@@ -55,3 +57,28 @@ def geodesic_case(name: str, n: int, d: int = 2):
 
 
 GEODESIC_CASES = ("translate", "rescale", "split", "disk_ring")
+
+
+#: an anisotropic Gaussian pair on [−1, 1]² (Brenier maps on grids against the closed form)
+MAP_SOURCE = Gaussian(np.array([-0.1, 0.05]), np.array([[0.04, 0.01], [0.01, 0.03]]))
+MAP_TARGET = Gaussian(np.array([0.15, -0.1]), np.array([[0.03, -0.012], [-0.012, 0.05]]))
+
+
+def gaussian_map_case(n: int):
+    """(grid, source, target): :data:`MAP_SOURCE` and :data:`MAP_TARGET` on [−1, 1]² with n² cells."""
+    grid = Grid((-1.0, -1.0), (1.0, 1.0), (n, n))
+    return (
+        grid,
+        gaussian_on_grid(MAP_SOURCE.mean, MAP_SOURCE.cov, grid).values,
+        gaussian_on_grid(MAP_TARGET.mean, MAP_TARGET.cov, grid).values,
+    )
+
+
+def affine_map_error_cells(grid, images: np.ndarray) -> float:
+    """Largest distance, in cells, of a map on ``grid`` (images (2, *shape)) from the affine
+    Brenier map of the :func:`gaussian_map_case` pair over the source's 2σ ellipse."""
+    s0, s1 = MAP_SOURCE, MAP_TARGET
+    x = grid.centres
+    exact = s1.mean + (x - s0.mean) @ brenier_matrix(s0.cov, s1.cov).T
+    bulk = np.einsum("ni,ij,nj->n", x - s0.mean, np.linalg.inv(s0.cov), x - s0.mean) < 4
+    return float(np.abs(images.reshape(2, -1).T - exact)[bulk].max() / grid.spacing[0])

@@ -1,6 +1,7 @@
 """Independent references for tests and benchmarks, never used by the service: the convex
 relaxation of covariance steering as an SDP (cvxpy + Clarabel, of the dev extra) and the exact
-discrete W₂² of two grid densities (POT's network simplex)."""
+discrete W₂² of two grid densities and of a grid map's push-forward to its target (POT's
+network simplex)."""
 
 from __future__ import annotations
 
@@ -62,3 +63,15 @@ def grid_lp(grid, a: np.ndarray, b: np.ndarray) -> float:
 
     x = grid.centres
     return float(ot.emd2(a.ravel() / a.sum(), b.ravel() / b.sum(), ot.dist(x, x), numItermax=10**8))
+
+
+def pushforward_lp(problem, images: np.ndarray) -> float:
+    """Exact W₂² between a grid map's push-forward — each cell's mass of ``problem.source`` at its
+    image (``images`` (d, *shape)) — and ``problem.target`` on the cell centres."""
+    import ot
+
+    g = problem.grid
+    a, b = problem.source.ravel() * g.cell_volume, problem.target.ravel() * g.cell_volume
+    keep = a > 0
+    moved = images.reshape(g.dim, -1).T[keep]
+    return float(ot.emd2(a[keep], b, ot.dist(moved, g.centres), numItermax=10**8))

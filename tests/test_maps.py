@@ -4,35 +4,26 @@ other; the push-forward, the frames and the evaluation rule every grid map share
 from __future__ import annotations
 
 import numpy as np
-import ot
 import pytest
 
 from ocp import maps
-from ocp.cases import geodesic_case
-from ocp.gaussian import Gaussian, brenier_matrix, bures_squared
-from ocp.grid import Grid, gaussian_on_grid
+from ocp.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian_map_case, geodesic_case
+from ocp.gaussian import bures_squared
+from ocp.grid import Grid
 from ocp.maps.grid_map import deposit, evaluate_on_grid
 from ocp.maps.monge_ampere import MongeAmpereSolver
+from ocp.references import pushforward_lp
 from ocp.static import StaticTransportProblem
 
-G0 = Gaussian(np.array([-0.1, 0.05]), np.array([[0.04, 0.01], [0.01, 0.03]]))
-G1 = Gaussian(np.array([0.15, -0.1]), np.array([[0.03, -0.012], [-0.012, 0.05]]))
+G0, G1 = MAP_SOURCE, MAP_TARGET
 
 
-def gaussian_pair(n: int):
-    grid = Grid((-1.0, -1.0), (1.0, 1.0), (n, n))
-    return StaticTransportProblem(
-        grid, gaussian_on_grid(G0.mean, G0.cov, grid).values, gaussian_on_grid(G1.mean, G1.cov, grid).values
-    )
+def gaussian_pair(n: int) -> StaticTransportProblem:
+    return StaticTransportProblem(*gaussian_map_case(n))
 
 
 def bulk_error_in_cells(problem, result) -> float:
-    """Largest distance (in cells) from the affine Brenier map over the source's 2σ ellipse."""
-    x = problem.grid.centres
-    exact = G1.mean + (x - G0.mean) @ brenier_matrix(G0.cov, G1.cov).T
-    bulk = np.einsum("ni,ij,nj->n", x - G0.mean, np.linalg.inv(G0.cov), x - G0.mean) < 4
-    images = result.images.reshape(2, -1).T
-    return float(np.abs(images - exact)[bulk].max() / problem.grid.spacing[0])
+    return affine_map_error_cells(problem.grid, result.images)
 
 
 @pytest.mark.parametrize(
@@ -64,15 +55,6 @@ def test_monge_ampere_converges_with_the_grid():
     np.testing.assert_allclose((u[2:, 1:-1] - u[:-2, 1:-1]) / (2 * h), r.images[0][1:-1, 1:-1], atol=1e-9)
 
 
-def _point_push(problem, result) -> float:
-    """W² between the map's push-forward (each cell's mass at its image) and the target, exactly."""
-    g = problem.grid
-    a, b = problem.source.ravel() * g.cell_volume, problem.target.ravel() * g.cell_volume
-    keep = a > 0
-    images = result.images.reshape(g.dim, -1).T
-    return float(ot.emd2(a[keep], b, ot.dist(images[keep], g.centres), numItermax=10**8))
-
-
 @pytest.mark.parametrize("case", ["split", "disk_ring"])
 def test_lp_and_static_agree_on_disjoint_supports_at_48_squared(case):
     """W² within 1 % of the LP's, and the LP's map pushes the source to within 1 % of W² of the
@@ -83,7 +65,7 @@ def test_lp_and_static_agree_on_disjoint_supports_at_48_squared(case):
     lp, static = maps.solve(problem, "lp"), maps.solve(problem, "static")
     np.testing.assert_allclose(static.squared_distance, lp.squared_distance, rtol=0.01)
     assert lp.primal_squared_distance <= lp.squared_distance * (1 + 1e-9)  # projection shortens moves
-    lp_push = _point_push(problem, lp) / lp.squared_distance
+    lp_push = pushforward_lp(problem, lp.images) / lp.squared_distance
     assert lp_push < (0.03 if case == "split" else 0.01)
 
 
@@ -103,8 +85,8 @@ def test_the_static_map_pushes_as_well_as_the_grid_allows(case):
     """Within 1 % of W² of the target, or twice what the exact LP's own map achieves (split)."""
     problem = StaticTransportProblem(*geodesic_case(case, 48))
     lp, static = maps.solve(problem, "lp"), maps.solve(problem, "static")
-    lp_push = _point_push(problem, lp) / lp.squared_distance
-    assert _point_push(problem, static) / static.squared_distance < max(2 * lp_push, 0.01)
+    lp_push = pushforward_lp(problem, lp.images) / lp.squared_distance
+    assert pushforward_lp(problem, static.images) / static.squared_distance < max(2 * lp_push, 0.01)
 
 
 @pytest.mark.parametrize("case", ["split", "disk_ring"])
