@@ -28,7 +28,7 @@ from .problems import PROBLEM_MEDIA_TYPE
 from .routers import add_body_schemas, jobs, ops, solves
 from .schemas import ArrayEncoding
 from .settings import Settings
-from .store import JobStore
+from .store import open_store
 from .workers import SolverPool
 
 DESCRIPTION = """\
@@ -154,7 +154,11 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     endpoints = dict(ENDPOINTS if endpoints is None else endpoints)
     lanes = _lanes(settings)
     job_manager = JobManager(
-        JobStore(settings.jobs_db), lanes, settings, concurrency=lanes.batch.workers, endpoints=endpoints
+        open_store(settings.jobs_url, settings.jobs_db, settings.jobs_pool_size),
+        lanes,
+        settings,
+        concurrency=lanes.batch.workers,
+        endpoints=endpoints,
     )
 
     @asynccontextmanager

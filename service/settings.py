@@ -108,6 +108,17 @@ class Settings(BaseSettings):
         ),
         description="SQLite file of the job store (requests, states, results); created if missing.",
     )
+    jobs_url: str | None = Field(
+        None,
+        pattern=r"^(postgres(ql)?://|sqlite:///)",
+        description="The job store as a URL: `postgresql://user:password@host:5432/db` for a store several service processes share (extra densitrack[postgres]), `sqlite:////absolute/path`; unset: the SQLite file DENSITRACK_JOBS_DB.",
+    )
+    jobs_pool_size: int = Field(10, ge=1, description="Most connections to a PostgreSQL job store, per process.")
+    job_lease: float = Field(
+        10.0,
+        ge=1.0,
+        description="Seconds a process holds a job it runs without renewing its claim; when it dies, another process ends the job (or runs it again, see requeue_interrupted) after this long.",
+    )
     max_queued_jobs: int = Field(
         100, ge=1, description="Most jobs queued or running; beyond it POST /v1/jobs gets 503 with Retry-After."
     )
@@ -119,7 +130,7 @@ class Settings(BaseSettings):
     job_retention: float = Field(7 * 24 * 3600.0, gt=0, description="Seconds a finished job and its result are kept.")
     requeue_interrupted: bool = Field(
         False,
-        description="On restart, run again the jobs that were running when the service stopped (default: mark them failed).",
+        description="Run again the jobs whose process stopped under them (default: mark them failed, `interrupted`).",
     )
     max_wait: float = Field(60.0, ge=0, description="Longest `wait` a job request may ask for, seconds.")
     cors_origins: list[str] = Field(

@@ -398,7 +398,7 @@ def test_a_job_running_when_the_service_died_is_failed_or_run_again(requeue):
     import asyncio
     import json
 
-    from service.store import JobStore
+    from service.store import SqliteJobStore as JobStore
 
     db = job_db()
 

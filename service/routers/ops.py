@@ -23,15 +23,17 @@ async def healthz() -> Health:
 
 @router.get(
     "/readyz",
-    summary="Readiness: solver workers answer; versions of the solvers",
-    responses={503: {"model": Problem, "description": "No solver worker available"}},
+    summary="Readiness: solver workers answer, the job store is reachable; versions of the solvers",
+    responses={503: {"model": Problem, "description": "No solver worker available, or the job store out of reach"}},
 )
 async def readyz(request: Request) -> Readiness:
-    """Runs a call in an interactive worker, and fails (503) while either lane has no worker."""
+    """Runs a call in an interactive worker and a query of the job store, and fails (503) while
+    either lane has no worker or the store cannot be reached (the detail says which)."""
     lanes = request.app.state.lanes
     for lane in LANES:
         if lanes[lane].started and lanes[lane].alive == 0:
             raise ServiceUnavailable(f"no {lane} solver worker is alive; they are being restarted")
+    await request.app.state.jobs.store.ping()  # StoreUnavailable: a 503 that says where and why
     versions = await lanes.interactive.run(solver_versions)
     return Readiness(
         version=__version__,

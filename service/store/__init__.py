@@ -1,0 +1,62 @@
+"""The durable job store, behind one interface (:class:`JobStore`): SQLite embedded (the
+default, one machine) or PostgreSQL (any number of service processes and machines)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .base import (
+    CANCELLED,
+    FAILED,
+    FINAL,
+    INTERRUPTED,
+    QUEUED,
+    RUNNING,
+    SCHEMA_VERSION,
+    SUCCEEDED,
+    TIMED_OUT,
+    DuplicateKey,
+    JobRecord,
+    JobStore,
+    StoreUnavailable,
+    runner_name,
+)
+from .sqlite import SqliteJobStore
+
+__all__ = [
+    "CANCELLED",
+    "FAILED",
+    "FINAL",
+    "INTERRUPTED",
+    "QUEUED",
+    "RUNNING",
+    "SCHEMA_VERSION",
+    "SUCCEEDED",
+    "TIMED_OUT",
+    "DuplicateKey",
+    "JobRecord",
+    "JobStore",
+    "SqliteJobStore",
+    "StoreUnavailable",
+    "open_store",
+    "runner_name",
+]
+
+
+def open_store(url: str | None, path: Path, pool_size: int = 10) -> JobStore:
+    """The store ``url`` names, or the SQLite file ``path`` if it is unset: ``postgresql://…``
+    (libpq's URL), or ``sqlite:///relative/path`` and ``sqlite:////absolute/path`` (SQLAlchemy's
+    spelling)."""
+    if url is None or url == "":
+        return SqliteJobStore(path)
+    if url.startswith(("postgresql://", "postgres://")):
+        try:
+            from .postgres import PostgresJobStore
+        except ImportError:
+            raise ValueError(
+                "DENSITRACK_JOBS_URL names PostgreSQL, but psycopg is not installed: pip install 'densitrack[postgres]'"
+            ) from None
+        return PostgresJobStore(url, pool_size)
+    if url.startswith("sqlite:///"):
+        return SqliteJobStore(Path(url.removeprefix("sqlite:///")))
+    raise ValueError(f"DENSITRACK_JOBS_URL must start with postgresql:// or sqlite:///, not {url.split(':')[0]!r}")
