@@ -37,7 +37,7 @@ from ocp.errors import DomainError
 from . import store as st
 from .dispatch import Lanes, dispatch
 from .endpoints import Endpoint
-from .logs import current_job
+from .logs import current_job, current_request
 from .problems import ServiceUnavailable
 from .requests import InvalidRequest
 from .schemas import JobError, JobProgress, JobStatus
@@ -300,13 +300,17 @@ class JobManager:
             )
         job_id = uuid.uuid4().hex
         try:
-            rec = await self.store.insert(job_id, kind, request, limit, idempotency_key, digest)
+            rec = await self.store.insert(
+                job_id, kind, request, limit, idempotency_key, digest, request_id=current_request.get()
+            )
         except st.DuplicateKey:  # a concurrent request with the same key won
             assert idempotency_key is not None
             other = await self.store.by_key(idempotency_key)
             assert other is not None
             return self._same(other, digest), False
+        token = current_job.set(job_id)
         log.info("job %s accepted (%s)", job_id, kind)
+        current_job.reset(token)
         self._wake.set()
         return rec, True
 
@@ -319,12 +323,14 @@ class JobManager:
     def _launch(self, rec: st.JobRecord, request: bytes) -> None:
         live = _Live(rec.kind)
         self._live[rec.id] = live
-        token = current_job.set(rec.id)  # the task copies the context: its log lines carry the job id
+        # the task copies the context: its log lines carry the job's id and its submission's
+        tokens = current_job.set(rec.id), current_request.set(rec.request_id)
         try:
             live.task = asyncio.create_task(self._run(rec.id, rec.kind, request, rec.time_limit, live))
-            log.info("job %s claimed (%s, run %d)", rec.id, rec.kind, rec.runs)
+            log.info("job %s claimed by %s (run %d)", rec.id, self.runner, rec.runs)
         finally:
-            current_job.reset(token)
+            current_job.reset(tokens[0])
+            current_request.reset(tokens[1])
 
     # -- running ---------------------------------------------------------------------------
     async def _run(self, job_id: str, kind: str, request: bytes, time_limit: float, live: _Live) -> None:

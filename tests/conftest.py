@@ -26,6 +26,50 @@ def job_db() -> Path:
     return TEST_STATE / f"jobs-{os.urandom(6).hex()}.sqlite3"
 
 
+def postgres_cluster(port: int | None = None):
+    """A throwaway PostgreSQL cluster of the test's own (to stop and start), or a skip where
+    the server's programs are missing — a failure if ``DENSITRACK_TEST_POSTGRES=required``
+    (as ``.ci/run`` sets it)."""
+    from .postgres import Cluster
+
+    try:
+        return Cluster(port).start()
+    except (FileNotFoundError, RuntimeError) as exc:
+        if os.environ.get("DENSITRACK_TEST_POSTGRES") == "required":
+            pytest.fail(f"PostgreSQL is required (DENSITRACK_TEST_POSTGRES=required) but cannot start: {exc}")
+        pytest.skip(f"no PostgreSQL server for the tests: {exc}")
+
+
+@pytest.fixture(scope="session")
+def postgres_url():
+    """A PostgreSQL server's URL: ``DENSITRACK_TEST_POSTGRES_URL``, or a throwaway cluster."""
+    url = os.environ.get("DENSITRACK_TEST_POSTGRES_URL")
+    if url:
+        yield url
+        return
+    cluster = postgres_cluster()
+    yield cluster.url
+    cluster.remove()
+
+
+def fresh_database(server_url: str) -> str:
+    """A new empty database on the server of ``server_url``; its URL."""
+    import psycopg
+
+    name = f"t_{os.urandom(6).hex()}"
+    with psycopg.connect(server_url, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    return f"{server_url.rsplit('/', 1)[0]}/{name}"
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request) -> str:
+    """A fresh job store of each kind, as its DENSITRACK_JOBS_URL."""
+    if request.param == "sqlite":
+        return f"sqlite:///{job_db()}"
+    return fresh_database(request.getfixturevalue("postgres_url"))
+
+
 @pytest.fixture(scope="session")
 def app():
     return create_app(Settings(workers=2))
@@ -52,13 +96,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 60.0, probe: str = "/readyz") -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"server exited with {proc.returncode}")
         try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+            if httpx.get(f"{url}{probe}", timeout=2).status_code == 200:
                 return
         except httpx.HTTPError:
             pass
@@ -66,7 +110,8 @@ def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 60.0) -> Non
     raise TimeoutError(f"{url} not ready after {timeout}s")
 
 
-def start_server(command: list[str], env: dict | None = None, cwd: str | None = None, **popen):
+def start_server(command: list[str], env: dict | None = None, cwd: str | None = None, probe: str = "/readyz", **popen):
+    """``command`` serving on a free port, once ``probe`` answers 200; the process and its URL."""
     port = free_port()
     full_env = {**os.environ, "DENSITRACK_JOBS_DB": str(job_db()), "DENSITRACK_WORKERS": "2", **(env or {})}
     command = [*command, "--host", "127.0.0.1", "--port", str(port)]
@@ -77,7 +122,7 @@ def start_server(command: list[str], env: dict | None = None, cwd: str | None = 
     proc.log = log
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_healthy(url, proc)
+        wait_healthy(url, proc, probe=probe)
     except Exception:
         proc.kill()
         proc.wait()

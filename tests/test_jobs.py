@@ -20,7 +20,7 @@ from service import examples
 from service.app import create_app
 from service.settings import Settings
 
-from .conftest import job_db, start_server, stop_server
+from .conftest import fresh_database, job_db, start_server, stop_server
 
 GAUSS = {
     "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.2], [0.2, 1.0]]},
@@ -233,9 +233,14 @@ def test_a_full_queue_answers_503_with_retry_after():
 
 
 @pytest.mark.slow
-def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path):
+@pytest.mark.parametrize("store", ["sqlite", "postgresql"])
+def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path, store, request):
     exe = Path(sys.executable).with_name("densitrack")
-    env = {"DENSITRACK_JOBS_DB": str(tmp_path / "jobs.sqlite3"), "DENSITRACK_WORKERS": "1"}
+    if store == "sqlite":  # the embedded default
+        env = {"DENSITRACK_JOBS_DB": str(tmp_path / "jobs.sqlite3"), "DENSITRACK_WORKERS": "1"}
+    else:
+        url = fresh_database(request.getfixturevalue("postgres_url"))
+        env = {"DENSITRACK_JOBS_URL": url, "DENSITRACK_WORKERS": "1"}
     proc, url = start_server([str(exe), "serve"], env=env)
     ids = []
     try:

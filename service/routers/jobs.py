@@ -15,7 +15,7 @@ from ..jobs import JobManager, KeyConflict
 from ..problems import Problem, problem_response
 from ..requests import job_submission
 from ..schemas import ArrayEncoding, JobList, JobState, JobStatus
-from ..store import FINAL, SUCCEEDED
+from ..store import FINAL, SUCCEEDED, StoreUnavailable
 from . import ARRAYS_PARAMETER, array_encoding, json_response, request_body
 
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
@@ -173,7 +173,10 @@ async def job_events(job_id: str, request: Request) -> Response:
     async def stream():
         last, quiet = None, 0.0
         while True:
-            rec = await jobs.get(job_id)
+            try:
+                rec = await jobs.get(job_id)
+            except StoreUnavailable:  # the stream has begun: it can only end (the client reconnects)
+                return
             if rec is None:  # expired while we watched
                 return
             status = jobs.status(rec)
@@ -187,7 +190,10 @@ async def job_events(job_id: str, request: Request) -> Response:
             if status.state.value in FINAL or await request.is_disconnected():
                 return
             t0 = time.monotonic()
-            await jobs.wait(job_id, EVENT_INTERVAL)
+            try:
+                await jobs.wait(job_id, EVENT_INTERVAL)
+            except StoreUnavailable:
+                return
             quiet += time.monotonic() - t0
 
     return StreamingResponse(

@@ -56,7 +56,7 @@ INTERRUPTED = {
 
 _COLUMNS = (
     "seq, id, kind, state, created, started, finished, time_limit, idempotency_key, request_hash, "
-    "progress, error, runner, runs, cancel"
+    "progress, error, runner, runs, cancel, request_id"
 )
 
 #: the schema by version, each step applied once, in order; ``{seq}``, ``{real}``, ``{blob}``
@@ -86,11 +86,13 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
             result {blob}
         )""",
     ),
-    (  # several processes: who runs a job, until when, how often it was started, a cancel request
+    (  # several processes: who runs a job, until when, how often it was started, a cancel request,
+        # and the id of the request that submitted it (the job's log lines carry it, in any process)
         "ALTER TABLE jobs ADD COLUMN runner TEXT",
         "ALTER TABLE jobs ADD COLUMN lease {real}",
         "ALTER TABLE jobs ADD COLUMN runs INTEGER NOT NULL DEFAULT 0",
         "ALTER TABLE jobs ADD COLUMN cancel INTEGER NOT NULL DEFAULT 0",
+        "ALTER TABLE jobs ADD COLUMN request_id TEXT",
         "CREATE INDEX IF NOT EXISTS jobs_runner ON jobs (runner)",
     ),
 )
@@ -120,10 +122,12 @@ class JobRecord:
     runner: str | None = None
     runs: int = 0
     cancel_requested: bool = False
+    #: the X-Request-ID of the submission
+    request_id: str | None = None
 
     @classmethod
     def of_row(cls, row: tuple) -> JobRecord:
-        *head, progress, error, runner, runs, cancel = row
+        *head, progress, error, runner, runs, cancel, request_id = row
         return cls(  # type: ignore[call-arg]  # a row in column order
             *head,
             json.loads(progress) if progress else None,
@@ -131,6 +135,7 @@ class JobRecord:
             runner,
             runs,
             bool(cancel),
+            request_id,
         )
 
 
@@ -176,16 +181,23 @@ class JobStore(ABC):
 
     # -- writes ----------------------------------------------------------------------------
     async def insert(
-        self, job_id: str, kind: str, request: bytes, time_limit: float, idempotency_key: str | None, request_hash: str
+        self,
+        job_id: str,
+        kind: str,
+        request: bytes,
+        time_limit: float,
+        idempotency_key: str | None,
+        request_hash: str,
+        request_id: str | None = None,
     ) -> JobRecord:
         """A new queued job; :class:`DuplicateKey` if ``idempotency_key`` is taken."""
         try:
             rows = await self._tx(
                 [
                     (
-                        "INSERT INTO jobs (id, kind, state, created, time_limit, idempotency_key, request_hash) "
-                        f"VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING {_COLUMNS}",
-                        (job_id, kind, QUEUED, time.time(), time_limit, idempotency_key, request_hash),
+                        "INSERT INTO jobs (id, kind, state, created, time_limit, idempotency_key, request_hash, "
+                        f"request_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING {_COLUMNS}",
+                        (job_id, kind, QUEUED, time.time(), time_limit, idempotency_key, request_hash, request_id),
                     ),
                     ("INSERT INTO payloads (id, request) VALUES (?, ?)", (job_id, request)),
                 ]
