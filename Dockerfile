@@ -1,6 +1,10 @@
 # densitrack service image: a wheel built in one stage, installed into a venv, run as non-root.
 # Build: docker build -t densitrack .      Run: docker run -p 8000:8000 -v densitrack:/data densitrack
+# The same image runs `densitrack serve`, `densitrack healthcheck` and the Ray nodes (`ray start`):
+# see compose.yaml. EXTRAS: the wheel's extras installed (postgres: a shared job store; ray: the
+# Ray executor and nodes); `--build-arg EXTRAS=` for the service alone (SQLite, local workers).
 FROM python:3.11-slim AS build
+ARG EXTRAS=postgres,ray
 WORKDIR /src
 RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir --upgrade pip build
 COPY pyproject.toml README.md LICENSE ./
@@ -9,7 +13,8 @@ COPY ocp ./ocp
 COPY models ./models
 RUN /opt/venv/bin/python -m build --wheel --outdir /dist \
  && /opt/venv/bin/pip uninstall -y build \
- && /opt/venv/bin/pip install --no-cache-dir /dist/*.whl
+ && wheel=$(ls /dist/*.whl) \
+ && /opt/venv/bin/pip install --no-cache-dir "${wheel}${EXTRAS:+[$EXTRAS]}"
 
 FROM python:3.11-slim
 ENV PATH=/opt/venv/bin:$PATH \
@@ -24,7 +29,8 @@ ENV PATH=/opt/venv/bin:$PATH \
 COPY --from=build /opt/venv /opt/venv
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin densitrack \
  && mkdir /data && chown densitrack:densitrack /data
-# the job store (SQLite, WAL): a local volume, never a network file system
+# the embedded job store (SQLite, WAL): a local volume, never a network file system; several
+# containers share a PostgreSQL store instead (DENSITRACK_JOBS_URL)
 VOLUME /data
 USER densitrack
 WORKDIR /home/densitrack

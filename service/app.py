@@ -154,7 +154,7 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     endpoints = dict(ENDPOINTS if endpoints is None else endpoints)
     lanes = _lanes(settings)
     job_manager = JobManager(
-        open_store(settings.jobs_url, settings.jobs_db, settings.jobs_pool_size),
+        open_store(settings.jobs_url, settings.jobs_db, settings.jobs_pool_size, settings.jobs_password_file),
         lanes,
         settings,
         concurrency=lanes.batch.workers,

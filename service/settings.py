@@ -106,12 +106,16 @@ class Settings(BaseSettings):
         default_factory=lambda: (
             Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "densitrack" / "jobs.sqlite3"
         ),
-        description="SQLite file of the job store (requests, states, results); created if missing.",
+        description="SQLite file of the job store (requests, states, results), when DENSITRACK_JOBS_URL is unset; created if missing. Processes of one machine may share it.",
     )
     jobs_url: str | None = Field(
         None,
         pattern=r"^(postgres(ql)?://|sqlite:///)",
         description="The job store as a URL: `postgresql://user:password@host:5432/db` for a store several service processes share (extra densitrack[postgres]), `sqlite:////absolute/path`; unset: the SQLite file DENSITRACK_JOBS_DB.",
+    )
+    jobs_password_file: Path | None = Field(
+        None,
+        description="File holding the password of the PostgreSQL job store (a container secret); unset: the password in DENSITRACK_JOBS_URL, or libpq's own sources (PGPASSFILE).",
     )
     jobs_pool_size: int = Field(10, ge=1, description="Most connections to a PostgreSQL job store, per process.")
     job_lease: float = Field(

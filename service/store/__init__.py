@@ -43,10 +43,10 @@ __all__ = [
 ]
 
 
-def open_store(url: str | None, path: Path, pool_size: int = 10) -> JobStore:
+def open_store(url: str | None, path: Path, pool_size: int = 10, password_file: Path | None = None) -> JobStore:
     """The store ``url`` names, or the SQLite file ``path`` if it is unset: ``postgresql://…``
     (libpq's URL), or ``sqlite:///relative/path`` and ``sqlite:////absolute/path`` (SQLAlchemy's
-    spelling)."""
+    spelling). ``password_file``: the PostgreSQL password, read from a file (a secret)."""
     if url is None or url == "":
         return SqliteJobStore(path)
     if url.startswith(("postgresql://", "postgres://")):
@@ -56,6 +56,14 @@ def open_store(url: str | None, path: Path, pool_size: int = 10) -> JobStore:
             raise ValueError(
                 "DENSITRACK_JOBS_URL names PostgreSQL, but psycopg is not installed: pip install 'densitrack[postgres]'"
             ) from None
+        if password_file is not None:
+            from psycopg.conninfo import make_conninfo
+
+            try:
+                password = Path(password_file).read_text().strip()
+            except OSError as exc:
+                raise ValueError(f"cannot read DENSITRACK_JOBS_PASSWORD_FILE {password_file}: {exc}") from None
+            url = make_conninfo(url, password=password)
         return PostgresJobStore(url, pool_size)
     if url.startswith("sqlite:///"):
         return SqliteJobStore(Path(url.removeprefix("sqlite:///")))
