@@ -184,6 +184,29 @@ def load(
     return asyncio.run(_load(url, method, path, body, total, concurrency))
 
 
+def http_request(netloc: str, method: str, path: str, body=None) -> bytes:
+    """An HTTP/1.1 request as bytes (a JSON ``body`` if given), for a raw keep-alive connection:
+    a load generator on the service's own cores should cost it little CPU (httpx costs a core)."""
+    if body is None:
+        return f"{method} {path} HTTP/1.1\r\nHost: {netloc}\r\n\r\n".encode()
+    payload = json.dumps(body).encode()
+    return (
+        f"{method} {path} HTTP/1.1\r\nHost: {netloc}\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(payload)}\r\n\r\n"
+    ).encode() + payload
+
+
+async def read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
+    """Status and body of one response on a keep-alive connection (Content-Length framed)."""
+    head = await reader.readuntil(b"\r\n\r\n")
+    status = int(head.split(b" ", 2)[1])
+    length = 0
+    for line in head.split(b"\r\n")[1:]:
+        if line[:15].lower() == b"content-length:":
+            length = int(line[15:])
+    return status, await reader.readexactly(length)
+
+
 def table(headers: list[str], rows: list[list]) -> str:
     cells = [[str(h) for h in headers]] + [[f"{c:.4g}" if isinstance(c, float) else str(c) for c in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import sys
 import time
 from contextlib import contextmanager
@@ -34,7 +33,7 @@ from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
-from _harness import free_port, machine, running, served, stalls, table
+from _harness import free_port, http_request, machine, read_response, running, served, stalls, table
 
 W2 = {
     "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.2], [0.2, 1.0]]},
@@ -57,29 +56,11 @@ def long_geodesic(n: int) -> dict:
     }
 
 
-async def _read_response(reader: asyncio.StreamReader) -> int:
-    head = await reader.readuntil(b"\r\n\r\n")
-    status = int(head.split(b" ", 2)[1])
-    length = 0
-    for line in head.split(b"\r\n")[1:]:
-        if line[:15].lower() == b"content-length:":
-            length = int(line[15:])
-    await reader.readexactly(length)
-    return status
-
-
 async def bursts(url: str, path: str, body: dict | None, concurrent: int, count: int) -> tuple[list[float], dict]:
     """``count`` bursts of ``concurrent`` simultaneous requests (POST with ``body``, else
     GET) on pre-opened keep-alive connections."""
     parts = urlsplit(url)
-    if body is None:
-        request = f"GET {path} HTTP/1.1\r\nHost: {parts.netloc}\r\n\r\n".encode()
-    else:
-        payload = json.dumps(body).encode()
-        request = (
-            f"POST {path} HTTP/1.1\r\nHost: {parts.netloc}\r\nContent-Type: application/json\r\n"
-            f"Content-Length: {len(payload)}\r\n\r\n"
-        ).encode() + payload
+    request = http_request(parts.netloc, "GET" if body is None else "POST", path, body)
     conns = [await asyncio.open_connection(parts.hostname, parts.port) for _ in range(concurrent)]
     latencies: list[list[float]] = []
     statuses: dict[int, int] = {}
@@ -87,7 +68,7 @@ async def bursts(url: str, path: str, body: dict | None, concurrent: int, count:
     async def one(reader, writer, burst: list[float]):
         t0 = time.perf_counter()
         writer.write(request)
-        status = await _read_response(reader)
+        status, _ = await read_response(reader)
         burst.append(time.perf_counter() - t0)
         statuses[status] = statuses.get(status, 0) + 1
 

@@ -158,6 +158,8 @@ class JobManager:
         self._loops: list[asyncio.Task] = []
         self._background: set[asyncio.Task] = set()
         self._counts = {st.QUEUED: 0, st.RUNNING: 0}
+        #: jobs this process accepted since the last count
+        self._accepted = 0
         self._last_purge = 0.0
         self._complaints: dict[str, float] = {}
         #: observers called with (kind, final state, seconds running) for metrics
@@ -272,12 +274,17 @@ class JobManager:
                 log.info("job %s of a process that stopped: %s", job_id, what)
         if orphans:
             self._wake.set()
-        self._counts = await self.store.counts()
+        await self._count()
         if time.monotonic() - self._last_purge >= min(60.0, self.settings.job_retention):
             self._last_purge = time.monotonic()
             n = await self.store.purge_expired()
             if n:
                 log.info("purged %d expired jobs", n)
+
+    async def _count(self) -> None:
+        accepted = self._accepted
+        self._counts = await self.store.counts()
+        self._accepted -= accepted  # those are in the count now
 
     # -- submission ------------------------------------------------------------------------
     async def submit(
@@ -291,7 +298,13 @@ class JobManager:
             existing = await self.store.by_key(idempotency_key)
             if existing is not None:
                 return self._same(existing, digest), False
-        unfinished = sum((await self.store.counts()).values())
+        # the store-wide count of the last look (at most MAINTAIN_INTERVAL old) and what this
+        # process accepted since; counted afresh only near the limit (a query per submission
+        # would cost every submission a round trip)
+        unfinished = sum(self._counts.values()) + self._accepted
+        if unfinished >= self.settings.max_queued_jobs:
+            await self._count()
+            unfinished = sum(self._counts.values()) + self._accepted
         if unfinished >= self.settings.max_queued_jobs:
             raise JobsFull(
                 f"{unfinished} jobs are queued or running (limit max_queued_jobs = "
@@ -311,6 +324,7 @@ class JobManager:
         token = current_job.set(job_id)
         log.info("job %s accepted (%s)", job_id, kind)
         current_job.reset(token)
+        self._accepted += 1
         self._wake.set()
         return rec, True
 

@@ -133,6 +133,7 @@ def main(fd: int, nice: int = 0) -> None:
     _silence_stdout()
     sock = socket.socket(fileno=fd)
     _channel = sock
+    import service.dispatch  # noqa: F401  # what a call's pickle names (endpoints, their parsers): 0.3 s at its first call otherwise
     from ocp.static import warm_up
     from service.calls import run_checked  # imports the solvers once, before "ready"
 

@@ -50,21 +50,21 @@ class PostgresJobStore(JobStore):
         self._url = url
         self._pool = psycopg_pool.AsyncConnectionPool(
             url,
-            min_size=min(2, pool_size),
+            # every connection opened at start: growing the pool under a burst connects one at a
+            # time, and the burst waits (measured: 0.5 s of p99 at the first 1000 submissions)
+            min_size=pool_size,
             max_size=pool_size,
             open=False,
             timeout=CONNECT_TIMEOUT,
             reconnect_timeout=RECONNECT_WINDOW,
             kwargs={"autocommit": True, "connect_timeout": int(CONNECT_TIMEOUT)},
-            # a connection is checked as it is lent: after the server restarts, stale ones are
-            # replaced instead of failing the request that drew them
-            check=psycopg_pool.AsyncConnectionPool.check_connection,
             name="densitrack-jobs",
         )
         self._migrated = False
         self._migrating = asyncio.Lock()
         #: the last failure to reach the store (monotonic time, the error), until a call succeeds
         self._failure: tuple[float, StoreUnavailable] | None = None
+        self._checking: asyncio.Future | None = None
         # each failed connection attempt of the pool is a warning of its own: the service says
         # once a minute that the store is out of reach, and why (see _unavailable)
         logging.getLogger("psycopg.pool").setLevel(logging.ERROR)
@@ -131,6 +131,9 @@ class PostgresJobStore(JobStore):
             raise UniqueViolation(str(exc)) from None
         except (psycopg.OperationalError, psycopg.InterfaceError) as exc:
             error = await self._unavailable(exc)
+            if self._failure is None:  # the connections lent before the failure may all be dead:
+                # test the idle ones now (not each one as it is lent, a round trip per call)
+                self._checking = asyncio.ensure_future(self._pool.check())
             self._failure = (time.monotonic(), error)
             raise error from None
         except SchemaTooNew as exc:
