@@ -89,7 +89,12 @@ class Metrics:
             busy.labels(lane).set_function(_reader(executor, "busy"))
             restarts.labels(lane).set_function(_reader(executor, "restarts"))
             executor.observers.append(self.observe_solve)
-        jobs_gauge = Gauge("densitrack_jobs", "Jobs queued or running", ["state"], registry=self.registry)
+        jobs_gauge = Gauge(
+            "densitrack_jobs",
+            "Jobs queued or running, in the whole store (every process)",
+            ["state"],
+            registry=self.registry,
+        )
         for state in ("queued", "running"):
             jobs_gauge.labels(state).set_function(partial(lambda s: float(jobs.counts()[s]), state))
         jobs.observers.append(self.observe_job)

@@ -78,6 +78,13 @@ def test_a_job_accepted_by_one_process_is_followed_cancelled_and_fetched_through
         direct = b.post("/v1/transport/geodesic", json=geodesic(32)).json()
         assert b.get(f"/v1/jobs/{job['id']}/result").json()["squared_distance"] == direct["squared_distance"]
         assert job["id"] in {j["id"] for j in b.get("/v1/jobs").json()["items"]}
+        # an Idempotency-Key names one job whichever process the retry reaches
+        keyed = {"kind": "wasserstein", "request": GAUSS}
+        first = a.post("/v1/jobs", json=keyed, headers={"Idempotency-Key": "retry-7"})
+        again = b.post("/v1/jobs", json=keyed, headers={"Idempotency-Key": "retry-7"})
+        assert (first.status_code, again.status_code) == (202, 200) and again.json()["id"] == first.json()["id"]
+        other = {"kind": "wasserstein", "request": {**GAUSS, "target": GAUSS["source"]}}
+        assert b.post("/v1/jobs", json=other, headers={"Idempotency-Key": "retry-7"}).status_code == 409
 
         long = a.post("/v1/jobs", json={"kind": "geodesic", "request": geodesic(128, long=True)}).json()
         running = wait_state(b, long["id"], lambda s: (s.get("progress") or {}).get("iteration"))
