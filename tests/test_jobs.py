@@ -515,3 +515,13 @@ def test_a_cancel_that_meets_a_job_storing_its_end_waits_for_it_and_says_it_fini
         assert time.monotonic() - t0 < 5.0
         assert r.status_code == 409 and "already finished" in r.json()["detail"]
         assert c.get(f"/v1/jobs/{job['id']}").json()["state"] == "succeeded"
+
+
+def test_a_wait_that_is_not_a_plain_number_is_refused():
+    """Schemathesis found ``?wait=2+`` (a space) accepted: pydantic's lax float took "2 "."""
+    with jobs_client() as c:
+        job = submit(c, "wasserstein", GAUSS)
+        for path in (f"/v1/jobs/{job['id']}?wait=2+", "/v1/jobs?wait=%202"):
+            r = c.request("GET" if "?wait=2+" in path else "POST", path, json={"kind": "wasserstein", "request": GAUSS})
+            assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["query", "wait"], r.text
+        assert c.get(f"/v1/jobs/{job['id']}?wait=2").status_code == 200

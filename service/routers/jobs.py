@@ -7,6 +7,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BeforeValidator
 
 from .. import examples
 from ..dispatch import parse_job, reencode
@@ -19,6 +20,13 @@ from ..store import FINAL, SUCCEEDED, StoreUnavailable
 from . import ARRAYS_PARAMETER, array_encoding, json_response, request_body
 
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": Problem, "description": "No such job (or it has expired)"}}
+
+
+def _number(value: Any) -> Any:
+    """A query number as the schema declares it: pydantic's lax float parsing would take "2 "."""
+    if isinstance(value, str) and value != value.strip():
+        raise ValueError("a number, without spaces")
+    return value
 
 
 def _manager(request: Request) -> JobManager:
@@ -53,6 +61,7 @@ async def submit_job(
             "the server's max_wait); a finished job answers 200 with "
             "its result",
         ),
+        BeforeValidator(_number),
     ] = None,
     idempotency_key: Annotated[
         str | None, Header(max_length=200, description="a retried submission with the same key returns the same job")
@@ -108,6 +117,7 @@ async def get_job(
             ge=0,
             description="seconds to wait for the job to finish before answering (long polling; capped by max_wait)",
         ),
+        BeforeValidator(_number),
     ] = None,
 ) -> Response:
     jobs = _manager(request)
