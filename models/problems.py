@@ -396,6 +396,22 @@ class SteeringMethod(StrEnum):
     dual = "dual"
 
 
+class ChanceConstraintSpec(BaseModel):
+    """Pr(aᵀx_k ≤ b) ≥ 1 − risk at each of ``steps`` (``on: input``: of u_k); held as
+    aᵀμ_k + Φ⁻¹(1 − risk)√(aᵀΣ_k a) ≤ b."""
+
+    model_config = ConfigDict(extra="forbid")
+    on: Literal["state", "input"] = Field(description="the state x_k (a of length n) or the input u_k (length m)")
+    a: Vector
+    b: FiniteFloat
+    risk: float = Field(
+        gt=0.0, lt=0.5, allow_inf_nan=False, description="ε: the largest probability of aᵀx_k > b allowed"
+    )
+    steps: list[Annotated[int, Field(strict=True, ge=0)]] | None = Field(
+        None, min_length=1, description="the steps k it holds at (state: 0…N, input: 0…N−1); default all"
+    )
+
+
 class CovarianceSteeringRequest(_Problem):
     system: StochasticSystem | None = Field(None, description="one system for every step")
     systems: (
@@ -409,6 +425,11 @@ class CovarianceSteeringRequest(_Problem):
     control_weight: Matrix | None = Field(None, description="R, m×m positive definite; default I")
     state_weight: Matrix | None = Field(None, description="Q, n×n positive semidefinite; default none")
     method: SteeringMethod = SteeringMethod.auto
+    chance_constraints: list[ChanceConstraintSpec] | None = Field(
+        None,
+        max_length=64,
+        description="Pr(aᵀx_k ≤ b) ≥ 1 − ε on states or inputs: the mean and covariance are then solved together by IPOPT",
+    )
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -434,10 +455,29 @@ class CovarianceSteeringRequest(_Problem):
                 raise ValueError(f"{name} must be {size}×{size}")
             if W is not None:
                 check_symmetric(as_array(W), name)
+        for i, c in enumerate(self.chance_constraints or []):
+            size, last = (n, self.steps) if c.on == "state" else (m, self.steps - 1)
+            if len(c.a) != size:
+                raise FieldError(
+                    ("chance_constraints", i, "a"),
+                    f"a constraint on the {c.on} needs a of length {size}, not {len(c.a)}",
+                )
+            if not any(c.a):
+                raise FieldError(("chance_constraints", i, "a"), "a must not be zero")
+            late = [k for k in c.steps or [] if k > last]
+            if late:
+                raise FieldError(
+                    ("chance_constraints", i, "steps"), f"step {late[0]} is past the last {c.on} step {last}"
+                )
+        if self.chance_constraints and self.method == SteeringMethod.dual:
+            raise FieldError(
+                ("method",),
+                "method dual does not apply with chance constraints (they couple the mean and the covariance): use auto or ipopt",
+            )
         return self
 
     def to_ocp(self):
-        from ocp.covariance_steering import CovarianceSteeringProblem
+        from ocp.covariance_steering import ChanceConstraint, CovarianceSteeringProblem
 
         if self.systems:
             systems = [s.to_ocp() for s in self.systems]
@@ -455,6 +495,16 @@ class CovarianceSteeringRequest(_Problem):
             self.terminal.value,
             sym(self.control_weight),
             sym(self.state_weight),
+            tuple(
+                ChanceConstraint(
+                    c.on,
+                    np.asarray(c.a, float),
+                    float(c.b),
+                    float(c.risk),
+                    tuple(sorted(set(c.steps))) if c.steps else tuple(range(self.steps + (c.on == "state"))),
+                )
+                for c in self.chance_constraints or []
+            ),
         )
 
 

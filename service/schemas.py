@@ -387,6 +387,13 @@ class SolverReport(BaseModel):
     mean: SolverReport | None = Field(None, description="the mean part's QP solver")
 
 
+class ChanceMargins(BaseModel):
+    steps: list[int]
+    margins: list[float] = Field(
+        description="b − aᵀm_k − Φ⁻¹(1 − ε)√(aᵀS_k a) per step (m, S: the mean and covariance of x_k or u_k); ≥ 0: met"
+    )
+
+
 class CovarianceSteeringResponse(BaseModel):
     gains: list[Matrix] = Field(description="K_k, N × (m×n): u_k = gains[k] @ (x_k − means[k]) + feedforward[k]")
     feedforward: list[Vector] = Field(description="v_k, N × m")
@@ -398,11 +405,22 @@ class CovarianceSteeringResponse(BaseModel):
     status: str
     converged: bool
     solver: SolverReport
+    chance_margins: list[ChanceMargins] | None = Field(
+        None,
+        description="per entry of chance_constraints, its margin at each of its steps (absent without them)",
+        exclude_if=lambda v: v is None,
+    )
 
     @classmethod
-    def of(cls, r) -> CovarianceSteeringResponse:
+    def of(cls, r, chance_constraints=()) -> CovarianceSteeringResponse:
         c, m = r.covariance, r.mean
         return cls(
+            chance_margins=None
+            if r.chance_margins is None
+            else [
+                ChanceMargins(steps=list(cc.steps), margins=_l(mg))
+                for cc, mg in zip(chance_constraints, r.chance_margins, strict=True)
+            ],
             gains=_l(r.gains),
             feedforward=_l(r.feedforward),
             means=_l(r.means),

@@ -105,8 +105,9 @@ def outputs_json(body: problems.OutputsRequest, time_limit: float) -> bytes:
 
 
 def covariance_steering_json(body: problems.CovarianceSteeringRequest, time_limit: float) -> bytes:
-    result = finite(steer(body.to_ocp(), time_limit, body.method.value))
-    return CovarianceSteeringResponse.of(result).model_dump_json().encode()
+    problem = body.to_ocp()
+    result = finite(steer(problem, time_limit, body.method.value))
+    return CovarianceSteeringResponse.of(result, problem.chance_constraints).model_dump_json().encode()
 
 
 def _solve_geodesic(problem, body, time_limit: float):

@@ -31,8 +31,12 @@ lets IPOPT wander to indefinite iterates and negative costs.) The NLP is built o
 structure — (n, m, p, N, terminal, state cost) — with all data as parameters, and cached
 per process; the time limit is per call (:mod:`ocp.ipopt_watch`) and bounds the solves of
 one call together.
+
+Chance constraints (:mod:`.chance`) couple the two parts: the unconstrained optimum is kept
+when it meets them, else it starts IPOPT on one NLP in both, and bounds its local optimum.
 """
 
+from .chance import ChanceConstraint
 from .dual import duality_gap
 from .mean import MeanSolution, mean_qp, solve_mean
 from .problem import (
@@ -50,6 +54,7 @@ from .solve import CovarianceSolution, CovarianceSteeringResult, Method, solve_c
 __all__ = [
     "CERTIFICATE_TOLERANCE",
     "TERMINAL_TOLERANCE",
+    "ChanceConstraint",
     "CovarianceSolution",
     "CovarianceSteeringProblem",
     "CovarianceSteeringResult",

@@ -42,6 +42,8 @@ class CovarianceSteeringProblem:
     terminal: Terminal = "exact"
     control_weight: np.ndarray | None = None  # R ≻ 0, default I
     state_weight: np.ndarray | None = None  # Q ⪰ 0, default none
+    #: Pr(aᵀx_k ≤ b) ≥ 1 − ε on states or inputs (:class:`~.chance.ChanceConstraint`)
+    chance_constraints: tuple = ()
 
     @property
     def steps(self) -> int:

@@ -9,7 +9,10 @@ from typing import Literal
 
 import numpy as np
 
+from ..errors import DomainError
+from ..ipopt_watch import TIME_LIMIT_STATUS
 from ..report import SolverReport
+from .chance import MARGIN_TOLERANCE, check_fixed_steps, margins, solve_chance
 from .dual import dual_ascent, dual_pass, duality_gap
 from .mean import MeanSolution, solve_mean
 from .passes import Pass
@@ -167,13 +170,17 @@ class CovarianceSteeringResult:
     converged: bool
     covariance: CovarianceSolution
     mean: MeanSolution
+    #: per chance constraint, b − aᵀm_k − Φ⁻¹(1 − ε)√(aᵀS_k a) at each of its steps
+    chance_margins: list[np.ndarray] | None = None
 
 
 def steer(
     problem: CovarianceSteeringProblem, time_limit: float = 60.0, method: Method = "auto"
 ) -> CovarianceSteeringResult:
-    """Solve both parts; ``converged`` when both succeeded and the covariance is certified."""
+    """Solve both parts; ``converged`` when both succeeded and the covariance is certified.
+    With chance constraints, that answer is where :func:`_steer_chance` starts."""
     problem.validate()
+    t0 = time.perf_counter()
     mean = solve_mean(problem)
     cov = solve_covariance(problem, time_limit, method)
     converged = cov.success and cov.certified and mean.status == "solved"
@@ -183,7 +190,7 @@ def steer(
         status = "local_optimum: IPOPT converged but the duality gap does not certify a global optimum"
     else:
         status = f"covariance: {cov.status}; mean: {mean.status}"
-    return CovarianceSteeringResult(
+    result = CovarianceSteeringResult(
         gains=cov.gains,
         feedforward=mean.feedforward,
         means=mean.means,
@@ -195,4 +202,100 @@ def steer(
         converged=converged,
         covariance=cov,
         mean=mean,
+    )
+    if problem.chance_constraints:
+        return _steer_chance(problem, max(time_limit - (time.perf_counter() - t0), 1.0), result)
+    return result
+    if problem.chance_constraints:
+        return _steer_chance(problem, max(time_limit - (time.perf_counter() - t0), 1.0), result)
+    return result
+
+
+def _steer_chance(
+    problem: CovarianceSteeringProblem, time_limit: float, unconstrained: CovarianceSteeringResult
+) -> CovarianceSteeringResult:
+    """Chance constraints: the unconstrained optimum (``mean``, ``free``) is the answer if it
+    meets them — certified as before — else the start of IPOPT on the joint NLP
+    (:mod:`.chance`), whose local optimum is bounded below by the unconstrained one: the
+    reported gap is (cost − that bound)/cost. A constraint IPOPT's answer misses, unless the
+    time limit stopped it, is a :class:`DomainError` naming it and by how much."""
+    check_fixed_steps(problem)
+    constraints, mean, free = problem.chance_constraints, unconstrained.mean, unconstrained.covariance
+    free_margins = margins(constraints, mean.means, free.covariances, mean.feedforward, free.gains)
+    if all(mg.min() >= -MARGIN_TOLERANCE * max(1.0, abs(c.b)) for mg, c in zip(free_margins, constraints, strict=True)):
+        return replace(unconstrained, chance_margins=free_margins)
+    sol = solve_chance(problem, time_limit, free.gains, mean.feedforward)
+    means = [problem.initial_mean]
+    for s, v in zip(problem.systems, sol.feedforward, strict=True):
+        means.append(s.A @ means[-1] + s.B @ v)
+    means_ = np.stack(means)
+    covs = propagate_covariances(problem, sol.gains)
+    cov_cost = covariance_cost(problem, sol.gains, covs)
+    mean_cost = float(np.einsum("ki,ij,kj->", sol.feedforward, problem.R, sol.feedforward))
+    if problem.state_weight is not None:
+        mean_cost += float(np.einsum("ki,ij,kj->", means_[:-1], problem.state_weight, means_[:-1]))
+    found = margins(constraints, means_, covs, sol.feedforward, sol.gains)
+    worst = min(
+        ((float(mg.min() / max(1.0, abs(c.b))), i, c.steps[int(mg.argmin())], float(mg.min())))
+        for i, (mg, c) in enumerate(zip(found, constraints, strict=True))
+    )
+    met = worst[0] >= -MARGIN_TOLERANCE
+    scale = max(1.0, float(np.abs(problem.target_mean).max()))
+    feasible = (
+        met
+        and terminal_violation(problem, covs[-1]) <= TERMINAL_TOLERANCE
+        and float(np.abs(means_[-1] - problem.target_mean).max()) <= 1e-7 * scale
+    )
+    if not met and sol.status != TIME_LIMIT_STATUS:
+        _, i, k, miss = worst
+        raise DomainError(
+            f"no policy found that meets chance_constraints[{i}] at step {k}: IPOPT ends with "
+            f"{sol.status} and its closest point misses it by {-miss:.6g} (a risk below what the "
+            "noise allows, or constraints that exclude each other?)",
+            loc=("chance_constraints", i),
+        )
+    cost = mean_cost + cov_cost
+    bound = mean.cost + free.cost if free.certified and mean.status == "solved" else None
+    gap = None if bound is None else max(cost - bound, 0.0) / max(abs(cost), 1e-300)
+    certified = feasible and gap is not None and gap <= CERTIFICATE_TOLERANCE
+    converged = sol.success and feasible
+    if certified:
+        status = "solved"
+    elif converged:
+        status = (
+            "local_optimum: IPOPT converged with the chance constraints; the unconstrained optimum "
+            f"bounds the cost within {gap:.3g} (relative)"
+            if gap is not None
+            else "local_optimum: IPOPT converged with the chance constraints"
+        )
+    else:
+        status = f"chance-constrained: {sol.status}" + ("" if met else f"; a constraint missed by {-worst[3]:.3g}")
+    covariance = CovarianceSolution(
+        gains=sol.gains,
+        covariances=covs,
+        cost=cov_cost,
+        status=sol.status,
+        success=sol.success,
+        iterations=free.iterations + sol.iterations,
+        seconds=free.seconds + sol.seconds,
+        build_seconds=free.build_seconds + (0.0 if sol.cached else sol.build_seconds),
+        cached=free.cached and sol.cached,
+        passes=free.passes + 1,
+        duality_gap=gap,
+        certified=certified,
+        solver="ipopt",
+    )
+    return CovarianceSteeringResult(
+        gains=sol.gains,
+        feedforward=sol.feedforward,
+        means=means_,
+        covariances=covs,
+        cost=cost,
+        mean_cost=mean_cost,
+        covariance_cost=cov_cost,
+        status=status,
+        converged=converged,
+        covariance=covariance,
+        mean=mean,
+        chance_margins=found,
     )
