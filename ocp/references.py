@@ -11,12 +11,8 @@ from typing import Any
 import numpy as np
 
 
-def covariance_sdp(problem, accuracy: float = 1e-10):
-    """The lossless convex relaxation (Liu, Rapakoulias & Tsiotras 2022), by cvxpy + Clarabel.
-
-    Variables Σ_k, U_k = K_k Σ_k, Y_k ⪰ U_k Σ_k⁻¹ U_kᵀ (as [[Σ, Uᵀ], [U, Y]] ⪰ 0);
-    Σ_{k+1} = AΣAᵀ + BUAᵀ + AUᵀBᵀ + BYBᵀ + DDᵀ; cost Σ tr(R Y_k) + tr(Q Σ_k).
-    Returns (covariance cost, gains K_k = U_k Σ_k⁻¹, solver seconds, status)."""
+def _relaxation(problem):
+    """The lossless convex relaxation's variables, constraints and cost (see :func:`covariance_sdp`)."""
     import cvxpy as cp
 
     cost: Any = 0
@@ -42,19 +38,84 @@ def covariance_sdp(problem, accuracy: float = 1e-10):
         cons += sym_eq(S[N] - problem.target_cov)
     else:
         cons.append(problem.target_cov - S[N] >> 0)
-    prob = cp.Problem(cp.Minimize(cost), cons)
-    t0 = time.perf_counter()
+    return S, U, Y, cons, cost
+
+
+def _clarabel(prob, accuracy: float) -> None:
+    import cvxpy as cp
+
     tolerances = (accuracy, 100 * accuracy)  # relax once if Clarabel stalls
     for tol in tolerances:
         try:
             prob.solve(solver=cp.CLARABEL, tol_gap_abs=tol, tol_gap_rel=tol, tol_feas=tol, max_iter=400)
-            break
+            return
         except cp.error.SolverError:
             if tol == tolerances[-1]:
                 raise
+
+
+def covariance_sdp(problem, accuracy: float = 1e-10):
+    """The lossless convex relaxation (Liu, Rapakoulias & Tsiotras 2022), by cvxpy + Clarabel.
+
+    Variables Σ_k, U_k = K_k Σ_k, Y_k ⪰ U_k Σ_k⁻¹ U_kᵀ (as [[Σ, Uᵀ], [U, Y]] ⪰ 0);
+    Σ_{k+1} = AΣAᵀ + BUAᵀ + AUᵀBᵀ + BYBᵀ + DDᵀ; cost Σ tr(R Y_k) + tr(Q Σ_k).
+    Returns (covariance cost, gains K_k = U_k Σ_k⁻¹, solver seconds, status)."""
+    import cvxpy as cp
+
+    S, U, _, cons, cost = _relaxation(problem)
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    t0 = time.perf_counter()
+    _clarabel(prob, accuracy)
     seconds = time.perf_counter() - t0
-    gains = [np.asarray(U[k].value) @ np.linalg.inv(np.asarray(S[k].value)) for k in range(N)]
+    gains = [np.asarray(U[k].value) @ np.linalg.inv(np.asarray(S[k].value)) for k in range(problem.steps)]
     return float(prob.value), np.stack(gains), seconds, prob.status, prob.solver_stats.solve_time
+
+
+def chance_steering_sdp(problem, start, iterations: int = 40, accuracy: float = 1e-9) -> tuple[float, float, int]:
+    """The chance-constrained optimum's cost by the iterated convex relaxation: the lossless
+    relaxation of :func:`covariance_sdp` with the mean (μ_k, v_k) beside it, each constraint's
+    concave q√(aᵀSa) replaced by its tangent at the last iterate's S (S = Σ_k for a state
+    constraint, Y_k ⪰ K_kΣ_kK_kᵀ for an input one) — an upper bound of √, so each convex
+    problem is an inner approximation and every iterate feasible — iterated until the cost
+    settles. ``start``: a result (gains, covariances) whose spreads begin the iteration. No
+    state cost. Returns (cost, Clarabel's seconds in all, iterations)."""
+    import cvxpy as cp
+
+    assert problem.state_weight is None
+    N, n, m, R = problem.steps, problem.n, problem.m, problem.R
+    Sig, _, Y, cons, cost = _relaxation(problem)
+    mu = [cp.Variable(n) for _ in range(N + 1)]
+    v = [cp.Variable(m) for _ in range(N)]
+    cons += [mu[0] == problem.initial_mean, mu[N] == problem.target_mean]
+    for k, s in enumerate(problem.systems):
+        cons.append(mu[k + 1] == s.A @ mu[k] + s.B @ v[k])
+        cost += cp.quad_form(v[k], R)
+    spreads = {}
+    for i, c in enumerate(problem.chance_constraints):
+        for k in c.steps:
+            S = start.covariances[k] if c.on == "state" else start.gains[k] @ start.covariances[k] @ start.gains[k].T
+            spreads[i, k] = max(float(c.a @ S @ c.a), 1e-8)
+    last, seconds, value, done = np.inf, 0.0, np.inf, 0
+    for _ in range(iterations):
+        done += 1
+        chance = []
+        for i, c in enumerate(problem.chance_constraints):
+            for k in c.steps:
+                x = spreads[i, k]
+                mean, spread = (c.a @ mu[k], c.a @ Sig[k] @ c.a) if c.on == "state" else (c.a @ v[k], c.a @ Y[k] @ c.a)
+                chance.append(mean + c.quantile * (np.sqrt(x) + (spread - x) / (2 * np.sqrt(x))) <= c.b)
+        prob = cp.Problem(cp.Minimize(cost), cons + chance)
+        _clarabel(prob, accuracy)
+        value = float(prob.value)
+        seconds += float(prob.solver_stats.solve_time or 0.0)
+        for i, c in enumerate(problem.chance_constraints):
+            for k in c.steps:
+                S = Sig[k].value if c.on == "state" else Y[k].value
+                spreads[i, k] = max(float(c.a @ S @ c.a), 1e-12)
+        if abs(last - value) <= 1e-10 * abs(value):
+            break
+        last = value
+    return value, seconds, done
 
 
 def grid_lp(grid, a: np.ndarray, b: np.ndarray) -> float:

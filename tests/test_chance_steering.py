@@ -6,15 +6,13 @@ approximation, so every iterate is feasible). The returned policy is checked by 
 
 from __future__ import annotations
 
-from statistics import NormalDist
-
-import cvxpy as cp
 import numpy as np
 import pytest
 
 from ocp.covariance_steering import ChanceConstraint, CovarianceSteeringProblem, StochasticSystem, steer
 from ocp.covariance_steering.chance import margins
 from ocp.errors import DomainError
+from ocp.references import chance_steering_sdp
 
 DT, N = 0.2, 20
 
@@ -42,54 +40,10 @@ DETOUR = ChanceConstraint("state", np.array([0.0, -1.0, 0.0, 0.0]), -0.15, 0.05,
 THROTTLE = ChanceConstraint("input", np.array([1.0, 0.0]), 0.33, 0.05, tuple(range(N)))
 
 
-def reference(problem: CovarianceSteeringProblem, iterations: int = 40) -> float:
-    """The chance-constrained optimum's cost by the iterated convex relaxation."""
-    n, m = problem.n, problem.m
-    s = problem.systems[0]
-    A, B, DD = s.A, s.B, s.D @ s.D.T
-    R = problem.R
-    Sig = [cp.Variable((n, n), symmetric=True) for _ in range(N + 1)]
-    U = [cp.Variable((m, n)) for _ in range(N)]
-    Y = [cp.Variable((m, m), symmetric=True) for _ in range(N)]
-    mu = [cp.Variable(n) for _ in range(N + 1)]
-    v = [cp.Variable(m) for _ in range(N)]
-    base = [Sig[0] == problem.initial_cov, mu[0] == problem.initial_mean, mu[N] == problem.target_mean]
-    base.append(Sig[N] == problem.target_cov)
-    for k in range(N):
-        base += [
-            cp.bmat([[Y[k], U[k]], [U[k].T, Sig[k]]]) >> 0,
-            Sig[k + 1] == A @ Sig[k] @ A.T + B @ U[k] @ A.T + A @ U[k].T @ B.T + B @ Y[k] @ B.T + DD,
-            mu[k + 1] == A @ mu[k] + B @ v[k],
-        ]
-    cost = sum(cp.trace(R @ Y[k]) + cp.quad_form(v[k], R) for k in range(N))
-    # linearisation points: the unconstrained optimum's spreads
-    free = steer(double_integrator(terminal=problem.terminal))
-    spreads = {}
-    for i, c in enumerate(problem.chance_constraints):
-        for k in c.steps:
-            S = free.covariances[k] if c.on == "state" else free.gains[k] @ free.covariances[k] @ free.gains[k].T
-            spreads[i, k] = max(float(c.a @ S @ c.a), 1e-8)
-    last = np.inf
-    for _ in range(iterations):
-        chance = []
-        for i, c in enumerate(problem.chance_constraints):
-            q = NormalDist().inv_cdf(1 - c.risk)
-            for k in c.steps:
-                x = spreads[i, k]
-                if c.on == "state":
-                    mean, spread = c.a @ mu[k], c.a @ Sig[k] @ c.a
-                else:
-                    mean, spread = c.a @ v[k], c.a @ Y[k] @ c.a
-                chance.append(mean + q * (np.sqrt(x) + (spread - x) / (2 * np.sqrt(x))) <= c.b)
-        value = cp.Problem(cp.Minimize(cost), base + chance).solve(solver=cp.CLARABEL)
-        for i, c in enumerate(problem.chance_constraints):
-            for k in c.steps:
-                S = Sig[k].value if c.on == "state" else Y[k].value
-                spreads[i, k] = max(float(c.a @ S @ c.a), 1e-12)
-        if abs(last - value) <= 1e-10 * abs(value):
-            break
-        last = value
-    return float(value)
+def reference(problem: CovarianceSteeringProblem) -> float:
+    """The chance-constrained optimum's cost by the iterated convex relaxation, started at the
+    unconstrained optimum's spreads."""
+    return chance_steering_sdp(problem, steer(double_integrator(terminal=problem.terminal)))[0]
 
 
 def monte_carlo(problem: CovarianceSteeringProblem, result, count: int = 100_000, seed: int = 7):
