@@ -59,7 +59,11 @@ def duality_gap(problem: CovarianceSteeringProblem, cost: float, Lam: np.ndarray
 
 
 def dual_ascent(
-    problem: CovarianceSteeringProblem, tolerance: float = 1e-11, max_iterations: int = 60, bounded: bool = False
+    problem: CovarianceSteeringProblem,
+    tolerance: float = 1e-11,
+    max_iterations: int = 60,
+    bounded: bool = False,
+    start: np.ndarray | None = None,
 ):
     """Newton ascent on the concave dual g(Λ) of an exact terminal, from Λ = 0 (in its domain).
 
@@ -72,7 +76,10 @@ def dual_ascent(
 
     ``bounded``: the dual of Σ_N ⪯ Σ_f has Λ ⪰ 0; it is kept by a log-det barrier,
     maximising g(Λ) + μ log det Λ for μ shrinking tenfold from a scale of g to 1e-12 of it
-    (Λ ≻ 0 keeps every G_k ≻ 0, and Σ_N = Σ_f − μΛ⁻¹ ⪯ Σ_f: every iterate is feasible)."""
+    (Λ ≻ 0 keeps every G_k ≻ 0, and Σ_N = Σ_f − μΛ⁻¹ ⪯ Σ_f: every iterate is feasible). A stage
+    ends when its Newton decrement falls below 1e-13 of g, or no step ascends any more (the
+    gradient alone stalled at the rounding of Σ_N(Λ), ~1e-9, and ran into the iteration cap:
+    480 iterations, 20 s at n = 16, N = 128)."""
     n, N = problem.n, problem.steps
     rows, cols = _tril_index(n)
     t = len(rows)
@@ -92,11 +99,24 @@ def dual_ascent(
 
     scale = max(1.0, float(np.abs(Sf).max()))
     Lam = np.eye(n) if bounded else np.zeros((n, n))
-    start = dual_backward(problem, Lam)
-    assert start is not None  # Λ = 0 (or I, bounded) is in the domain: every G_k = R (+ BᵀB) ≻ 0
-    state: DualPoint = start
+    first = dual_backward(problem, Lam)
+    assert first is not None  # Λ = 0 (or I, bounded) is in the domain: every G_k = R (+ BᵀB) ≻ 0
+    state: DualPoint = first
     mu = 1e-2 * max(1.0, abs(state.value)) / n if bounded else 0.0
+    if bounded and start is not None:  # the exact terminal's multiplier, made positive definite
+        w, V = np.linalg.eigh(0.5 * (start + start.T))
+        near = (V * np.clip(w, 1e-3 * max(w.max(), 1e-12), None)) @ V.T
+        there = dual_backward(problem, near)
+        if there is not None:
+            Lam, state, mu = near, there, 1e-4 * max(1.0, abs(there.value)) / n
     mu_final = 1e-12 * max(1.0, abs(state.value))
+    #: a barrier stage ends when its Newton decrement is below this (the merit's rounding is ~1e-16 of it)
+    stage_tolerance = 1e-13 * max(1.0, abs(state.value))
+    mu_cap = 1e-8 * max(1.0, abs(state.value)) / n
+
+    def infeasible(final_cov) -> bool:
+        gap = Sf - final_cov
+        return float(np.linalg.eigvalsh(0.5 * (gap + gap.T)).min()) < -1e-10 * scale
 
     def merit(st, L):
         return st.value + (mu * float(np.linalg.slogdet(L)[1]) if bounded else 0.0)
@@ -112,7 +132,7 @@ def dual_ascent(
         if np.abs(grad).max() <= tolerance * scale:
             if not bounded or mu <= mu_final:
                 break
-            mu = max(mu / 10, mu_final)
+            mu = max(mu / 30, mu_final)
             continue
         g = grad[rows, cols] * weights
         dP = basis.copy()
@@ -129,6 +149,18 @@ def dual_ascent(
         H = dS[:, rows, cols] * weights
         step = np.linalg.solve(0.5 * (H + H.T), -g)
         current = merit(state, Lam)
+        if bounded and float(g @ step) <= stage_tolerance:
+            # the Newton decrement gᵀ(−H⁻¹g) bounds twice what this stage can still gain: done
+            # (the gradient can stall far above ``tolerance`` at small μ: rounding of Σ_N(Λ))
+            if mu <= mu_final:
+                if infeasible(covs[-1]) and mu_final < mu_cap:
+                    # the slack μΛ⁻¹ of an active direction fell below that rounding, which then
+                    # leaves Σ_N above Σ_f: end at a larger μ (its gap n·μ stays ≤ 1e-8 of g)
+                    mu_final = mu = 10 * mu_final
+                    continue
+                break
+            mu = max(mu / 30, mu_final)
+            continue
         a = 1.0
         while a > 1e-12:
             d = np.zeros((n, n))
@@ -143,18 +175,37 @@ def dual_ascent(
             ):
                 break
             a *= 0.5
-        else:
+        else:  # no ascent left at this precision
+            if bounded and mu > mu_final:
+                mu = max(mu / 30, mu_final)
+                continue
             break
         assert candidate is not None  # the line search broke on one
         Lam, state = Lam + d, candidate
     return Lam, np.stack(state.gains), iterations
 
 
-def dual_pass(problem: CovarianceSteeringProblem, terminal: Terminal = "exact") -> Pass:
-    """Either terminal by :func:`dual_ascent`: no build, nothing to cache."""
+def dual_pass(
+    problem: CovarianceSteeringProblem, terminal: Terminal = "exact", start: np.ndarray | None = None
+) -> Pass:
+    """Either terminal by :func:`dual_ascent`: no build, nothing to cache. ``start``: for a
+    bounded terminal, the multiplier of an exact pass to begin near."""
     t0 = time.perf_counter()
-    Lam, gains, iterations = dual_ascent(problem, bounded=terminal == "bounded")
-    seconds = time.perf_counter() - t0
-    success = terminal_violation(problem, propagate_covariances(problem, gains)[-1], terminal) <= 1e-9
+    bounded = terminal == "bounded"
+
+    def met(gains) -> bool:
+        return terminal_violation(problem, propagate_covariances(problem, gains)[-1], terminal) <= 1e-9
+
+    done = 0
+    if bounded and start is not None:  # near the answer when the bound is active almost everywhere;
+        # from far off the centre of the barrier's first μ it can take long: then from Λ = I
+        Lam, gains, done = dual_ascent(problem, max_iterations=10, bounded=True, start=start)
+        if met(gains) and done < 80:  # 80: the cap of 10 iterations a stage, reached
+            return _pass(Lam, gains, done, time.perf_counter() - t0, True)
+    Lam, gains, iterations = dual_ascent(problem, bounded=bounded)
+    return _pass(Lam, gains, done + iterations, time.perf_counter() - t0, met(gains))
+
+
+def _pass(Lam, gains, iterations: int, seconds: float, success: bool) -> Pass:
     status = "Dual_Newton_Converged" if success else "Dual_Newton_Stalled"
     return Pass(gains=gains, multiplier=Lam, status=status, success=success, iterations=iterations, seconds=seconds)

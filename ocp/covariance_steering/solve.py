@@ -111,7 +111,7 @@ def solve_covariance(
             best = run(dual_pass(problem))
             accept = exact_multiplier_is_psd(best)
         if not accept:
-            best = run(dual_pass(problem, "bounded"))
+            best = run(dual_pass(problem, "bounded", best.multiplier if passes else None))
             accept = best.success
     elif problem.terminal == "exact" or exact_feasible:
         best = run(dual_pass(problem) if method == "dual" else solve_nlp(problem, "exact", remaining()))
