@@ -3,11 +3,13 @@
     python bench/covariance_steering.py [--sizes 2x10,4x20,8x40,8x80] [--big 16x128] [--no-sdp-above 80]
 
 One table from one run: per case (spring-coupled masses, n = 2·masses, m = masses, noise
-D = 0.05 I) the n, N, terminal; for method ``ipopt`` the build seconds (first call; repeats
-are cached), the solve seconds of a repeat call, iterations and NLP passes; for method
-``dual`` (Newton on the dual, no build) its seconds; the SDP relaxation's solver seconds
-(cvxpy + Clarabel) and each method's relative cost difference to it. Goals on 2 cores:
-n = 8, N = 80 solved in ≤ 0.5 s and ≥ 5× faster than the SDP; n = 16, N = 128 solves.
+D = 0.05 I) the n, N, terminal; the default method (``auto``) on its first call of that size,
+which solver answered and whether certified; method ``dual`` again; for method ``ipopt`` the
+build seconds (first call; repeats are cached), the solve seconds of a repeat call,
+iterations and NLP passes (not on the big cases unless ``--ipopt-big``: their builds take
+minutes); the SDP relaxation's solver seconds (cvxpy + Clarabel) and the relative cost
+differences to it. Goals on 2 cores: by the default method n = 8, N = 32 ≤ 0.17 s and
+N = 128 ≤ 0.75 s, n = 16, N = 128 ≤ 3 s.
 """
 
 from __future__ import annotations
@@ -40,45 +42,51 @@ def problem(masses: int, N: int, terminal: str) -> CovarianceSteeringProblem:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", default="2x10,4x20,8x40,8x80")
+    ap.add_argument("--sizes", default="2x10,4x20,8x32,8x40,8x80,8x128")
     ap.add_argument("--big", default="16x128", help="cases run without the SDP reference")
+    ap.add_argument("--ipopt-big", action="store_true", help="run method ipopt on the big cases too (minutes of build)")
     args = ap.parse_args()
     print(f"machine: {machine()}")
     rows = []
     cases = [(s, True) for s in args.sizes.split(",") if s] + [(s, False) for s in args.big.split(",") if s]
-    for spec, with_sdp in cases:
+    for spec, small in cases:
         n, N = map(int, spec.split("x"))
         for terminal in ("exact", "bounded"):
             pr = problem(n // 2, N, terminal)
             t0 = time.perf_counter()
-            first = solve_covariance(pr, time_limit=600)
-            first_wall = time.perf_counter() - t0
-            again = solve_covariance(pr, time_limit=600)
+            default = solve_covariance(pr, time_limit=600)  # auto: the first call of this size
+            default_wall = time.perf_counter() - t0
             dual = solve_covariance(pr, time_limit=600, method="dual")
-            sdp_s, diff, diff_dual = "—", "—", "—"
-            if with_sdp:
+            build, solve, iters, passes, ipopt_cost = "—", "—", "—", "—", None
+            if small or args.ipopt_big:
+                first = solve_covariance(pr, time_limit=600, method="ipopt")
+                again = solve_covariance(pr, time_limit=600, method="ipopt")
+                build = first.build_seconds if not first.cached else "(cached)"
+                solve, iters, passes, ipopt_cost = again.seconds, again.iterations, again.passes, again.cost
+            sdp_s, diff, diff_ipopt = "—", "—", "—"
+            if small:
                 sdp_cost, _, _, _status, solver_s = covariance_sdp(pr)
                 sdp_s = solver_s
-                diff = abs(again.cost - sdp_cost) / sdp_cost
-                diff_dual = abs(dual.cost - sdp_cost) / sdp_cost
+                diff = abs(default.cost - sdp_cost) / sdp_cost
+                if ipopt_cost is not None:
+                    diff_ipopt = abs(ipopt_cost - sdp_cost) / sdp_cost
             rows.append(
                 [
                     n,
                     N,
                     terminal,
-                    first.build_seconds,
-                    first_wall,
-                    again.seconds,
-                    again.iterations,
-                    again.passes,
-                    "yes" if again.certified else "no",
+                    default_wall,
+                    default.solver,
+                    "yes" if default.certified else "no",
                     dual.seconds,
-                    "yes" if dual.certified else "no",
+                    build,
+                    solve,
+                    iters,
+                    passes,
                     sdp_s,
-                    (sdp_s / again.seconds) if with_sdp else "—",
-                    (sdp_s / dual.seconds) if with_sdp else "—",
+                    (sdp_s / default_wall) if small else "—",
                     diff,
-                    diff_dual,
+                    diff_ipopt,
                 ]
             )
             print(" ".join(map(str, rows[-1])), flush=True)
@@ -89,19 +97,18 @@ def main() -> None:
                 "n",
                 "N",
                 "terminal",
+                "default s (first call)",
+                "answered by",
+                "certified",
+                "dual s (again)",
                 "ipopt build s",
-                "ipopt first call s",
-                "ipopt solve s",
-                "iters",
-                "passes",
-                "certified",
-                "dual s",
-                "certified",
+                "ipopt solve s (cached)",
+                "ipopt iterations",
+                "ipopt passes",
                 "SDP s",
-                "SDP/ipopt",
-                "SDP/dual",
-                "ipopt Δcost",
-                "dual Δcost",
+                "SDP / default",
+                "default Δcost vs SDP",
+                "ipopt Δcost vs SDP",
             ],
             rows,
         )
