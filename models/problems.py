@@ -405,7 +405,7 @@ class ChanceConstraintSpec(BaseModel):
     a: Vector
     b: FiniteFloat
     risk: float = Field(
-        gt=0.0, lt=0.5, allow_inf_nan=False, description="ε: the largest probability of aᵀx_k > b allowed"
+        strict=True, gt=0.0, lt=0.5, allow_inf_nan=False, description="ε: the largest probability of aᵀx_k > b allowed"
     )
     steps: list[Annotated[int, Field(strict=True, ge=0)]] | None = Field(
         None, min_length=1, description="the steps k it holds at (state: 0…N, input: 0…N−1); default all"

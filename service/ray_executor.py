@@ -26,6 +26,8 @@ from .workers import BLAS_ENV, QueueFull, RemoteError, WorkerLost, _is_expected
 
 log = logging.getLogger("densitrack")
 POLL_SECONDS = 0.25
+#: tries to join a cluster at a ray:// address before the service gives up starting
+CONNECT_ATTEMPTS = 3
 
 
 def _run_task(fn, args, key, board):
@@ -93,7 +95,17 @@ class RayExecutor:
             "configure_logging": False,
         }
         if self.address:
-            ray.init(address=self.address, **kwargs)
+            for attempt in range(CONNECT_ATTEMPTS):
+                try:
+                    ray.init(address=self.address, **kwargs)
+                    break
+                except ConnectionError as exc:  # Ray Client's per-client server failed to start
+                    # (its runtime env is set up by the head's agent, which can be slow under load:
+                    # seen once in CI); the next attempt gets a fresh one, as a restart would
+                    if attempt == CONNECT_ATTEMPTS - 1:
+                        raise
+                    log.warning("joining the Ray cluster at %s failed (%s); trying again", self.address, exc)
+                    time.sleep(2.0 * (attempt + 1))
         else:
             ray.init(num_cpus=self.local_cpus, **kwargs)
         self._ray = ray

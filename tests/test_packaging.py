@@ -268,6 +268,10 @@ def test_the_compose_layout_runs_from_the_image_venv(image_venv, postgres_url):
         assert b.get(f"/v1/jobs/{job['id']}/result").json()["convergence"]["converged"]
         a.close()
         b.close()
+    except Exception:
+        for err in sorted(ray_tmp.glob("session_*/logs/ray_client_server*.err")):  # what Ray said, if it was Ray
+            print(f"--- {err.name}:\n{err.read_text(errors='replace')[-3000:]}")
+        raise
     finally:
         logs = [stop_server(p) for p in started]
         subprocess.run([image_venv.bin("ray"), "stop", "--force"], env=ray_env, capture_output=True, check=False)
