@@ -206,15 +206,12 @@ def steer(
     if problem.chance_constraints:
         return _steer_chance(problem, max(time_limit - (time.perf_counter() - t0), 1.0), result)
     return result
-    if problem.chance_constraints:
-        return _steer_chance(problem, max(time_limit - (time.perf_counter() - t0), 1.0), result)
-    return result
 
 
 def _steer_chance(
     problem: CovarianceSteeringProblem, time_limit: float, unconstrained: CovarianceSteeringResult
 ) -> CovarianceSteeringResult:
-    """Chance constraints: the unconstrained optimum (``mean``, ``free``) is the answer if it
+    """Chance constraints: the unconstrained optimum (``unconstrained``) is the answer if it
     meets them — certified as before — else the start of IPOPT on the joint NLP
     (:mod:`.chance`), whose local optimum is bounded below by the unconstrained one: the
     reported gap is (cost − that bound)/cost. A constraint IPOPT's answer misses, unless the
