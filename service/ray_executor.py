@@ -100,11 +100,15 @@ class RayExecutor:
                     ray.init(address=self.address, **kwargs)
                     break
                 except ConnectionError as exc:  # Ray Client's per-client server failed to start
-                    # (its runtime env is set up by the head's agent, which can be slow under load:
-                    # seen once in CI); the next attempt gets a fresh one, as a restart would
+                    # (seen in CI at a replica's first connection to a head started seconds before;
+                    # the second attempt joined); the next attempt gets a fresh one, as a restart would
                     if attempt == CONNECT_ATTEMPTS - 1:
                         raise
-                    log.warning("joining the Ray cluster at %s failed (%s); trying again", self.address, exc)
+                    # the reason's last line: the whole carries the head's traceback
+                    reason = next(
+                        (line for line in reversed(str(exc).splitlines()) if line.strip()), type(exc).__name__
+                    )
+                    log.warning("joining the Ray cluster at %s failed (%s); trying again", self.address, reason.strip())
                     time.sleep(2.0 * (attempt + 1))
         else:
             ray.init(num_cpus=self.local_cpus, **kwargs)
