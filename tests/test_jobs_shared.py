@@ -21,7 +21,7 @@ from service.settings import Settings
 
 from .conftest import fresh_database, postgres_cluster, start_server, stop_server
 from .postgres import free_port
-from .test_jobs import GAUSS, finished, geodesic
+from .test_jobs import GAUSS, finished, geodesic, wait_for
 
 EXE = str(Path(sys.executable).with_name("densitrack"))
 
@@ -53,16 +53,6 @@ def runs(url: str) -> dict[str, tuple[str, int, str]]:
     return {i: (runner.split(":")[1] if runner else "", n, state) for i, runner, n, state in rows}
 
 
-def wait_state(c: httpx.Client, job_id: str, predicate, timeout: float = 60.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        status = c.get(f"/v1/jobs/{job_id}").json()
-        if predicate(status):
-            return status
-        time.sleep(0.05)
-    raise AssertionError(f"job {job_id} never got there: {status}")
-
-
 @pytest.mark.slow
 def test_a_job_accepted_by_one_process_is_followed_cancelled_and_fetched_through_another(shared_url):
     with (
@@ -87,7 +77,7 @@ def test_a_job_accepted_by_one_process_is_followed_cancelled_and_fetched_through
         assert b.post("/v1/jobs", json=other, headers={"Idempotency-Key": "retry-7"}).status_code == 409
 
         long = a.post("/v1/jobs", json={"kind": "geodesic", "request": geodesic(128, long=True)}).json()
-        running = wait_state(b, long["id"], lambda s: (s.get("progress") or {}).get("iteration"))
+        running = wait_for(b, long["id"], lambda s: (s.get("progress") or {}).get("iteration"))
         assert running["state"] == "running"  # progress written by the runner, read by the other
         runner_pid = int(runs(shared_url)[long["id"]][0])
         other = b if runner_pid == proc_a.pid else a  # cancel through the process that does not run it
@@ -115,7 +105,7 @@ def test_forty_jobs_across_two_processes_each_run_exactly_once(shared_url):
             assert r.status_code == 202
             ids.append(r.json()["id"])
         for i, job_id in enumerate(ids):
-            status = wait_state(clients[(i + 1) % 2], job_id, finished)  # followed through the other process
+            status = wait_for(clients[(i + 1) % 2], job_id, finished)  # followed through the other process
             assert status["state"] == "succeeded", status
         stored = runs(shared_url)
         assert all(stored[i][1] == 1 and stored[i][2] == "succeeded" for i in ids)  # one run each

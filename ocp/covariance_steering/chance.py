@@ -30,7 +30,15 @@ import numpy as np
 
 from ..errors import DomainError
 from ..ipopt_watch import SILENT, IterationWatch
-from .transcription import IPOPT_TOLERANCE, _tril_count, _tril_entries, _tril_from_np, _tril_np, _tril_to_matrix
+from .transcription import (
+    IPOPT_TOLERANCE,
+    _tril_count,
+    _tril_entries,
+    _tril_from_np,
+    _tril_np,
+    _tril_to_matrix,
+    nlp_data,
+)
 
 #: a margin this far below zero (relative to max(1, |b|)) is a violated constraint
 MARGIN_TOLERANCE = 1e-7
@@ -53,6 +61,10 @@ class ChanceConstraint:
         """Φ⁻¹(1 − ε): how many standard deviations of aᵀx the bound keeps away from the mean."""
         return NormalDist().inv_cdf(1.0 - self.risk)
 
+    def margin(self, mean: np.ndarray, cov: np.ndarray) -> float:
+        """b − aᵀm − q√(aᵀSa) for a mean m and covariance S of x_k (or u_k): ≥ 0 when it holds."""
+        return self.b - float(self.a @ mean) - self.quantile * float(np.sqrt(max(self.a @ cov @ self.a, 0.0)))
+
 
 def margins(
     constraints: tuple[ChanceConstraint, ...],
@@ -71,7 +83,7 @@ def margins(
                 mean, cov = means[k], covs[k]
             else:
                 mean, cov = feedforward[k], gains[k] @ covs[k] @ gains[k].T
-            values.append(c.b - float(c.a @ mean) - c.quantile * float(np.sqrt(max(c.a @ cov @ c.a, 0.0))))
+            values.append(c.margin(mean, cov))
         out.append(np.asarray(values))
     return out
 
@@ -91,7 +103,7 @@ def check_fixed_steps(problem) -> None:
                 mean, cov, what = problem.target_mean, problem.target_cov, "the target density"
             else:
                 continue
-            margin = c.b - float(c.a @ mean) - c.quantile * float(np.sqrt(max(c.a @ cov @ c.a, 0.0)))
+            margin = c.margin(mean, cov)
             if margin < -MARGIN_TOLERANCE * max(1.0, abs(c.b)):
                 raise DomainError(
                     f"chance_constraints[{i}] cannot hold at step {k}: {what} violates it by "
@@ -233,26 +245,9 @@ def solve_chance(problem, time_limit: float, start_gains: np.ndarray, start_feed
     misses = build.cache_info().misses
     built = build(n, m, p, N, problem.terminal, problem.state_weight is not None, layout)
     cached = build.cache_info().misses == misses
-    L0 = np.linalg.cholesky(problem.initial_cov)
-    rc = np.linalg.cholesky(problem.R).T
-    qc = np.zeros((n, n))
-    if problem.state_weight is not None:
-        w_, v_ = np.linalg.eigh(problem.state_weight)
-        qc = (v_ * np.sqrt(np.clip(w_, 0, None))).T
-    data = [
-        np.concatenate([s.A.reshape(-1, order="F"), s.B.reshape(-1, order="F"), s.D.reshape(-1, order="F")])
-        for s in problem.systems
-    ]
-    for c in problem.chance_constraints:
-        data.append(np.concatenate([np.asarray(c.a, float), [c.b, c.quantile]]))
-    data += [
-        _tril_np(L0),
-        problem.initial_mean,
-        problem.target_mean,
-        _tril_np(problem.target_cov),
-        rc.reshape(-1, order="F"),
-        qc.reshape(-1, order="F"),
-    ]
+    data, L0, rc, qc = nlp_data(problem)
+    data += [np.concatenate([np.asarray(c.a, float), [c.b, c.quantile]]) for c in problem.chance_constraints]
+    data += [_tril_np(L0), problem.initial_mean, problem.target_mean, _tril_np(problem.target_cov), rc, qc]
     params = np.concatenate(data)
     # the start: the unconstrained optimum, its Cholesky factors and means propagated exactly
     parts, S, mu = [], problem.initial_cov, problem.initial_mean

@@ -154,6 +154,23 @@ def initial_guess(problem: CovarianceSteeringProblem, terminal: Terminal, gains=
     return np.concatenate(parts)
 
 
+def nlp_data(problem: CovarianceSteeringProblem) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """What the NLPs take as parameters: each step's (A, B, D) column-major, L₀ (Σ₀ = L₀L₀ᵀ),
+    and rc, qc column-major (R = rcᵀrc, Q = qcᵀqc; qc = 0 without Q)."""
+    n = problem.n
+    L0 = np.linalg.cholesky(problem.initial_cov)
+    rc = np.linalg.cholesky(problem.R).T
+    qc = np.zeros((n, n))
+    if problem.state_weight is not None:
+        w_, v_ = np.linalg.eigh(problem.state_weight)
+        qc = (v_ * np.sqrt(np.clip(w_, 0, None))).T
+    systems = [
+        np.concatenate([s.A.reshape(-1, order="F"), s.B.reshape(-1, order="F"), s.D.reshape(-1, order="F")])
+        for s in problem.systems
+    ]
+    return systems, L0, rc.reshape(-1, order="F"), qc.reshape(-1, order="F")
+
+
 def solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limit: float, start_gains=None) -> Pass:
     """One IPOPT solve, stopped after ``time_limit`` seconds (the build, if any, apart)."""
     N, n, m, p = problem.steps, problem.n, problem.m, problem.p
@@ -161,19 +178,8 @@ def solve_nlp(problem: CovarianceSteeringProblem, terminal: Terminal, time_limit
     misses = build.cache_info().misses  # not currsize: a full cache builds without growing
     built = build(n, m, p, N, terminal, problem.state_weight is not None)
     was_cached = build.cache_info().misses == misses
-    L0 = np.linalg.cholesky(problem.initial_cov)
-    rc = np.linalg.cholesky(problem.R).T  # R = rcᵀ rc
-    qc = np.zeros((n, n))
-    if problem.state_weight is not None:
-        w_, v_ = np.linalg.eigh(problem.state_weight)
-        qc = (v_ * np.sqrt(np.clip(w_, 0, None))).T  # Q = qcᵀ qc
-    params = np.concatenate(
-        [
-            np.concatenate([s.A.reshape(-1, order="F"), s.B.reshape(-1, order="F"), s.D.reshape(-1, order="F")])
-            for s in problem.systems
-        ]
-        + [_tril_np(L0), _tril_np(problem.target_cov), rc.reshape(-1, order="F"), qc.reshape(-1, order="F")]
-    )
+    systems, L0, rc, qc = nlp_data(problem)
+    params = np.concatenate([*systems, _tril_np(L0), _tril_np(problem.target_cov), rc, qc])
     x0 = initial_guess(problem, terminal, start_gains)
     t0 = time.perf_counter()
     sol, stats = built.watch.solve(built.solver, time_limit, x0=x0, p=params, lbg=0, ubg=0)
