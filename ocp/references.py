@@ -136,3 +136,26 @@ def pushforward_lp(problem, images: np.ndarray) -> float:
     keep = a > 0
     moved = images.reshape(g.dim, -1).T[keep]
     return float(ot.emd2(a[keep], b, ot.dist(moved, g.centres), numItermax=10**8))
+
+
+def piecewise_constant_w2_1d(edges: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Exact W₂² between two densities constant on each cell of the 1-D cells ``edges`` (n + 1
+    increasing), given by their values (or masses) per cell: ∫₀¹ (Q_a − Q_b)² dt of the quantile
+    functions, which are linear between the union of the cumulative masses — two-point Gauss on
+    each piece is exact, and evaluates Q inside the pieces only (Q jumps over empty cells)."""
+    edges = np.asarray(edges, float)
+    masses = [np.asarray(m, float) / np.sum(m) for m in (a, b)]
+    cdfs = [np.concatenate([[0.0], np.cumsum(m)]) for m in masses]
+    for c in cdfs:
+        c[-1] = 1.0
+    t = np.unique(np.concatenate(cdfs))
+    lo, hi = t[:-1], t[1:]
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    nodes = np.concatenate([mid - half / np.sqrt(3), mid + half / np.sqrt(3)])
+
+    def quantile(m, c, s):
+        i = np.clip(np.searchsorted(c, s, side="right") - 1, 0, len(m) - 1)
+        return edges[i] + (s - c[i]) / np.where(m[i] > 0, m[i], 1.0) * (edges[i + 1] - edges[i])
+
+    diff = quantile(masses[0], cdfs[0], nodes) - quantile(masses[1], cdfs[1], nodes)
+    return float(np.sum(np.concatenate([half, half]) * diff**2))

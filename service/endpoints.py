@@ -121,11 +121,17 @@ def _geodesic_cost(
     cell (16² × 32: 0.4 s, 64² × 32: 1.7 s, 128² × 32: 5.6 s measured; most iterations run on
     the coarse levels); asked for a tighter tolerance, it runs to its iteration bound on the fine
     grid at ≈ 3e-4 s + 1e-7 s per space-time cell an iteration (96² × 16, 2000 iterations: 28 s).
-    IPOPT ≈ 2e-3 s per space-time cell (32² × 16: 32 s); static ≈ 3e-6 s per cell and frame
-    (256²: 0.1 s, 1024²: 3 s)."""
+    IPOPT ≈ 2e-3 s per space-time cell (32² × 16: 32 s); static ≈ 3e-6 s per cell solved and
+    1e-7 s per cell and frame (256²: 0.1 s, 1024²: 3 s), on the grid refined into sub-cells where
+    mass moves by about a cell — up to 2¹⁸ cells, assumed here (the Duffing horizons at 64²
+    refined to 512²: 0.8 s, and 0.3 s for 17 frames)."""
     name = getattr(method, "value", method)
     if name == "static":
-        return 0.02 + 3e-6 * cells * (1 + frames) * (1 if max_iterations is None else max(1.0, max_iterations / 300))
+        from ocp.static.bfm import MAX_REFINED_CELLS
+
+        solved = cells + (MAX_REFINED_CELLS if cells < MAX_REFINED_CELLS else 0)
+        bound = 1 if max_iterations is None else max(1.0, max_iterations / 300)
+        return 0.02 + solved * (3e-6 * bound + 1e-7 * frames)
     if name == "ipopt":
         return 2e-3 * cells * time_steps
     bound = max_iterations or 5000

@@ -11,7 +11,7 @@ import pytest
 from ocp.cases import GEODESIC_CASES, geodesic_case
 from ocp.gaussian import Gaussian, brenier_map, bures_squared, mccann
 from ocp.grid import Grid, gaussian_on_grid
-from ocp.references import grid_lp
+from ocp.references import grid_lp, piecewise_constant_w2_1d
 from ocp.static import StaticSolver, StaticTransportProblem, kernels
 from ocp.static.bfm import _Grid
 from tests.factories import rng
@@ -162,9 +162,53 @@ def test_1d_w2_matches_the_quantile_formula(name):
     assert r.squared_distance <= exact * (1 + 1e-9)
 
 
+def _separable_subcell_pair():
+    """Product densities, constant on each cell, whose mass moves by about a cell: W₂² of a
+    product pair is the sum of its factors' 1-D W₂² (the product of the monotone maps is the
+    Brenier map), exactly computable for piecewise-constant factors."""
+    grid = Grid((-1.0, -1.0), (1.0, 1.0), (32, 32))
+    edges = [np.linspace(-1.0, 1.0, 33)] * 2
+    r = rng(7)
+    factors = []
+    for _ in range(2):
+        p = np.zeros(32)
+        p[10:20] = 0.5 + r.random(10)
+        q = np.roll(p, 1) * (0.8 + 0.4 * r.random(32))  # a cell over, reshaped
+        q[8] = 0.7  # and a little mass where p has none
+        factors.append((p, q))
+    (p1, q1), (p2, q2) = factors
+    exact = sum(piecewise_constant_w2_1d(e, p, q) for e, (p, q) in zip(edges, factors, strict=True))
+    return grid, np.outer(p1, p2), np.outer(q1, q2), exact
+
+
+def test_where_mass_moves_about_a_cell_the_refined_solve_is_the_piecewise_constant_w2():
+    """On the grid itself W₂² is biased by ≈ 0.2 h² (here +11 %, the cell-centre LP +17 %); the sub-cells the solver
+    chooses bring it within 1 % of the exact value of the piecewise-constant densities, and the
+    result is back on the problem's grid: maps, potentials and frames of its shape, masses kept."""
+    grid, mu, nu, exact = _separable_subcell_pair()
+    coarse = StaticSolver(subcells=1)(StaticTransportProblem(grid, mu, nu))
+    refined = StaticSolver()(StaticTransportProblem(grid, mu, nu))
+    assert coarse.subcells == 1 and refined.subcells > 1
+    assert coarse.squared_distance > 1.05 * exact  # what the refinement is for
+    np.testing.assert_allclose(refined.squared_distance, exact, rtol=1e-2)
+    assert refined.map.shape == (2, 32, 32) and refined.source_potential.shape == (32, 32)
+    assert refined.converged
+    for s in (0.0, 0.3, 1.0):
+        f = refined.frame(s)
+        assert f.density.shape == (32, 32) and f.velocity.shape == (2, 32, 32)
+        np.testing.assert_allclose(f.density.sum() * grid.cell_volume, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(refined.frame(0.0).density, refined.problem.source, rtol=1e-12)
+    np.testing.assert_allclose(refined.frame(1.0).density, refined.problem.target, rtol=1e-12)
+    assert refined.residual < 0.5 * coarse.residual  # the push-forward's mismatch on the problem's grid
+    # and it converges with the sub-cells (k = 5 chosen: +0.38 %; k = 16: +0.04 %)
+    finest = StaticSolver(subcells=16)(StaticTransportProblem(grid, mu, nu))
+    np.testing.assert_allclose(finest.squared_distance, exact, rtol=1e-3)
+
+
 def test_3d_w2_within_1_percent_of_the_lp():
     grid, a, b = geodesic_case("rescale", 12, d=3)
-    r = StaticSolver()(StaticTransportProblem(grid, a, b))
+    # on the cell centres, as the LP (at 12³ the solver would refine into 2³ sub-cells: −1.3 %)
+    r = StaticSolver(subcells=1)(StaticTransportProblem(grid, a, b))
     exact = grid_lp(grid, a, b)
     np.testing.assert_allclose(r.squared_distance, exact, rtol=1e-2)
     assert r.squared_distance <= exact * (1 + 1e-9)

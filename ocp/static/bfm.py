@@ -60,6 +60,13 @@ BACK_OFF = 0.5
 UPPER, LOWER = 0.75, 0.25
 MAX_SPLIT = 32  # at most this many sub-cells per axis and cell in a push-forward
 STALL_WINDOW = 5
+# Sub-cell refinement (see StaticSolver): the grid's bias of W₂², measured ≈ GRID_BIAS · d · h²
+# (h the longest cell side) on the Duffing horizons at 64² whatever their W₂² (k = 1, 2, 4, 8
+# sub-cells: 0.00654, 0.00527, 0.00485, 0.00476 on [t9, t10]; 0.04396, 0.04241, 0.04207, 0.04200
+# on [t1, t2]), falling as 1/k²; cells are split until it is below REFINE_TARGET of W₂².
+GRID_BIAS = 0.1
+REFINE_TARGET = 0.004
+MAX_REFINED_CELLS = 2**18
 
 
 class _Grid:
@@ -181,6 +188,18 @@ class StaticSolver:
     faster (Gaussians 256²: 0.21 s against 0.14 s; 1024²: 3.5 s against 2.5 s) and disk → ring at
     192² less accurate (the fine level's dual stalls before its map has left the coarse one).
 
+    ``subcells``: read the densities as constant on each cell and solve on the grid with
+    ``subcells`` sub-cells per axis and cell; the result (potentials, maps, frames) is brought back
+    to the problem's grid by averaging over each cell's sub-cells (masses summed, velocities
+    mass-weighted). ``None`` (the default) decides from the solve on the problem's own grid: on a
+    grid, W₂² carries a bias of about ``GRID_BIAS`` · d · h² whatever the transport, which is
+    nothing where mass moves many cells (the bench cases, Gaussians at 256²: k = 1) and most of the
+    answer where it moves by about a cell (the late Duffing horizons at 64²: +22 … +39 % over the
+    piecewise-constant densities' W₂² at k = 1, +0.0 … +1.1 % at k = 8). So k is the least with
+    ``GRID_BIAS`` · d · (h/k)² ≤ ``REFINE_TARGET`` · W₂², the refined grid at most
+    ``max_refined_cells`` cells (or the problem's own), and the refined solve starts from the
+    coarse one's potential.
+
     ``warm_start``: a convex source potential on the problem's grid to start from.
     """
 
@@ -191,12 +210,16 @@ class StaticSolver:
         time_limit: float | None = None,
         coarsest: int | None = None,
         start: str = "moments",
+        subcells: int | None = None,
+        max_refined_cells: int = MAX_REFINED_CELLS,
     ) -> None:
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)
         self.time_limit = time_limit
         self.coarsest = coarsest
         self.start = start
+        self.subcells = subcells
+        self.max_refined_cells = int(max_refined_cells)
 
     def __call__(
         self, problem, progress: StaticProgressCallback | None = None, warm_start=None
@@ -228,7 +251,27 @@ class StaticSolver:
             psi, iterations, previous = out.psi, iterations + out.iterations, g
             if out.status == "time_limit":
                 break
+        k = self._subcells(out)
+        if k > 1 and out.status != "time_limit":
+            g, mu, nu = _refine(out.g, out.mu, out.nu, k)
+            fine = _Level(g, mu, nu, self.tolerance, self.max_iterations, deadline)
+            refined = fine.run(_prolong(out.g, out.psi, g), progress, history, iterations, t0)
+            return refined.result(problem, iterations + refined.iterations, history, time.perf_counter() - t0, k)
         return out.result(problem, iterations, history, time.perf_counter() - t0)
+
+    def _subcells(self, level: _Level) -> int:
+        """Sub-cells per axis for the refined solve (1: none); see the class docstring."""
+        g = level.g
+        if self.subcells is not None:
+            return max(1, int(self.subcells))
+        w2 = 2 * level.value
+        h = float(np.max(g.spacing))
+        if not w2 > 1e-12 * float(np.sum((g.spacing * np.asarray(g.shape)) ** 2)):
+            return 1  # nothing moves: nothing to refine
+        k = int(np.ceil(h * np.sqrt(GRID_BIAS * g.d / (REFINE_TARGET * w2))))
+        cells = int(np.prod(g.shape))
+        most = int(np.floor((max(self.max_refined_cells, cells) / cells) ** (1 / g.d) + 1e-9))
+        return max(1, min(k, most))
 
 
 class _Level:
@@ -295,22 +338,31 @@ class _Level:
         self.iterations = it
         return self
 
-    def result(self, problem, iterations: int, history, seconds: float) -> StaticTransportResult:
-        g, mu, nu = self.g, self.mu, self.nu
+    def result(self, problem, iterations: int, history, seconds: float, subcells: int = 1) -> StaticTransportResult:
+        """The result on ``problem``'s grid: this level's, or with ``subcells`` > 1 this refined
+        level's averaged over each of the problem's cells (:func:`_coarsen`)."""
+        g, mu, nu, k = self.g, self.mu, self.nu, subcells
+        d = g.d
         corners_src, corners_tgt = g.corner_map(self.psi), g.corner_map(self.phi)
         T, S = g.centre_map(corners_src), g.centre_map(corners_tgt)
         primal = g.integral(mu * np.sum((T - g.x) ** 2, axis=0))
-        mismatch = 0.5 * g.integral(np.abs(g.push(mu, corners_src) - nu))
+        mismatch = (
+            0.5 * g.cell * k**d * float(np.abs(_coarsen(g.push(mu, corners_src), k, d) - _coarsen(nu, k, d)).sum())
+        )
 
         def interpolate(s: float, with_velocity: bool) -> Displacement:
-            return _displacement(g, mu, nu, corners_src, corners_tgt, s, with_velocity)
+            out = _displacement(g, mu, nu, corners_src, corners_tgt, s, with_velocity)
+            if k == 1:
+                return out
+            rho = _coarsen(out.density, k, d)
+            return Displacement(s, rho, _ratio(_coarsen(out.density * out.velocity, k, d), rho))
 
         return StaticTransportResult(
             problem=problem,
-            source_potential=self.psi,
-            target_potential=self.phi,
-            map=T,
-            inverse_map=S,
+            source_potential=_coarsen(self.psi, k, d),
+            target_potential=_coarsen(self.phi, k, d),
+            map=_coarsen(T, k, d),
+            inverse_map=_coarsen(S, k, d),
             squared_distance=2 * self.value,
             primal_squared_distance=primal,
             converged=self.status == "converged",
@@ -320,6 +372,7 @@ class _Level:
             seconds=seconds,
             interpolate=interpolate,
             history=history,
+            subcells=k,
         )
 
 
@@ -360,6 +413,32 @@ def _restrict(grid, mu, nu):
         return f.reshape(shape).mean(axis=tuple(range(1, 2 * f.ndim, 2)))
 
     return coarse, down(mu), down(nu)
+
+
+def _refine(g: _Grid, mu: np.ndarray, nu: np.ndarray, k: int):
+    """The grid with k sub-cells per axis and cell, and the densities constant on each cell."""
+    from ..grid import Grid
+
+    fine = Grid(tuple(g.grid.lower), tuple(g.grid.upper), tuple(k * n for n in g.shape))
+
+    def up(f):
+        for a in range(f.ndim):
+            f = np.repeat(f, k, axis=a)
+        return f
+
+    return _Grid(fine), up(mu), up(nu)
+
+
+def _coarsen(f: np.ndarray, k: int, d: int) -> np.ndarray:
+    """The mean over blocks of k cells per axis of the last ``d`` axes (a density's mass kept; the
+    components of a (d, *shape) field averaged each)."""
+    if k == 1:
+        return f
+    lead = f.ndim - d
+    shape = list(f.shape[:lead])
+    for n in f.shape[lead:]:
+        shape += [n // k, k]
+    return f.reshape(shape).mean(axis=tuple(lead + 2 * i + 1 for i in range(d)))
 
 
 def _prolong(coarse: _Grid, psi: np.ndarray, fine: _Grid) -> np.ndarray:

@@ -108,6 +108,7 @@ class StaticTransportResult:
         )
 
     negative_mass: float = 0.0
+    subcells: int = 1  # sub-cells per axis and cell the problem was solved on (StaticSolver)
     density_floor: float = 0.0  # velocities are 0 only where ρ(s) = 0 (cf. the dynamic solvers' floor)
 
     @property
