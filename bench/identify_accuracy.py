@@ -14,9 +14,19 @@ horizon [t_j, t_{j+1}]:
 * pushed — the samples at t_j taken through the model by ``/v1/models/simulate`` — against
   the samples at t_{j+1}: W²(pushed, samples at t_{j+1}) / W², issue 3's "below 25 %";
 * the sampling noise at this count, for scale: W² between the samples at t_{j+1} and an
-  independent draw of as many (seed 1), over W² — a second sample of the *same* density is
-  this far away. (The pushed samples can come closer only where the transport map follows
-  the true flow particle by particle; the Duffing flow rotates, an optimal map does not.)
+  independent draw of as many, over W² — a second sample of the *same* density is this far
+  away. It is itself noisy (on [t6, t7] at 500 samples, 8 draws gave 0.83 … 1.62), so
+  ``--fresh N`` draws N of them (seeds 1 … N) and the table gives their mean and range; the
+  model is as good as the sampling noise allows when "pushed" is within 25 % of the mean.
+  (The pushed samples can come closer only where the transport map follows the true flow
+  particle by particle; the Duffing flow rotates, an optimal map does not.)
+
+With ``--exact N``, the horizon's true W²(η_j, η_{j+1}), independent of any samples: the
+exact densities at the cell centres of an N² grid — the flow's characteristics traced back
+to t = 0 (classical RK4, dt = 0.01), ρ(x, t) = ρ₀(Φ₋ₜ(x)) e^{δt} since div f = −δ — and
+W² between them by the static engine. (An LP between samples is no such reference: between
+the same particles at t_j and t_{j+1} it lies above the true W² by +21 … +29 % at 3000
+samples and +4 … +18 % at 6000 on these horizons.)
 
 With ``--subcell``, a second reference for the gridded pair: the same LP with each cell's mass
 spread evenly over k² points inside it, for k = 2 and 3, extrapolated in 1/k² (the error of
@@ -31,6 +41,7 @@ Empirical W² are exact LPs on uniform weights.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import time
 
@@ -62,6 +73,44 @@ def subcell_lp(a: np.ndarray, x: np.ndarray, b: np.ndarray, y: np.ndarray, spaci
     return (9 * values[1] - 4 * values[0]) / 5
 
 
+def exact_duffing(n: int, times: list[float]) -> list[np.ndarray]:
+    """The exact Duffing densities (U([−2, 2]²) at t = 0) at the centres of the n² grid on
+    [−3, 3]², by backward characteristics (see the module docstring)."""
+    from service.examples import DUFFING
+
+    p = DUFFING["parameters"]
+    alpha, beta, delta = p["alpha"], p["beta"], p["delta"]
+
+    def f(x1, x2):
+        return x2, -alpha * x1**3 - beta * x1 - delta * x2
+
+    axis = np.linspace(-3.0, 3.0, n + 1)
+    c = 0.5 * (axis[1:] + axis[:-1])
+    out = []
+    for t in times:
+        x1, x2 = np.meshgrid(c, c, indexing="ij")
+        steps = round(t / 0.01)
+        h = -t / steps
+        for _ in range(steps):
+            a1, a2 = f(x1, x2)
+            b1, b2 = f(x1 + 0.5 * h * a1, x2 + 0.5 * h * a2)
+            c1, c2 = f(x1 + 0.5 * h * b1, x2 + 0.5 * h * b2)
+            d1, d2 = f(x1 + h * c1, x2 + h * c2)
+            x1 = x1 + h / 6 * (a1 + 2 * b1 + 2 * c1 + d1)
+            x2 = x2 + h / 6 * (a2 + 2 * b2 + 2 * c2 + d2)
+        out.append(((np.abs(x1) <= 2) & (np.abs(x2) <= 2)) * np.exp(delta * t) / 16.0)
+    return out
+
+
+def exact_w2(n: int, times: list[float]) -> list[float]:
+    from ocp.grid import Grid
+    from ocp.static import StaticSolver, StaticTransportProblem
+
+    grid = Grid((-3.0, -3.0), (3.0, 3.0), (n, n))
+    rho = exact_duffing(n, times)
+    return [StaticSolver()(StaticTransportProblem(grid, a, b)).squared_distance for a, b in itertools.pairwise(rho)]
+
+
 def gridded(frame: dict, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(weights, cell centres) of a frame's density where it is positive."""
     a = np.asarray(frame["density"]).ravel()
@@ -89,6 +138,8 @@ def main() -> None:
         help="also W² of the exact LP between this many samples of "
         "η_j and of η_{j+1} (a sample estimate of the horizon's W², independent of any grid)",
     )
+    ap.add_argument("--fresh", type=int, default=8, help="independent draws of the next observation, for the noise")
+    ap.add_argument("--exact", type=int, default=0, help="also the true W² from the exact densities on this grid")
     ap.add_argument(
         "--subcell",
         action="store_true",
@@ -101,13 +152,18 @@ def main() -> None:
     c = 0.5 * (axis[1:] + axis[:-1])
     centres = np.stack(np.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2)
     rows = []
+    exact = exact_w2(args.exact, TIMES) if args.exact else None
+
+    def exact_cols(j: int, w2: float) -> list[str]:
+        return [] if exact is None else [f"{exact[j]:.5f}", f"{100 * (w2 / exact[j] - 1):+.1f} %"]
+
     with (
         served(workers=2, DENSITRACK_MAX_BODY_BYTES=64 * 2**20, DENSITRACK_JOB_TIME_LIMIT=3600) as url,
         httpx.Client(base_url=url, timeout=3600) as client,
     ):
         for count in [int(k) for k in args.counts.split(",")]:
             snaps = duffing_observations(client, count, seed=0, times=TIMES)
-            fresh = duffing_observations(client, count, seed=1, times=TIMES)
+            fresh = [duffing_observations(client, count, seed=k, times=TIMES) for k in range(1, args.fresh + 1)]
             request = {
                 "observations": [
                     {"time": s["time"], "density": {"kind": "samples", "points": s["points"], "density": s["density"]}}
@@ -135,7 +191,9 @@ def main() -> None:
                 ).json()
                 target = np.asarray(snaps[j + 1]["points"])
                 pushed = empirical(np.asarray(sim["times"][0]["points"]), target)
-                floor = empirical(np.asarray(fresh[j + 1]["points"]), target)
+                floors = (
+                    np.array([empirical(np.asarray(f[j + 1]["points"]), target) for f in fresh]) / h["squared_distance"]
+                )
                 (a, x), (b, y) = gridded(h["frames"][0], centres), gridded(h["frames"][-1], centres)
                 lp = float(ot.emd2(a, b, ot.dist(x, y), numItermax=10**8))
                 w2 = h["squared_distance"]
@@ -166,8 +224,10 @@ def main() -> None:
                         f"{100 * (w2 / lp - 1):+.1f} %",
                         *sub,
                         *ref,
+                        *exact_cols(j, w2),
                         f"{pushed / w2:.2f}",
-                        f"{floor / w2:.2f}",
+                        f"{floors.mean():.2f} ({floors.min():.2f}–{floors.max():.2f})",
+                        f"{pushed / w2 / floors.mean():.2f}",
                         h["convergence"]["iterations"],
                     ]
                 )
@@ -190,8 +250,10 @@ def main() -> None:
                 "W² vs LP",
                 *subcell,
                 *reference,
+                *([f"exact W² ({args.exact}²)", "W² vs it"] if exact is not None else []),
                 "pushed / W²",
-                "fresh draw / W²",
+                f"fresh draw / W² (mean of {args.fresh}, range)",
+                "pushed / fresh",
                 "iterations",
             ],
             rows,
