@@ -10,6 +10,12 @@ on the cell centres; in 1-D the exact quantile formula) with the time of ``ot.em
 the relative error. Beyond 64² the LP's n² cost matrix is not run ("—"). Goals on 2 cores:
 64²×32 within 1 % of the LP in ≤ 3 s, 128²×32 ≤ 15 s, 32³×16 ≤ 30 s (proximal); 1-D
 256×32 ≤ 0.5 s and 32²×16 ≤ 10 s (ipopt).
+
+A second table, the extensions only the dynamic form has, each beside the same case without it
+(proximal, 64²×32; goal ≤ 1.5× its time): the wall case of ``ocp.cases.wall_case`` with and
+without its obstacle (W against the centre's shortest path through the gap, the largest mass
+share inside the wall over the frames), and the translated Gaussian balanced and unbalanced
+(δ = 0.3, the target's mass 1.5×).
 """
 
 from __future__ import annotations
@@ -21,10 +27,11 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # as in the service's workers
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np
 import ot
 from _harness import machine, table
 
-from ocp.cases import GEODESIC_CASES, geodesic_case
+from ocp.cases import GEODESIC_CASES, geodesic_case, wall_case
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
 
 
@@ -103,6 +110,49 @@ def main() -> None:
             rows,
         )
     )
+    print()
+    print(extensions())
+
+
+def extensions() -> str:
+    rows = []
+    grid, a, b, wall, path = wall_case(64)
+    _, c, e = geodesic_case("translate", 64)
+    cases = [
+        ("wall", "none", BenamouBrenierProblem(grid, a, b, 32)),
+        ("wall", "obstacle", BenamouBrenierProblem(grid, a, b, 32, obstacle=wall)),
+        ("translate", "none", BenamouBrenierProblem(grid, c, e, 32)),
+        ("translate", "unbalanced δ = 0.3, mass ×1.5", BenamouBrenierProblem(grid, c, 1.5 * e, 32, length_scale=0.3)),
+    ]
+    base = {}
+    for name, extra, problem in cases:
+        r = ProximalSolver()(problem)
+        base.setdefault(name, r.seconds)
+        inside = "—"
+        if problem.obstacle is not None:
+            share = np.abs(r.density[:, problem.obstacle]).sum(axis=1) / np.abs(r.density).reshape(33, -1).sum(axis=1)
+            inside = f"{share.max():.1e}"
+        vs_path = f"{100 * (np.sqrt(r.squared_distance) / path - 1):+.2f} %" if name == "wall" else "—"
+        masses = (
+            f"{r.frame(0.0).density.sum() * grid.cell_volume:.3f} → {r.frame(1.0).density.sum() * grid.cell_volume:.3f}"
+        )
+        rows.append(
+            [
+                name,
+                extra,
+                r.iterations,
+                f"{r.seconds:.2f}",
+                f"{r.seconds / base[name]:.2f}",
+                f"{r.squared_distance:.6f}",
+                vs_path,
+                inside,
+                masses,
+                "yes" if r.converged else "no",
+            ]
+        )
+        print(" | ".join(map(str, rows[-1])), flush=True)
+    header = ["case", "extension", "iterations", "seconds", "× without", "W² (WFR²)", "W vs shortest path"]
+    return table([*header, "max mass share in the wall", "masses", "converged"], rows)
 
 
 if __name__ == "__main__":

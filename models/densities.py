@@ -48,6 +48,10 @@ class Gaussian(_Model):
     def to_ocp(self) -> og.Gaussian:
         return og.Gaussian(as_array(self.mean), symmetric_array(self.cov))
 
+    def mass(self) -> float:
+        """The mass unbalanced transport keeps: a Gaussian is a probability density."""
+        return 1.0
+
     def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
         """The PDF at the cell centres, renormalised on the box (the Gaussian truncated to it)."""
         return ogrid.gaussian_on_grid(as_array(self.mean), symmetric_array(self.cov), grid)
@@ -120,6 +124,11 @@ class SamplesDensity(_Model):
             as_array(self.points), None if self.weights is None else as_array(self.weights)
         )
 
+    def mass(self) -> float:
+        """The mass unbalanced transport keeps: the sum of the ``weights`` when given, else the
+        number of points (a count of a population; PDF values are of the normalised density)."""
+        return float(np.sum(as_array(self.weights))) if self.weights is not None else float(len(self.points))
+
     def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
         """``interpolate`` (the default with ``density`` PDF values): linear interpolation of
         the values onto the cell centres, 0 outside the points' support (their convex hull
@@ -176,19 +185,24 @@ class Grid(_Model):
         return ogrid.Grid(tuple(self.lower), tuple(self.upper), tuple(self.shape))
 
 
-def _check_nested(values: Any, shape: list[int], path: str = "values") -> None:
-    """``values`` must be nested lists following ``shape`` with finite numbers ≥ 0 as leaves."""
+def _non_negative(value: Any, path: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{path} must be a number, got {type(value).__name__}")
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{path} must be finite and ≥ 0, got {value}")
+
+
+def _check_nested(values: Any, shape: list[int], path: str = "values", leaf=_non_negative) -> None:
+    """``values`` must be nested lists following ``shape`` with leaves ``leaf`` accepts (by
+    default finite numbers ≥ 0)."""
     if len(shape) == 0:
-        if isinstance(values, bool) or not isinstance(values, (int, float)):
-            raise ValueError(f"{path} must be a number, got {type(values).__name__}")
-        if not math.isfinite(values) or values < 0:
-            raise ValueError(f"{path} must be finite and ≥ 0, got {values}")
+        leaf(values, path)
         return
     if not isinstance(values, list) or len(values) != shape[0]:
         got = f"a list of {len(values)}" if isinstance(values, list) else type(values).__name__
         raise ValueError(f"{path} must be a list of {shape[0]} (following grid.shape), got {got}")
     for i, v in enumerate(values):
-        _check_nested(v, shape[1:], f"{path}[{i}]")
+        _check_nested(v, shape[1:], f"{path}[{i}]", leaf)
 
 
 class GridDensity(_Model):
@@ -228,6 +242,10 @@ class GridDensity(_Model):
 
     def to_ocp(self) -> ogrid.GridDensity:
         return ogrid.GridDensity.normalised(self.grid.to_ocp(), as_array(self.values))
+
+    def mass(self) -> float:
+        """The mass it was given, Σ values × cell volume (kept by unbalanced transport)."""
+        return float(np.sum(as_array(self.values)) * self.grid.to_ocp().cell_volume)
 
     def on_grid(self, grid: ogrid.Grid, method: str = "auto", bandwidth: float | None = None) -> ogrid.GridDensity:
         """Itself, when ``grid`` is its own grid (no resampling between grids)."""

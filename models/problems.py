@@ -26,7 +26,7 @@ from .arrays import (
     decode_array,
     symmetric_array,
 )
-from .densities import Density, Gaussian, GaussianDensity, Grid, SamplesDensity
+from .densities import Density, Gaussian, GaussianDensity, Grid, SamplesDensity, _check_nested
 from .output_maps import AnyOutputMap, OutputMap
 from .systems import ContinuousSystemModel, LinearSystem
 
@@ -531,7 +531,75 @@ def _check_space_time(method: GeodesicMethod, cells: int, time_steps: int) -> No
         limits.check("max_space_time_cells", cells * time_steps, "grid cells × time steps")
 
 
-class GeodesicRequest(_GridPair):
+class Unbalanced(_Problem):
+    """Wasserstein–Fisher–Rao transport: mass may grow or shrink at a cost set by δ."""
+
+    length_scale: Annotated[FiniteFloat, Field(gt=0)] = Field(
+        description="δ > 0 in the grid's length unit: the action is ∫∫ (|m|² + δ² ζ²)/ρ with ∂ₛρ + ∇·m = ζ "
+        "(the growth rate α = ζ/ρ costs δ² α² ρ); large δ makes growth dear (δ → ∞: W₂), small δ cheap"
+    )
+
+
+def _boolean(value, path: str) -> None:
+    if not isinstance(value, bool):
+        raise ValueError(f"{path} must be true or false, got {type(value).__name__}")
+
+
+def _finite(value, path: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{path} must be a finite number, got {value!r}")
+
+
+DYNAMIC_ONLY = ("obstacle", "potential", "unbalanced")
+
+
+class _DynamicOptions(_Problem):
+    """The fields only the dynamic (Benamou–Brenier) methods honour."""
+
+    obstacle: list | None = Field(
+        None,
+        description="booleans nested following grid.shape: true where no mass may be at any time "
+        "(a density's mass there up to 1e-6 of it, a rasterised tail, is removed; more is refused)",
+    )
+    potential: list | None = Field(
+        None, description="V at the cell centres, nested following grid.shape: the running cost ∫∫ V ρ dx ds"
+    )
+    unbalanced: Unbalanced | None = Field(
+        None,
+        description="WFR transport: the densities keep their masses (a grid density's Σ values × cell volume, "
+        "samples' count or Σ weights, a Gaussian's 1), frames carry theirs, squared_distance is WFR²",
+    )
+
+    def _check_dynamic(self, grid: Grid, method: GeodesicMethod) -> None:
+        given = [name for name in DYNAMIC_ONLY if getattr(self, name) is not None]
+        if given and method is GeodesicMethod.static:
+            raise FieldError(
+                (given[0],),
+                f"method static cannot honour {given[0]} (a static map moves mass in straight lines and keeps it); "
+                "the dynamic methods proximal and ipopt can",
+            )
+        shape = list(grid.shape)
+        if self.obstacle is not None:
+            try:
+                _check_nested(self.obstacle, shape, "obstacle", _boolean)
+            except ValueError as exc:
+                raise FieldError(("obstacle",), str(exc)) from None
+        if self.potential is not None:
+            try:
+                _check_nested(self.potential, shape, "potential", _finite)
+            except ValueError as exc:
+                raise FieldError(("potential",), str(exc)) from None
+
+    def dynamic_options(self) -> dict:
+        """The :class:`~ocp.geodesic.BenamouBrenierProblem` keywords of these fields."""
+        return {
+            "obstacle": None if self.obstacle is None else np.asarray(self.obstacle, dtype=bool),
+            "potential": None if self.potential is None else np.asarray(self.potential, dtype=float),
+            "length_scale": None if self.unbalanced is None else self.unbalanced.length_scale,
+        }
+
+
+class GeodesicRequest(_GridPair, _DynamicOptions):
     """Two densities and the grid of the geodesic. Densities that are not grid densities are
     put on ``grid``: a Gaussian by its PDF at the cell centres (truncated to the box), samples
     with ``density`` values by linear interpolation of those values, samples with weights (or
@@ -565,14 +633,18 @@ class GeodesicRequest(_GridPair):
         cells = math.prod(grid.shape)
         _check_space_time(self.method, cells, self.time_steps)
         limits.check("max_response_values", len(self.frames) * cells * (1 + grid.dim), "numbers in the frames")
+        self._check_dynamic(grid, self.method)
         return self
 
     def to_ocp(self):
-        """The :class:`ocp.geodesic.BenamouBrenierProblem` (rasterising as documented)."""
+        """The :class:`ocp.geodesic.BenamouBrenierProblem` (rasterising as documented; unbalanced,
+        each density scaled to its mass)."""
         from ocp.geodesic import BenamouBrenierProblem
 
         grid, source, target = self.grid_values()
-        return BenamouBrenierProblem(grid, source, target, self.time_steps)
+        if self.unbalanced is not None:
+            source, target = source * self.source.mass(), target * self.target.mass()
+        return BenamouBrenierProblem(grid, source, target, self.time_steps, **self.dynamic_options())
 
 
 class UniformBox(_Problem):
@@ -672,7 +744,7 @@ class Observation(_Problem):
     density: Density
 
 
-class IdentifyRequest(_Problem):
+class IdentifyRequest(_DynamicOptions):
     """Observations η_j at strictly increasing times t_j (any spacing) → per horizon the
     Benamou–Brenier geodesic between η_j and η_{j+1} on ``grid``, in physical time."""
 
@@ -713,6 +785,7 @@ class IdentifyRequest(_Problem):
             (len(times) - 1) * self.frames_per_horizon * cells * (1 + self.grid.dim),
             "numbers in the frames",
         )
+        self._check_dynamic(self.grid, self.method)
         return self
 
     #: index in the original request of ``observations[0]`` (``horizon`` parts keep two)
@@ -737,14 +810,16 @@ class IdentifyRequest(_Problem):
         grid = self.grid.to_ocp()
         values = []
         for k in (j, j + 1):
+            density = self.observations[k].density
             try:
-                values.append(self.observations[k].density.on_grid(grid, self.rasterise.value, self.bandwidth).values)
+                gridded = density.on_grid(grid, self.rasterise.value, self.bandwidth).values
             except DomainError as exc:
                 k0 = self._first + k
                 raise type(exc)(
                     f"observations[{k0}]: {exc.detail}", ("observations", k0, "density", *exc.loc)
                 ) from None
-        return BenamouBrenierProblem(grid, values[0], values[1], self.time_steps)
+            values.append(gridded * density.mass() if self.unbalanced is not None else gridded)
+        return BenamouBrenierProblem(grid, values[0], values[1], self.time_steps, **self.dynamic_options())
 
 
 class ModelFrame(BaseModel):

@@ -82,3 +82,25 @@ def affine_map_error_cells(grid, images: np.ndarray) -> float:
     exact = s1.mean + (x - s0.mean) @ brenier_matrix(s0.cov, s1.cov).T
     bulk = np.einsum("ni,ij,nj->n", x - s0.mean, np.linalg.inv(s0.cov), x - s0.mean) < 4
     return float(np.abs(images.reshape(2, -1).T - exact)[bulk].max() / grid.spacing[0])
+
+
+WALL = {"x": (15 / 32, 17 / 32), "gap": (20 / 32, 24 / 32), "source": (0.25, 0.35), "target": (0.75, 0.35)}
+"""A vertical wall across [0, 1]² with one gap above the straight line between the centres."""
+
+
+def wall_case(n: int, sigma: float = 0.04):
+    """(grid, source, target, obstacle, shortest path length): a narrow Gaussian on [0, 1]²
+    (n² cells) to be moved across :data:`WALL` through its gap; the centre's shortest path is
+    straight segments via the gap's two lower corners."""
+    grid = Grid((0.0, 0.0), (1.0, 1.0), (n, n))
+    x, y = (grid.centres[:, k].reshape(n, n) for k in range(2))
+    (x0, x1), (y0, y1) = WALL["x"], WALL["gap"]
+    obstacle = (x > x0) & (x < x1) & ~((y > y0) & (y < y1))
+
+    def bump(c):
+        return np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2) / (2 * sigma**2))
+
+    a, b = np.asarray(WALL["source"]), np.asarray(WALL["target"])
+    corners = np.array([[x0, y0], [x1, y0]])
+    path = np.linalg.norm(corners[0] - a) + np.linalg.norm(corners[1] - corners[0]) + np.linalg.norm(b - corners[1])
+    return grid, bump(a), bump(b), obstacle, float(path)

@@ -483,14 +483,30 @@ RefineResponse.model_rebuild()
 
 class GeodesicFrame(BaseModel):
     s: float
-    density: GridArray = Field(description="ρ(·, s) at the cell centres, nested following grid.shape, unit mass")
+    density: GridArray = Field(
+        description="ρ(·, s) at the cell centres, nested following grid.shape, unit mass (unbalanced: `mass`)"
+    )
     velocity: GridArray = Field(
         description="v(·, s): d arrays nested following grid.shape; 0 where ρ is below the floor"
     )
+    mass: float = Field(description="∫ ρ(·, s): 1, or with `unbalanced` the mass the geodesic has at s")
+
+
+def _potential_energy(r) -> float | None:
+    return r.potential_energy if getattr(r.problem, "potential", None) is not None else None
+
+
+POTENTIAL_ENERGY = Field(
+    None,
+    description="with a `potential`: ∫∫ V ρ dx ds along the geodesic (its cost is squared_distance plus this)",
+    exclude_if=lambda v: v is None,
+)
 
 
 class GeodesicResponse(BaseModel):
-    squared_distance: float = Field(description="W₂² of the discrete Benamou–Brenier problem")
+    squared_distance: float = Field(
+        description="W₂² of the discrete Benamou–Brenier problem (with `unbalanced`: WFR², the action of the path)"
+    )
     distance: float = Field(description="W₂")
     method: str
     grid: Grid = Field(description="the grid of the frames")
@@ -501,16 +517,23 @@ class GeodesicResponse(BaseModel):
     )
     frames: list[GeodesicFrame]
     convergence: GeodesicConvergence
+    potential_energy: float | None = POTENTIAL_ENERGY
 
     @classmethod
     def of(cls, r, grid, frames: list[float]) -> GeodesicResponse:
         from ocp.geodesic import DENSITY_FLOOR
 
         out = []
+        cell = grid.to_ocp().cell_volume
         for s in frames:
             f = r.frame(s)
             out.append(
-                GeodesicFrame(s=f.s, density=np.asarray(f.density, float), velocity=np.asarray(f.velocity, float))
+                GeodesicFrame(
+                    s=f.s,
+                    density=np.asarray(f.density, float),
+                    velocity=np.asarray(f.velocity, float),
+                    mass=float(np.sum(f.density) * cell),
+                )
             )
         return cls(
             squared_distance=r.squared_distance,
@@ -521,6 +544,7 @@ class GeodesicResponse(BaseModel):
             density_floor=getattr(r, "density_floor", DENSITY_FLOOR),
             frames=out,
             convergence=cls.convergence_of(r),
+            potential_energy=_potential_energy(r),
         )
 
     @staticmethod
@@ -563,23 +587,28 @@ class PropagateResponse(BaseModel):
 
 class IdentifyFrame(BaseModel):
     time: float = Field(description="physical time t_j + s Δt_j")
-    density: GridArray = Field(description="ρ(·, t), nested following grid.shape, unit mass")
+    density: GridArray = Field(description="ρ(·, t), nested following grid.shape, unit mass (unbalanced: `mass`)")
     velocity: GridArray = Field(
         description="v_j(·, t) in physical time (the geodesic's velocity / Δt_j), d nested arrays"
     )
+    mass: float = Field(description="∫ ρ(·, t): 1, or with `unbalanced` the mass the geodesic has at t")
 
 
 class IdentifyHorizon(BaseModel):
     start: float
     end: float
-    squared_distance: float = Field(description="W₂²(η_j, η_{j+1}) of the gridded observations (Benamou–Brenier)")
+    squared_distance: float = Field(
+        description="W₂²(η_j, η_{j+1}) of the gridded observations (Benamou–Brenier; with `unbalanced`: WFR²)"
+    )
     frames: list[IdentifyFrame]
     convergence: GeodesicConvergence
+    potential_energy: float | None = POTENTIAL_ENERGY
 
     @classmethod
     def of(cls, r, start: float, end: float, frames: int) -> IdentifyHorizon:
         dt = end - start
         out = []
+        cell = r.problem.grid.cell_volume
         for s in np.linspace(0.0, 1.0, frames):
             f = r.frame(float(s))
             out.append(
@@ -587,10 +616,18 @@ class IdentifyHorizon(BaseModel):
                     time=start + float(s) * dt,
                     density=np.asarray(f.density, float),
                     velocity=np.asarray(f.velocity, float) / dt,
+                    mass=float(np.sum(f.density) * cell),
                 )
             )
         geo = GeodesicResponse.convergence_of(r)
-        return cls(start=start, end=end, squared_distance=r.squared_distance, frames=out, convergence=geo)
+        return cls(
+            start=start,
+            end=end,
+            squared_distance=r.squared_distance,
+            frames=out,
+            convergence=geo,
+            potential_energy=_potential_energy(r),
+        )
 
 
 class IdentifyResponse(BaseModel):

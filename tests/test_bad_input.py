@@ -502,6 +502,49 @@ CASES = [
         422,
         ["rescale"],
     ),
+    # the dynamic-only fields (obstacle, potential, unbalanced)
+    ("obstacle-shape", "/v1/transport/geodesic", geo(obstacle=[[False] * 8] * 7), 422, ["obstacle", "list of 8"]),
+    ("obstacle-not-boolean", "/v1/transport/geodesic", geo(obstacle=[[0] * 8] * 8), 422, ["obstacle", "true or false"]),
+    (
+        "obstacle-covers-the-source",
+        "/v1/transport/geodesic",
+        geo(obstacle=[[2 <= i <= 5 and 2 <= j <= 5 for j in range(8)] for i in range(8)]),
+        422,
+        ["obstacle", "covers"],
+    ),
+    (
+        "unbalanced-negative-length-scale",
+        "/v1/transport/geodesic",
+        geo(unbalanced={"length_scale": -1.0}),
+        422,
+        ["length_scale", "greater than 0"],
+    ),
+    (
+        "potential-nan",
+        "/v1/transport/geodesic",
+        json.dumps(geo(potential=[[0.0] * 7 + [12345.5]] + [[0.0] * 8] * 7)).replace("12345.5", "NaN"),
+        422,
+        ["potential", "finite"],
+    ),
+    (
+        "obstacle-static",
+        "/v1/transport/geodesic",
+        geo(method="static", obstacle=[[False] * 8] * 8),
+        422,
+        ["obstacle", "proximal and ipopt"],
+    ),
+    (
+        "unbalanced-identify-static",
+        "/v1/models/identify",
+        {
+            "observations": [{"time": 0.0, "density": G2}, {"time": 1.0, "density": G2}],
+            "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [8, 8]},
+            "method": "static",
+            "unbalanced": {"length_scale": 1.0},
+        },
+        422,
+        ["unbalanced", "proximal and ipopt"],
+    ),
 ]
 
 

@@ -40,30 +40,41 @@ def _dm(a) -> ca.DM:
 
 
 @lru_cache(maxsize=8)
-def _nlp(shape: tuple[int, ...], time_steps: int, spacing: tuple[float, ...]):
+def _nlp(shape: tuple[int, ...], time_steps: int, spacing: tuple[float, ...], unbalanced: bool, potential: bool):
+    """The NLP in x = (f, m[, ξ]) with parameters p = (f₀, f_T[, V' per cell][, 1/δ'])."""
     disc = Staggered(shape, time_steps, spacing, 1.0, 1.0)
     ops = disc.sparse_operators()
     nf, nm = ops["I_f"].shape[1], ops["I_m"].shape[1]
     cells = disc.cells * time_steps
-    x = ca.MX.sym("x", nf + nm)
-    p = ca.MX.sym("p", 2 * disc.cells)
-    xf, xm = x[:nf], x[nf:]
-    fbar = ca.mtimes(_dm(ops["E_f"]), p)
-    div = ca.mtimes(_dm(ops["D_m"]), xm) + ca.mtimes(_dm(ops["E_c"]), p)
+    nxi = cells if unbalanced else 0
+    x = ca.MX.sym("x", nf + nm + nxi)
+    p = ca.MX.sym("p", 2 * disc.cells + (disc.cells if potential else 0) + (1 if unbalanced else 0))
+    ends = p[: 2 * disc.cells]
+    xf, xm = x[:nf], x[nf : nf + nm]
+    fbar = ca.mtimes(_dm(ops["E_f"]), ends)
+    div = ca.mtimes(_dm(ops["D_m"]), xm) + ca.mtimes(_dm(ops["E_c"]), ends)
     if nf:
         fbar = fbar + ca.mtimes(_dm(ops["I_f"]), xf)
         div = div + ca.mtimes(_dm(ops["D_f"]), xf)
     mbar = ca.reshape(ca.mtimes(_dm(ops["I_m"]), xm), cells, disc.dim)
     # unscaled: each cell contributes O(1) in normalised units, so the gradient's entries
     # are O(1) and IPOPT's absolute tolerances (dual_inf_tol, compl_inf_tol) mean something
-    energy = ca.sum1(ca.sum2(mbar**2) / (fbar + DENOMINATOR_SHIFT))
-    return {"x": x, "p": p, "f": energy, "g": div * disc.ds}, nf, nm
+    squares = ca.sum2(mbar**2)
+    if unbalanced:
+        xi = x[nf + nm :]
+        squares = squares + xi**2
+        div = div - xi * p[-1]
+    energy = ca.sum1(squares / (fbar + DENOMINATOR_SHIFT))
+    if potential:  # Σ V' f̄, V' repeated over the time cells (C order: time outermost)
+        v = p[2 * disc.cells : 3 * disc.cells]
+        energy = energy + ca.dot(ca.repmat(v, time_steps, 1), fbar)
+    return {"x": x, "p": p, "f": energy, "g": div * disc.ds}, nf, nm, nxi
 
 
 @lru_cache(maxsize=8)
-def _solver(shape, time_steps, spacing, tolerance, max_iterations):
-    nlp, nf, nm = _nlp(shape, time_steps, spacing)
-    relay = IterationWatch("bb_progress", nf + nm, nlp["g"].numel(), nlp["p"].numel())
+def _solver(shape, time_steps, spacing, tolerance, max_iterations, unbalanced=False, potential=False):
+    nlp, nf, nm, nxi = _nlp(shape, time_steps, spacing, unbalanced, potential)
+    relay = IterationWatch("bb_progress", nf + nm + nxi, nlp["g"].numel(), nlp["p"].numel())
     opts: dict[str, Any] = dict(SILENT)
     opts.update(
         {
@@ -77,7 +88,7 @@ def _solver(shape, time_steps, spacing, tolerance, max_iterations):
             "ipopt.bound_relax_factor": 0.0,  # f ≥ 0 exactly: f̄ is a denominator
         }
     )
-    return ca.nlpsol("benamou_brenier", "ipopt", nlp, opts), relay, nf, nm
+    return ca.nlpsol("benamou_brenier", "ipopt", nlp, opts), relay, nf, nm, nxi
 
 
 @dataclass(frozen=True)
@@ -98,8 +109,16 @@ class IpoptSolver:
     def staggered(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> StaggeredSolution:
         start = time.perf_counter()
         disc = Staggered.of(problem)
-        solver, relay, nf, nm = _solver(
-            disc.shape, disc.time_steps, disc.spacing, float(self.tolerance), int(self.max_iterations)
+        potential = getattr(problem, "potential", None)
+        obstacle = getattr(problem, "obstacle", None)
+        solver, relay, nf, nm, nxi = _solver(
+            disc.shape,
+            disc.time_steps,
+            disc.spacing,
+            float(self.tolerance),
+            int(self.max_iterations),
+            disc.unbalanced,
+            potential is not None,
         )
         build_seconds = time.perf_counter() - start
         history: list[Progress] = []
@@ -118,22 +137,41 @@ class IpoptSolver:
 
         f0, f1 = disc.normalise(problem.source), disc.normalise(problem.target)
         U0 = disc.linear_path(f0, f1)
+        params = [f0.ravel(), f1.ravel()]
+        if potential is not None:
+            params.append(potential.ravel() / disc.length**2)
+        if disc.unbalanced:
+            params.append(np.array([disc.inv_delta]))
+        lbx = np.r_[np.zeros(nf), np.full(nm + nxi, -np.inf)]
+        ubx = np.full(nf + nm + nxi, np.inf)
+        lbg = np.zeros(disc.cells * disc.time_steps)
+        ubg = lbg.copy()
+        if obstacle is not None:
+            # the variables the obstacle blocks are fixed at 0 (IPOPT removes fixed variables),
+            # and its cells' continuity rows, 0 = 0 then, are left free
+            fixed = _interior(disc, disc.blocked_variables(obstacle))
+            lbx[fixed], ubx[fixed] = 0.0, 0.0
+            rows = np.broadcast_to(obstacle, disc.cell_shape).ravel()
+            lbg[rows], ubg[rows] = -np.inf, np.inf
+        x0 = np.r_[U0[0][1:-1].ravel(), np.zeros(nm + nxi)]
         sol, stats = relay.solve(
             solver,
             self.time_limit,
             report,
-            x0=np.r_[U0[0][1:-1].ravel(), np.zeros(nm)],
-            p=np.r_[f0.ravel(), f1.ravel()],
-            lbx=np.r_[np.zeros(nf), np.full(nm, -np.inf)],
-            ubx=np.inf,
-            lbg=0.0,
-            ubg=0.0,
+            x0=np.clip(x0, lbx, ubx),
+            p=np.concatenate(params),
+            lbx=lbx,
+            ubx=ubx,
+            lbg=lbg,
+            ubg=ubg,
         )
         x = np.asarray(sol["x"]).ravel()
         status = stats.get("return_status", "unknown")
         if not np.all(np.isfinite(x)):
             raise SolverFailure(f"IPOPT ended with {status} and no usable iterate")
         U = _unpack(disc, x, nf, f0, f1)
+        if obstacle is not None:  # exactly 0 where fixed (IPOPT returns fixed variables as given)
+            U = [np.where(b, 0.0, u) for u, b in zip(U, disc.blocked_variables(obstacle), strict=True)]
         V = disc.interpolate(U)
         residual = float(np.linalg.norm(disc.divergence(U)) * disc.ds / max(float(np.linalg.norm(V[0])), 1e-300))
         energies = [h.squared_distance for h in history[-2:]]
@@ -173,4 +211,17 @@ def _unpack(disc: Staggered, x: np.ndarray, nf: int, f0: np.ndarray, f1: np.ndar
         m[tuple(sl)] = x[offset : offset + k].reshape(inner)
         offset += k
         U.append(m)
+    if disc.unbalanced:
+        U.append(x[offset:].reshape(disc.cell_shape))
     return U
+
+
+def _interior(disc: Staggered, per_variable: list[np.ndarray]) -> np.ndarray:
+    """A mask over IPOPT's x from masks of the staggered variables: their interior faces, in
+    x's order (f, m₁ … m_d, ξ)."""
+    parts = [per_variable[0][1:-1].ravel()]
+    for i in range(disc.dim):
+        parts.append(np.take(per_variable[1 + i], range(1, disc.face_shape(i)[i + 1] - 1), axis=i + 1).ravel())
+    if disc.unbalanced:
+        parts.append(per_variable[-1].ravel())
+    return np.concatenate(parts)

@@ -10,6 +10,19 @@ with no flux through the boundary of the box (Benamou & Brenier, Numer. Math. 20
 In the momentum m = ρ v the problem is convex: min ∫∫ |m|²/ρ subject to the linear
 continuity equation.
 
+Three extensions, each optional, which a static map cannot express:
+
+* an **obstacle** O (a boolean mask of cells): ρ = 0 and m = 0 on O at every s, so mass goes
+  around it (Papadakis, Peyré & Oudet treat it as an infinite cost in the same splitting);
+* a **running potential** V(x): the cost ∫₀¹∫ V ρ dx ds is added (reported apart, as
+  ``potential_energy``; a constant V adds V × mass and changes nothing else);
+* **unbalanced** mass, Wasserstein–Fisher–Rao with length scale δ (Chizat, Peyré, Schmitzer &
+  Vialard 2018; Kondratyev, Monsaingeon & Vorotnikov 2016): a source ζ in
+  ∂ₛρ + ∇·m = ζ, and the action ∫₀¹∫ (|m|² + δ² ζ²)/ρ dx ds — with the growth rate α = ζ/ρ,
+  ∫∫ (|v|² + δ² α²) ρ. The densities keep their masses. Between a·g and b·g the geodesic is
+  pure growth, ρ_s = ((1 − s)√a + s√b)² g, and WFR² = 4δ² (√b − √a)² ∫ g; as δ → ∞ with
+  equal masses it is W₂².
+
 Solvers (:mod:`.proximal`, :mod:`.ipopt`) take a :class:`BenamouBrenierProblem` and
 return a :class:`GeodesicResult`; both use the staggered discretisation of
 :mod:`.staggered`.
@@ -32,25 +45,104 @@ reported as 0 (the momentum there is 0 up to the solver's tolerance, and m/ρ wo
 noise)."""
 
 
+OBSTACLE_SPILL = 1e-6
+"""The share of a density's mass that may lie under the obstacle (a rasterised Gaussian's
+tail, say): it is removed (and a balanced density renormalised); more is refused."""
+
+
 @dataclass(frozen=True)
 class BenamouBrenierProblem:
     """Source and target as PDF values at the cell centres of ``grid`` (normalised to unit
-    mass here), and ``time_steps`` T, the number of cells of the synthetic time s ∈ [0, 1]."""
+    mass here, unless ``length_scale`` is given), and ``time_steps`` T, the number of cells of
+    the synthetic time s ∈ [0, 1]; ``obstacle`` (bool), ``potential`` (finite) on the grid's
+    cells and ``length_scale`` δ > 0 as in the module docstring."""
 
     grid: Grid
     source: np.ndarray
     target: np.ndarray
     time_steps: int = 32
+    obstacle: np.ndarray | None = None
+    potential: np.ndarray | None = None
+    length_scale: float | None = None
 
     def __post_init__(self) -> None:
         check_box(self.grid)
+        shape = tuple(self.grid.shape)
+        if self.length_scale is not None:
+            delta = float(self.length_scale)
+            if not (np.isfinite(delta) and delta > 0):
+                raise DomainError("unbalanced.length_scale must be a positive number", ("unbalanced", "length_scale"))
+            object.__setattr__(self, "length_scale", delta)
         for name in ("source", "target"):
-            object.__setattr__(self, name, unit_density(self.grid, getattr(self, name), name))
+            density = unit_density(self.grid, getattr(self, name), name)
+            if self.length_scale is not None:  # the masses are kept
+                density = np.asarray(getattr(self, name), float)
+            object.__setattr__(self, name, density)
+        if self.obstacle is not None:
+            mask = np.asarray(self.obstacle)
+            if mask.shape != shape or mask.dtype != bool:
+                raise DomainError(f"obstacle must be booleans of the grid's shape {shape}", ("obstacle",))
+            for name in ("source", "target"):
+                density = getattr(self, name)
+                inside = float(density[mask].sum() / density.sum())
+                if inside > OBSTACLE_SPILL:
+                    raise DomainError(
+                        f"the obstacle covers {100 * inside:.3g} % of the {name}'s mass: no mass may be there",
+                        ("obstacle",),
+                    )
+                if inside > 0:  # a tail (a Gaussian's, say) under the obstacle is removed
+                    density = np.where(mask, 0.0, density)
+                    if self.length_scale is None:
+                        density = density / (density.sum() * self.grid.cell_volume)
+                    object.__setattr__(self, name, density)
+            object.__setattr__(self, "obstacle", mask if mask.any() else None)
+            if self.obstacle is not None and self.length_scale is None:
+                self._check_regions()
+        if self.potential is not None:
+            v = np.asarray(self.potential, float)
+            if v.shape != shape:
+                raise DomainError(f"potential has shape {v.shape}, the grid {shape}", ("potential",))
+            if not np.all(np.isfinite(v)):
+                raise DomainError("potential must be finite everywhere", ("potential",))
+            object.__setattr__(self, "potential", v)
         if int(self.time_steps) < 2:
             # with T = 1 no density is free: the continuity equation alone fixes m (and is
             # overdetermined for IPOPT's formulation)
             raise DomainError("time_steps must be at least 2", ("time_steps",))
         object.__setattr__(self, "time_steps", int(self.time_steps))
+
+    def _check_regions(self) -> None:
+        """Balanced mass cannot cross an obstacle: each region of the free cells must hold as
+        much of the source's mass as of the target's."""
+        from scipy.ndimage import label
+
+        assert self.obstacle is not None
+        regions, count = label(~self.obstacle)
+        if count < 2:
+            return
+        cell = self.grid.cell_volume
+        for k in range(1, count + 1):
+            inside = regions == k
+            a, b = float(self.source[inside].sum() * cell), float(self.target[inside].sum() * cell)
+            if abs(a - b) > 1e-6:
+                raise DomainError(
+                    f"the obstacle cuts the box into {count} regions, and one holds {a:.4g} of the source's mass "
+                    f"but {b:.4g} of the target's: balanced mass cannot cross the obstacle (unbalanced transport can "
+                    "create and destroy it)",
+                    ("obstacle",),
+                )
+
+    @property
+    def unbalanced(self) -> bool:
+        return self.length_scale is not None
+
+    @property
+    def plain(self) -> bool:
+        """No obstacle, potential or unbalanced mass: the W₂ geodesic."""
+        return self.obstacle is None and self.potential is None and self.length_scale is None
+
+    def mass(self, density: np.ndarray) -> float:
+        return float(density.sum() * self.grid.cell_volume)
 
 
 @dataclass
@@ -74,7 +166,7 @@ class GeodesicResult:
     """A solver's outcome on a :class:`BenamouBrenierProblem`.
 
     ``density`` is ρ on the T + 1 time faces s_k = k/T, shape (T + 1, *grid.shape), each
-    slice with unit mass; ``momentum`` the cell-centred momentum m at the time centres
+    slice with unit mass (unbalanced: the mass it has); ``momentum`` the cell-centred momentum m at the time centres
     s = (k + ½)/T, shape (T, d, *grid.shape). ``squared_distance`` is the discrete
     Benamou–Brenier energy Σ |m|²/ρ · Δx Δs in the grid's units. ``residual`` is the
     solver's relative violation of the discrete continuity equation (see the solver).
@@ -93,6 +185,7 @@ class GeodesicResult:
     energy_change: float = float("nan")  # relative change of W₂² over the solver's last check
     build_seconds: float = 0.0  # time to build a symbolic problem (IPOPT; 0 when cached)
     history: list[Progress] = field(default_factory=list, repr=False)
+    potential_energy: float = 0.0  # ∫∫ V ρ dx ds (0 without a potential); the cost is W² plus this
 
     @property
     def report(self) -> SolverReport:
@@ -128,11 +221,12 @@ class GeodesicResult:
 
     def frame(self, s: float) -> Frame:
         """ρ(·, s) made non-negative (values below 0, solver noise, set to 0 and the frame
-        renormalised to unit mass) and v(·, s)."""
+        rescaled to the mass it had: unit mass, or unbalanced the mass the geodesic has at s)
+        and v(·, s)."""
         rho = self.density_at(s)
         negative = float(-rho[rho < 0].sum() * self.problem.grid.cell_volume)
         clipped = np.maximum(rho, 0.0)
-        clipped /= clipped.sum() * self.problem.grid.cell_volume
+        clipped *= max(float(rho.sum()), 0.0) / max(float(clipped.sum()), 1e-300)
         return Frame(float(s), clipped, self._velocity(rho, s), negative)
 
     @property
@@ -151,6 +245,6 @@ class GeodesicResult:
 @dataclass
 class Frame:
     s: float
-    density: np.ndarray  # grid.shape, unit mass, ≥ 0
+    density: np.ndarray  # grid.shape, ≥ 0, unit mass (unbalanced: its own)
     velocity: np.ndarray  # (d, *grid.shape)
     negative_mass: float  # the mass that was below 0 before clipping

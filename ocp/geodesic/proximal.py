@@ -24,6 +24,16 @@ for thousands of iterations and the default stops 2–3 % above the optimum (mea
 benchmark cases; on such sub-cell problems γ = 20–80 is 3–8× faster, but no rule tried
 (γ ∝ the density scale, residual balancing) was faster on both.
 
+Obstacles, potentials and unbalanced mass (:mod:`.problem`) enter the proximal step of G₁, which
+stays separable per cell: a potential V shifts f̃ by −γV' before the cubic (prox of γ(|m|²/f +
+V'f), V' = V/L² in normalised units), an obstacle sets f̄ = m̄ = 0 on its cells (the prox of an
+infinite cost), and the WFR source ξ is one more momentum-like component of the cubic; the
+projection onto the continuity equation becomes a screened Poisson solve (:mod:`.staggered`).
+Coarse levels restrict an obstacle conservatively — a coarse cell is blocked when any of its
+children is — and the solve starts at the coarsest level on which that keeps the free cells'
+connected components and leaves both densities' mass outside the obstacle, so that no coarse
+level closes a gap the fine one leaves open or opens one it closes.
+
 Convergence: every ``check_every`` iterations, the relative distance between z (which
 satisfies the continuity equation exactly) and prox_γG₂(2 z − w) (which satisfies
 V = I U exactly), and the relative change of W₂² since the last check; both must fall
@@ -88,16 +98,23 @@ def _cardano(a: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def _newton(a: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """The largest root of g³ − a g² − c = 0 by Newton's method from the upper bound
-    max(a, 0) + c^⅓ (the cubic is convex right of its largest root, so the iterates
-    decrease to it)."""
+    """The largest root of g³ − a g² − c = 0 by Newton's method from an upper bound (the
+    cubic is convex right of its largest root, so the iterates decrease to it): max(a, 0) +
+    c^⅓, and for a < 0 — g³ ≤ c and |a| g² ≤ c at the root — min(c^⅓, √(c/|a|)), the second
+    far tighter where f̃ is far below 0 (an obstacle's cells, a vanishing density: from c^⅓ the
+    iterates there crawl down by a third a step)."""
     g = np.maximum(a, 0.0) + np.cbrt(c)
+    neg = a < 0
+    g[neg] = np.minimum(g[neg], np.sqrt(c[neg] / -a[neg]))
+    # to the iterates' precision (a float32 iteration never meets a float64 tolerance: it ran
+    # all 100 steps, most of an obstacle's iteration time)
+    tol = 4 * float(np.finfo(g.dtype).eps) * max(1.0, float(np.max(g)))
     for _ in range(100):
         h = g * g * (g - a) - c
         dh = g * (3.0 * g - 2.0 * a)
         step = np.divide(h, dh, out=np.zeros_like(h), where=dh > 0)
         g -= step
-        if np.max(np.abs(step)) <= 1e-15 * max(1.0, float(np.max(g))):
+        if np.max(np.abs(step)) <= tol:
             break
     return g
 
@@ -125,7 +142,7 @@ class ProximalSolver:
         """The solution in the staggered (normalised) variables, before conversion to the grid's units."""
         start = time.perf_counter()
         levels = _levels(problem, self.coarsest_cells)
-        if np.array_equal(problem.source, problem.target):
+        if problem.potential is None and np.array_equal(problem.source, problem.target):
             levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
         state = None
         total = 0
@@ -139,6 +156,8 @@ class ProximalSolver:
             state, info = self._iterate(disc, level, state, tol, start, history, progress, total, len(levels))
             total += info["iterations"]
         zU, _zV, energy, residual, converged, status, change = info["z"]
+        if problem.obstacle is not None:  # exactly no mass in it (the iteration gets there only in the limit)
+            zU = disc.project_continuity_outside(zU, problem.obstacle)
         return StaggeredSolution(disc, zU, energy, converged, status, total, residual, change, history)
 
     def _iterate(self, disc, problem, state, tol, start, history, progress, offset, levels=1):
@@ -154,6 +173,11 @@ class ProximalSolver:
             for dst, src in zip(wU, state[0], strict=True):
                 dst[...] = src
             wV[...] = state[1]
+        # γV' for the prox (in the iterations' precision, and in double for the returned iterate)
+        shift = None if problem.potential is None else (self.gamma / disc.length**2) * problem.potential
+        shift_it = None if shift is None else shift.astype(self.dtype)
+        keep = None if problem.obstacle is None else (~problem.obstacle).astype(np.float64)
+        keep_it = None if keep is None else keep.astype(self.dtype)
         z, r, y = (layout.empty(self.dtype) for _ in range(3))
         zU, zV = layout.views(z)
         rU, rV = layout.views(r)
@@ -166,14 +190,18 @@ class ProximalSolver:
         residual = change = np.inf
         status, converged = "max_iterations", False
         it = 0
-        if state is None and np.array_equal(disc.normalise(problem.source), disc.normalise(problem.target)):
+        if (
+            state is None
+            and problem.potential is None
+            and np.array_equal(disc.normalise(problem.source), disc.normalise(problem.target))
+        ):
             # source = target: the constant path with no momentum is the geodesic (W² = 0); the
             # splitting would only wander around it (on concentrated data, for thousands of steps)
             residual, change, status, converged = 0.0, 0.0, "converged", True
         while it < self.max_iterations and not converged:
             it += 1
             disc.project_continuity(wU, out=zU)
-            prox_energy(wV, gamma, out=zV)
+            _prox(wV, gamma, shift_it, keep_it, zV)
             np.multiply(z, 2.0, out=r)
             r -= w
             disc.project_graph(rU, rV, out=(yU, yV))
@@ -200,9 +228,27 @@ class ProximalSolver:
         wU, wV = [u.astype(np.float64) for u in wU], wV.astype(np.float64)
         wU[0][0], wU[0][-1] = disc.normalise(problem.source), disc.normalise(problem.target)
         zU = disc.project_continuity(wU)
-        zV = prox_energy(wV, gamma)
+        zV = _prox(wV, gamma, shift, keep, np.empty_like(wV))
         energy = disc.squared_distance(zV)
         return (wU, wV), {"iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
+
+
+def _prox(V: np.ndarray, gamma: float, shift: np.ndarray | None, keep: np.ndarray | None, out: np.ndarray):
+    """The proximal step of G₁'s energy part into ``out``: ``shift`` (γV', or None) subtracted
+    from f̃ first; the obstacle's cells (where ``keep``, or None, is 0) set to 0 before the
+    cubic, whose prox of 0 is 0 (the iteration drives f̃ there far below 0, where the cubic
+    needs Newton's method)."""
+    if shift is None and keep is None:
+        return prox_energy(V, gamma, out=out)
+    if keep is not None:
+        np.multiply(V, keep, out=out)
+    else:
+        out[...] = V
+    if shift is not None:
+        out[0] -= shift
+        if keep is not None:
+            out[0] *= keep
+    return prox_energy(out, gamma, out=out)
 
 
 class _Layout:
@@ -211,6 +257,8 @@ class _Layout:
 
     def __init__(self, disc: Staggered):
         self.shapes = [(disc.time_steps + 1, *disc.shape)] + [disc.face_shape(i) for i in range(disc.dim)]
+        if disc.unbalanced:
+            self.shapes.append(disc.cell_shape)
         self.shapes.append(disc.centred_shape)
         self.sizes = [int(np.prod(s)) for s in self.shapes]
         self.size = sum(self.sizes)
@@ -228,7 +276,8 @@ class _Layout:
 
 def _levels(problem: BenamouBrenierProblem, coarsest: int) -> list[BenamouBrenierProblem]:
     """The problem and its coarsenings (space and time halved while every axis keeps at
-    least ``coarsest`` cells and divides by 2), coarsest first."""
+    least ``coarsest`` cells and divides by 2, and while a coarsened obstacle keeps the free
+    cells' connected components and no density's mass under it), coarsest first."""
     levels = [problem]
     while True:
         p = levels[-1]
@@ -237,8 +286,25 @@ def _levels(problem: BenamouBrenierProblem, coarsest: int) -> list[BenamouBrenie
         if any(k % 2 or k // 2 < coarsest for k in n) or T % 2 or T // 2 < 2:
             break
         grid = Grid(p.grid.lower, p.grid.upper, tuple(k // 2 for k in n))
-        levels.append(BenamouBrenierProblem(grid, _restrict(p.source), _restrict(p.target), T // 2))
+        source, target = _restrict(p.source), _restrict(p.target)
+        obstacle = None
+        if p.obstacle is not None:
+            obstacle = _restrict(p.obstacle.astype(float)) > 0
+            if not _same_topology(p.obstacle, obstacle, source, target):
+                break
+        potential = None if p.potential is None else _restrict(p.potential)
+        levels.append(BenamouBrenierProblem(grid, source, target, T // 2, obstacle, potential, p.length_scale))
     return levels[::-1]
+
+
+def _same_topology(fine: np.ndarray, coarse: np.ndarray, source: np.ndarray, target: np.ndarray) -> bool:
+    """Whether the coarse obstacle leaves as many connected free regions as the fine one, and
+    the (coarse) densities no mass under it."""
+    from scipy.ndimage import label
+
+    if source[coarse].any() or target[coarse].any():
+        return False
+    return bool(label(~fine)[1] == label(~coarse)[1])
 
 
 def _restrict(values: np.ndarray) -> np.ndarray:
@@ -277,6 +343,7 @@ def _prolong(state, coarse: BenamouBrenierProblem, fine: BenamouBrenierProblem):
         return map_coordinates(arr, coords, order=1, mode="nearest")
 
     U: list[np.ndarray] = [interp(wU[0], 0)] + [interp(wU[1 + i], i + 1) for i in range(d)]
+    U += [interp(u, None) for u in wU[1 + d :]]  # the source (unbalanced), cell-centred
     U[0][0] = df.normalise(fine.source)
     U[0][-1] = df.normalise(fine.target)
     for i in range(d):
@@ -285,5 +352,5 @@ def _prolong(state, coarse: BenamouBrenierProblem, fine: BenamouBrenierProblem):
             sl: list[slice | int] = [slice(None)] * m.ndim
             sl[i + 1] = end
             m[tuple(sl)] = 0.0
-    V = np.stack([interp(wV[v], None) for v in range(1 + d)])
+    V = np.stack([interp(wV[v], None) for v in range(len(wV))])
     return U, V

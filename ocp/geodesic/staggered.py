@@ -17,6 +17,13 @@ spatial grid of n₁ × … × n_d cells of sides h_i:
 * the energy Σ_cells |m̄|²/f̄, which times ``energy_scale`` is W₂² in the grid's units
   (the midpoint rule for ∫∫ |m|²/ρ).
 
+Unbalanced (``delta``, the length scale δ/L): U gains the source ξ = δ' ζ on the space-time
+cells (its own centred value: I is the identity on it), the continuity equation reads
+div U − ξ/δ' = 0, and the energy Σ (|m̄|² + ξ²)/f̄ is the WFR action — so the proximal step is
+unchanged, with ξ one more momentum-like component, and the continuity projection becomes a
+screened Poisson problem (DCT eigenvalues λ + 1/δ'²). Densities are then divided by ``mass``
+(the mean of the two end masses) as well, so that f stays of order 1 whatever the masses.
+
 The two projections the proximal solver needs are diagonalised by fast transforms: the
 continuity constraint by a DCT-II (a Neumann Poisson problem in space-time), the graph of
 I by a DST-I per axis (I*I restricted to interior faces is tridiagonal ¼, ½, ¼).
@@ -41,18 +48,26 @@ class Staggered:
     spacing: tuple[float, ...]  # normalised h_i
     length: float  # L, the unit of length
     volume: float  # the box's volume in the grid's units
+    delta: float | None = None  # unbalanced: the WFR length scale δ / L
+    mass: float = 1.0  # the unit of mass (unbalanced: the mean of the end masses)
 
     @classmethod
     def of(cls, problem: BenamouBrenierProblem, time_steps: int | None = None) -> Staggered:
         grid = problem.grid
         extent = np.asarray(grid.upper, float) - np.asarray(grid.lower, float)
         length = float(extent.max())
+        delta = getattr(problem, "length_scale", None)
+        mass = 1.0
+        if delta is not None:
+            mass = 0.5 * float((problem.source.sum() + problem.target.sum()) * grid.cell_volume)
         return cls(
             tuple(grid.shape),
             int(time_steps or problem.time_steps),
             tuple(float(h) for h in extent / np.asarray(grid.shape) / length),
             length,
             float(np.prod(extent)),
+            None if delta is None else float(delta) / length,
+            mass,
         )
 
     # -- sizes ---------------------------------------------------------------------------
@@ -69,9 +84,24 @@ class Staggered:
         return int(np.prod(self.shape))
 
     @property
+    def unbalanced(self) -> bool:
+        return self.delta is not None
+
+    @property
+    def inv_delta(self) -> float:
+        """1/δ', the source's factor in the continuity equation (0 when balanced: no source)."""
+        return 0.0 if self.delta is None else 1.0 / self.delta
+
+    @property
     def energy_scale(self) -> float:
         """W₂² = energy_scale · Σ_cells |m̄|²/f̄ (see the module docstring)."""
-        return self.length**2 * self.ds / self.cells
+        return self.mass * self.length**2 * self.ds / self.cells
+
+    def potential_energy(self, V: np.ndarray, potential: np.ndarray | None) -> float:
+        """∫∫ V ρ dx ds of the centred densities V[0] (``potential`` in the grid's units)."""
+        if potential is None:
+            return 0.0
+        return float(self.energy_scale / self.length**2 * np.sum(potential * V[0], dtype=np.float64))
 
     def face_shape(self, axis: int) -> tuple[int, ...]:
         shape = [self.time_steps, *self.shape]
@@ -79,22 +109,32 @@ class Staggered:
         return tuple(shape)
 
     @property
+    def cell_shape(self) -> tuple[int, ...]:
+        return (self.time_steps, *self.shape)
+
+    @property
+    def variables(self) -> int:
+        """The staggered variables: f, m₁ … m_d, and ξ when unbalanced."""
+        return 1 + self.dim + self.unbalanced
+
+    @property
     def centred_shape(self) -> tuple[int, ...]:
-        return (1 + self.dim, self.time_steps, *self.shape)
+        return (self.variables, self.time_steps, *self.shape)
 
     # -- variables -----------------------------------------------------------------------
     def normalise(self, density: np.ndarray) -> np.ndarray:
         """PDF values (unit mass in the grid's units) → f (mean 1)."""
-        return density * self.volume
+        return density * (self.volume / self.mass)
 
     def denormalise(self, f: np.ndarray) -> np.ndarray:
-        return f / self.volume
+        return f * (self.mass / self.volume)
 
     def linear_path(self, source: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
         """U with f linear in s between the end densities (given as f) and no momentum."""
         s = np.linspace(0.0, 1.0, self.time_steps + 1).reshape(-1, *([1] * self.dim))
         f = (1 - s) * source[None] + s * target[None]
-        return [f] + [np.zeros(self.face_shape(i)) for i in range(self.dim)]
+        sources = [np.zeros(self.cell_shape)] if self.unbalanced else []
+        return [f] + [np.zeros(self.face_shape(i)) for i in range(self.dim)] + sources
 
     # -- operators -----------------------------------------------------------------------
     def interpolate(self, U: list[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
@@ -106,7 +146,9 @@ class Staggered:
             m = U[1 + i]
             a = i + 1
             np.add(_take(m, a, slice(None, -1)), _take(m, a, slice(1, None)), out=V[1 + i])
-        V *= 0.5
+        V[: 1 + self.dim] *= 0.5
+        if self.unbalanced:
+            V[-1] = U[-1]
         return V
 
     def divergence(self, U: list[np.ndarray]) -> np.ndarray:
@@ -117,12 +159,15 @@ class Staggered:
             d = np.diff(U[1 + i], axis=i + 1)
             d *= 1.0 / self.spacing[i]
             out += d
+        if self.unbalanced:
+            out -= U[-1] * self.inv_delta
         return out
 
     @cached_property
     def _poisson_inverse(self) -> np.ndarray:
         """1/eigenvalues of div div* (Neumann, DCT-II basis) on the space-time cells; 0 for
-        the constant mode (div U sums to 0 when the masses agree)."""
+        the constant mode (div U sums to 0 when the masses agree). Unbalanced, of
+        div div* + 1/δ'² (the source's part), the constant mode included."""
         sizes = [self.time_steps, *self.shape]
         steps = [self.ds, *self.spacing]
         lam = np.zeros(sizes)
@@ -131,6 +176,8 @@ class Staggered:
             shape = [1] * len(sizes)
             shape[a] = n
             lam = lam + ((2 - 2 * np.cos(np.pi * k / n)) / h**2).reshape(shape)
+        if self.unbalanced:
+            return 1.0 / (lam + self.inv_delta**2)
         lam.flat[0] = np.inf
         return 1.0 / lam
 
@@ -138,17 +185,21 @@ class Staggered:
         """The orthogonal projection of U onto {div U = 0}, boundary values kept.
 
         U − D* p with D D* p = div U, D the divergence restricted to interior faces (so
-        D D* is the Neumann Laplacian of the space-time cells)."""
+        D D* is the Neumann Laplacian of the space-time cells); unbalanced, the source gains
+        p / δ' (the constraint is D U − ξ/δ' = 0)."""
         r = sfft.dctn(self.divergence(U), type=2, norm="ortho", overwrite_x=True)
         r *= self._cast("poisson", 0, r.dtype)
         p = sfft.idctn(r, type=2, norm="ortho", overwrite_x=True)
         out = [np.empty_like(u) for u in U] if out is None else out
         # D* p on interior faces is minus the difference quotient of p across the face
         for v, (u, o) in enumerate(zip(U, out, strict=True)):
-            a = 0 if v == 0 else v
-            h = self.ds if v == 0 else self.spacing[v - 1]
             if o is not u:
                 o[...] = u
+            if v == 1 + self.dim:  # the source
+                o += p * self.inv_delta
+                continue
+            a = 0 if v == 0 else v
+            h = self.ds if v == 0 else self.spacing[v - 1]
             _take(o, a, slice(1, -1))[...] += np.diff(p, axis=a) * (1.0 / h)
         return out
 
@@ -164,6 +215,9 @@ class Staggered:
             a = 0 if v == 0 else v  # the staggered axis of this variable
             if o is not u:
                 o[...] = u
+            if v == 1 + self.dim:  # the source, its own centred value: the mean of the two
+                o += 0.5 * R[v]
+                continue
             if u.shape[a] - 1 < 2:  # no interior face
                 continue
             rhs = _take(R[v], a, slice(None, -1)) + _take(R[v], a, slice(1, None))
@@ -171,6 +225,78 @@ class Staggered:
             rhs *= self._cast("graph", v, rhs.dtype)
             _take(o, a, slice(1, -1))[...] += sfft.dst(rhs, type=1, axis=a, norm="ortho", overwrite_x=True)
         return outU, self.interpolate(outU, out=outV)
+
+    def adjoint(self, p: np.ndarray) -> list[np.ndarray]:
+        """D* p for p on the space-time cells: minus the difference quotients of p across the
+        interior faces (0 on the fixed end faces and the box's faces), −p/δ' for the source."""
+        out = [np.zeros((self.time_steps + 1, *self.shape), p.dtype)]
+        out += [np.zeros(self.face_shape(i), p.dtype) for i in range(self.dim)]
+        for v in range(1 + self.dim):
+            h = self.ds if v == 0 else self.spacing[v - 1]
+            _take(out[v], v, slice(1, -1))[...] = -np.diff(p, axis=v) * (1.0 / h)
+        if self.unbalanced:
+            out.append(-p * self.inv_delta)
+        return out
+
+    def blocked_variables(self, obstacle: np.ndarray) -> list[np.ndarray]:
+        """Per staggered variable, where an obstacle (a mask of the spatial cells) forces it to 0:
+        f on the obstacle's cells, m on every face of an obstacle cell, ξ on the obstacle."""
+        out = [np.broadcast_to(obstacle, (self.time_steps + 1, *self.shape))]
+        for i in range(self.dim):
+            pad = [(0, 0)] * self.dim
+            pad[i] = (1, 0)
+            before = np.pad(obstacle, pad)  # the cell below the face
+            pad[i] = (0, 1)
+            after = np.pad(obstacle, pad)  # the cell above it
+            out.append(np.broadcast_to(before | after, self.face_shape(i)))
+        if self.unbalanced:
+            out.append(np.broadcast_to(obstacle, self.cell_shape))
+        return out
+
+    def project_continuity_outside(
+        self, U: list[np.ndarray], obstacle: np.ndarray, tolerance: float = 1e-12, max_iterations: int = 2000
+    ) -> list[np.ndarray]:
+        """U with every variable the obstacle blocks set to 0, then projected orthogonally onto
+        the continuity equation in the remaining ones: U − D_F* p with D_F D_F* p = div U, D_F
+        the divergence restricted to the free variables — a Poisson problem on the free
+        space-time cells with no flux into the obstacle, solved by conjugate gradients
+        preconditioned by the whole box's (DCT) inverse. (The proximal iteration reaches
+        ρ = 0 on the obstacle only at its fixed point; this makes it exact for the iterate
+        returned.)"""
+        from scipy.sparse.linalg import LinearOperator, cg
+
+        blocked = self.blocked_variables(obstacle)
+        out = [np.where(b, 0.0, u) for u, b in zip(U, blocked, strict=True)]
+        free = ~np.broadcast_to(obstacle, self.cell_shape)
+        rhs = self.divergence(out)[free]
+
+        def extend(x):
+            p = np.zeros(self.cell_shape)
+            p[free] = x
+            return p
+
+        def normal(x):
+            W = [np.where(b, 0.0, w) for w, b in zip(self.adjoint(extend(x)), blocked, strict=True)]
+            return self.divergence(W)[free]
+
+        def precondition(x):
+            r = sfft.dctn(extend(x), type=2, norm="ortho")
+            r *= self._poisson_inverse
+            return sfft.idctn(r, type=2, norm="ortho")[free]
+
+        n = int(free.sum())
+        scale = max(float(np.linalg.norm(rhs)), 1e-300)
+        p, _info = cg(
+            LinearOperator((n, n), normal),
+            rhs,
+            M=LinearOperator((n, n), precondition),
+            rtol=tolerance,
+            atol=tolerance * scale * 1e-3,
+            maxiter=max_iterations,
+        )
+        for o, w, b in zip(out, self.adjoint(extend(p)), blocked, strict=True):
+            o -= np.where(b, 0.0, w)
+        return out
 
     @cached_property
     def _graph_inverses(self) -> list[np.ndarray]:
@@ -274,15 +400,17 @@ class StaggeredSolution:
     build_seconds: float = 0.0
 
     def result(self, problem: BenamouBrenierProblem, method: str, seconds: float) -> GeodesicResult:
-        """In the grid's units: ρ = f / volume on the time faces, and the cell-centred
-        momentum m = ρ v = (f / volume)(L v') = I(m') · L / volume."""
+        """In the grid's units: ρ = f · mass / volume on the time faces, and the cell-centred
+        momentum m = ρ v = (f · mass / volume)(L v') = I(m') · L · mass / volume."""
         disc = self.disc
         IU = disc.interpolate(self.U)
+        d = disc.dim
         return GeodesicResult(
             problem=problem,
             squared_distance=self.squared_distance,
             density=disc.denormalise(self.U[0]),
-            momentum=np.moveaxis(IU[1:], 0, 1) * (disc.length / disc.volume),
+            momentum=np.moveaxis(IU[1 : 1 + d], 0, 1) * (disc.length * disc.mass / disc.volume),
+            potential_energy=disc.potential_energy(IU, getattr(problem, "potential", None)),
             converged=self.converged,
             status=self.status,
             iterations=self.iterations,

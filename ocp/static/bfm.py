@@ -254,8 +254,8 @@ class StaticSolver:
         k = self._subcells(out)
         if k > 1 and out.status != "time_limit":
             g, mu, nu = _refine(out.g, out.mu, out.nu, k)
-            fine = _Level(g, mu, nu, self.tolerance, self.max_iterations, deadline)
-            refined = fine.run(_prolong(out.g, out.psi, g), progress, history, iterations, t0)
+            level = _Level(g, mu, nu, self.tolerance, self.max_iterations, deadline)
+            refined = level.run(_prolong(out.g, out.psi, g), progress, history, iterations, t0)
             return refined.result(problem, iterations + refined.iterations, history, time.perf_counter() - t0, k)
         return out.result(problem, iterations, history, time.perf_counter() - t0)
 
