@@ -118,6 +118,7 @@ def extensions() -> str:
     rows = []
     grid, a, b, wall, path = wall_case(64)
     _, c, e = geodesic_case("translate", 64)
+    c, e = c / (c.sum() * grid.cell_volume), e / (e.sum() * grid.cell_volume)  # unit masses (1 → 1.5 below)
     cases = [
         ("wall", "none", BenamouBrenierProblem(grid, a, b, 32)),
         ("wall", "obstacle", BenamouBrenierProblem(grid, a, b, 32, obstacle=wall)),

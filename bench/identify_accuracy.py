@@ -29,9 +29,11 @@ the same particles at t_j and t_{j+1} it lies above the true W² by +21 … +29 
 samples and +4 … +18 % at 6000 on these horizons.)
 
 With ``--subcell``, a second reference for the gridded pair: the same LP with each cell's mass
-spread evenly over k² points inside it, for k = 2 and 3, extrapolated in 1/k² (the error of
-k² sub-points falls as 1/k² here: on [t7, t8] at 500 samples k = 2, 3, 4, 6 gave 0.006265,
-0.005845, 0.005706, 0.005611, and the k = 2, 3 extrapolation 0.005509) — the W² of the two
+spread evenly over k² points inside it, for the two finest k, k + 1 the LP's size allows
+(k = 2, 3 on the wide early horizons, up to 4, 5 on the late ones), extrapolated in 1/k² (the
+error of k² sub-points falls as 1/k² here: on [t7, t8] at 500 samples k = 2, 3, 4, 6 gave
+0.006265, 0.005845, 0.005706, 0.005611; extrapolated from k = 2, 3 0.005509, from 3, 4
+0.005527, from 4, 6 0.005535 — the coarse pair's extrapolation is 0.5 % low) — the W² of the two
 gridded observations as piecewise-constant densities, which the cell-centre LP overestimates
 where mass moves by less than a cell.
 
@@ -60,17 +62,25 @@ def empirical(p: np.ndarray, q: np.ndarray) -> float:
     return float(ot.emd2(u, v, ot.dist(p, q), numItermax=10**8))
 
 
+SUBCELL_POINTS = 5000  # sub-points per side beyond which the finer pair is not tried (k = 2, 3 always is)
+
+
 def subcell_lp(a: np.ndarray, x: np.ndarray, b: np.ndarray, y: np.ndarray, spacing: float) -> float:
-    """The LP between (weights, cell centres) pairs with every cell as k² equal points,
-    k = 2 and 3, extrapolated in 1/k² to the piecewise-constant densities' W²."""
+    """The LP between (weights, cell centres) pairs with every cell as k² equal points, for the
+    finest k, k + 1 (k ≥ 2) with at most ``SUBCELL_POINTS`` points a side, extrapolated in 1/k²
+    to the piecewise-constant densities' W²."""
+    cells = max(len(a), len(b))
+    k = 2
+    while (k + 2) ** 2 * cells <= SUBCELL_POINTS:
+        k += 1
     values = []
-    for k in (2, 3):
-        offsets = ((np.arange(k) + 0.5) / k - 0.5) * spacing
+    for m in (k, k + 1):
+        offsets = ((np.arange(m) + 0.5) / m - 0.5) * spacing
         sub = np.stack(np.meshgrid(offsets, offsets, indexing="ij"), -1).reshape(-1, 2)
-        spread = [(np.repeat(w / k**2, k * k), (c[:, None, :] + sub[None]).reshape(-1, 2)) for w, c in ((a, x), (b, y))]
+        spread = [(np.repeat(w / m**2, m * m), (c[:, None, :] + sub[None]).reshape(-1, 2)) for w, c in ((a, x), (b, y))]
         (u, p), (v, q) = spread
         values.append(float(ot.emd2(u, v, ot.dist(p, q), numItermax=10**9)))
-    return (9 * values[1] - 4 * values[0]) / 5
+    return ((k + 1) ** 2 * values[1] - k**2 * values[0]) / ((k + 1) ** 2 - k**2)
 
 
 def exact_duffing(n: int, times: list[float]) -> list[np.ndarray]:

@@ -198,7 +198,9 @@ class StaticSolver:
     piecewise-constant densities' W₂² at k = 1, +0.0 … +1.1 % at k = 8). So k is the least with
     ``GRID_BIAS`` · d · (h/k)² ≤ ``REFINE_TARGET`` · W₂², the refined grid at most
     ``max_refined_cells`` cells (or the problem's own), and the refined solve starts from the
-    coarse one's potential.
+    coarse one's potential; where the two agree within ``REFINE_TARGET`` (the estimate assumes a
+    bias that an integer shift of cells, say, does not have) the solve on the problem's own grid
+    is returned.
 
     ``warm_start``: a convex source potential on the problem's grid to start from.
     """
@@ -256,7 +258,10 @@ class StaticSolver:
             g, mu, nu = _refine(out.g, out.mu, out.nu, k)
             level = _Level(g, mu, nu, self.tolerance, self.max_iterations, deadline)
             refined = level.run(_prolong(out.g, out.psi, g), progress, history, iterations, t0)
-            return refined.result(problem, iterations + refined.iterations, history, time.perf_counter() - t0, k)
+            if abs(refined.value - out.value) > REFINE_TARGET * abs(out.value) or self.subcells is not None:
+                return refined.result(problem, iterations + refined.iterations, history, time.perf_counter() - t0, k)
+            # the grid had no bias to remove (mass moved by whole cells, say): the solve on the
+            # problem's own grid is kept, converged on the fewer unknowns
         return out.result(problem, iterations, history, time.perf_counter() - t0)
 
     def _subcells(self, level: _Level) -> int:
