@@ -188,8 +188,14 @@ def covariance_steering_cost(body: problems.CovarianceSteeringRequest) -> float:
     return 0.02 + per * body.steps * n**3
 
 
+def _extensions_factor(body) -> float:
+    """The dynamic-only fields' cost, measured at 64²×32 (`bench/geodesic.py`): an obstacle 3.4×
+    (coarse levels that would close its gaps are skipped), unbalanced mass 1.5×."""
+    return (4.0 if body.obstacle is not None else 1.0) * (1.5 if body.unbalanced is not None else 1.0)
+
+
 def geodesic_cost(body: problems.GeodesicRequest) -> float:
-    return _geodesic_cost(
+    return _extensions_factor(body) * _geodesic_cost(
         body.method,
         _cells(body.resolved_grid()),
         body.time_steps,
@@ -201,7 +207,7 @@ def geodesic_cost(body: problems.GeodesicRequest) -> float:
 
 def identify_cost(body: problems.IdentifyRequest) -> float:
     """Of one horizon: the horizons run in parallel, each its own task."""
-    return _geodesic_cost(
+    return _extensions_factor(body) * _geodesic_cost(
         body.method, _cells(body.grid), body.time_steps, body.frames_per_horizon, body.tolerance, body.max_iterations
     )
 
