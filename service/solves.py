@@ -41,7 +41,7 @@ def wasserstein_json(body: problems.WassersteinRequest, time_limit: float) -> by
     return WassersteinResponse.of(result).model_dump_json().encode()
 
 
-def _solve(solve, problem, body, time_limit: float):
+def _solve(solve, problem, body, time_limit: float, **options):
     """``solve(problem, method, progress=…, **options)`` with the request's method and options,
     reporting progress; the result is refused if the solver ended with non-finite numbers."""
     method = body.method.value
@@ -52,6 +52,7 @@ def _solve(solve, problem, body, time_limit: float):
         tolerance=body.tolerance,
         max_iterations=body.max_iterations,
         time_limit=time_limit,
+        **options,
     )
     if not (np.isfinite(result.squared_distance) and all(np.all(np.isfinite(a)) for a in result.arrays)):
         raise SolverFailure(
@@ -110,10 +111,10 @@ def covariance_steering_json(body: problems.CovarianceSteeringRequest, time_limi
     return CovarianceSteeringResponse.of(result, problem.chance_constraints).model_dump_json().encode()
 
 
-def _solve_geodesic(problem, body, time_limit: float):
+def _solve_geodesic(problem, body, time_limit: float, **options):
     """The geodesic (or, for ``static``, the Brenier map it interpolates; its frames are
     interpolations of finite arrays)."""
-    return _solve(geodesic.solve, problem, body, time_limit)
+    return _solve(geodesic.solve, problem, body, time_limit, **options)
 
 
 def geodesic_json(body: problems.GeodesicRequest, time_limit: float) -> bytes:
@@ -124,7 +125,10 @@ def geodesic_json(body: problems.GeodesicRequest, time_limit: float) -> bytes:
 def identify_horizon_json(body: problems.IdentifyRequest, time_limit: float) -> bytes:
     """An identify request of one horizon (a part, :meth:`~models.problems.IdentifyRequest.horizon`):
     the geodesic η_0 → η_1 in physical time."""
-    result = _solve_geodesic(body.horizon_problem(0), body, time_limit)
+    # proximal starts from the static geodesic where it can (plain W₂): the identification's
+    # horizons move mass by about a cell, where the coarse-to-fine start creeps for thousands of
+    # iterations (see ocp.geodesic.proximal._static_start)
+    result = _solve_geodesic(body.horizon_problem(0), body, time_limit, start="static")
     start, end = body.observations[0].time, body.observations[1].time
     return IdentifyHorizon.of(result, start, end, body.frames_per_horizon).model_dump_json().encode()
 

@@ -28,13 +28,17 @@ def solver(
     tolerance: float | None = None,
     max_iterations: int | None = None,
     time_limit: float | None = None,
+    start: str | None = None,
 ) -> Callable[..., Any]:
-    """A solver for ``method`` with the given options (its defaults where None)."""
-    options = {
+    """A solver for ``method`` with the given options (its defaults where None; ``start`` is the
+    proximal solver's, ignored by the others)."""
+    options: dict[str, Any] = {
         k: v
         for k, v in {"tolerance": tolerance, "max_iterations": max_iterations, "time_limit": time_limit}.items()
         if v is not None
     }
+    if start is not None and method == "proximal":
+        options["start"] = start
     return METHODS[method](**options)
 
 

@@ -50,7 +50,7 @@ from scipy.ndimage import map_coordinates
 
 from ..grid import Grid
 from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
-from .staggered import Staggered, StaggeredSolution
+from .staggered import Staggered, StaggeredSolution, _take
 
 
 def prox_energy(V: np.ndarray, gamma: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -132,6 +132,9 @@ class ProximalSolver:
     coarse_tolerance_ratio: float = 0.3  # coarser levels are solved to 0.3 × tolerance (see below)
     time_limit: float = float("inf")
     dtype: type = np.float32  # of the iterations; the returned iterate is recomputed in float64
+    # "linear": coarse to fine from ρ linear in s; "static": on the fine grid alone, from the static
+    # engine's displacement interpolation and its momentum (plain W₂ problems; see _static_start)
+    start: str = "linear"
 
     def __call__(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> GeodesicResult:
         start = time.perf_counter()
@@ -142,9 +145,11 @@ class ProximalSolver:
         """The solution in the staggered (normalised) variables, before conversion to the grid's units."""
         start = time.perf_counter()
         levels = _levels(problem, self.coarsest_cells)
+        state = None
         if problem.potential is None and np.array_equal(problem.source, problem.target):
             levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
-        state = None
+        elif self.start == "static" and problem.plain:
+            levels, state = [problem], _static_start(problem, self.time_limit)
         total = 0
         history: list[Progress] = []
         for depth, level in enumerate(levels):
@@ -231,6 +236,33 @@ class ProximalSolver:
         zV = _prox(wV, gamma, shift, keep, np.empty_like(wV))
         energy = disc.squared_distance(zV)
         return (wU, wV), {"iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
+
+
+def _static_start(problem: BenamouBrenierProblem, time_limit: float):
+    """A DR state on the problem's own grid from the static engine's geodesic: f on the time
+    faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres averaged
+    across each face, V = I U. On the Duffing horizons (64²×32, where mass moves by about a
+    cell and the coarse-to-fine start creeps: 1790–13420 iterations) it converges in 70–1370,
+    3–6× faster with the static solve included."""
+    from ..static import StaticSolver
+
+    disc = Staggered.of(problem)
+    limit = None if not np.isfinite(time_limit) else time_limit
+    static = StaticSolver(time_limit=limit)(problem)
+    T = disc.time_steps
+    f = np.stack([disc.normalise(static.frame(k / T).density) for k in range(T + 1)])
+    f[0], f[-1] = disc.normalise(problem.source), disc.normalise(problem.target)
+    frames = [static.frame((k + 0.5) / T) for k in range(T)]
+    scale = disc.volume / (disc.length * disc.mass)  # grid units → normalised momentum
+    U = [f]
+    for i in range(disc.dim):
+        m = np.stack([fr.density * fr.velocity[i] for fr in frames]) * scale  # (T, *shape), cell centres
+        faces = np.zeros(disc.face_shape(i))
+        _take(faces, i + 1, slice(1, -1))[...] = 0.5 * (
+            _take(m, i + 1, slice(None, -1)) + _take(m, i + 1, slice(1, None))
+        )
+        U.append(faces)
+    return U, disc.interpolate(U)
 
 
 def _prox(V: np.ndarray, gamma: float, shift: np.ndarray | None, keep: np.ndarray | None, out: np.ndarray):
