@@ -323,3 +323,26 @@ def test_a_density_to_itself_is_the_constant_path_at_once():
     frame = result.frame(0.5)
     np.testing.assert_allclose(frame.density, f / (f.sum() * np.prod(grid.spacing)), rtol=1e-12)
     assert np.abs(frame.velocity).max() == 0.0
+
+
+def test_the_static_start_reaches_the_same_optimum_in_fewer_iterations():
+    """Started on the fine grid from the static engine's geodesic (what identify does), the
+    splitting meets the exact optimum of the discretisation (IPOPT) where mass moves by less
+    than a cell, in a third of the coarse-to-fine start's iterations, and the LP on a bench case."""
+    from ocp.references import grid_lp
+
+    grid = Grid((0.0, 0.0), (1.0, 1.0), (16, 16))
+    x = grid.centres
+
+    def bump(cx):
+        return np.exp(-((x[:, 0] - cx) ** 2 + (x[:, 1] - 0.5) ** 2) / (2 * 0.12**2)).reshape(16, 16)
+
+    problem = BenamouBrenierProblem(grid, bump(0.45), bump(0.52), 8)
+    exact = IpoptSolver()(problem)
+    cold = ProximalSolver()(problem)
+    warm = ProximalSolver(start="static")(problem)
+    assert warm.converged and warm.iterations * 3 <= cold.iterations
+    np.testing.assert_allclose(warm.squared_distance, exact.squared_distance, rtol=5e-3)
+    grid, a, b = geodesic_case("translate", 32)
+    warm = ProximalSolver(start="static")(BenamouBrenierProblem(grid, a, b, 16))
+    np.testing.assert_allclose(warm.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
