@@ -97,10 +97,7 @@ def wall_case(n: int, sigma: float = 0.04):
     (x0, x1), (y0, y1) = WALL["x"], WALL["gap"]
     obstacle = (x > x0) & (x < x1) & ~((y > y0) & (y < y1))
 
-    def bump(c):
-        return np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2) / (2 * sigma**2))
-
     a, b = np.asarray(WALL["source"]), np.asarray(WALL["target"])
     corners = np.array([[x0, y0], [x1, y0]])
     path = np.linalg.norm(corners[0] - a) + np.linalg.norm(corners[1] - corners[0]) + np.linalg.norm(b - corners[1])
-    return grid, bump(a), bump(b), obstacle, float(path)
+    return grid, _bump(grid, a, sigma), _bump(grid, b, sigma), obstacle, float(path)

@@ -69,6 +69,19 @@ def check_box(grid: Grid) -> None:
         raise DomainError("the grid's box is too large (its squared size overflows); rescale it", ("grid",))
 
 
+def block_mean(f: np.ndarray, k: int, d: int | None = None) -> np.ndarray:
+    """The mean over blocks of k cells per axis of the last ``d`` axes (all by default): a
+    density's mass kept on the coarser grid; the components of a (d, *shape) field averaged each."""
+    d = f.ndim if d is None else d
+    if k == 1:
+        return f
+    lead = f.ndim - d
+    shape = list(f.shape[:lead])
+    for n in f.shape[lead:]:
+        shape += [n // k, k]
+    return f.reshape(shape).mean(axis=tuple(lead + 2 * i + 1 for i in range(d)))
+
+
 def unit_density(grid: Grid, values, name: str) -> np.ndarray:
     """``values`` at the cell centres of ``grid`` as a density of unit mass (Σ ρ · cell volume
     = 1); refused (naming ``name``) when of the wrong shape, negative, non-finite or massless."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ocp import cases
 from ocp.cases import WALL, geodesic_case, wall_case
 from ocp.errors import DomainError
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
@@ -15,8 +16,7 @@ from ocp.grid import Grid
 
 
 def _bump(grid: Grid, centre, sigma: float) -> np.ndarray:
-    x = grid.centres
-    r = np.exp(-np.sum((x - np.asarray(centre)) ** 2, axis=1) / (2 * sigma**2)).reshape(grid.shape)
+    r = cases._bump(grid, np.asarray(centre), sigma)
     return r / (r.sum() * grid.cell_volume)
 
 

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from ..grid import Grid
+from ..grid import Grid, block_mean
 from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
 from .staggered import Staggered, StaggeredSolution, _take
 
@@ -250,7 +250,7 @@ def _static_start(problem: BenamouBrenierProblem, time_limit: float):
     limit = None if not np.isfinite(time_limit) else time_limit
     static = StaticSolver(time_limit=limit)(problem)
     T = disc.time_steps
-    f = np.stack([disc.normalise(static.frame(k / T).density) for k in range(T + 1)])
+    f = np.stack([disc.normalise(static.density_at(k / T)) for k in range(T + 1)])
     f[0], f[-1] = disc.normalise(problem.source), disc.normalise(problem.target)
     frames = [static.frame((k + 0.5) / T) for k in range(T)]
     scale = disc.volume / (disc.length * disc.mass)  # grid units → normalised momentum
@@ -318,13 +318,13 @@ def _levels(problem: BenamouBrenierProblem, coarsest: int) -> list[BenamouBrenie
         if any(k % 2 or k // 2 < coarsest for k in n) or T % 2 or T // 2 < 2:
             break
         grid = Grid(p.grid.lower, p.grid.upper, tuple(k // 2 for k in n))
-        source, target = _restrict(p.source), _restrict(p.target)
+        source, target = block_mean(p.source, 2), block_mean(p.target, 2)
         obstacle = None
         if p.obstacle is not None:
-            obstacle = _restrict(p.obstacle.astype(float)) > 0
+            obstacle = block_mean(p.obstacle.astype(float), 2) > 0
             if not _same_topology(p.obstacle, obstacle, source, target):
                 break
-        potential = None if p.potential is None else _restrict(p.potential)
+        potential = None if p.potential is None else block_mean(p.potential, 2)
         levels.append(BenamouBrenierProblem(grid, source, target, T // 2, obstacle, potential, p.length_scale))
     return levels[::-1]
 
@@ -337,18 +337,6 @@ def _same_topology(fine: np.ndarray, coarse: np.ndarray, source: np.ndarray, tar
     if source[coarse].any() or target[coarse].any():
         return False
     return bool(label(~fine)[1] == label(~coarse)[1])
-
-
-def _restrict(values: np.ndarray) -> np.ndarray:
-    """Average over blocks of 2 cells per axis (keeps the mass of a density)."""
-    out = values
-    for a in range(values.ndim):
-        sl0 = [slice(None)] * out.ndim
-        sl1 = [slice(None)] * out.ndim
-        sl0[a] = slice(0, None, 2)
-        sl1[a] = slice(1, None, 2)
-        out = 0.5 * (out[tuple(sl0)] + out[tuple(sl1)])
-    return out
 
 
 def _prolong(state, coarse: BenamouBrenierProblem, fine: BenamouBrenierProblem):

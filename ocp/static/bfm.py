@@ -52,6 +52,7 @@ import time
 import numpy as np
 from scipy import fft
 
+from ..grid import block_mean
 from . import kernels
 from .problem import Displacement, StaticProgress, StaticProgressCallback, StaticTransportProblem, StaticTransportResult
 
@@ -345,29 +346,31 @@ class _Level:
 
     def result(self, problem, iterations: int, history, seconds: float, subcells: int = 1) -> StaticTransportResult:
         """The result on ``problem``'s grid: this level's, or with ``subcells`` > 1 this refined
-        level's averaged over each of the problem's cells (:func:`_coarsen`)."""
+        level's averaged over each of the problem's cells (:func:`ocp.grid.block_mean`)."""
         g, mu, nu, k = self.g, self.mu, self.nu, subcells
         d = g.d
         corners_src, corners_tgt = g.corner_map(self.psi), g.corner_map(self.phi)
         T, S = g.centre_map(corners_src), g.centre_map(corners_tgt)
         primal = g.integral(mu * np.sum((T - g.x) ** 2, axis=0))
         mismatch = (
-            0.5 * g.cell * k**d * float(np.abs(_coarsen(g.push(mu, corners_src), k, d) - _coarsen(nu, k, d)).sum())
+            0.5 * g.cell * k**d * float(np.abs(block_mean(g.push(mu, corners_src), k, d) - block_mean(nu, k, d)).sum())
         )
 
         def interpolate(s: float, with_velocity: bool) -> Displacement:
             out = _displacement(g, mu, nu, corners_src, corners_tgt, s, with_velocity)
             if k == 1:
                 return out
-            rho = _coarsen(out.density, k, d)
-            return Displacement(s, rho, _ratio(_coarsen(out.density * out.velocity, k, d), rho))
+            rho = block_mean(out.density, k, d)
+            if not with_velocity:
+                return Displacement(s, rho, np.zeros((d, *rho.shape)))
+            return Displacement(s, rho, _ratio(block_mean(out.density * out.velocity, k, d), rho))
 
         return StaticTransportResult(
             problem=problem,
-            source_potential=_coarsen(self.psi, k, d),
-            target_potential=_coarsen(self.phi, k, d),
-            map=_coarsen(T, k, d),
-            inverse_map=_coarsen(S, k, d),
+            source_potential=block_mean(self.psi, k, d),
+            target_potential=block_mean(self.phi, k, d),
+            map=block_mean(T, k, d),
+            inverse_map=block_mean(S, k, d),
             squared_distance=2 * self.value,
             primal_squared_distance=primal,
             converged=self.status == "converged",
@@ -410,14 +413,7 @@ def _restrict(grid, mu, nu):
     from ..grid import Grid
 
     coarse = Grid(tuple(grid.lower), tuple(grid.upper), tuple(n // 2 for n in grid.shape))
-
-    def down(f):
-        shape = []
-        for n in f.shape:
-            shape += [n // 2, 2]
-        return f.reshape(shape).mean(axis=tuple(range(1, 2 * f.ndim, 2)))
-
-    return coarse, down(mu), down(nu)
+    return coarse, block_mean(mu, 2), block_mean(nu, 2)
 
 
 def _refine(g: _Grid, mu: np.ndarray, nu: np.ndarray, k: int):
@@ -432,18 +428,6 @@ def _refine(g: _Grid, mu: np.ndarray, nu: np.ndarray, k: int):
         return f
 
     return _Grid(fine), up(mu), up(nu)
-
-
-def _coarsen(f: np.ndarray, k: int, d: int) -> np.ndarray:
-    """The mean over blocks of k cells per axis of the last ``d`` axes (a density's mass kept; the
-    components of a (d, *shape) field averaged each)."""
-    if k == 1:
-        return f
-    lead = f.ndim - d
-    shape = list(f.shape[:lead])
-    for n in f.shape[lead:]:
-        shape += [n // k, k]
-    return f.reshape(shape).mean(axis=tuple(lead + 2 * i + 1 for i in range(d)))
 
 
 def _prolong(coarse: _Grid, psi: np.ndarray, fine: _Grid) -> np.ndarray:
