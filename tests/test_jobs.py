@@ -288,7 +288,10 @@ def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path, store, request)
                 time.sleep(0.2)
             for i, s in final.items():
                 if s["state"] == "failed":  # only the one that was running when the service died
-                    assert before[i] == "running" and s["error"]["type"] == "urn:densitrack:problem:interrupted"
+                    # (`before` is a snapshot taken up to a poll before the kill: the job may have
+                    # been claimed after it, so it was running, or queued and then started)
+                    assert before[i] in ("running", "queued") and s.get("started") is not None
+                    assert s["error"]["type"] == "urn:densitrack:problem:interrupted"
                 else:
                     assert s["state"] == "succeeded", s
                     assert c.get(f"/v1/jobs/{i}/result").status_code == 200
