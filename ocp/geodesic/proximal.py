@@ -43,6 +43,7 @@ below ``tolerance``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -149,7 +150,7 @@ class ProximalSolver:
         if problem.potential is None and np.array_equal(problem.source, problem.target):
             levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
         elif self.start == "static" and problem.plain:
-            levels, state = [problem], _static_start(problem, self.time_limit)
+            levels, state = [problem], _static_start(problem, self.time_limit, progress)
         total = 0
         history: list[Progress] = []
         for depth, level in enumerate(levels):
@@ -238,7 +239,7 @@ class ProximalSolver:
         return (wU, wV), {"iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
 
 
-def _static_start(problem: BenamouBrenierProblem, time_limit: float):
+def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: Callable[..., None] | None = None):
     """A DR state on the problem's own grid from the static engine's geodesic: f on the time
     faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres averaged
     across each face, V = I U. On the Duffing horizons (64²×32, where mass moves by about a
@@ -248,7 +249,7 @@ def _static_start(problem: BenamouBrenierProblem, time_limit: float):
 
     disc = Staggered.of(problem)
     limit = None if not np.isfinite(time_limit) else time_limit
-    static = StaticSolver(time_limit=limit)(problem)
+    static = StaticSolver(time_limit=limit)(problem, progress)  # its progress relays cancellation
     T = disc.time_steps
     f = np.stack([disc.normalise(static.density_at(k / T)) for k in range(T + 1)])
     f[0], f[-1] = disc.normalise(problem.source), disc.normalise(problem.target)
