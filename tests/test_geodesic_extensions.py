@@ -166,6 +166,30 @@ def test_coarse_levels_never_close_the_gap():
         assert np.all(np.repeat(np.repeat(level.obstacle, k, 0), k, 1)[wall])
 
 
+def test_the_projection_outside_an_obstacle_relays_progress_so_a_cancel_stops_it():
+    """The final CG projection reports progress at every iteration (a worker's cancellation
+    check), and an exception raised there ends the solve."""
+    grid, a, b, wall, _ = wall_case(32)
+    problem = BenamouBrenierProblem(grid, a, b, 8, obstacle=wall)
+    calls = []
+    sol = ProximalSolver().staggered(problem, calls.append)
+    assert len(calls) > len(sol.history)  # the CG iterations called it too
+    assert calls[-1] is sol.history[-1]
+
+    class Cancelled(BaseException):
+        pass
+
+    seen = []
+
+    def cancel_in_projection(p):
+        seen.append(p)
+        if len(seen) > len(sol.history):  # past the iterations: inside the projection
+            raise Cancelled
+
+    with pytest.raises(Cancelled):
+        ProximalSolver().staggered(problem, cancel_in_projection)
+
+
 # -- bad input ---------------------------------------------------------------------------------
 
 

@@ -163,7 +163,9 @@ class ProximalSolver:
             total += info["iterations"]
         zU, _zV, energy, residual, converged, status, change = info["z"]
         if problem.obstacle is not None:  # exactly no mass in it (the iteration gets there only in the limit)
-            zU = disc.project_continuity_outside(zU, problem.obstacle)
+            # its CG iterations relay the last progress, as the iterations did (cancellation)
+            relay = None if progress is None or not history else (lambda: progress(history[-1]))
+            zU = disc.project_continuity_outside(zU, problem.obstacle, callback=relay)
         return StaggeredSolution(disc, zU, energy, converged, status, total, residual, change, history)
 
     def _iterate(self, disc, problem, state, tol, start, history, progress, offset, levels=1):

@@ -31,6 +31,7 @@ I by a DST-I per axis (I*I restricted to interior faces is tridiagonal ¼, ½, �
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -254,7 +255,12 @@ class Staggered:
         return out
 
     def project_continuity_outside(
-        self, U: list[np.ndarray], obstacle: np.ndarray, tolerance: float = 1e-12, max_iterations: int = 2000
+        self,
+        U: list[np.ndarray],
+        obstacle: np.ndarray,
+        tolerance: float = 1e-12,
+        max_iterations: int = 2000,
+        callback: Callable[[], None] | None = None,
     ) -> list[np.ndarray]:
         """U with every variable the obstacle blocks set to 0, then projected orthogonally onto
         the continuity equation in the remaining ones: U − D_F* p with D_F D_F* p = div U, D_F
@@ -262,7 +268,8 @@ class Staggered:
         space-time cells with no flux into the obstacle, solved by conjugate gradients
         preconditioned by the whole box's (DCT) inverse. (The proximal iteration reaches
         ρ = 0 on the obstacle only at its fixed point; this makes it exact for the iterate
-        returned.)"""
+        returned.) ``callback()`` is called after every CG iteration (a solver's cancellation
+        check: it may raise)."""
         from scipy.sparse.linalg import LinearOperator, cg
 
         blocked = self.blocked_variables(obstacle)
@@ -293,6 +300,7 @@ class Staggered:
             rtol=tolerance,
             atol=tolerance * scale * 1e-3,
             maxiter=max_iterations,
+            callback=None if callback is None else (lambda _x: callback()),
         )
         for o, w, b in zip(out, self.adjoint(extend(p)), blocked, strict=True):
             o -= np.where(b, 0.0, w)
