@@ -325,6 +325,22 @@ def test_a_density_to_itself_is_the_constant_path_at_once():
     assert np.abs(frame.velocity).max() == 0.0
 
 
+def test_the_change_of_w2_is_not_zero_where_w2_turns():
+    """The stopping test's change of W²: at a turn of W² (a rise, then a steady fall by 2·10⁻³
+    per check, as from the static start on a Duffing horizon) the last change alone is small,
+    the windowed one is not; a steady creep below the tolerance passes; so does nothing else."""
+    from ocp.geodesic.proximal import _change
+
+    rise = [0.006958, 0.007120, 0.007190, 0.007223, 0.007218, 0.007219]  # measured, [t7, t8]
+    assert abs(rise[-1] - rise[-2]) / rise[-1] < 3e-4  # the one-check test would stop here
+    assert _change(rise, 3, 1e-12) > 3e-4
+    creep = [1.0 - 1e-4 * k for k in range(6)]
+    np.testing.assert_allclose(_change(creep, 3, 1e-12), 1e-4, rtol=1e-3)
+    assert _change(creep[:3], 3, 1e-12) == np.inf  # fewer checks than the window
+    # an oscillation whose mean change is small still fails on its last change
+    assert _change([1.0, 1.01, 1.0, 1.01, 1.0], 3, 1e-12) > 3e-4
+
+
 def test_the_static_start_reaches_the_same_optimum_in_fewer_iterations():
     """Started on the fine grid from the static engine's geodesic (what identify does), the
     splitting meets the exact optimum of the discretisation (IPOPT) where mass moves by less

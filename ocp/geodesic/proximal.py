@@ -36,8 +36,11 @@ level closes a gap the fine one leaves open or opens one it closes.
 
 Convergence: every ``check_every`` iterations, the relative distance between z (which
 satisfies the continuity equation exactly) and prox_γG₂(2 z − w) (which satisfies
-V = I U exactly), and the relative change of W₂² since the last check; both must fall
-below ``tolerance``.
+V = I U exactly), and the relative change of W₂² — the larger of its change since the last
+check and its mean change per check over the last ``change_window`` checks; both must fall
+below ``tolerance``. (The last change alone vanishes wherever W₂² turns: from the static
+start W₂² rises for some 60 iterations, then falls by 2·10⁻³ per check, and a one-check test
+stopped at the turn.)
 """
 
 from __future__ import annotations
@@ -129,6 +132,7 @@ class ProximalSolver:
     gamma: float = 2.0
     alpha: float = 1.9
     check_every: int = 10
+    change_window: int = 3  # W²'s change is its mean change per check over this many checks
     coarsest_cells: int = 8  # the coarsest level has at least this many cells per axis
     coarse_tolerance_ratio: float = 0.3  # coarser levels are solved to 0.3 × tolerance (see below)
     time_limit: float = float("inf")
@@ -194,7 +198,7 @@ class ProximalSolver:
         # W² is relative to its own size, down to 1e-10 of the box's squared diameter (W² ≤ that):
         # source = target has W² = 0, whose rounding-level wiggles must not count as change
         floor = 1e-10 * float(np.sum((np.asarray(problem.grid.upper) - np.asarray(problem.grid.lower)) ** 2))
-        previous = np.inf
+        energies: list[float] = []  # W² at the checks
         residual = change = np.inf
         status, converged = "max_iterations", False
         it = 0
@@ -219,8 +223,8 @@ class ProximalSolver:
             if it % self.check_every == 0:
                 residual = float(np.linalg.norm(step) / (alpha * max(float(np.linalg.norm(z)), 1e-300)))
                 energy = disc.squared_distance(zV)
-                change = abs(energy - previous) / max(energy, floor)
-                previous = energy
+                energies.append(energy)
+                change = _change(energies, self.change_window, floor)
                 seconds = time.perf_counter() - start
                 p = Progress(offset + it, residual, energy, seconds, self.max_iterations * levels)
                 history.append(p)
@@ -241,12 +245,26 @@ class ProximalSolver:
         return (wU, wV), {"iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
 
 
+def _change(energies: list[float], window: int, floor: float) -> float:
+    """W²'s relative change: the larger of its last change and its mean change per check over
+    the last ``window`` checks (inf before there are that many). The last change alone is 0
+    wherever W² turns — from the static start W² rises for ~60 iterations and then falls by
+    2·10⁻³ per check, and that test stopped at the turn (13 % above the optimum on a Duffing
+    horizon); the mean alone is small where W² oscillates."""
+    if len(energies) <= window:
+        return np.inf
+    scale = max(energies[-1], floor)
+    last = abs(energies[-1] - energies[-2]) / scale
+    return max(last, abs(energies[-1] - energies[-1 - window]) / (window * scale))
+
+
 def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: Callable[..., None] | None = None):
     """A DR state on the problem's own grid from the static engine's geodesic: f on the time
     faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres averaged
     across each face, V = I U. On the Duffing horizons (64²×32, where mass moves by about a
-    cell and the coarse-to-fine start creeps: 1790–13420 iterations) it converges in 70–1370,
-    3–6× faster with the static solve included."""
+    cell and the coarse-to-fine start creeps: 1840–13500 iterations) it converges in 100–1390,
+    and closer to the discretisation's optimum (measured on [t1, t2], [t4, t5], [t7, t8],
+    [t9, t10]: +0.2, +1.7, +5.4, +8.9 % against +0.8, +2.3, +7.1, +13.6 %)."""
     from ..static import StaticSolver
 
     disc = Staggered.of(problem)
