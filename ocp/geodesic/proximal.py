@@ -132,7 +132,7 @@ class ProximalSolver:
     gamma: float = 2.0
     alpha: float = 1.9
     check_every: int = 10
-    change_window: int = 3  # W²'s change is its mean change per check over this many checks
+    change_window: int = 3  # W²'s change: the larger of the last and the mean over this many checks
     coarsest_cells: int = 8  # the coarsest level has at least this many cells per axis
     coarse_tolerance_ratio: float = 0.3  # coarser levels are solved to 0.3 × tolerance (see below)
     time_limit: float = float("inf")
