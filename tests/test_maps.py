@@ -69,20 +69,11 @@ def test_lp_and_static_agree_on_disjoint_supports_at_48_squared(case):
     assert lp_push < (0.03 if case == "split" else 0.01)
 
 
-@pytest.mark.parametrize(
-    "case",
-    [
-        "split",
-        pytest.param(
-            "disk_ring",
-            marks=pytest.mark.xfail(
-                strict=True, reason="static's centre map misses the ring by 1.10 % of W² at 48² (the goal: 1 %)"
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("case", ["split", "disk_ring"])
 def test_the_static_map_pushes_as_well_as_the_grid_allows(case):
-    """Within 1 % of W² of the target, or twice what the exact LP's own map achieves (split)."""
+    """Within 1 % of W² of the target, or twice what the exact LP's own map achieves (split).
+    (The map on a cell is its mean over 2² sub-cells; its value at the centre sent 1.10 % of W²
+    of the ring's mass into the hole.)"""
     problem = StaticTransportProblem(*geodesic_case(case, 48))
     lp, static = maps.solve(problem, "lp"), maps.solve(problem, "static")
     lp_push = pushforward_lp(problem, lp.images) / lp.squared_distance

@@ -25,6 +25,8 @@ from .lp import solve_lp
 from .monge_ampere import MongeAmpereSolver
 
 METHODS = ("lp", "static", "monge_ampere")
+MAP_SUBCELLS = 2
+"""Sub-cells per axis of a ``static`` map (its value on a cell is its mean over them)."""
 
 
 def solve(
@@ -46,7 +48,8 @@ def solve(
     if method == "monge_ampere":
         return MongeAmpereSolver(**options)(problem, progress)
     if method == "static":
-        return of_static(StaticSolver(**options)(problem, progress))
+        # the map on a cell as its mean over 2² (2³) sub-cells: see StaticSolver's min_subcells
+        return of_static(StaticSolver(min_subcells=MAP_SUBCELLS, **options)(problem, progress))
     raise ValueError(f"unknown method {method!r}")
 
 

@@ -203,6 +203,12 @@ class StaticSolver:
     bias that an integer shift of cells, say, does not have) the solve on the problem's own grid
     is returned.
 
+    ``min_subcells``: at least this many (within ``max_refined_cells``), kept whatever W₂² does —
+    for a map: its value on a cell is then its mean over the cell, which where the map jumps
+    (between two components of the target, across a hole) sends less of the cell's mass into
+    the gap than the value at the centre (disk → ring at 48²: the push-forward's W₂² to the
+    target 1.10 % of W₂² at k = 1, 0.67 % at k = 2).
+
     ``warm_start``: a convex source potential on the problem's grid to start from.
     """
 
@@ -215,6 +221,7 @@ class StaticSolver:
         start: str = "moments",
         subcells: int | None = None,
         max_refined_cells: int = MAX_REFINED_CELLS,
+        min_subcells: int = 1,
     ) -> None:
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)
@@ -223,6 +230,7 @@ class StaticSolver:
         self.start = start
         self.subcells = subcells
         self.max_refined_cells = int(max_refined_cells)
+        self.min_subcells = max(1, int(min_subcells))
 
     def __call__(
         self, problem, progress: StaticProgressCallback | None = None, warm_start=None
@@ -259,7 +267,8 @@ class StaticSolver:
             g, mu, nu = _refine(out.g, out.mu, out.nu, k)
             level = _Level(g, mu, nu, self.tolerance, self.max_iterations, deadline)
             refined = level.run(_prolong(out.g, out.psi, g), progress, history, iterations, t0)
-            if abs(refined.value - out.value) > REFINE_TARGET * abs(out.value) or self.subcells is not None:
+            forced = self.subcells is not None or self.min_subcells > 1
+            if abs(refined.value - out.value) > REFINE_TARGET * abs(out.value) or forced:
                 return refined.result(problem, iterations + refined.iterations, history, time.perf_counter() - t0, k)
             # the grid had no bias to remove (mass moved by whole cells, say): the solve on the
             # problem's own grid is kept, converged on the fewer unknowns
@@ -270,14 +279,14 @@ class StaticSolver:
         g = level.g
         if self.subcells is not None:
             return max(1, int(self.subcells))
+        cells = int(np.prod(g.shape))
+        most = int(np.floor((max(self.max_refined_cells, cells) / cells) ** (1 / g.d) + 1e-9))
         w2 = 2 * level.value
         h = float(np.max(g.spacing))
         if not w2 > 1e-12 * float(np.sum((g.spacing * np.asarray(g.shape)) ** 2)):
             return 1  # nothing moves: nothing to refine
         k = int(np.ceil(h * np.sqrt(GRID_BIAS * g.d / (REFINE_TARGET * w2))))
-        cells = int(np.prod(g.shape))
-        most = int(np.floor((max(self.max_refined_cells, cells) / cells) ** (1 / g.d) + 1e-9))
-        return max(1, min(k, most))
+        return max(1, min(max(k, self.min_subcells), most))
 
 
 class _Level:
