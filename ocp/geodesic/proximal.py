@@ -264,7 +264,7 @@ def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: C
     across each face, V = I U. On the Duffing horizons (64²×32, where mass moves by about a
     cell and the coarse-to-fine start creeps: 1840–13500 iterations) it converges in 100–1390,
     and closer to the discretisation's optimum (measured on [t1, t2], [t4, t5], [t7, t8],
-    [t9, t10]: +0.2, +1.7, +5.4, +8.9 % against +0.8, +2.3, +7.1, +13.6 %)."""
+    [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1, +13.6 %)."""
     from ..static import StaticSolver
 
     disc = Staggered.of(problem)
