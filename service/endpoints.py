@@ -189,8 +189,9 @@ def covariance_steering_cost(body: problems.CovarianceSteeringRequest) -> float:
 
 
 def _extensions_factor(body) -> float:
-    """The dynamic-only fields' cost, measured at 64²×32 (`bench/geodesic.py`): an obstacle 3.4×
-    (coarse levels that would close its gaps are skipped), unbalanced mass 1.5×."""
+    """The dynamic-only fields' cost, measured at 64²×32 (`bench/geodesic.py`): an obstacle
+    3.0–3.4× (estimated 4×, the upper side: the fine level has to move the path the coarse
+    levels leave), unbalanced mass 1.5×."""
     return (4.0 if body.obstacle is not None else 1.0) * (1.5 if body.unbalanced is not None else 1.0)
 
 

@@ -279,13 +279,13 @@ class StaticSolver:
         g = level.g
         if self.subcells is not None:
             return max(1, int(self.subcells))
-        cells = int(np.prod(g.shape))
-        most = int(np.floor((max(self.max_refined_cells, cells) / cells) ** (1 / g.d) + 1e-9))
         w2 = 2 * level.value
         h = float(np.max(g.spacing))
         if not w2 > 1e-12 * float(np.sum((g.spacing * np.asarray(g.shape)) ** 2)):
             return 1  # nothing moves: nothing to refine
         k = int(np.ceil(h * np.sqrt(GRID_BIAS * g.d / (REFINE_TARGET * w2))))
+        cells = int(np.prod(g.shape))
+        most = int(np.floor((max(self.max_refined_cells, cells) / cells) ** (1 / g.d) + 1e-9))
         return max(1, min(max(k, self.min_subcells), most))
 
 
