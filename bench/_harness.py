@@ -35,7 +35,7 @@ def machine() -> str:
 def duffing_observations(client: httpx.Client, count: int, seed: int, times: list[float]) -> list[dict]:
     """The paper's Duffing data by the service's ``/v1/models/propagate``: ``count`` samples of
     U([−2, 2]²) with their PDF values at each of ``times``."""
-    from service.examples import DUFFING
+    from service.endpoints.modelling import DUFFING
 
     r = client.post(
         "/v1/models/propagate",

@@ -29,10 +29,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from _harness import machine, table
 
 from ocp import maps
-from ocp.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian_map_case, geodesic_case
-from ocp.gaussian import bures_squared
-from ocp.references import pushforward_lp
 from ocp.static import StaticTransportProblem, warm_up
+from ocp.transport.gaussian import bures_squared
+from tests.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian_map_case, geodesic_case
+from tests.references import pushforward_lp
 
 
 def main() -> None:

@@ -29,8 +29,8 @@ import numpy as np
 from _harness import machine, table
 from covariance_steering import problem as chain
 
-from ocp.covariance_steering import ChanceConstraint, steer
-from ocp.references import chance_steering_sdp
+from ocp.control.covariance_steering import ChanceConstraint, steer
+from tests.references import chance_steering_sdp
 from tests.test_chance_steering import DETOUR, THROTTLE, double_integrator
 
 

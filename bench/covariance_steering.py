@@ -24,9 +24,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 from _harness import machine, table
 
-from ocp.cases import spring_chain
-from ocp.covariance_steering import CovarianceSteeringProblem, StochasticSystem, solve_covariance
-from ocp.references import covariance_sdp
+from ocp.control.covariance_steering import CovarianceSteeringProblem, StochasticSystem, solve_covariance
+from tests.cases import spring_chain
+from tests.references import covariance_sdp
 
 
 def problem(masses: int, N: int, terminal: str) -> CovarianceSteeringProblem:

@@ -31,8 +31,8 @@ import numpy as np
 import ot
 from _harness import machine, table
 
-from ocp.cases import GEODESIC_CASES, geodesic_case, wall_case
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
+from tests.cases import GEODESIC_CASES, geodesic_case, wall_case
 
 
 def exact(grid, a, b):

@@ -86,7 +86,7 @@ def subcell_lp(a: np.ndarray, x: np.ndarray, b: np.ndarray, y: np.ndarray, spaci
 def exact_duffing(n: int, times: list[float]) -> list[np.ndarray]:
     """The exact Duffing densities (U([−2, 2]²) at t = 0) at the centres of the n² grid on
     [−3, 3]², by backward characteristics (see the module docstring)."""
-    from service.examples import DUFFING
+    from service.endpoints.modelling import DUFFING
 
     p = DUFFING["parameters"]
     alpha, beta, delta = p["alpha"], p["beta"], p["delta"]
@@ -113,7 +113,7 @@ def exact_duffing(n: int, times: list[float]) -> list[np.ndarray]:
 
 
 def exact_w2(n: int, times: list[float]) -> list[float]:
-    from ocp.grid import Grid
+    from ocp.core.grid import Grid
     from ocp.static import StaticSolver, StaticTransportProblem
 
     grid = Grid((-3.0, -3.0), (3.0, 3.0), (n, n))

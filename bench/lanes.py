@@ -21,7 +21,7 @@ import time
 import httpx
 from _harness import machine, served, table
 
-from service.examples import DUFFING
+from service.endpoints.modelling import DUFFING
 
 SMALL = {
     "propagate, 100 samples": (

@@ -26,12 +26,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 from _harness import machine, table
 
-from ocp.cases import GEODESIC_CASES, geodesic_case
-from ocp.gaussian import Gaussian, bures_squared
+from ocp.core.grid import Grid, gaussian_on_grid
 from ocp.geodesic import BenamouBrenierProblem, ProximalSolver
-from ocp.grid import Grid, gaussian_on_grid
-from ocp.references import grid_lp
 from ocp.static import StaticSolver, StaticTransportProblem, warm_up
+from ocp.transport.gaussian import Gaussian, bures_squared
+from tests.cases import GEODESIC_CASES, geodesic_case
+from tests.references import grid_lp
 
 A = Gaussian(np.array([-0.8, 0.3]), np.array([[0.6, 0.25], [0.25, 0.35]]))
 B = Gaussian(np.array([0.9, -0.4]), np.array([[0.3, -0.15], [-0.15, 0.8]]))

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import AfterValidator, BeforeValidator, Field
 
-from . import limits
+from models import limits
 
 #: Relative tolerances for covariances: symmetric when max|Σ − Σᵀ| ≤ SYMMETRY_TOL · max|Σ|,
 #: positive semidefinite when λ_min ≥ −PSD_TOL · λ_max.

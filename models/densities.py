@@ -8,13 +8,12 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ocp import discrete
-from ocp import gaussian as og
-from ocp import grid as ogrid
+from models import limits
+from models.arrays import Covariance, FiniteFloat, Vector, _cap_length, as_array, symmetric_array
+from ocp.core import grid as ogrid
 from ocp.errors import DomainError
-
-from . import limits
-from .arrays import Covariance, FiniteFloat, Vector, _cap_length, as_array, symmetric_array
+from ocp.transport import discrete
+from ocp.transport import gaussian as og
 
 
 class _Model(BaseModel):
@@ -133,7 +132,7 @@ class SamplesDensity(_Model):
         """``interpolate`` (the default with ``density`` PDF values): linear interpolation of
         the values onto the cell centres, 0 outside the points' support (their convex hull
         less, in 2-D and 3-D, the Delaunay simplices over 3× the median size; see
-        :func:`ocp.grid.scattered_pdf_on_grid`). ``bin`` (the
+        :func:`ocp.core.grid.scattered_pdf_on_grid`). ``bin`` (the
         default otherwise): each point's mass into its cell (points outside the box are
         refused). ``kernel``: a Gaussian kernel density estimate of the weighted points."""
         points = as_array(self.points)

@@ -13,11 +13,10 @@ import casadi as ca
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, model_validator
 
-from ocp import outputs as ocp_outputs
-
-from .arrays import FieldError, FiniteFloat, Matrix, Vector, as_array, decode_array
-from .densities import Grid
-from .expressions import check_names, parse
+from models.arrays import FieldError, FiniteFloat, Matrix, Vector, as_array, decode_array
+from models.densities import Grid
+from models.expressions import check_names, parse
+from ocp.modelling import outputs as ocp_outputs
 
 _IDENT = r"^[A-Za-z_][A-Za-z0-9_]*$"
 Name = Annotated[str, Field(pattern=_IDENT, max_length=32)]

@@ -8,11 +8,10 @@ from typing import Annotated, Literal
 import casadi as ca
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ocp.feedback import LinearSystem as OcpLinearSystem
-from ocp.liouville import ContinuousSystem
-
-from .arrays import FiniteFloat, Matrix, SquareMatrix, as_array
-from .expressions import check_names, parse
+from models.arrays import FiniteFloat, Matrix, SquareMatrix, as_array
+from models.expressions import check_names, parse
+from ocp.control.feedback import LinearSystem as OcpLinearSystem
+from ocp.modelling.liouville import ContinuousSystem
 
 
 class LinearSystem(BaseModel):

@@ -16,20 +16,21 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 from models.arrays import ENCODED_ARRAY_SCHEMA
-
-from . import __version__, auth, problems
-from .dispatch import Executor, Lanes
-from .endpoints import ENDPOINTS, Endpoint
-from .jobs import JobManager
-from .logs import RequestIds
-from .metrics import Metrics, RequestMetrics
-from .middleware import BodyLimit
-from .problems import PROBLEM_MEDIA_TYPE
-from .routers import add_body_schemas, jobs, ops, solves
-from .schemas import ArrayEncoding
-from .settings import Settings
-from .store import open_store
-from .workers import SolverPool
+from models.encoding import ArrayEncoding
+from service import __version__
+from service.endpoints import ENDPOINTS, Endpoint
+from service.http import auth
+from service.http import problem_details as problems
+from service.http.metrics import Metrics, RequestMetrics
+from service.http.middleware import BodyLimit
+from service.http.problem_details import PROBLEM_MEDIA_TYPE
+from service.http.routers import add_body_schemas, jobs, ops, solves
+from service.jobs.manager import JobManager
+from service.jobs.store import open_store
+from service.logs import RequestIds
+from service.runtime.dispatch import Executor, Lanes
+from service.runtime.pool import SolverPool
+from service.settings import Settings
 
 DESCRIPTION = """\
 Optimal transport and optimal control for distributional observations (Halder &
@@ -118,13 +119,13 @@ def _lanes(settings: Settings) -> Lanes:
     }
     # interactive calls are short closed forms: recycling (a 1.4 s start on a busy CPU every
     # few seconds under load) would cost more than any leak it bounds
-    interactive = SolverPool(settings.interactive_workers, name="interactive", pipeline=32, **common)
+    interactive = SolverPool(settings.interactive_workers, name="interactive", pipeline=32, warm=False, **common)
     quick = SolverPool(
         settings.quick_workers, name="quick", nice=settings.quick_nice, max_tasks=settings.worker_max_tasks, **common
     )
     batch: Executor
     if settings.executor == "ray":
-        from .ray_executor import RayExecutor
+        from service.runtime.ray_executor import RayExecutor
 
         batch = RayExecutor(
             settings.ray_address,
@@ -163,7 +164,7 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        await lanes.start()
+        lanes.begin()  # in the background: /readyz says what is still warming
         try:
             await job_manager.start()
             # what exists now (routes, schemas, models) lives as long as the service: keep it

@@ -7,7 +7,7 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
-    from . import __version__
+    from service import __version__
 
     parser = argparse.ArgumentParser(prog="densitrack", description="densitrack HTTP service")
     parser.add_argument("--version", action="version", version=f"densitrack {__version__}")
@@ -25,9 +25,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import uvicorn
 
-    from .app import create_app
-    from .logs import logging_config
-    from .settings import Settings
+    from service.app import create_app
+    from service.logs import logging_config
+    from service.settings import Settings
 
     overrides = {k: v for k, v in vars(args).items() if k in ("host", "port", "workers") and v is not None}
     settings = Settings(**overrides)
@@ -46,7 +46,7 @@ def healthcheck(port: int | None, timeout: float) -> int:
     """GET /healthz on the loopback with the standard library only (no curl in the image)."""
     import urllib.request
 
-    from .settings import Settings
+    from service.settings import Settings
 
     port = port or Settings().port
     try:

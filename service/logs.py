@@ -3,7 +3,7 @@
 ``RequestIds`` (ASGI middleware) gives every request an id — the client's ``X-Request-ID``
 when it is a sane token, else a fresh one — returned in the ``X-Request-ID`` response
 header and attached to every log line written while the request is handled; a job's lines
-carry its ``job_id`` (see :mod:`service.jobs`). uvicorn's own loggers (access log included)
+carry its ``job_id`` (see :mod:`service.jobs.manager`). uvicorn's own loggers (access log included)
 use the same format.
 """
 
@@ -18,7 +18,7 @@ import time
 from contextvars import ContextVar
 
 current_request: ContextVar[str | None] = ContextVar("densitrack_request", default=None)
-#: the job a log line belongs to (set by :mod:`service.jobs` for each job's task)
+#: the job a log line belongs to (set by :mod:`service.jobs.manager` for each job's task)
 current_job: ContextVar[str | None] = ContextVar("densitrack_job", default=None)
 _SANE_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 #: fresh request ids: random per process, then a counter (unique without a syscall per request)

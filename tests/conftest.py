@@ -30,7 +30,7 @@ def postgres_cluster(port: int | None = None):
     """A throwaway PostgreSQL cluster of the test's own (to stop and start), or a skip where
     the server's programs are missing — a failure if ``DENSITRACK_TEST_POSTGRES=required``
     (as ``.ci/run`` sets it)."""
-    from .postgres import Cluster
+    from tests.postgres import Cluster
 
     try:
         return Cluster(port).start()
@@ -78,7 +78,7 @@ def app():
 @pytest.fixture(scope="session")
 def client(app):
     with TestClient(app, raise_server_exceptions=False) as c:
-        yield c
+        yield wait_warm(c)
 
 
 def api_routes(routes):
@@ -96,18 +96,61 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 60.0, probe: str = "/readyz") -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+#: the starts (of a server, or of an app's lanes) measured in this session, in seconds
+_starts: list[float] = []
+
+
+def start_bound() -> float:
+    """How long to wait for a start before calling it failed: ten times the slowest start
+    measured so far in this session (so a loaded machine stretches it), 600 s before any."""
+    return max(60.0, 10 * max(_starts)) if _starts else 600.0
+
+
+def _measured(seconds: float) -> None:
+    _starts.append(seconds)
+
+
+def _is_ready(response: httpx.Response, warm: bool) -> bool:
+    """``/readyz`` (or another probe) says ready; with ``warm``, nothing is still warming."""
+    if response.status_code != 200:
+        return False
+    return not (
+        warm
+        and response.headers.get("content-type", "").startswith("application/json")
+        and response.json().get("warming")
+    )
+
+
+def wait_healthy(
+    url: str, proc: subprocess.Popen, timeout: float | None = None, probe: str = "/readyz", warm: bool = True
+) -> None:
+    """Wait until ``probe`` answers 200 (and, with ``warm``, every lane's workers are up), while
+    the process lives; gives up after ``timeout`` (default :func:`start_bound`)."""
+    t0 = time.monotonic()
+    bound = start_bound() if timeout is None else timeout
+    while time.monotonic() - t0 < bound:
         if proc.poll() is not None:
             raise RuntimeError(f"server exited with {proc.returncode}")
         try:
-            if httpx.get(f"{url}{probe}", timeout=2).status_code == 200:
+            if _is_ready(httpx.get(f"{url}{probe}", timeout=2), warm):
+                _measured(time.monotonic() - t0)
                 return
         except httpx.HTTPError:
             pass
-        time.sleep(0.2)
-    raise TimeoutError(f"{url} not ready after {timeout}s")
+        time.sleep(0.05)
+    raise TimeoutError(f"{url} not ready after {bound:.0f} s (10× the slowest start measured)")
+
+
+def wait_warm(c: TestClient) -> TestClient:
+    """Wait until the app behind ``c`` has every lane's workers up (they start in the background)."""
+    t0 = time.monotonic()
+    bound = start_bound()
+    while time.monotonic() - t0 < bound:
+        if _is_ready(c.get("/readyz"), warm=True):
+            _measured(time.monotonic() - t0)
+            return c
+        time.sleep(0.02)
+    raise TimeoutError(f"the app's workers not up after {bound:.0f} s (10× the slowest start measured)")
 
 
 def start_server(command: list[str], env: dict | None = None, cwd: str | None = None, probe: str = "/readyz", **popen):

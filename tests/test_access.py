@@ -9,9 +9,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .conftest import start_server, stop_server
-from .test_jobs import GAUSS
-from .test_openapi import generated_client
+from tests.conftest import start_server, stop_server
+from tests.test_jobs import GAUSS
+from tests.test_openapi import generated_client
 
 
 @pytest.fixture(scope="module")

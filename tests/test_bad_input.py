@@ -9,6 +9,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
+from tests.conftest import wait_warm
 
 G2 = {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]}
 S2 = {"kind": "samples", "points": [[0.0, 0.0], [1.0, 1.0]]}
@@ -585,7 +586,7 @@ def small_client():
         max_simulation_steps=100,
     )
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
-        yield c
+        yield wait_warm(c)
 
 
 @pytest.mark.parametrize(

@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ocp.covariance_steering import ChanceConstraint, CovarianceSteeringProblem, StochasticSystem, steer
-from ocp.covariance_steering.chance import margins
+from ocp.control.covariance_steering import ChanceConstraint, CovarianceSteeringProblem, StochasticSystem, steer
+from ocp.control.covariance_steering.chance import margins
 from ocp.errors import DomainError
-from ocp.references import chance_steering_sdp
+from tests.references import chance_steering_sdp
 
 DT, N = 0.2, 20
 

@@ -7,8 +7,7 @@ import numpy as np
 import ot.gaussian as potg
 import pytest
 
-from ocp.cases import random_stable, spring_chain
-from ocp.covariance_steering import (
+from ocp.control.covariance_steering import (
     CERTIFICATE_TOLERANCE,
     CovarianceSteeringProblem,
     StochasticSystem,
@@ -16,10 +15,10 @@ from ocp.covariance_steering import (
     solve_covariance,
     solve_mean,
 )
-from ocp.covariance_steering.passes import Pass
-from ocp.references import covariance_sdp
-
-from .factories import gaussian_json, rng, spd
+from ocp.control.covariance_steering.passes import Pass
+from tests.cases import random_stable, spring_chain
+from tests.factories import gaussian_json, rng, spd
+from tests.references import covariance_sdp
 
 
 def chain_problem(masses, N, terminal, target_cov=None, seed=0, noise=0.05):
@@ -95,7 +94,7 @@ def test_the_default_method_answers_n16_n128_by_the_dual_and_certified():
 
 
 def test_the_default_method_falls_back_to_ipopt_when_the_dual_does_not_certify(monkeypatch):
-    import ocp.covariance_steering.solve as solve_module
+    import ocp.control.covariance_steering.solve as solve_module
 
     problem = chain_problem(1, 10, "exact", seed=1)
 
@@ -125,7 +124,7 @@ def test_a_solve_stopped_early_is_not_certified(terminal):
 
 def test_a_build_is_reported_as_such_when_the_cache_is_full():
     """``cached`` must not be read off the cache's size, which stops growing once full."""
-    from ocp.covariance_steering import transcription as cs
+    from ocp.control.covariance_steering import transcription as cs
 
     cs.build.cache_clear()
     for N in range(2, 2 + cs.build.cache_info().maxsize):
@@ -375,7 +374,7 @@ def test_bad_steering_requests_are_refused_with_reasons(client, change, status, 
 
 
 def test_the_mean_qp_is_set_up_once_per_structure_and_updated_with_the_data():
-    from ocp.covariance_steering import mean as mean_module
+    from ocp.control.covariance_steering import mean as mean_module
 
     mean_module._SOLVERS.clear()
     r = rng(7)

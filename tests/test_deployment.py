@@ -12,8 +12,7 @@ from pathlib import Path
 import yaml
 
 from service.settings import Settings
-
-from .conftest import ROOT
+from tests.conftest import ROOT
 
 
 def compose() -> dict:

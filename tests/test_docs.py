@@ -5,8 +5,7 @@ from __future__ import annotations
 import re
 
 from service.settings import Settings, markdown_table
-
-from .conftest import ROOT
+from tests.conftest import ROOT
 
 
 def test_the_deployment_doc_lists_every_setting_as_the_code_defines_it():

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from service.examples import GEODESIC, IDENTIFY
+from service.endpoints.modelling import IDENTIFY
+from service.endpoints.transport import GEODESIC
 
 
 def decode(a: dict) -> np.ndarray:

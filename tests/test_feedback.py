@@ -8,7 +8,7 @@ import pytest
 from scipy.linalg import sqrtm
 from scipy.stats import ortho_group
 
-from .factories import gaussian_json, rng, spd
+from tests.factories import gaussian_json, rng, spd
 
 
 def feedback(client, systems, targets, objective=None):

@@ -1,4 +1,4 @@
-"""Gaussian closed forms (ocp.gaussian) against POT's independent implementation and invariants."""
+"""Gaussian closed forms (ocp.transport.gaussian) against POT's independent implementation and invariants."""
 
 from __future__ import annotations
 
@@ -10,9 +10,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from ocp.errors import NoBrenierMap
-from ocp.gaussian import Gaussian, brenier_map, bures_squared, geodesic
-
-from .factories import rng, spd
+from ocp.transport.gaussian import Gaussian, brenier_map, bures_squared, geodesic
+from tests.factories import rng, spd
 
 
 def random_gaussian(r, d):

@@ -12,15 +12,14 @@ import pytest
 from scipy.interpolate import RegularGridInterpolator
 from scipy.optimize import minimize
 
-from ocp import gaussian as og
-from ocp.cases import GEODESIC_CASES, geodesic_case
+from ocp.core.grid import Grid, gaussian_on_grid
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
 from ocp.geodesic.proximal import prox_energy
 from ocp.geodesic.staggered import Staggered
-from ocp.grid import Grid, gaussian_on_grid
-from ocp.references import grid_lp
-
-from .factories import rng
+from ocp.transport import gaussian as og
+from tests.cases import GEODESIC_CASES, geodesic_case
+from tests.factories import rng
+from tests.references import grid_lp
 
 
 def _problem(name, n, T, d=2):
@@ -393,7 +392,7 @@ def test_the_static_start_reaches_the_same_optimum_in_fewer_iterations():
     """Started on the fine grid from the static engine's geodesic (what identify does), the
     splitting meets the exact optimum of the discretisation (IPOPT) where mass moves by less
     than a cell, in a third of the coarse-to-fine start's iterations, and the LP on a bench case."""
-    from ocp.references import grid_lp
+    from tests.references import grid_lp
 
     grid = Grid((0.0, 0.0), (1.0, 1.0), (16, 16))
     x = grid.centres

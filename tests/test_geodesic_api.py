@@ -6,10 +6,9 @@ from __future__ import annotations
 import numpy as np
 import ot
 
-from ocp import gaussian as og
-from ocp.grid import SUPPORT_EDGE_FACTOR, Grid, samples_on_grid, scattered_pdf_on_grid
-
-from .factories import gaussian_json, rng
+from ocp.core.grid import SUPPORT_EDGE_FACTOR, Grid, samples_on_grid, scattered_pdf_on_grid
+from ocp.transport import gaussian as og
+from tests.factories import gaussian_json, rng
 
 GRID = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [24, 24]}
 

@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ocp import cases
-from ocp.cases import WALL, geodesic_case, wall_case
+from ocp.core.grid import Grid
 from ocp.errors import DomainError
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
-from ocp.grid import Grid
+from tests import cases
+from tests.cases import WALL, geodesic_case, wall_case
 
 
 def _bump(grid: Grid, centre, sigma: float) -> np.ndarray:

@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,11 +17,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service import examples
 from service.app import create_app
+from service.endpoints import modelling as examples
 from service.settings import Settings
-
-from .conftest import fresh_database, job_db, start_server, stop_server
+from tests.conftest import fresh_database, job_db, start_bound, start_server, stop_server, wait_warm
 
 GAUSS = {
     "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.2], [0.2, 1.0]]},
@@ -46,7 +46,7 @@ def geodesic(n: int, long: bool = False) -> dict:
 def jobs_client(**settings):
     app = create_app(Settings(jobs_db=job_db(), **{"workers": 1, **settings}))
     with TestClient(app, raise_server_exceptions=False) as c:
-        yield c
+        yield wait_warm(c)
 
 
 def submit(c, kind: str, request: dict, **extra) -> dict:
@@ -184,7 +184,6 @@ def test_a_solve_that_ignores_cancellation_loses_its_worker_which_is_replaced():
         }
         job = submit(c, "covariance_steering", steering)
         wait_for(c, job["id"], lambda s: s["state"] == "running")
-        time.sleep(0.3)
         t0 = time.monotonic()
         assert c.delete(f"/v1/jobs/{job['id']}").json()["state"] == "cancelled"
         assert time.monotonic() - t0 < 1.0
@@ -316,7 +315,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_simulate_takes_the_model_of_an_identify_job():
-    from service.examples import IDENTIFY
+    from service.endpoints.modelling import IDENTIFY
 
     identify = IDENTIFY["gaussians"]["value"]
     with jobs_client() as c:
@@ -360,7 +359,10 @@ def test_finished_jobs_expire_after_the_retention_time():
         job = c.post("/v1/jobs?wait=10", json={"kind": "wasserstein", "request": GAUSS}).json()
         assert job["state"] == "succeeded"
         running = submit(c, "geodesic", geodesic(128, long=True))["id"]
-        time.sleep(1.6)  # the purge runs every min(60 s, retention)
+        wait_for(c, running, lambda s: s["state"] == "running")
+        t0 = time.monotonic()  # the purge runs every min(60 s, retention): within a few of them
+        while c.get(f"/v1/jobs/{job['id']}").status_code != 404 and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
         assert c.get(f"/v1/jobs/{job['id']}").status_code == 404
         assert c.get(f"/v1/jobs/{job['id']}/result").status_code == 404
         assert c.get(f"/v1/jobs/{running}").json()["state"] == "running"  # unfinished jobs never expire
@@ -406,7 +408,7 @@ def test_a_job_running_when_the_service_died_is_failed_or_run_again(requeue):
     import asyncio
     import json
 
-    from service.store import SqliteJobStore as JobStore
+    from service.jobs.store import SqliteJobStore as JobStore
 
     db = job_db()
 
@@ -507,15 +509,18 @@ def test_a_cancel_that_meets_a_job_storing_its_end_waits_for_it_and_says_it_fini
         store = c.app.state.jobs.store
         real_finish = store.finish
 
+        storing = threading.Event()
+
         async def slow_finish(*args, **kwargs):  # the end takes a while to store
             import asyncio
 
+            storing.set()
             await asyncio.sleep(1.0)
             return await real_finish(*args, **kwargs)
 
         store.finish = slow_finish
         job = submit(c, "wasserstein", GAUSS)
-        time.sleep(0.3)  # solved inline in a few ms: it is storing its end now
+        assert storing.wait(start_bound())  # solved in a few ms: it is storing its end now
         t0 = time.monotonic()
         r = c.delete(f"/v1/jobs/{job['id']}")
         assert time.monotonic() - t0 < 5.0

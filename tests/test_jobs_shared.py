@@ -18,10 +18,9 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-
-from .conftest import fresh_database, postgres_cluster, start_server, stop_server
-from .postgres import free_port
-from .test_jobs import GAUSS, finished, geodesic, wait_for
+from tests.conftest import fresh_database, postgres_cluster, start_server, stop_server
+from tests.postgres import free_port
+from tests.test_jobs import GAUSS, finished, geodesic, wait_for
 
 EXE = str(Path(sys.executable).with_name("densitrack"))
 
@@ -164,7 +163,7 @@ def test_a_job_whose_runner_on_another_host_went_silent_is_ended_after_its_lease
     """The lease, not this host's process table, decides for a runner elsewhere."""
     import asyncio
 
-    from service.store import open_store
+    from service.jobs.store import open_store
 
     lease, elsewhere = 8.0, "elsewhere.example:4242:deadbeef"
 

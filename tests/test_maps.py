@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from ocp import maps
-from ocp.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian_map_case, geodesic_case
-from ocp.gaussian import bures_squared
-from ocp.grid import Grid
-from ocp.maps.grid_map import deposit, evaluate_on_grid
+from ocp.core.grid import Grid
+from ocp.core.grid_map import deposit, evaluate_on_grid
 from ocp.maps.monge_ampere import MongeAmpereSolver, dual_squared_distance
-from ocp.references import pushforward_lp
 from ocp.static import StaticTransportProblem
+from ocp.transport.gaussian import bures_squared
+from tests.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian_map_case, geodesic_case
+from tests.references import pushforward_lp
 
 G0, G1 = MAP_SOURCE, MAP_TARGET
 

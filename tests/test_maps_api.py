@@ -7,9 +7,8 @@ import numpy as np
 import ot
 import pytest
 
-from ocp.gaussian import Gaussian, brenier_matrix
-
-from .factories import gaussian_json, rng, samples_json
+from ocp.transport.gaussian import Gaussian, brenier_matrix
+from tests.factories import gaussian_json, rng, samples_json
 
 BOX = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [32, 32]}
 S0 = Gaussian(np.array([-0.2, 0.0]), np.array([[0.1, 0.0], [0.0, 0.1]]))

@@ -8,12 +8,11 @@ import ot
 from scipy.linalg import expm
 from scipy.stats import multivariate_normal
 
-from ocp import gaussian as og
-from ocp.grid import Grid, gaussian_on_grid, kernel_on_grid
-from ocp.references import grid_lp
-from service.examples import DUFFING
-
-from .factories import gaussian_json, rng
+from ocp.core.grid import Grid, gaussian_on_grid, kernel_on_grid
+from ocp.transport import gaussian as og
+from service.endpoints.modelling import DUFFING
+from tests.factories import gaussian_json, rng
+from tests.references import grid_lp
 
 
 def _post(client, path, body):
@@ -130,7 +129,7 @@ def test_simulate_pushes_samples_of_each_observation_onto_the_next(client):
 
 
 def test_simulate_through_a_known_field_is_exact(client):
-    from service.examples import SIMULATE
+    from service.endpoints.modelling import SIMULATE
 
     out = _post(client, "/v1/models/simulate", SIMULATE["constant_field"]["value"])
     np.testing.assert_allclose(out["times"][0]["points"], [[0.3], [0.6]], rtol=1e-12)

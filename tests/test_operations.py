@@ -4,13 +4,39 @@ from __future__ import annotations
 
 import re
 
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from tests.conftest import job_db, wait_warm
+
 
 def test_health_and_readiness(client):
     assert client.get("/healthz").json() == {"status": "ok"}
     ready = client.get("/readyz").json()
-    assert ready["status"] == "ready" and ready["workers"] == 2
+    assert ready["status"] == "ready" and ready["workers"] == 2 and ready["warming"] == []
     assert re.fullmatch(r"\d+\.\d+\.\d+", ready["solvers"]["ipopt"])
     assert {"casadi", "osqp", "pot", "numpy", "scipy"} <= set(ready["solvers"])
+
+
+def test_the_service_serves_while_its_workers_start_and_readiness_says_what_is_warming():
+    gauss = {
+        "source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]},
+        "target": {"kind": "gaussian", "mean": [2.0], "cov": [[1.0]]},
+    }
+    with TestClient(create_app(Settings(jobs_db=job_db(), workers=1)), raise_server_exceptions=False) as c:
+        first = c.get("/readyz")  # the start did not wait for the workers (they take seconds)
+        if first.status_code == 503:
+            assert "warming up" in first.json()["detail"] and first.headers["retry-after"]
+        else:
+            assert first.status_code == 200 and first.json()["warming"], first.text
+        assert c.get("/healthz").status_code == 200  # alive all along
+        # a request sent while workers start waits for one, then is answered
+        r = c.post("/v1/wasserstein", json=gauss)
+        assert r.status_code == 200 and abs(r.json()["distance"] - 2.0) < 1e-12
+        wait_warm(c)
+        ready = c.get("/readyz").json()
+        assert ready["status"] == "ready" and ready["warming"] == []
 
 
 def metric(text: str, name: str, **labels) -> float:

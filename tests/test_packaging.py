@@ -17,9 +17,8 @@ import httpx
 import pytest
 import yaml
 
-from service.ray_executor import CONNECT_ATTEMPTS
-
-from .conftest import ROOT, free_port, fresh_database, stop_server, wait_healthy
+from service.runtime.ray_executor import CONNECT_ATTEMPTS
+from tests.conftest import ROOT, free_port, fresh_database, stop_server, wait_healthy
 
 #: seconds a service may take to become ready. Joining a Ray cluster is tried CONNECT_ATTEMPTS
 #: times; a try whose per-client server does not start takes ~40 s on a 2-core machine (Ray's

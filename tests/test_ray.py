@@ -14,9 +14,8 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-
-from .conftest import ROOT, job_db
-from .test_jobs import GAUSS, finished, geodesic, submit, wait_for
+from tests.conftest import ROOT, job_db, wait_warm
+from tests.test_jobs import GAUSS, finished, geodesic, submit, wait_for
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -48,7 +47,7 @@ def duffing_identify(client) -> dict:
 def ray_client():
     app = create_app(Settings(jobs_db=job_db(), executor="ray", workers=2, cancel_grace=0.3))
     with TestClient(app, raise_server_exceptions=False) as c:
-        yield c
+        yield wait_warm(c)
 
 
 def test_the_duffing_horizons_run_as_parallel_ray_tasks_with_the_local_pools_results(client, ray_client):

@@ -6,7 +6,7 @@ import numpy as np
 import ot.gaussian as potg
 import pytest
 
-from .factories import gaussian_json, paper_refinement_case, rng, samples_json
+from tests.factories import gaussian_json, paper_refinement_case, rng, samples_json
 
 STEPS = [0.0, 0.125, 0.25, 0.5, 0.75, 1.0]
 

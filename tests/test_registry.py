@@ -17,9 +17,10 @@ from fastapi.testclient import TestClient
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.app import create_app
-from service.dispatch import Prepared, prepare
 from service.endpoints import ENDPOINTS, Endpoint
-from service.requests import InvalidRequest, parse
+from service.errors import InvalidRequest
+from service.runtime.dispatch import Prepared, prepare
+from service.runtime.parsing import parse
 from service.settings import Settings
 from tests.conftest import ROOT, api_routes, job_db
 
@@ -71,7 +72,7 @@ def test_each_entry_is_whole_and_travels_to_workers(kind):
 
 
 def test_a_request_is_validated_once_and_a_part_carries_only_its_horizon():
-    from service.examples import IDENTIFY
+    from service.endpoints.modelling import IDENTIFY
 
     ep = ENDPOINTS["identify"]
     raw = ep.request.model_validate(next(iter(IDENTIFY.values()))["value"]).model_dump_json().encode()
@@ -87,7 +88,7 @@ def test_a_request_is_validated_once_and_a_part_carries_only_its_horizon():
 
 
 def test_cheap_requests_are_solved_in_the_validating_worker_and_costly_ones_cut():
-    from service.examples import GEODESIC, WASSERSTEIN
+    from service.endpoints.transport import GEODESIC, WASSERSTEIN
 
     limits = Settings().limits
     w = ENDPOINTS["wasserstein"]

@@ -1,15 +1,15 @@
-"""One status vocabulary across the solvers (ocp.report): each result's report agrees with it."""
+"""One status vocabulary across the solvers (ocp.core.report): each result's report agrees with it."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from ocp.cases import geodesic_case
-from ocp.covariance_steering import CovarianceSteeringProblem, StochasticSystem, solve_covariance, solve_mean
+from ocp.control.covariance_steering import CovarianceSteeringProblem, StochasticSystem, solve_covariance, solve_mean
+from ocp.core.report import Outcome, outcome_of
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
-from ocp.report import Outcome, outcome_of
 from ocp.static import StaticSolver, StaticTransportProblem
+from tests.cases import geodesic_case
 
 
 def test_the_solvers_own_words_map_to_the_shared_ones():
@@ -57,7 +57,8 @@ def test_the_steering_reports_say_what_their_solutions_say():
 
 
 def test_responses_carry_the_outcome_beside_the_solvers_own_status(client):
-    from service.examples import COVARIANCE_STEERING, GEODESIC
+    from service.endpoints.control import COVARIANCE_STEERING
+    from service.endpoints.transport import GEODESIC
 
     geo = client.post("/v1/transport/geodesic", json=GEODESIC["gaussians_2d"]["value"]).json()["convergence"]
     assert (geo["outcome"] == "converged") == geo["converged"] and geo["status"]

@@ -8,13 +8,13 @@ import numpy as np
 import ot
 import pytest
 
-from ocp.cases import GEODESIC_CASES, geodesic_case
-from ocp.gaussian import Gaussian, brenier_map, bures_squared, mccann
-from ocp.grid import Grid, gaussian_on_grid
-from ocp.references import grid_lp, piecewise_constant_w2_1d
+from ocp.core.grid import Grid, gaussian_on_grid
 from ocp.static import StaticSolver, StaticTransportProblem, kernels
 from ocp.static.bfm import _Grid
+from ocp.transport.gaussian import Gaussian, brenier_map, bures_squared, mccann
+from tests.cases import GEODESIC_CASES, geodesic_case
 from tests.factories import rng
+from tests.references import grid_lp, piecewise_constant_w2_1d
 
 
 def _moments(grid: Grid, rho: np.ndarray):

@@ -6,12 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ocp import gaussian as og
-from ocp.cases import geodesic_case
-from ocp.grid import Grid
-from ocp.references import grid_lp
-
-from .factories import gaussian_json
+from ocp.core.grid import Grid
+from ocp.transport import gaussian as og
+from tests.cases import geodesic_case
+from tests.factories import gaussian_json
+from tests.references import grid_lp
 
 GRID = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [32, 32]}
 G0 = og.Gaussian(np.array([-0.7, -0.5]), np.array([[0.1, 0.02], [0.02, 0.08]]))

@@ -12,10 +12,9 @@ import time
 
 import pytest
 
-from service import store as st
-from service.store import open_store
-
-from .conftest import job_db
+from service.jobs import store as st
+from service.jobs.store import open_store
+from tests.conftest import job_db
 
 RETENTION = 3600.0
 
@@ -198,7 +197,7 @@ def test_a_store_of_the_one_process_service_is_migrated_in_place():
 
 
 def test_two_processes_migrating_one_new_postgres_store_at_once(postgres_url):
-    from .conftest import fresh_database
+    from tests.conftest import fresh_database
 
     url = fresh_database(postgres_url)
 
@@ -220,8 +219,8 @@ def test_two_processes_migrating_one_new_postgres_store_at_once(postgres_url):
 
 
 def test_a_postgres_server_out_of_reach_is_store_unavailable_until_it_answers():
-    from .conftest import postgres_cluster
-    from .postgres import free_port
+    from tests.conftest import postgres_cluster
+    from tests.postgres import free_port
 
     port = free_port()
 

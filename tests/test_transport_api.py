@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.optimize import linear_sum_assignment
 
-from .factories import gaussian_json, rng, samples_json, spd
+from tests.factories import gaussian_json, rng, samples_json, spd
 
 
 def post_ok(client, path, body):
@@ -137,8 +137,8 @@ def test_discrete_map_and_its_displacement_interpolation(client):
 # ---- properties of the discrete distance (hypothesis, against the service's ocp layer) -----
 
 
-from ocp.discrete import Empirical  # noqa: E402
-from ocp.distances import wasserstein  # noqa: E402
+from ocp.transport.discrete import Empirical  # noqa: E402
+from ocp.transport.distances import wasserstein  # noqa: E402
 
 
 @st.composite

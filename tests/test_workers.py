@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from ocp.errors import DomainError
-from service.workers import RemoteError, SolverPool, WorkerLost
+from service.runtime.pool import RemoteError, SolverPool, WorkerLost
 
 
 def run(coro):
@@ -34,7 +34,8 @@ def test_results_errors_and_overflow_guard():
             with pytest.raises(RemoteError, match="pickle"):
                 await pool.run(operator.add, lambda: 0, 1)  # a lambda cannot be sent
             assert await pool.run(operator.add, 1, 1) == 2
-            assert pool.alive == 2
+            await pool.start()  # the second worker may still have been starting (the pool serves meanwhile)
+            assert pool.alive == 2 and pool.restarts == 0
         finally:
             await pool.close()
 
@@ -86,7 +87,7 @@ def test_blas_threads_are_bounded_in_workers():
 
 
 def test_workers_are_recycled_after_max_tasks_and_the_queue_is_bounded():
-    from service.workers import QueueFull
+    from service.runtime.pool import QueueFull
 
     async def scenario():
         pool = SolverPool(1, max_tasks=2, max_pending=1)

@@ -15,10 +15,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from ..static import StaticSolver
-from .ipopt import IpoptSolver
-from .problem import DENSITY_FLOOR, BenamouBrenierProblem, Frame, GeodesicResult, Progress
-from .proximal import ProximalSolver
+from ocp.geodesic.ipopt import IpoptSolver
+from ocp.geodesic.problem import DENSITY_FLOOR, BenamouBrenierProblem, Frame, GeodesicResult, Progress
+from ocp.geodesic.proximal import ProximalSolver
+from ocp.static import StaticSolver
 
 METHODS = {"proximal": ProximalSolver, "ipopt": IpoptSolver, "static": StaticSolver}
 

@@ -8,7 +8,7 @@ f ≥ 0 on the faces (so every centred density, a denominator, is ≥ 0; the pro
 solver only needs the centred values ≥ 0 — on the cases tested the two optima agree to
 1e-5). The NLP and its IPOPT instance are built once per (grid shape, spacing, T,
 tolerance, iteration limit) and cached in the process; the end densities are parameters
-and the time limit is per call (:mod:`ocp.ipopt_watch`). It is the exact
+and the time limit is per call (:mod:`ocp.core.ipopt_watch`). It is the exact
 optimum of the discretisation the proximal solver approximates: the reference for small
 grids and 1-D.
 """
@@ -23,10 +23,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..errors import SolverFailure
-from ..ipopt_watch import SILENT, IterationWatch
-from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
-from .staggered import Staggered, StaggeredSolution
+from ocp.core.ipopt_watch import SILENT, IterationWatch
+from ocp.errors import SolverFailure
+from ocp.geodesic.problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
+from ocp.geodesic.staggered import Staggered, StaggeredSolution
 
 DENOMINATOR_SHIFT = 1e-12
 """|m̄|²/(f̄ + 1e-12) in normalised units (mean density 1): keeps the energy and its

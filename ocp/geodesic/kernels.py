@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..static.kernels import CACHE
+from ocp.static.kernels import CACHE
 
 # written so that LLVM vectorises the loops: no branch but selects, 1-D arrays, no Python
 # division checks (error_model), and a/b may become a·(1/b) (fastmath's arcp; not nnan or ninf:

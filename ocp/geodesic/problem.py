@@ -1,6 +1,6 @@
 """The Benamou–Brenier problem on a regular grid, independent of any solver.
 
-Given two densities ρ₀, ρ₁ of equal mass on the box of a :class:`~ocp.grid.Grid`, find
+Given two densities ρ₀, ρ₁ of equal mass on the box of a :class:`~ocp.core.grid.Grid`, find
 the curve s ↦ ρ(·, s), s ∈ [0, 1], and the velocity v(x, s) solving
 
     W₂²(ρ₀, ρ₁) = min ∫₀¹ ∫ |v|² ρ dx ds   subject to  ∂ₛρ + ∇·(ρ v) = 0,
@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import DomainError
-from ..grid import Grid, check_box, unit_density
-from ..report import SolverReport
+from ocp.core.grid import Grid, check_box, unit_density
+from ocp.core.report import SolverReport
+from ocp.errors import DomainError
 
 DENSITY_FLOOR = 1e-4
 """Relative density floor: where ρ(·, s) < DENSITY_FLOOR · max ρ(·, s) the velocity is
@@ -189,7 +189,7 @@ class GeodesicResult:
 
     @property
     def report(self) -> SolverReport:
-        """The solve in the shared vocabulary (:mod:`ocp.report`)."""
+        """The solve in the shared vocabulary (:mod:`ocp.core.report`)."""
         return SolverReport.of(
             self.method, self.status, self.iterations, self.seconds - self.build_seconds, self.build_seconds
         )

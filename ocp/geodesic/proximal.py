@@ -52,10 +52,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from ..grid import Grid, block_mean
-from . import kernels
-from .problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
-from .staggered import Staggered, StaggeredSolution, _take
+from ocp.core.grid import Grid, block_mean
+from ocp.geodesic import kernels
+from ocp.geodesic.problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
+from ocp.geodesic.staggered import Staggered, StaggeredSolution, _take
 
 
 def prox_energy(V: np.ndarray, gamma: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -220,7 +220,7 @@ def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: C
     cell and the coarse-to-fine start creeps: 1840–13500 iterations) it converges in 100–1390,
     and closer to the discretisation's optimum (measured on [t1, t2], [t4, t5], [t7, t8],
     [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1, +13.6 %)."""
-    from ..static import StaticSolver
+    from ocp.static import StaticSolver
 
     disc = Staggered.of(problem)
     limit = None if not np.isfinite(time_limit) else time_limit

@@ -40,8 +40,8 @@ import numpy as np
 import scipy.fft as sfft
 import scipy.sparse as sp
 
-from . import kernels
-from .problem import BenamouBrenierProblem, GeodesicResult, Progress
+from ocp.geodesic import kernels
+from ocp.geodesic.problem import BenamouBrenierProblem, GeodesicResult, Progress
 
 
 @dataclass(frozen=True, eq=False)

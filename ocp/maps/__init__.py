@@ -20,10 +20,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..static import StaticSolver, StaticTransportProblem
-from .grid_map import GridMap, MapFrame, deposit, mismatch
-from .lp import solve_lp
-from .monge_ampere import MongeAmpereSolver
+from ocp.core.grid_map import GridMap, MapFrame, deposit, mismatch
+from ocp.maps.lp import solve_lp
+from ocp.maps.monge_ampere import MongeAmpereSolver
+from ocp.static import StaticSolver, StaticTransportProblem
 
 METHODS = ("lp", "static", "monge_ampere")
 MAP_SUBCELLS = 2

@@ -23,10 +23,10 @@ import time
 import numpy as np
 import ot
 
-from ..discrete import EMD_MAX_ITERATIONS
-from ..errors import SolverFailure
-from ..static.problem import StaticTransportProblem
-from .grid_map import GridMap
+from ocp.core.grid_map import GridMap
+from ocp.errors import SolverFailure
+from ocp.static.problem import StaticTransportProblem
+from ocp.transport.discrete import EMD_MAX_ITERATIONS
 
 METHOD = "lp"
 

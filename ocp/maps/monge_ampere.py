@@ -76,10 +76,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..errors import DomainError
-from ..static import kernels
-from ..static.problem import StaticProgress, StaticTransportProblem
-from .grid_map import GridMap
+from ocp.core.grid_map import GridMap
+from ocp.errors import DomainError
+from ocp.static import kernels
+from ocp.static.problem import StaticProgress, StaticTransportProblem
 
 METHOD = "monge_ampere"
 DENSITY_FLOOR = 1e-4

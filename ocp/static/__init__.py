@@ -5,8 +5,8 @@ a :class:`StaticTransportResult` — both potentials, the map and its inverse, W
 convergence, and the displacement interpolation (densities and Eulerian velocities) at any s.
 """
 
-from .bfm import StaticSolver
-from .problem import Displacement, StaticProgress, StaticTransportProblem, StaticTransportResult
+from ocp.static.bfm import StaticSolver
+from ocp.static.problem import Displacement, StaticProgress, StaticTransportProblem, StaticTransportResult
 
 __all__ = ["Displacement", "StaticProgress", "StaticSolver", "StaticTransportProblem", "StaticTransportResult"]
 
@@ -15,7 +15,7 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels of every grid dimension by a tiny solve,
     so that a worker's first real request does not pay for it."""
 
-    from ..grid import Grid
+    from ocp.core.grid import Grid
 
     for d in (1, 2, 3):
         grid = Grid((0.0,) * d, (1.0,) * d, (4,) * d)

@@ -52,9 +52,15 @@ import time
 import numpy as np
 from scipy import fft
 
-from ..grid import block_mean
-from . import kernels
-from .problem import Displacement, StaticProgress, StaticProgressCallback, StaticTransportProblem, StaticTransportResult
+from ocp.core.grid import block_mean
+from ocp.static import kernels
+from ocp.static.problem import (
+    Displacement,
+    StaticProgress,
+    StaticProgressCallback,
+    StaticTransportProblem,
+    StaticTransportResult,
+)
 
 SCALE_DOWN = 0.95
 BACK_OFF = 0.5
@@ -78,7 +84,7 @@ class _Grid:
         self.grid = grid
         self.shape = tuple(int(n) for n in grid.shape)
         if min(self.shape) < 2:
-            from ..errors import DomainError
+            from ocp.errors import DomainError
 
             raise DomainError("the static method needs at least 2 cells along every axis of the grid", ("grid",))
         self.d = len(self.shape)
@@ -91,7 +97,7 @@ class _Grid:
         self.shape_arr = np.asarray(self.shape, np.int64)
         mesh = np.meshgrid(*axes, indexing="ij")
         self.x = np.stack(mesh)  # (d, *shape)
-        self.half_sq = 0.5 * sum(m * m for m in mesh)
+        self.half_sq: np.ndarray = 0.5 * sum((m * m for m in mesh), np.zeros(self.shape))
         eig = np.zeros(self.shape)
         for a, (n, h) in enumerate(zip(self.shape, self.spacing, strict=True)):
             k = np.arange(n)
@@ -355,7 +361,7 @@ class _Level:
 
     def result(self, problem, iterations: int, history, seconds: float, subcells: int = 1) -> StaticTransportResult:
         """The result on ``problem``'s grid: this level's, or with ``subcells`` > 1 this refined
-        level's averaged over each of the problem's cells (:func:`ocp.grid.block_mean`)."""
+        level's averaged over each of the problem's cells (:func:`ocp.core.grid.block_mean`)."""
         g, mu, nu, k = self.g, self.mu, self.nu, subcells
         d = g.d
         corners_src, corners_tgt = g.corner_map(self.psi), g.corner_map(self.phi)
@@ -397,8 +403,8 @@ def _moment_potential(g: _Grid, mu: np.ndarray, nu: np.ndarray) -> np.ndarray:
     """The convex potential ½ xᵀΓx + bᵀx of the Brenier map x ↦ m₁ + Γ(x − m₀) between the
     Gaussians with the means and covariances of μ and ν (their linear part: exact for Gaussians),
     or ½|x|² (the identity) when a covariance is singular on the grid."""
-    from ..errors import DomainError
-    from ..gaussian import brenier_matrix
+    from ocp.errors import DomainError
+    from ocp.transport.gaussian import brenier_matrix
 
     X = g.x.reshape(g.d, -1)
     moments = []
@@ -419,7 +425,7 @@ def _moment_potential(g: _Grid, mu: np.ndarray, nu: np.ndarray) -> np.ndarray:
 def _restrict(grid, mu, nu):
     """The grid with half the cells along every axis, and the densities on it (each coarse cell
     the mean of its 2^d children: masses summed)."""
-    from ..grid import Grid
+    from ocp.core.grid import Grid
 
     coarse = Grid(tuple(grid.lower), tuple(grid.upper), tuple(n // 2 for n in grid.shape))
     return coarse, block_mean(mu, 2), block_mean(nu, 2)
@@ -427,7 +433,7 @@ def _restrict(grid, mu, nu):
 
 def _refine(g: _Grid, mu: np.ndarray, nu: np.ndarray, k: int):
     """The grid with k sub-cells per axis and cell, and the densities constant on each cell."""
-    from ..grid import Grid
+    from ocp.core.grid import Grid
 
     fine = Grid(tuple(g.grid.lower), tuple(g.grid.upper), tuple(k * n for n in g.shape))
 

@@ -1,7 +1,7 @@
 """Static optimal transport on a regular grid: the problem and its result, independent of the solver.
 
 Given densities μ (source) and ν (target) of unit mass at the cell centres of a
-:class:`~ocp.grid.Grid`, find the Brenier map T = ∇u, u convex, with T#μ = ν, minimising
+:class:`~ocp.core.grid.Grid`, find the Brenier map T = ∇u, u convex, with T#μ = ν, minimising
 
     W₂²(μ, ν) = ∫ |T(x) − x|² μ(x) dx.
 
@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..grid import Grid, check_box, unit_density
-from ..report import SolverReport
+from ocp.core.grid import Grid, check_box, unit_density
+from ocp.core.report import SolverReport
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ class StaticTransportResult:
 
     @property
     def report(self) -> SolverReport:
-        """The solve in the shared vocabulary (:mod:`ocp.report`)."""
+        """The solve in the shared vocabulary (:mod:`ocp.core.report`)."""
         return SolverReport.of(
             self.method, self.status, self.iterations, self.seconds - self.build_seconds, self.build_seconds
         )
@@ -131,8 +131,8 @@ class StaticTransportResult:
 
     def evaluate(self, points: np.ndarray) -> np.ndarray:
         """T at arbitrary points, (n, d), by the rule every grid map follows
-        (:func:`ocp.maps.grid_map.evaluate_on_grid`: multilinear between the centres, clamped
+        (:func:`ocp.core.grid_map.evaluate_on_grid`: multilinear between the centres, clamped
         beyond them)."""
-        from ..maps.grid_map import evaluate_on_grid
+        from ocp.core.grid_map import evaluate_on_grid
 
         return evaluate_on_grid(self.problem.grid, self.map, points)

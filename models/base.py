@@ -1,0 +1,263 @@
+"""What the requests of every area share: the base model that forbids unknown fields, a pair of
+densities put on a grid, synthetic times and evaluation points; and the response types of maps and
+solver reports that several areas return.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    WithJsonSchema,
+)
+
+from models.arrays import (
+    FiniteFloat,
+    _cap_length,
+)
+from models.densities import Grid
+from models.encoding import _dump_grid_array
+from ocp.core.report import Outcome
+from ocp.transport.distances import DiscreteMap as OcpDiscreteMap
+from ocp.transport.gaussian import GaussianMap, PathPoint
+
+DEFAULT_STEPS = [0.0, 0.25, 0.5, 0.75, 1.0]
+
+
+MAX_GRID_AXES = 3  # geodesics, identification and simulation are on 1-, 2- or 3-D grids
+
+
+def _grid_axes(grid, where: str) -> None:
+    if grid.dim > MAX_GRID_AXES:
+        raise ValueError(f"{where}: geodesics are computed on grids of 1 to {MAX_GRID_AXES} axes, not {grid.dim}")
+
+
+Steps = Annotated[
+    list[Annotated[FiniteFloat, Field(ge=0.0, le=1.0)]],
+    Field(min_length=1, description="synthetic times s in [0, 1]"),
+    _cap_length("max_path_steps", "number of path steps"),
+]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _same_dim(a, b, a_name: str, b_name: str) -> None:
+    if a.dim != b.dim:
+        raise ValueError(f"{a_name} is {a.dim}-dimensional but {b_name} is {b.dim}-dimensional")
+
+
+class RasterMethod(StrEnum):
+    """How samples are put on the grid: ``auto`` (interpolate PDF values when the samples have
+    them, else bin), ``interpolate`` (linear interpolation of the PDF values on the samples'
+    support, as the paper), ``bin`` (each point's mass into its cell), ``kernel`` (Gaussian
+    kernel density estimate)."""
+
+    auto = "auto"
+    interpolate = "interpolate"
+    bin = "bin"
+    kernel = "kernel"
+
+
+class _GridPair(_Request):
+    """Two densities (``source``, ``target``, or the fields ``_pair`` names) and an optional
+    ``grid`` to put them on."""
+
+    _pair: ClassVar[tuple[str, str]] = ("source", "target")
+    if TYPE_CHECKING:  # the fields of the requests that use it
+        grid: Grid | None
+
+    def _densities(self):
+        return tuple(getattr(self, name) for name in self._pair)
+
+    def has_grid(self) -> bool:
+        try:
+            self.resolved_grid()
+        except ValueError:
+            return False
+        return True
+
+    def resolved_grid(self) -> Grid:
+        if self.grid is not None:
+            return self.grid
+        grids = [d.grid for d in self._densities() if d.kind == "grid"]
+        if len(grids) == 2 and grids[0] == grids[1]:
+            return grids[0]
+        a, b = self._pair
+        raise ValueError(f"grid is required unless {a} and {b} are grid densities on the same grid")
+
+    def _check_grid(self) -> Grid:
+        a, b = self._densities()
+        _same_dim(a, b, *self._pair)
+        grid = self.resolved_grid()
+        _grid_axes(grid, "grid")
+        if grid.dim != a.dim:
+            raise ValueError(f"the grid is {grid.dim}-dimensional but the densities are {a.dim}-dimensional")
+        return grid
+
+    def grid_values(self):
+        """(ocp grid, first values, second values), each density put on the grid as documented."""
+        from ocp.errors import DomainError
+
+        grid = self.resolved_grid().to_ocp()
+        values = {}
+        for name in self._pair:
+            rasterise = getattr(self, "rasterise", RasterMethod.auto)
+            try:
+                values[name] = (
+                    getattr(self, name).on_grid(grid, rasterise.value, getattr(self, "bandwidth", None)).values
+                )
+            except DomainError as exc:
+                raise type(exc)(f"{name}: {exc.detail}", (name, *exc.loc)) from None
+        return grid, values[self._pair[0]], values[self._pair[1]]
+
+    def grid_problem(self):
+        """The pair on the grid as a :class:`~ocp.static.StaticTransportProblem`."""
+        from ocp.static import StaticTransportProblem
+
+        return StaticTransportProblem(*self.grid_values())
+
+
+EvaluatePoints = Annotated[
+    list[Annotated[list[FiniteFloat], Field(min_length=1)]],
+    Field(min_length=1, description="points x at which to evaluate the map, n × d"),
+    _cap_length("max_samples", "number of points to evaluate"),
+]
+
+
+States = Annotated[
+    list[Annotated[list[FiniteFloat], Field(min_length=1)]],
+    Field(min_length=1, description="states x, n × d"),
+    _cap_length("max_samples", "number of states"),
+]
+
+OutMatrix = list[list[float]]
+
+
+OutVector = list[float]
+
+
+def _l(a: np.ndarray) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+#: a numeric array on a grid: an ndarray (or nested lists) dumped as nested lists, or encoded
+GridArray = Annotated[
+    Any,
+    PlainSerializer(_dump_grid_array),
+    # the encoded form by reference: a generated client makes it a model (the component is added
+    # to the OpenAPI document by service.app)
+    WithJsonSchema({"anyOf": [{"type": "array", "items": {}}, {"$ref": "#/components/schemas/EncodedArray"}]}),
+]
+
+
+class AffineMap(BaseModel):
+    """``y = matrix @ x + offset``."""
+
+    kind: Literal["affine"] = "affine"
+    matrix: OutMatrix
+    offset: OutVector
+
+    @classmethod
+    def of(cls, matrix: np.ndarray, offset: np.ndarray) -> AffineMap:
+        return cls(matrix=_l(matrix), offset=_l(offset))
+
+
+class DiscreteMap(BaseModel):
+    """The barycentric projection of the optimal plan: ``points[i]`` is carried to ``images[i]``;
+    ``weights[i]`` is the (normalised) mass of ``points[i]``."""
+
+    kind: Literal["discrete"] = "discrete"
+    points: OutMatrix
+    images: OutMatrix
+    weights: OutVector
+
+    @classmethod
+    def of(cls, m: OcpDiscreteMap) -> DiscreteMap:
+        return cls(points=_l(m.points), images=_l(m.images), weights=_l(m.weights))
+
+
+class GridMap(BaseModel):
+    """A map known at the cell centres of ``grid``: ``images[a]`` is the a-th coordinate of T(x)
+    at every centre (nested following grid.shape); ``potential`` the convex u with T = ∇u where the
+    method has one. Between centres T is interpolated multilinearly; a point outside the box the
+    centres span takes the value at the nearest point of that box (coordinates clamped)."""
+
+    kind: Literal["grid"] = "grid"
+    grid: Grid
+    images: GridArray = Field(description="d arrays nested following grid.shape")
+    potential: GridArray | None = Field(None, description="the convex Brenier potential u at the cell centres")
+
+    @classmethod
+    def of(cls, m, grid: Grid) -> GridMap:
+        """From an :class:`ocp.maps.GridMap`."""
+        potential = None if m.potential is None else np.asarray(m.potential, float)
+        return cls(grid=grid, images=np.asarray(m.images, float), potential=potential)
+
+
+Map = Annotated[AffineMap | DiscreteMap | GridMap, Field(discriminator="kind")]
+
+
+class PathEntry(BaseModel):
+    """The displacement interpolant at synthetic time ``s``; ``mean`` and ``cov`` for Gaussians."""
+
+    s: float
+    distance_from_source: float
+    distance_to_target: float
+    mean: OutVector | None = None
+    cov: OutMatrix | None = None
+    density: GridArray | None = Field(
+        None, description="grid maps: the displacement interpolant ρ(s) at the cell centres (unit mass)"
+    )
+
+    @classmethod
+    def of(cls, p) -> PathEntry:
+        if isinstance(p, PathPoint):
+            return cls(
+                s=p.s,
+                distance_from_source=p.distance_from_source,
+                distance_to_target=p.distance_to_target,
+                mean=_l(p.gaussian.mean),
+                cov=_l(p.gaussian.cov),
+            )
+        density = getattr(p, "density", None)
+        return cls(
+            s=p.s,
+            distance_from_source=p.distance_from_source,
+            distance_to_target=p.distance_to_target,
+            density=None if density is None else np.asarray(density, float),
+        )
+
+
+def _map_of(m, grid: Grid | None = None) -> AffineMap | DiscreteMap | GridMap:
+    if isinstance(m, GaussianMap):
+        return AffineMap.of(m.matrix, m.offset)
+    if isinstance(m, OcpDiscreteMap):
+        return DiscreteMap.of(m)
+    assert grid is not None
+    return GridMap.of(m, grid)
+
+
+class SolverReport(BaseModel):
+    name: str
+    status: str
+    outcome: Outcome | None = Field(
+        None, description="how the solve ended, in the one vocabulary every solver shares (`status`: its own words)"
+    )
+    iterations: int
+    seconds: float = Field(description="solve time, after any build")
+    build_seconds: float | None = Field(None, description="time to build the symbolic problem (0 when cached)")
+    cached: bool | None = Field(None, description="the built problem came from this worker's cache")
+    passes: int | None = Field(None, description="NLP solves (a bounded terminal may first try exact)")
+    duality_gap: float | None = Field(
+        None, description="(cost − dual bound)/cost of the covariance part; ≈ 0 certifies a global optimum"
+    )
+    certified: bool | None = None
+    mean: SolverReport | None = Field(None, description="the mean part's QP solver")

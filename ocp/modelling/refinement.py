@@ -1,0 +1,108 @@
+r"""Problem 1.3: refining a model's output map by the Brenier map of its prediction error.
+
+Given the model's predicted output PDF :math:`\hat\eta` and the measured one :math:`\eta` at the
+same physical time, the Brenier map :math:`\beta` with :math:`\eta=\beta_\sharp\hat\eta` corrects
+the output: the refined model keeps its state equation and outputs
+:math:`\hat y = \beta\circ\hat h(\hat x)` (Halder & Bhattacharya, eq. (24)). For Gaussians
+:math:`\beta(y)=\mu+\Gamma(y-\hat\mu)`, so a linear output map :math:`\hat h(x) = Cx + c` refines to
+
+.. math:: \beta\circ\hat h(x) = (\Gamma C)\,x + \mu + \Gamma(c-\hat\mu),
+
+and the synthetic-time path between prediction and measurement is McCann's interpolant
+(the paper's Theorem 2), along which :math:`W(s)=s\,W`. For any other densities β is computed on a
+grid (:mod:`ocp.maps`) and the refined output map is the composition y = β(h(x)), evaluable at any
+state; the path's frames are the displacement interpolation of the grid map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ocp.errors import UnsupportedCombination
+from ocp.maps import GridMap
+from ocp.modelling.outputs import AffineCorrection, ComposedOutput, FunctionOutput, GridCorrection, LinearOutput
+from ocp.static import StaticSolver, StaticTransportProblem
+from ocp.transport.discrete import Empirical, exact_squared_distance
+from ocp.transport.distances import BrenierResult, DiscreteMap, Measure, brenier, wasserstein
+from ocp.transport.gaussian import Gaussian, GaussianMap, bures_squared
+
+
+@dataclass(frozen=True)
+class GridPathPoint:
+    """The displacement interpolant of a grid map at ``s`` (W(s) = s W)."""
+
+    s: float
+    distance_from_source: float
+    distance_to_target: float
+    density: np.ndarray
+
+
+@dataclass(frozen=True)
+class Refinement:
+    map: GaussianMap | DiscreteMap | GridMap
+    distance_before: float
+    distance_after: float  # W(β♯prediction, measurement): 0 up to rounding for Gaussians
+    refined_output_map: LinearOutput | ComposedOutput | None
+    path: list
+    brenier: BrenierResult | None = None  # the closed-form or sample result, when not on a grid
+
+
+def refine(
+    prediction: Measure,
+    measurement: Measure,
+    output_map: LinearOutput | FunctionOutput | None,
+    steps: list[float],
+) -> Refinement:
+    """β by the closed form (Gaussians) or the exact LP between samples."""
+    result = brenier(prediction, measurement, steps)
+    if isinstance(result.map, GaussianMap):
+        assert isinstance(prediction, Gaussian) and isinstance(measurement, Gaussian)
+        corrected = prediction.pushforward(result.map.matrix, result.map.offset)
+        after = float(np.sqrt(bures_squared(corrected, measurement)))
+    else:
+        after = wasserstein(result.map.pushforward(), measurement).distance
+    return Refinement(result.map, result.distance, after, _refined(result.map, output_map), result.path, result)
+
+
+#: ``distance_after`` of a grid map by the exact LP up to this many cells (32²: ≈ 0.3 s)
+EXACT_AFTER_CELLS = 1024
+
+
+def refine_on_grid(
+    problem: StaticTransportProblem, grid_map: GridMap, output_map: LinearOutput | FunctionOutput | None, steps
+) -> Refinement:
+    """The refinement by a map computed on a grid (``grid_map``, from :func:`ocp.maps.solve` on
+    ``problem``). ``distance_after`` is W₂ between the push-forward of the prediction on the grid
+    (:meth:`~ocp.maps.GridMap.pushforward`) and the measurement: by the exact LP between their cell
+    masses on grids of at most ``EXACT_AFTER_CELLS`` cells, by the back-and-forth method on larger
+    ones (which refines a small grid into up to 2¹⁸ sub-cells: 8–13 s for 12² on 2 cores)."""
+    w = float(np.sqrt(max(grid_map.squared_distance, 0.0)))
+    pushed = grid_map.pushforward()
+    if problem.grid.size <= EXACT_AFTER_CELLS:
+        x = problem.grid.centres
+        after = exact_squared_distance(
+            Empirical.from_masses(x, pushed.ravel()), Empirical.from_masses(x, problem.target.ravel())
+        )
+    else:
+        after = StaticSolver()(StaticTransportProblem(problem.grid, pushed, problem.target)).squared_distance
+    path = [GridPathPoint(s, s * w, (1 - s) * w, grid_map.frame(s).density) for s in steps]
+    return Refinement(grid_map, w, float(np.sqrt(max(after, 0.0))), _refined(grid_map, output_map), path)
+
+
+def _refined(bmap, output_map):
+    if output_map is None:
+        return None
+    if isinstance(bmap, GaussianMap):
+        if isinstance(output_map, LinearOutput):
+            gamma = bmap.matrix
+            return LinearOutput(gamma @ output_map.C, bmap.offset + gamma @ output_map.offset)
+        return ComposedOutput(output_map, AffineCorrection(bmap.matrix, bmap.offset))
+    if isinstance(bmap, GridMap):
+        return ComposedOutput(output_map, GridCorrection(bmap.grid, bmap.images))
+    raise UnsupportedCombination(
+        "a refined output map β∘h needs β defined everywhere: the affine map of two Gaussians, or a map "
+        "on a grid (give method and grid); the exact LP between samples gives β at the samples only",
+        loc=("output_map",),
+    )

@@ -1,0 +1,106 @@
+"""The solver worker process: ``python -P -m service.runtime.worker FD [NICE [WARM]]``.
+
+Reads calls from the socket ``FD`` and answers each with its result or its exception,
+as length-prefixed pickle frames (see :mod:`service.runtime.pool` for the other side). The
+worker's standard output is /dev/null at the file-descriptor level, so nothing a solver
+prints (IPOPT's banner, say) can reach the service's output; its standard error is the
+service's, for tracebacks. On Linux the worker dies with the service (``PR_SET_PDEATHSIG``),
+so a service killed with SIGKILL leaves no solver running; ``NICE`` lowers its CPU priority
+(batch workers yield the CPU to the service and the interactive lane); ``WARM`` 1 (the default)
+loads the compiled kernels before the worker says it is ready, 0 leaves them to the first call
+that needs one (the interactive lane's closed forms do not).
+
+Frames to the worker: ``("call", task_id, fn, args)`` and ``("cancel", task_id)``. Frames
+from it: ``("ready", pid)`` once, then per task ``("progress", task_id, data)`` any number
+of times and one of ``("ok", task_id, result)`` or ``("error", task_id, exception,
+traceback_text)``.
+
+Cancellation is cooperative first: a solver that reports progress calls
+:func:`report_progress`, which also looks for a cancel frame and raises
+:class:`TaskCancelled` (a ``BaseException``, so no ``except Exception`` in a solver swallows
+it); the worker then answers and takes the next call at once. The pool kills a worker whose
+task does not stop within its grace time.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import pickle
+import signal
+import socket
+import sys
+import traceback
+
+from service import progress
+from service.progress import recv_frame, send_frame
+
+
+def _silence_stdout() -> None:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.close(devnull)
+    sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (open for the process's life)
+
+
+def _die_with_parent() -> None:
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() == 1:  # the parent already died while we started
+        os._exit(1)
+
+
+def main(fd: int, nice: int = 0, warm: bool = True) -> None:
+    _die_with_parent()
+    if nice:
+        os.nice(nice)
+    _silence_stdout()
+    sock = socket.socket(fileno=fd)
+    progress.channel = sock
+    import service.runtime.dispatch  # noqa: F401  # what a call's pickle names (endpoints, their parsers): 0.3 s at its first call otherwise
+    from service.runtime.calls import run_checked  # imports the solvers once, before "ready"
+
+    if warm:
+        from ocp import warm_up
+
+        warm_up()  # the compiled kernels (static engine, proximal splitting), loaded before a request needs them
+
+    # the imported solvers (casadi, scipy, POT: ~10⁶ objects) live as long as the worker: keep
+    # them out of the cyclic collector's full sweeps, which otherwise pause a call for 10s of ms
+    gc.collect()
+    gc.freeze()
+    send_frame(sock, ("ready", os.getpid()))
+    while True:
+        try:
+            data = recv_frame(sock)
+        except (EOFError, ConnectionError):
+            return
+        task_id = None
+        try:
+            frame = pickle.loads(data)
+            if frame[0] == "cancel":  # for a task that has already ended
+                progress.cancelled.discard(frame[1])
+                continue
+            _, task_id, fn, args = frame
+            progress.task, progress.last_sent = task_id, 0.0
+            result = run_checked(fn, args)
+            reply: tuple = ("ok", task_id, result)
+        except BaseException as exc:
+            reply = ("error", task_id, exc, traceback.format_exc())
+        finally:
+            progress.task = None
+            progress.cancelled.discard(task_id)
+        try:
+            send_frame(sock, reply)
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            send_frame(sock, ("error", task_id, RuntimeError(f"unpicklable reply: {exc!r}"), traceback.format_exc()))
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 0, sys.argv[3:4] != ["0"])
