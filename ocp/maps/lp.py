@@ -21,7 +21,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import ot
 
 from ocp.core.grid_map import GridMap
 from ocp.errors import SolverFailure
@@ -38,6 +37,8 @@ def solve_lp(problem: StaticTransportProblem) -> GridMap:
     a = problem.source.ravel() * grid.cell_volume
     b = problem.target.ravel() * grid.cell_volume
     src, tgt = np.flatnonzero(a > 0), np.flatnonzero(b > 0)
+    import ot  # 1.5 s of imports: not at the service's start
+
     cost = ot.dist(x[src], x[tgt])
     plan, log = ot.emd(a[src] / a[src].sum(), b[tgt] / b[tgt].sum(), cost, numItermax=EMD_MAX_ITERATIONS, log=True)
     if log.get("warning"):

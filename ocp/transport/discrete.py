@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import ot
 
 from ocp.errors import DomainError, SolverFailure
 
@@ -57,6 +56,8 @@ class DiscretePlan:
 
 
 def _emd(source: Empirical, target: Empirical, want_plan: bool):
+    import ot  # 1.5 s of imports (scipy.stats among them): not at the service's start
+
     cost = ot.dist(source.points, target.points)  # squared Euclidean
     if not np.all(np.isfinite(cost)):
         raise DomainError("squared distances between the points overflow; rescale the coordinates")
@@ -77,6 +78,8 @@ def exact_plan(source: Empirical, target: Empirical) -> DiscretePlan:
 
 def quantile_squared_distance(source: Empirical, target: Empirical) -> float:
     """Exact W₂² of two weighted 1-D measures from their quantile functions."""
+    import ot
+
     return float(ot.wasserstein_1d(source.points[:, 0], target.points[:, 0], source.weights, target.weights, p=2))
 
 

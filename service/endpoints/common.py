@@ -25,7 +25,6 @@ import numpy as np
 from models.transport import (
     BrenierMethod,
 )
-from ocp import maps
 from ocp.errors import DomainError, SolverFailure
 from service.progress import report_progress
 
@@ -131,6 +130,8 @@ def _solve(solve, problem, body, time_limit: float, **options):
 
 def _grid_map(body, time_limit: float):
     """The request's pair on its grid and the Brenier map between them by its grid method."""
+    from ocp import maps  # loaded at the first call, as the geodesic solvers
+
     problem = body.grid_problem()
     return problem, _solve(maps.solve, problem, body, time_limit)
 

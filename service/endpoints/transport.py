@@ -12,7 +12,6 @@ from models.transport import (
     WassersteinRequest,
     WassersteinResponse,
 )
-from ocp import geodesic
 from ocp.transport import distances
 from service.endpoints.common import (
     _I2,
@@ -67,7 +66,10 @@ def brenier_map_json(body: BrenierMapRequest, time_limit: float) -> bytes:
 
 def _solve_geodesic(problem, body, time_limit: float, **options):
     """The geodesic (or, for ``static``, the Brenier map it interpolates; its frames are
-    interpolations of finite arrays)."""
+    interpolations of finite arrays). The solvers load at the first call: the service's process
+    never runs one, and a worker has them before its first task (``ocp.warm_up``)."""
+    from ocp import geodesic
+
     return _solve(geodesic.solve, problem, body, time_limit, **options)
 
 

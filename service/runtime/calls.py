@@ -28,19 +28,35 @@ def run_checked(fn: Callable[..., Any], args: tuple) -> Any:
 
 
 def solver_versions() -> dict[str, str]:
-    """Versions of the numerical back ends, as installed in the worker processes."""
-    import casadi
-    import osqp
-    import ot
+    """Versions of the numerical back ends installed for the worker processes, read from their
+    distributions' metadata (importing POT and CasADi for it would make ``/readyz`` wait for
+    seconds of imports)."""
+    import importlib.metadata
+    import importlib.util
+
     import scipy
 
-    libs = sorted(glob.glob(os.path.join(os.path.dirname(casadi.__file__), "libipopt.so.*.*.*")))
-    ipopt = libs[-1].rsplit("libipopt.so.", 1)[1] if libs else "bundled" if casadi.has_nlpsol("ipopt") else "missing"
+    spec = importlib.util.find_spec("casadi")
+    where = list(spec.submodule_search_locations or []) if spec else []
+    libs = sorted(glob.glob(os.path.join(where[0], "libipopt.so.*.*.*"))) if where else []
+    if libs:
+        ipopt = libs[-1].rsplit("libipopt.so.", 1)[1]
+    else:  # a build that links IPOPT otherwise: ask CasADi
+        import casadi
+
+        ipopt = "bundled" if casadi.has_nlpsol("ipopt") else "missing"
+
+    def version(dist: str) -> str:
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            return "unknown"
+
     return {
-        "casadi": getattr(casadi, "__version__", "unknown"),
+        "casadi": version("casadi"),
         "ipopt": ipopt,
-        "osqp": getattr(osqp, "__version__", "unknown"),
-        "pot": ot.__version__,
+        "osqp": version("osqp"),
+        "pot": version("pot"),
         "numpy": np.__version__,
         "scipy": scipy.__version__,
     }

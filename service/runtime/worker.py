@@ -7,8 +7,10 @@ prints (IPOPT's banner, say) can reach the service's output; its standard error 
 service's, for tracebacks. On Linux the worker dies with the service (``PR_SET_PDEATHSIG``),
 so a service killed with SIGKILL leaves no solver running; ``NICE`` lowers its CPU priority
 (batch workers yield the CPU to the service and the interactive lane); ``WARM`` 1 (the default)
-loads the compiled kernels before the worker says it is ready, 0 leaves them to the first call
-that needs one (the interactive lane's closed forms do not).
+loads POT and the compiled kernels before the worker says it is ready; 0 says ready at once and
+imports POT in a background thread while it waits for its first call (a call that needs POT
+sooner waits on the import lock; the compiled kernels load at the first call that needs one:
+the interactive lane's closed forms do not).
 
 Frames to the worker: ``("call", task_id, fn, args)`` and ``("cancel", task_id)``. Frames
 from it: ``("ready", pid)`` once, then per task ``("progress", task_id, data)`` any number
@@ -30,6 +32,7 @@ import pickle
 import signal
 import socket
 import sys
+import threading
 import traceback
 
 from service import progress
@@ -56,6 +59,12 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
+def _import_pot() -> None:
+    import ot  # noqa: F401
+
+    gc.freeze()  # its objects too, out of the collector's sweeps
+
+
 def main(fd: int, nice: int = 0, warm: bool = True) -> None:
     _die_with_parent()
     if nice:
@@ -67,9 +76,13 @@ def main(fd: int, nice: int = 0, warm: bool = True) -> None:
     from service.runtime.calls import run_checked  # imports the solvers once, before "ready"
 
     if warm:
+        import ot  # noqa: F401  # POT: 1.5 s of imports, before "ready"
+
         from ocp import warm_up
 
         warm_up()  # the compiled kernels (static engine, proximal splitting), loaded before a request needs them
+    else:
+        threading.Thread(target=_import_pot, name="import POT", daemon=True).start()
 
     # the imported solvers (casadi, scipy, POT: ~10⁶ objects) live as long as the worker: keep
     # them out of the cyclic collector's full sweeps, which otherwise pause a call for 10s of ms
