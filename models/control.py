@@ -29,10 +29,11 @@ from models.base import (
     OutMatrix,
     OutVector,
     SolverReport,
+    States,
     _l,
     _Request,
 )
-from models.densities import Gaussian
+from models.densities import Density, Gaussian
 from models.systems import LinearSystem
 from ocp.control.feedback import FeedbackHorizon
 
@@ -330,3 +331,175 @@ class CovarianceSteeringResponse(BaseModel):
                 ),
             ),
         )
+
+
+# -- density steering ------------------------------------------------------------------------
+
+
+class Dynamics(StrEnum):
+    """``discrete``: x_{k+1} = A_k x_k + B_k u_k, k = 0..N−1; ``continuous``: ẋ = Ax + Bu on
+    [0, horizon], reported at N + 1 equally spaced times."""
+
+    discrete = "discrete"
+    continuous = "continuous"
+
+
+class DensitySteeringMethod(StrEnum):
+    """``auto`` (default): by the densities' kind — ``bures`` for Gaussians (the closed form in
+    reduced coordinates), ``lp`` for samples (the exact LP on the reduced cost, POT)."""
+
+    auto = "auto"
+    bures = "bures"
+    lp = "lp"
+
+
+class EvaluateAt(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    step: int = Field(strict=True, ge=0, description="k, 0 ≤ k < N")
+    states: States
+
+
+class DensitySteeringRequest(_Request):
+    system: LinearSystem | None = Field(None, description="one system for every step")
+    systems: (
+        Annotated[list[LinearSystem], Field(min_length=1), _cap_length("max_steering_steps", "number of systems")]
+        | None
+    ) = Field(None, description="one system per step (discrete time only); instead of system")
+    steps: Annotated[int, Field(strict=True, ge=1, description="N: steps, or reported intervals in continuous time")]
+    initial: Density
+    target: Density
+    dynamics: Dynamics = Dynamics.discrete
+    horizon: float | None = Field(None, gt=0, allow_inf_nan=False, description="T (continuous time)")
+    noise: float | None = Field(
+        None, ge=0, allow_inf_nan=False, description="ε: dx = (Ax + Bu) dt + √ε B dw (continuous time)"
+    )
+    control_weight: Matrix | None = Field(None, description="R, m×m positive definite; default I")
+    method: DensitySteeringMethod = DensitySteeringMethod.auto
+    evaluate: list[EvaluateAt] | None = Field(None, max_length=64, description="the policy's controls at these states")
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        from models import limits
+
+        limits.check("max_steering_steps", self.steps, "number of steps")
+        if (self.system is None) == (self.systems is None):
+            raise ValueError("give either system (one for all steps) or systems (one per step)")
+        systems = self.systems or ([self.system] if self.system is not None else [])
+        if self.systems is not None:
+            if self.dynamics is Dynamics.continuous:
+                raise FieldError(("systems",), "continuous dynamics take one system (system), not one per step")
+            if len(self.systems) != self.steps:
+                raise FieldError(("systems",), f"{len(self.systems)} systems for {self.steps} steps")
+        d, m = systems[0].dim, len(systems[0].B[0])
+        for i, s in enumerate(systems):
+            if s.dim != d or len(s.B[0]) != m:
+                raise FieldError(("systems", i), f"systems[{i}] has other dimensions than systems[0]")
+        for name in ("initial", "target"):
+            if getattr(self, name).dim != d:
+                raise FieldError(
+                    (name,), f"{name} is {getattr(self, name).dim}-dimensional but the state is {d}-dimensional"
+                )
+        if self.initial.kind != self.target.kind:
+            raise FieldError(
+                ("target",), f"initial and target must be of one kind, got {self.initial.kind} and {self.target.kind}"
+            )
+        if self.initial.kind == "grid":
+            raise FieldError(("initial",), "grid densities are not served yet: give Gaussians or samples")
+        if self.dynamics is Dynamics.continuous and self.horizon is None:
+            raise FieldError(("horizon",), "continuous dynamics need a horizon T")
+        if self.dynamics is Dynamics.discrete and self.horizon is not None:
+            raise FieldError(("horizon",), "a horizon is for continuous dynamics; discrete time counts steps")
+        if self.noise:
+            if self.dynamics is Dynamics.discrete:
+                raise FieldError(("noise",), "noise (the Schrödinger bridge) is for continuous dynamics")
+            raise FieldError(
+                ("noise",), "noise > 0 (the Schrödinger bridge) is not served yet: give noise 0 or omit it"
+            )
+        wanted = {"gaussian": DensitySteeringMethod.bures, "samples": DensitySteeringMethod.lp}[self.initial.kind]
+        if self.method not in (DensitySteeringMethod.auto, wanted):
+            raise FieldError(
+                ("method",),
+                f"method {self.method.value} does not apply to {self.initial.kind} densities: use auto or {wanted.value}",
+            )
+        if self.control_weight is not None:
+            W = self.control_weight
+            if len(W) != m or len(W[0]) != m:
+                raise FieldError(("control_weight",), f"control_weight must be {m}×{m}")
+            check_symmetric(as_array(W), "control_weight")
+            if np.linalg.eigvalsh(0.5 * (as_array(W) + as_array(W).T)).min() <= 0:
+                raise FieldError(("control_weight",), "control_weight must be positive definite")
+        for i, e in enumerate(self.evaluate or []):
+            if e.step >= self.steps:
+                raise FieldError(("evaluate", i, "step"), f"step {e.step} is past the last step {self.steps - 1}")
+            if any(len(x) != d for x in e.states):
+                raise FieldError(("evaluate", i, "states"), f"states must be {d}-dimensional")
+        return self
+
+    def reach(self):
+        """The least-energy transfers' :class:`~ocp.control.density_steering.Reach`."""
+        from ocp.control.density_steering import continuous_reach, discrete_reach
+
+        first = self.system if self.system is not None else (self.systems or [])[0]
+        m = len(first.B[0])
+        R = (
+            np.eye(m)
+            if self.control_weight is None
+            else 0.5 * (as_array(self.control_weight) + as_array(self.control_weight).T)
+        )
+        if self.dynamics is Dynamics.continuous:
+            assert self.system is not None and self.horizon is not None
+            s = self.system.to_ocp()
+            return continuous_reach(s.A, s.B, R, self.horizon, self.steps)
+        systems = [s.to_ocp() for s in self.systems] if self.systems else [self.system.to_ocp()] * self.steps  # type: ignore[union-attr]
+        return discrete_reach(systems, R)
+
+
+class AffinePolicyResult(BaseModel):
+    kind: Literal["affine"] = "affine"
+    gains: list[OutMatrix] = Field(description="K_k, N × (m×d): u_k = gains[k] @ (x_k − means[k]) + feedforward[k]")
+    feedforward: list[OutVector] = Field(description="v_k, N × m")
+    means: list[OutVector] = Field(description="μ_k, N+1 × d")
+    covariances: list[OutMatrix] = Field(description="Σ_k, N+1 × (d×d)")
+
+
+class SamplesPolicyResult(BaseModel):
+    kind: Literal["samples"] = "samples"
+    states: list[OutMatrix] = Field(
+        description="N+1 × (n×d): each initial sample's path; states[0] the initial points in their order, "
+        "states[N] the target point each is sent to (the barycentre of those its mass goes to where the plan splits it)"
+    )
+    controls: list[OutMatrix] = Field(description="N × (n×m): the inputs of each path")
+
+
+class Evaluated(BaseModel):
+    step: int
+    states: OutMatrix
+    controls: OutMatrix
+
+
+class DensitySteeringResponse(BaseModel):
+    cost: float = Field(description="E Σ_k u_kᵀ R u_k (discrete) or E ∫ uᵀ R u dt (continuous)")
+    method: str
+    times: OutVector = Field(description="the N + 1 steps (discrete) or times (continuous) of the policy")
+    policy: Annotated[AffinePolicyResult | SamplesPolicyResult, Field(discriminator="kind")]
+    evaluated: list[Evaluated] | None = Field(None, exclude_if=lambda v: v is None)
+
+    @classmethod
+    def of(cls, r, evaluate) -> DensitySteeringResponse:
+        from ocp.control.density_steering import AffinePolicy
+
+        p = r.policy
+        if isinstance(p, AffinePolicy):
+            policy: AffinePolicyResult | SamplesPolicyResult = AffinePolicyResult(
+                gains=_l(p.gains), feedforward=_l(p.feedforward), means=_l(p.means), covariances=_l(p.covariances)
+            )
+            at = p.controls
+        else:
+            policy = SamplesPolicyResult(states=_l(p.states), controls=_l(p.controls))
+            at = p.controls_at
+        evaluated = None
+        if evaluate:
+            evaluated = [
+                Evaluated(step=e.step, states=e.states, controls=_l(at(e.step, as_array(e.states)))) for e in evaluate
+            ]
+        return cls(cost=r.cost, method=r.method, times=_l(r.times), policy=policy, evaluated=evaluated)

@@ -18,7 +18,7 @@ def test_the_deployment_doc_lists_every_setting_as_the_code_defines_it():
 
 def test_the_readme_is_short_and_every_relative_link_resolves():
     readme = (ROOT / "README.md").read_text()
-    assert len(readme.encode()) <= 16 * 1024
+    assert len(readme.encode()) <= 12 * 1024
     for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
         for target in re.findall(r"\]\(([^)#:]+)(?:#[^)]*)?\)", page.read_text()):
             assert (page.parent / target).exists(), (page.name, target)

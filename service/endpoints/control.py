@@ -1,5 +1,5 @@
-"""Control endpoints (Problem 1.1): density feedback and covariance steering — their costs, solve
-functions, examples and registry entries.
+"""Control endpoints (Problem 1.1): density feedback, covariance steering and density steering —
+their costs, solve functions, examples and registry entries.
 """
 
 from __future__ import annotations
@@ -9,13 +9,19 @@ from models.control import (
     CovarianceSteeringResponse,
     DensityFeedbackRequest,
     DensityFeedbackResponse,
+    DensitySteeringRequest,
+    DensitySteeringResponse,
     FeedbackHorizonResult,
     SteeringMethod,
     TerminalCondition,
 )
 from ocp.control.covariance_steering import steer
+from ocp.control.density_steering import steer_gaussian, steer_samples
 from ocp.control.feedback import density_feedback
-from service.endpoints.common import _I2, BASE_COST, finite
+from ocp.errors import DomainError
+from ocp.transport.discrete import Empirical
+from ocp.transport.gaussian import Gaussian
+from service.endpoints.common import _I2, BASE_COST, _lp_cost, _points, finite
 from service.endpoints.registry import Endpoint, Example, register
 
 
@@ -34,6 +40,26 @@ def covariance_steering_cost(body: CovarianceSteeringRequest) -> float:
         return 0.05 + 2e-4 * body.steps * n**3
     per = 1.5e-6 * (30 if body.terminal is TerminalCondition.bounded else 1)
     return 0.02 + per * body.steps * n**3
+
+
+def density_steering_cost(body: DensitySteeringRequest) -> float:
+    """The reach (N small products of d×d matrices; continuous: N + 1 matrix exponentials) and
+    the closed form or POT's LP on the reduced cost."""
+    d = body.initial.dim
+    reach = body.steps * d**3 * (2e-7 if body.dynamics.value == "continuous" else 2e-8)
+    return BASE_COST + reach + _lp_cost(_points(body.initial), _points(body.target))
+
+
+def density_steering_json(body: DensitySteeringRequest, time_limit: float) -> bytes:
+    reach = body.reach()
+    initial, target = body.initial.to_ocp(), body.target.to_ocp()  # of one kind (the request says)
+    if isinstance(initial, Gaussian) and isinstance(target, Gaussian):
+        result = steer_gaussian(reach, initial, target)
+    elif isinstance(initial, Empirical) and isinstance(target, Empirical):
+        result = steer_samples(reach, initial, target)
+    else:  # refused by the request's validation
+        raise DomainError(f"density steering does not serve {body.initial.kind} densities")
+    return DensitySteeringResponse.of(finite(result), body.evaluate).model_dump_json().encode()
 
 
 def density_feedback_json(body: DensityFeedbackRequest, time_limit: float) -> bytes:
@@ -96,6 +122,31 @@ COVARIANCE_STEERING = {
     ),
 }
 
+DENSITY_STEERING = {
+    "gaussians": Example(
+        summary="A double integrator carries one Gaussian onto another in 20 steps",
+        value={
+            "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]]},
+            "steps": 20,
+            "initial": {"kind": "gaussian", "mean": [1.0, 0.0], "cov": _I2},
+            "target": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+        },
+    ),
+    "samples": Example(
+        summary="Samples onto samples in continuous time, with the controls at two states",
+        value={
+            "system": {"A": [[0.0, 1.0], [-1.0, 0.0]], "B": [[0.0], [1.0]]},
+            "steps": 10,
+            "dynamics": "continuous",
+            "horizon": 1.0,
+            "initial": {"kind": "samples", "points": [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]},
+            "target": {"kind": "samples", "points": [[2.0, 0.0], [2.0, 1.0], [3.0, 0.0]]},
+            "evaluate": [{"step": 0, "states": [[0.0, 0.0], [0.5, 0.5]]}],
+        },
+    ),
+}
+
+
 # -- the entries ------------------------------------------------------------------------------
 
 register(
@@ -129,5 +180,24 @@ register(
         covariance_steering_json,
         COVARIANCE_STEERING,
         covariance_steering_cost,
+    )
+)
+
+register(
+    Endpoint(
+        "density_steering",
+        "/v1/control/density-steering",
+        "control",
+        "Steer any density onto another through a linear system (optimal transport over it)",
+        "The least expected energy E Σ u_kᵀ R u_k (or E ∫ uᵀ R u dt) that carries ``initial`` onto "
+        "``target`` through ``x⁺ = A_k x + B_k u`` (or ``ẋ = Ax + Bu``): optimal transport with the cost "
+        "(x_N − Φx_0)ᵀ G⁻¹ (x_N − Φx_0) of the least-energy transfer (G the reachability Gramian), "
+        "solved in reduced coordinates by the Bures formula (Gaussians: an affine feedback) or the "
+        "exact LP (samples: each sample's path and inputs). Chen, Georgiou & Pavon, IEEE TAC 62(5), 2017.",
+        DensitySteeringRequest,
+        DensitySteeringResponse,
+        density_steering_json,
+        DENSITY_STEERING,
+        density_steering_cost,
     )
 )

@@ -1,0 +1,262 @@
+"""Density steering through a linear system (optimal transport over it), against references
+written here: the stacked reachability matrix and its least-norm inputs, POT's LP on the cost it
+gives, quadrature of the continuous Gramian, covariance steering's own answer, and Monte-Carlo of
+the returned policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import ot
+import pytest
+import scipy.integrate
+import scipy.linalg
+
+A2 = [[1.0, 0.1], [0.0, 1.0]]
+B2 = [[0.005], [0.1]]
+
+
+def gaussian(mean, cov):
+    return {"kind": "gaussian", "mean": list(mean), "cov": np.asarray(cov).tolist()}
+
+
+def samples(points, weights=None):
+    body = {"kind": "samples", "points": np.asarray(points).tolist()}
+    if weights is not None:
+        body["weights"] = list(weights)
+    return body
+
+
+def stacked(As, Bs, R):
+    """Φ and the metric W = (C R⁻¹ Cᵀ)⁻¹ of x_N = Φ x_0 + C u, u = (u_0 … u_{N−1}) stacked: the
+    least-energy transfer costs (x_N − Φx_0)ᵀ W (x_N − Φx_0)."""
+    d = As[0].shape[0]
+    Phi, blocks = np.eye(d), []
+    for A, B in zip(As, Bs, strict=True):
+        blocks = [A @ b for b in blocks] + [B]
+        Phi = A @ Phi
+    C = np.hstack(blocks)
+    Rinv = np.kron(np.eye(len(As)), np.linalg.inv(R))
+    return Phi, np.linalg.inv(C @ Rinv @ C.T), C
+
+
+def post(client, body, status=200):
+    r = client.post("/v1/control/density-steering", json=body)
+    assert r.status_code == status, r.text
+    return r.json()
+
+
+def test_gaussians_cost_the_bures_formula_and_agree_with_covariance_steering(client):
+    rng = np.random.default_rng(3)
+    S0 = np.array([[1.0, 0.3], [0.3, 0.5]])
+    Sf = np.array([[0.2, -0.05], [-0.05, 0.1]])
+    R = np.array([[2.0]])
+    body = {
+        "system": {"A": A2, "B": B2},
+        "steps": 20,
+        "initial": gaussian([1.0, 0.5], S0),
+        "target": gaussian([0.0, -0.2], Sf),
+        "control_weight": R.tolist(),
+    }
+    out = post(client, body)
+    assert out["method"] == "bures" and out["policy"]["kind"] == "affine"
+    cs = client.post(
+        "/v1/control/covariance-steering",
+        json={
+            **{k: body[k] for k in ("system", "steps", "control_weight")},
+            "initial": body["initial"],
+            "target": body["target"],
+            "terminal": "exact",
+        },
+    )
+    assert cs.status_code == 200, cs.text
+    np.testing.assert_allclose(out["cost"], cs.json()["cost"], rtol=1e-6)
+
+    # the Bures formula between the pushforwards by W^{1/2}Φ and W^{1/2} (W from the stacked matrix)
+    A, B = np.array(A2), np.array(B2)
+    Phi, W, _ = stacked([A] * 20, [B] * 20, R)
+    root = scipy.linalg.sqrtm(W).real
+    m0, m1 = root @ Phi @ np.array([1.0, 0.5]), root @ np.array([0.0, -0.2])
+    C0, C1 = root @ Phi @ S0 @ Phi.T @ root, root @ Sf @ root
+    r1 = scipy.linalg.sqrtm(C1).real
+    bures = np.sum((m0 - m1) ** 2) + np.trace(C0 + C1 - 2 * scipy.linalg.sqrtm(r1 @ C0 @ r1).real)
+    np.testing.assert_allclose(out["cost"], bures, rtol=1e-8)
+
+    # Monte-Carlo of the returned feedback from fresh draws: the target's moments, the cost
+    p = out["policy"]
+    K, v, mu = (np.array(p[k]) for k in ("gains", "feedforward", "means"))
+    x = rng.multivariate_normal([1.0, 0.5], S0, size=200_000)
+    energy = np.zeros(len(x))
+    for k in range(20):
+        u = (x - mu[k]) @ K[k].T + v[k]
+        energy += np.einsum("ni,ij,nj->n", u, R, u)
+        x = x @ A.T + u @ B.T
+    np.testing.assert_allclose(x.mean(0), [0.0, -0.2], atol=5e-3)
+    np.testing.assert_allclose(np.cov(x.T), Sf, atol=3e-3)
+    np.testing.assert_allclose(energy.mean(), out["cost"], rtol=1e-2)
+    np.testing.assert_allclose(np.array(p["covariances"][-1]), Sf, atol=1e-10)
+
+
+def test_samples_cost_the_exact_lp_and_each_path_obeys_the_dynamics(client):
+    rng = np.random.default_rng(5)
+    n, N = 60, 12
+    A = np.array([[1.0, 0.2], [-0.1, 0.95]])
+    B = np.array([[0.0], [0.2]])
+    x0 = rng.normal(size=(n, 2))
+    xN = rng.normal(size=(n, 2)) * 0.5 + [3.0, 0.0]
+    out = post(
+        client,
+        {"system": {"A": A.tolist(), "B": B.tolist()}, "steps": N, "initial": samples(x0), "target": samples(xN)},
+    )
+    Phi, W, _ = stacked([A] * N, [B] * N, np.eye(1))
+    gap = xN[None, :, :] - (x0 @ Phi.T)[:, None, :]
+    cost = np.einsum("ija,ab,ijb->ij", gap, W, gap)
+    lp = ot.emd2(np.full(n, 1 / n), np.full(n, 1 / n), cost, numItermax=10**7)
+    np.testing.assert_allclose(out["cost"], lp, rtol=1e-6)
+    states, controls = np.array(out["policy"]["states"]), np.array(out["policy"]["controls"])
+    np.testing.assert_allclose(states[0], x0, atol=1e-12)
+    for k in range(N):
+        np.testing.assert_allclose(states[k + 1], states[k] @ A.T + controls[k] @ B.T, atol=1e-8)
+    # equal counts and weights: a permutation, every path ends on a target point
+    ends = np.argmin(((states[-1][:, None] - xN[None]) ** 2).sum(-1), axis=1)
+    np.testing.assert_allclose(states[-1], xN[ends], atol=1e-8)
+    assert len(set(ends.tolist())) == n
+    np.testing.assert_allclose((controls**2).sum() / n, out["cost"], rtol=1e-8)
+
+
+def test_continuous_time_against_quadrature_of_the_gramian(client):
+    A = np.array([[0.0, 1.0], [-1.0, -0.3]])
+    B = np.array([[0.0], [1.0]])
+    T = 1.5
+    G = scipy.integrate.quad_vec(
+        lambda s: scipy.linalg.expm(A * (T - s)) @ B @ B.T @ scipy.linalg.expm(A.T * (T - s)), 0, T, epsabs=1e-13
+    )[0]
+    Phi = scipy.linalg.expm(A * T)
+    x0 = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    xT = np.array([[2.0, 0.0], [2.0, 1.0], [3.0, 0.0]])
+    cost = np.array([[(b - Phi @ a) @ np.linalg.solve(G, b - Phi @ a) for b in xT] for a in x0])
+    out = post(
+        client,
+        {
+            "system": {"A": A.tolist(), "B": B.tolist()},
+            "steps": 400,
+            "dynamics": "continuous",
+            "horizon": T,
+            "initial": samples(x0),
+            "target": samples(xT),
+            "evaluate": [{"step": 0, "states": x0.tolist()}],
+        },
+    )
+    np.testing.assert_allclose(out["cost"], ot.emd2([], [], cost), rtol=1e-8)
+    np.testing.assert_allclose(out["times"][-1], T)
+    states, u = np.array(out["policy"]["states"]), np.array(out["policy"]["controls"])
+    dt = T / 400
+    # the paths solve ẋ = Ax + Bu (the trapezoid rule on the reported samples: O(dt²))
+    u_end = np.array(out["evaluated"][0]["controls"])  # at step 0 the controls of the initial points
+    np.testing.assert_allclose(u_end, u[0], atol=1e-12)
+    rhs = states[:-1] @ A.T + u @ B.T
+    np.testing.assert_allclose((states[1:] - states[:-1]) / dt, rhs, atol=0.05)
+    np.testing.assert_allclose((u**2).sum(axis=(0, 2)).sum() * dt / 3, out["cost"], rtol=5e-3)
+
+
+def test_continuous_gaussians_are_the_limit_of_fine_discretisations(client):
+    """Zero-order-hold discretisations restrict the input to steps, so they cost more, by O(dt²)."""
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
+    T = 2.0
+    body = {"initial": gaussian([1.0, 0.0], np.eye(2)), "target": gaussian([0.0, 0.0], 0.3 * np.eye(2))}
+    sys_c = {"A": A.tolist(), "B": B.tolist()}
+    cont = post(client, {**body, "system": sys_c, "steps": 10, "dynamics": "continuous", "horizon": T})
+    np.testing.assert_allclose(np.array(cont["policy"]["covariances"][-1]), 0.3 * np.eye(2), atol=1e-10)
+    gaps = []
+    for N in (100, 200, 400):
+        dt = T / N
+        Ad = scipy.linalg.expm(A * dt)
+        Bd = scipy.integrate.quad_vec(lambda s: scipy.linalg.expm(A * s) @ B, 0, dt)[0]
+        # the energy Σ u_k² dt: R = dt
+        disc = post(
+            client, {**body, "system": {"A": Ad.tolist(), "B": Bd.tolist()}, "steps": N, "control_weight": [[dt]]}
+        )
+        gaps.append(disc["cost"] / cont["cost"] - 1)
+    assert all(g > 0 for g in gaps) and gaps[-1] < 1e-5, gaps
+    np.testing.assert_allclose(np.array(gaps[:-1]) / np.array(gaps[1:]), 4.0, rtol=0.05)
+
+
+def test_unequal_weights_split_mass_and_paths_end_at_barycentres(client):
+    x0 = [[0.0, 0.0]]
+    xN = [[1.0, 0.0], [-1.0, 0.0]]
+    out = post(
+        client,
+        {
+            "system": {"A": np.eye(2).tolist(), "B": np.eye(2).tolist()},
+            "steps": 4,
+            "initial": samples(x0),
+            "target": samples(xN, [1.0, 3.0]),
+        },
+    )
+    np.testing.assert_allclose(out["cost"], 1.0 / 4, rtol=1e-12)  # the Gramian is 4 I: |Δ|²/4
+    np.testing.assert_allclose(out["policy"]["states"][-1], [[-0.5, 0.0]], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("change", "where", "says"),
+    [
+        ({"system": {"A": np.eye(2).tolist(), "B": [[0.0], [1.0]]}}, "system", "cannot be steered"),
+        ({"noise": 0.1}, "noise", "continuous"),
+        ({"noise": -0.1}, "noise", "greater than or equal"),
+        ({"dynamics": "continuous"}, "horizon", "horizon"),
+        ({"target": gaussian([0.0], [[1.0]])}, "target", "1-dimensional"),
+        ({"target": samples([[0.0, 0.0]])}, "target", "one kind"),
+        ({"method": "lp"}, "method", "does not apply"),
+        ({"control_weight": [[-1.0]]}, "control_weight", "positive definite"),
+        ({"evaluate": [{"step": 20, "states": [[0.0, 0.0]]}]}, "evaluate", "past the last step"),
+    ],
+)
+def test_bad_requests_are_422_saying_what_and_where(client, change, where, says):
+    body = {
+        "system": {"A": A2, "B": B2},
+        "steps": 20,
+        "initial": gaussian([1.0, 0.0], np.eye(2)),
+        "target": gaussian([0.0, 0.0], 0.1 * np.eye(2)),
+        **change,
+    }
+    r = client.post("/v1/control/density-steering", json=body)
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+    assert says in r.text
+    assert any(where in map(str, e["loc"]) for e in r.json().get("errors", [{"loc": [where]}])), r.text
+
+
+def test_sizes_are_bounded_by_the_settings(client):
+    body = {
+        "system": {"A": A2, "B": B2},
+        "steps": 10**6,
+        "initial": gaussian([1.0, 0.0], np.eye(2)),
+        "target": gaussian([0.0, 0.0], 0.1 * np.eye(2)),
+    }
+    r = client.post("/v1/control/density-steering", json=body)
+    assert r.status_code == 413 and "max_steering_steps" in r.json()["detail"], r.text
+
+
+def test_non_finite_numbers_are_refused(client):
+    r = client.post(
+        "/v1/control/density-steering",
+        content=b'{"system": {"A": [[NaN]], "B": [[1.0]]}, "steps": 2, "initial": {"kind": "gaussian", "mean": [0.0],'
+        b' "cov": [[1.0]]}, "target": {"kind": "gaussian", "mean": [1.0], "cov": [[1.0]]}}',
+        headers={"content-type": "application/json"},
+    )
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
+
+
+def test_density_steering_is_a_job_kind(client):
+    body = {
+        "system": {"A": A2, "B": B2},
+        "steps": 5,
+        "initial": gaussian([1.0, 0.0], np.eye(2)),
+        "target": gaussian([0.0, 0.0], 0.5 * np.eye(2)),
+    }
+    r = client.post("/v1/jobs?wait=30", json={"kind": "density_steering", "request": body})
+    assert r.status_code in (200, 201, 202), r.text
+    job = r.json()
+    assert job["state"] == "succeeded", job
+    np.testing.assert_allclose(
+        client.get(f"/v1/jobs/{job['id']}/result").json()["cost"], post(client, body)["cost"], rtol=1e-12
+    )
