@@ -17,9 +17,12 @@ import math
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+
+from tests.conftest import start_bound
 
 ROOT = Path(__file__).resolve().parent.parent
 FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -132,6 +135,19 @@ def compare(expected: list[str], actual: list[str], ids: dict[str, str], volatil
         same_json(doc, live, ids)
 
 
+#: the job states a job passes through before each documented one
+_BEFORE = {"running": ("queued",), "succeeded": ("queued", "running")}
+
+
+def _job_state(lines: list[str]) -> str | None:
+    """The ``state`` of a job status in ``lines`` (a JSON body), or None."""
+    try:
+        body = json.loads("\n".join(lines))
+    except ValueError:
+        return None
+    return body.get("state") if isinstance(body, dict) and "kind" in body and "created" in body else None
+
+
 @pytest.fixture(scope="module")
 def served():
     from tests.conftest import start_server, stop_server
@@ -148,6 +164,15 @@ def test_every_example_gives_the_output_shown(served, path):
     cases = examples(path)
     for number, command, expected in cases:
         actual = run(command, served, ids)
+        # a job shown in a state it passes through (queued, running): wait for the worker to
+        # reach it, however loaded the machine is (bounded by the slowest start measured)
+        documented = _job_state(expected) if " -d " not in command and " -X " not in command else None  # GETs only
+        t0 = time.monotonic()
+        while (
+            documented and _job_state(actual) in _BEFORE.get(documented, ()) and time.monotonic() - t0 < start_bound()
+        ):
+            time.sleep(0.02)
+            actual = run(command, served, ids)
         try:
             compare(expected, actual, ids, " -si " in f" {command} " or "curl -si" in command)
         except AssertionError as exc:
