@@ -23,7 +23,7 @@ from typing import Any
 from ocp.core.grid_map import GridMap, MapFrame, deposit, mismatch
 from ocp.maps.lp import solve_lp
 from ocp.maps.monge_ampere import MongeAmpereSolver
-from ocp.static import StaticSolver, StaticTransportProblem
+from ocp.static import StaticTransportProblem
 
 METHODS = ("lp", "static", "monge_ampere")
 MAP_SUBCELLS = 2
@@ -50,6 +50,8 @@ def solve(
         return MongeAmpereSolver(**options)(problem, progress)
     if method == "static":
         # the map on a cell as its mean over 2² (2³) sub-cells: see StaticSolver's min_subcells
+        from ocp.static import StaticSolver
+
         return of_static(StaticSolver(min_subcells=MAP_SUBCELLS, **options)(problem, progress))
     raise ValueError(f"unknown method {method!r}")
 

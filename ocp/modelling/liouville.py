@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from ocp.errors import DomainError, SolverFailure
 
@@ -88,6 +87,8 @@ def propagate(
     order = sorted(set(times))
     out: dict[float, np.ndarray] = {}
     if order and order[-1] > t0:
+        from scipy.integrate import solve_ivp  # 0.5 s of imports: loaded where it runs
+
         with np.errstate(over="raise", invalid="raise"):
             try:
                 sol = solve_ivp(

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ocp.core.grid_map import GridMap
 from ocp.errors import UnsupportedCombination
-from ocp.maps import GridMap
 from ocp.modelling.outputs import AffineCorrection, ComposedOutput, FunctionOutput, GridCorrection, LinearOutput
-from ocp.static import StaticSolver, StaticTransportProblem
+from ocp.static import StaticTransportProblem
 from ocp.transport.discrete import Empirical, exact_squared_distance
 from ocp.transport.distances import BrenierResult, DiscreteMap, Measure, brenier, wasserstein
 from ocp.transport.gaussian import Gaussian, GaussianMap, bures_squared
@@ -86,6 +86,8 @@ def refine_on_grid(
             Empirical.from_masses(x, pushed.ravel()), Empirical.from_masses(x, problem.target.ravel())
         )
     else:
+        from ocp.static import StaticSolver
+
         after = StaticSolver()(StaticTransportProblem(problem.grid, pushed, problem.target)).squared_distance
     path = [GridPathPoint(s, s * w, (1 - s) * w, grid_map.frame(s).density) for s in steps]
     return Refinement(grid_map, w, float(np.sqrt(max(after, 0.0))), _refined(grid_map, output_map), path)

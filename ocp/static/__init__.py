@@ -5,10 +5,24 @@ a :class:`StaticTransportResult` — both potentials, the map and its inverse, W
 convergence, and the displacement interpolation (densities and Eulerian velocities) at any s.
 """
 
-from ocp.static.bfm import StaticSolver
+from typing import TYPE_CHECKING
+
 from ocp.static.problem import Displacement, StaticProgress, StaticTransportProblem, StaticTransportResult
 
+if TYPE_CHECKING:
+    from ocp.static.bfm import StaticSolver
+
 __all__ = ["Displacement", "StaticProgress", "StaticSolver", "StaticTransportProblem", "StaticTransportResult"]
+
+
+def __getattr__(name: str):
+    # the solver's compiled kernels (numba: 0.5 s of imports) load when it is first asked for, so
+    # that describing a problem (the service validating a request) does not pay for them
+    if name == "StaticSolver":
+        from ocp.static.bfm import StaticSolver
+
+        return StaticSolver
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def warm_up() -> None:
@@ -16,6 +30,7 @@ def warm_up() -> None:
     so that a worker's first real request does not pay for it."""
 
     from ocp.core.grid import Grid
+    from ocp.static.bfm import StaticSolver
 
     for d in (1, 2, 3):
         grid = Grid((0.0,) * d, (1.0,) * d, (4,) * d)
