@@ -23,14 +23,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "healthcheck":
         return healthcheck(args.port, args.timeout)
 
-    import uvicorn
-
-    from service.app import create_app
-    from service.logs import logging_config
+    from service.runtime.pool import prestart
     from service.settings import Settings
 
     overrides = {k: v for k, v in vars(args).items() if k in ("host", "port", "workers") and v is not None}
     settings = Settings(**overrides)
+    # the first interactive worker (the proof of readiness) imports its modules while this
+    # process imports the app: on 2 cores, one more beside it would slow both
+    prestart(min(1, settings.interactive_workers), settings.blas_threads, warm=False)
+
+    import uvicorn
+
+    from service.app import create_app
+    from service.logs import logging_config
+
     uvicorn.run(
         create_app(settings),
         host=settings.host,

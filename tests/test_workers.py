@@ -138,3 +138,19 @@ def test_a_cancelled_queued_task_never_runs():
             await pool.close()
 
     run(scenario())
+
+
+def test_a_niced_worker_serves_at_its_lower_priority():
+    """(It lowers it once ready: its start is not starved by busy processes beside it.)"""
+
+    async def scenario():
+        pool = SolverPool(1, nice=7)
+        try:
+            await pool.start()
+            (pid,) = pool._live
+            assert os.getpriority(os.PRIO_PROCESS, pid) == os.getpriority(os.PRIO_PROCESS, 0) + 7
+            assert await pool.run(operator.add, 1, 2) == 3
+        finally:
+            await pool.close()
+
+    run(scenario())

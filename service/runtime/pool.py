@@ -28,7 +28,9 @@ import logging
 import os
 import pickle
 import socket
+import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -80,7 +82,7 @@ class _Task:
 
 @dataclass
 class _Worker:
-    process: asyncio.subprocess.Process
+    process: Any  # asyncio's Process, or an adopted prestarted one (:class:`_Adopted`)
     reader: asyncio.StreamReader
     writer: asyncio.StreamWriter
     pid: int
@@ -104,6 +106,73 @@ class _Worker:
     def kill(self) -> None:
         if self.process.returncode is None:
             self.process.kill()
+
+
+def _command(fd: int, nice: int, warm: bool) -> list[str]:
+    return [sys.executable, "-P", "-m", "service.runtime.worker", str(fd), str(nice), str(int(warm))]
+
+
+def _child_env(blas_threads: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update({name: str(blas_threads) for name in BLAS_ENV})
+    return env
+
+
+#: workers started by :func:`prestart`, waiting for a pool of their settings to adopt them
+_prestarted: dict[tuple[int, int, bool], list[tuple[subprocess.Popen, socket.socket]]] = {}
+
+
+def prestart(count: int, blas_threads: int = 1, *, nice: int = 0, warm: bool = True) -> None:
+    """Start ``count`` workers now, before the service imports its app: their imports (a second
+    or two) then run beside the service's own instead of after them. The first pool started
+    with the same ``blas_threads``, ``nice`` and ``warm`` adopts them (``densitrack serve``
+    prestarts the interactive lane, whose first worker is the proof of readiness)."""
+    for _ in range(count):
+        parent, child = socket.socketpair()
+        try:
+            popen = subprocess.Popen(
+                _command(child.fileno(), nice, warm),
+                pass_fds=(child.fileno(),),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                env=_child_env(blas_threads),
+            )
+        finally:
+            child.close()
+        _prestarted.setdefault((blas_threads, nice, warm), []).append((popen, parent))
+
+
+class _Adopted:
+    """A worker started by :func:`prestart` (a :class:`subprocess.Popen`) behind the part of
+    asyncio's ``Process`` the pool uses; a thread waits for its exit."""
+
+    def __init__(self, popen: subprocess.Popen) -> None:
+        self._popen, self.pid = popen, popen.pid
+        self._exited: asyncio.Future | None = None
+
+    @property
+    def returncode(self) -> int | None:
+        return self._popen.poll()
+
+    def kill(self) -> None:
+        if self._popen.poll() is None:
+            self._popen.kill()
+
+    async def wait(self) -> int:
+        if self._exited is None:
+            loop = asyncio.get_running_loop()
+            exited: asyncio.Future = loop.create_future()
+            self._exited = exited
+
+            def settle(code: int) -> None:
+                if not exited.done():
+                    exited.set_result(code)
+
+            def reap() -> None:
+                loop.call_soon_threadsafe(settle, self._popen.wait())
+
+            threading.Thread(target=reap, name=f"reap worker {self.pid}", daemon=True).start()
+        return await asyncio.shield(self._exited)
 
 
 class SolverPool:
@@ -243,29 +312,24 @@ class SolverPool:
     def busy(self) -> int:
         return sum(1 for w in self._live.values() if w.current is not None)
 
-    def _child_env(self) -> dict[str, str]:
-        env = dict(os.environ)
-        env.update({name: str(self.blas_threads) for name in BLAS_ENV})
-        return env
-
     async def _spawn(self) -> _Worker:
-        parent, child = socket.socketpair()
-        try:
-            process = await asyncio.create_subprocess_exec(
-                sys.executable,
-                "-P",
-                "-m",
-                "service.runtime.worker",
-                str(child.fileno()),
-                str(self.nice),
-                str(int(self.warm)),
-                pass_fds=(child.fileno(),),
-                stdin=asyncio.subprocess.DEVNULL,
-                stdout=asyncio.subprocess.DEVNULL,
-                env=self._child_env(),
-            )
-        finally:
-            child.close()
+        adopted = _prestarted.get((self.blas_threads, self.nice, self.warm))
+        process: Any
+        if adopted:
+            popen, parent = adopted.pop(0)
+            process = _Adopted(popen)
+        else:
+            parent, child = socket.socketpair()
+            try:
+                process = await asyncio.create_subprocess_exec(
+                    *_command(child.fileno(), self.nice, self.warm),
+                    pass_fds=(child.fileno(),),
+                    stdin=asyncio.subprocess.DEVNULL,
+                    stdout=asyncio.subprocess.DEVNULL,
+                    env=_child_env(self.blas_threads),
+                )
+            finally:
+                child.close()
         reader, writer = await asyncio.open_connection(sock=parent, limit=1 << 20)
         worker = _Worker(process, reader, writer, process.pid)
         worker.exited = asyncio.ensure_future(process.wait())

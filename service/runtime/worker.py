@@ -5,8 +5,9 @@ as length-prefixed pickle frames (see :mod:`service.runtime.pool` for the other 
 worker's standard output is /dev/null at the file-descriptor level, so nothing a solver
 prints (IPOPT's banner, say) can reach the service's output; its standard error is the
 service's, for tracebacks. On Linux the worker dies with the service (``PR_SET_PDEATHSIG``),
-so a service killed with SIGKILL leaves no solver running; ``NICE`` lowers its CPU priority
-(batch workers yield the CPU to the service and the interactive lane); ``WARM`` 1 (the default)
+so a service killed with SIGKILL leaves no solver running; ``NICE`` lowers its CPU priority once
+it is ready (batch workers yield the CPU to the service and the interactive lane; their start,
+at normal priority, is not starved by busy processes beside the service); ``WARM`` 1 (the default)
 loads POT and the compiled kernels before the worker says it is ready; 0 says ready at once and
 imports POT in a background thread while it waits for its first call (a call that needs POT
 sooner waits on the import lock; the compiled kernels load at the first call that needs one:
@@ -67,8 +68,6 @@ def _import_pot() -> None:
 
 def main(fd: int, nice: int = 0, warm: bool = True) -> None:
     _die_with_parent()
-    if nice:
-        os.nice(nice)
     _silence_stdout()
     sock = socket.socket(fileno=fd)
     progress.channel = sock
@@ -88,6 +87,8 @@ def main(fd: int, nice: int = 0, warm: bool = True) -> None:
     # them out of the cyclic collector's full sweeps, which otherwise pause a call for 10s of ms
     gc.collect()
     gc.freeze()
+    if nice:  # only now: a start at low priority beside busy processes would take minutes
+        os.nice(nice)
     send_frame(sock, ("ready", os.getpid()))
     while True:
         try:
