@@ -105,6 +105,26 @@ def _target_map(system: LinearSystem, source: Gaussian, target: Gaussian, object
 def solve_horizon(
     index: int, system: LinearSystem, source: Gaussian, target: Gaussian, objective: Objective
 ) -> FeedbackHorizon:
+    r"""One horizon of Problem 1.1: the affine feedback :math:`u = Kx + \kappa` with
+    :math:`A + BK = G` and :math:`B\kappa = g` for the map :math:`x \mapsto Gx + g` the objective
+    calls for (the Brenier map for ``transport``; Halder & Bhattacharya, Sec. III), by least
+    squares where B cannot reach it.
+
+    Parameters
+    ----------
+    index : int
+        j, the horizon from η_j to η_{j+1} (for messages and error locations).
+    system : LinearSystem
+        ``A`` (d, d), ``B`` (d, m).
+    source, target : Gaussian
+        η_j and η_{j+1}, d-dimensional.
+    objective : {"transport", "control_energy"}
+
+    Returns
+    -------
+    FeedbackHorizon
+        ``gain`` (m, d), ``feedforward`` (m,), existence, uniqueness and residuals.
+    """
     A, B = system.A, system.B
     try:
         G, g = _target_map(system, source, target, objective)

@@ -17,6 +17,7 @@ def rank_tolerance(eigenvalues: np.ndarray) -> float:
 
 
 def symmetric(matrix: np.ndarray) -> np.ndarray:
+    """(M + Mᵀ)/2 of a square matrix."""
     return 0.5 * (matrix + matrix.T)
 
 
@@ -35,5 +36,6 @@ def psd_power(matrix: np.ndarray, power: float) -> np.ndarray:
 
 
 def psd_rank(matrix: np.ndarray) -> int:
+    """Eigenvalues of the symmetric part above :func:`rank_tolerance`."""
     w = np.linalg.eigvalsh(symmetric(matrix))
     return int(np.sum(w > rank_tolerance(w)))

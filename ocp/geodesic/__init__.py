@@ -43,6 +43,27 @@ def solver(
 
 
 def solve(problem: BenamouBrenierProblem, method: str = "proximal", progress=None, **options) -> Any:
+    """The Benamou–Brenier geodesic of ``problem`` by ``method`` (a name in the solver table).
+
+    Parameters
+    ----------
+    problem : BenamouBrenierProblem
+        Densities on a grid of shape (n_1, …, n_d), time steps, and the dynamic-only fields.
+    method : {"proximal", "ipopt", "static"}
+    progress : callable, optional
+        Called with a dict of the iteration's figures (and may raise to cancel).
+    **options
+        The method's options (tolerance, max_iterations, time_limit, …).
+
+    Returns
+    -------
+    GeodesicResult
+        W², the frames (densities, velocities) and the convergence report.
+
+    References
+    ----------
+    Benamou & Brenier, Numer. Math. 84 (2000); Papadakis, Peyré & Oudet, SIAM J. Imaging Sci. 7 (2014).
+    """
     return solver(method, **options)(problem, progress)
 
 

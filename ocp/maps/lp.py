@@ -31,6 +31,19 @@ METHOD = "lp"
 
 
 def solve_lp(problem: StaticTransportProblem) -> GridMap:
+    """The Brenier map on a grid by the exact Kantorovich LP on the cell masses (POT's network
+    simplex), each cell's image the barycentre of its plan's targets.
+
+    Parameters
+    ----------
+    problem : StaticTransportProblem
+        Source and target densities on one grid; only cells of positive mass enter the LP.
+
+    Returns
+    -------
+    GridMap
+        ``images`` (cells, d), W² the LP's value.
+    """
     t0 = time.perf_counter()
     grid = problem.grid
     x = grid.centres

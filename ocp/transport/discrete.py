@@ -68,10 +68,24 @@ def _emd(source: Empirical, target: Empirical, want_plan: bool):
 
 
 def exact_squared_distance(source: Empirical, target: Empirical) -> float:
+    """W₂² between weighted points by the exact LP (see the module's formula).
+
+    Parameters
+    ----------
+    source, target : Empirical
+        (n, d) and (m, d) points with weights summing to 1.
+    """
     return _emd(source, target, want_plan=False)[0]
 
 
 def exact_plan(source: Empirical, target: Empirical) -> DiscretePlan:
+    """The optimal plan of the exact LP and its value.
+
+    Returns
+    -------
+    DiscretePlan
+        ``plan`` (n, m), rows summing to the source weights, columns to the target's.
+    """
     value, plan = _emd(source, target, want_plan=True)
     return DiscretePlan(value, plan)
 

@@ -111,6 +111,21 @@ def _discrete_method(source: Measure, target: Measure) -> str:
 
 
 def wasserstein(source: Measure, target: Measure) -> DistanceResult:
+    """W₂² between two measures: the Bures formula for two Gaussians, the quantile formula in
+    1-D, the exact LP otherwise (grid densities as their cell masses at the cell centres; a
+    Gaussian against a grid density rasterised on its grid; a Gaussian against samples is
+    refused with :class:`UnsupportedCombination`).
+
+    Parameters
+    ----------
+    source, target : Gaussian, Empirical or GridDensity
+        Of one dimension d.
+
+    Returns
+    -------
+    DistanceResult
+        ``squared_distance`` and the ``method`` that computed it.
+    """
     _check_dims(source, target)
     if isinstance(source, Gaussian) and isinstance(target, Gaussian):
         return DistanceResult(gaussian.bures_squared(source, target), GAUSSIAN_CLOSED_FORM)
@@ -122,6 +137,14 @@ def wasserstein(source: Measure, target: Measure) -> DistanceResult:
 
 
 def brenier(source: Measure, target: Measure, steps: list[float]) -> BrenierResult:
+    """The Brenier map from ``source`` to ``target`` and the displacement interpolation at
+    ``steps`` (s in [0, 1]): affine for Gaussians, the LP's barycentric map for points.
+
+    Returns
+    -------
+    BrenierResult
+        The map, W, the path at ``steps`` and the method.
+    """
     _check_dims(source, target)
     if isinstance(source, Gaussian) and isinstance(target, Gaussian):
         bmap, path = gaussian.geodesic(source, target, steps)

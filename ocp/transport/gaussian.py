@@ -87,6 +87,7 @@ def brenier_matrix(source_cov: np.ndarray, target_cov: np.ndarray) -> np.ndarray
 
 
 def brenier_map(source: Gaussian, target: Gaussian) -> GaussianMap:
+    r""":math:`T(x) = \mu_1 + \Gamma (x - \mu_0)`, Γ from :func:`brenier_matrix`, with W₂²."""
     gamma = brenier_matrix(source.cov, target.cov)
     return GaussianMap(gamma, target.mean - gamma @ source.mean, bures_squared(source, target))
 

@@ -128,6 +128,24 @@ def _solver(
 
 
 def solve_mean(problem: CovarianceSteeringProblem) -> MeanSolution:
+    r"""The mean part of covariance steering: the equality-constrained QP in the feedforwards.
+
+    .. math:: \min_v \sum_k v_k^\top R v_k + \mu_k^\top Q \mu_k \quad\text{s.t.}\quad
+              \mu_{k+1} = A_k\mu_k + B_k v_k,\ \mu_0 = \mu_i,\ \mu_N = \mu_f,
+
+    solved by OSQP (polished); the mean and the covariance separate when there are no chance
+    constraints (Bakolas 2018; Chen, Georgiou & Pavon 2016).
+
+    Parameters
+    ----------
+    problem : CovarianceSteeringProblem
+        N steps, state dimension n, input dimension m.
+
+    Returns
+    -------
+    MeanSolution
+        ``feedforward`` (N, m), ``means`` (N+1, n), the cost, and OSQP's report.
+    """
     N, n, m = problem.steps, problem.n, problem.m
     P, E, e = mean_qp(problem)
     t0 = time.perf_counter()

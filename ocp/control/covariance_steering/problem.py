@@ -127,6 +127,21 @@ def propagate_covariances(problem: CovarianceSteeringProblem, gains: np.ndarray)
 
 
 def covariance_cost(problem: CovarianceSteeringProblem, gains: np.ndarray, covs: np.ndarray | None = None) -> float:
+    r"""The covariance part of the cost, :math:`\sum_k \operatorname{tr}(R K_k \Sigma_k K_k^\top)`
+    (plus :math:`\operatorname{tr}(Q \Sigma_k)` with a state weight).
+
+    Parameters
+    ----------
+    problem : CovarianceSteeringProblem
+    gains : ndarray, shape (N, m, n)
+        :math:`K_k` of :math:`u_k = K_k (x_k - \mu_k) + v_k`.
+    covs : ndarray, shape (N+1, n, n), optional
+        :math:`\Sigma_k` under ``gains``; propagated from Σ_0 when not given.
+
+    Returns
+    -------
+    float
+    """
     covs = propagate_covariances(problem, gains) if covs is None else covs
     cost = sum(np.trace(problem.R @ K @ S @ K.T) for K, S in zip(gains, covs[:-1], strict=True))
     if problem.state_weight is not None:
