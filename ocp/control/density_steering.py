@@ -178,7 +178,9 @@ class SamplePolicy:
 
     def controls_at(self, step: int, states: np.ndarray) -> np.ndarray:
         """The input of the path whose state at ``step`` is nearest each of ``states``."""
-        nearest = np.argmin(((states[:, None, :] - self.states[step][None]) ** 2).sum(-1), axis=1)
+        from scipy.spatial import cKDTree
+
+        _, nearest = cKDTree(self.states[step]).query(states)
         return self.controls[step][nearest]
 
 
