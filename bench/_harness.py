@@ -19,6 +19,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+#: the benches run from a checkout (``python bench/x.py``): the tests' cases and references
+#: (``tests.cases``, ``tests.references``) are theirs too, so the checkout's root is importable
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
 
 def machine() -> str:
     cpu = "unknown CPU"
