@@ -23,6 +23,7 @@ from models.arrays import (
     _cap_length,
     as_array,
     check_symmetric,
+    symmetric_array,
 )
 from models.base import (
     AffineMap,
@@ -206,7 +207,7 @@ class CovarianceSteeringRequest(_Request):
             assert self.system is not None  # the validator requires one of the two
             systems = [self.system.to_ocp()] * self.steps
         g0, gf = self.initial.to_ocp(), self.target.to_ocp()
-        sym = lambda W: None if W is None else 0.5 * (as_array(W) + as_array(W).T)  # noqa: E731
+        sym = lambda W: None if W is None else symmetric_array(W)  # noqa: E731
         return CovarianceSteeringProblem(
             tuple(systems),
             g0.mean,
@@ -426,7 +427,7 @@ class DensitySteeringRequest(_Request):
             if len(W) != m or len(W[0]) != m:
                 raise FieldError(("control_weight",), f"control_weight must be {m}×{m}")
             check_symmetric(as_array(W), "control_weight")
-            if np.linalg.eigvalsh(0.5 * (as_array(W) + as_array(W).T)).min() <= 0:
+            if np.linalg.eigvalsh(symmetric_array(W)).min() <= 0:
                 raise FieldError(("control_weight",), "control_weight must be positive definite")
         for i, e in enumerate(self.evaluate or []):
             if e.step >= self.steps:
@@ -441,11 +442,7 @@ class DensitySteeringRequest(_Request):
 
         first = self.system if self.system is not None else (self.systems or [])[0]
         m = len(first.B[0])
-        R = (
-            np.eye(m)
-            if self.control_weight is None
-            else 0.5 * (as_array(self.control_weight) + as_array(self.control_weight).T)
-        )
+        R = np.eye(m) if self.control_weight is None else symmetric_array(self.control_weight)
         if self.dynamics is Dynamics.continuous:
             assert self.system is not None and self.horizon is not None
             s = self.system.to_ocp()
