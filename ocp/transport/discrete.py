@@ -100,3 +100,56 @@ def quantile_squared_distance(source: Empirical, target: Empirical) -> float:
 def barycentric_images(source: Empirical, target: Empirical, plan: np.ndarray) -> np.ndarray:
     """``T(x_i) = Σ_j P_ij y_j / a_i`` for every source point (n, d)."""
     return (plan @ target.points) / source.weights[:, None]
+
+
+def entropic_plan(
+    a: np.ndarray,
+    b: np.ndarray,
+    cost: np.ndarray,
+    reg: float,
+    tolerance: float = 1e-9,
+    max_iterations: int = 20_000,
+    deadline: float | None = None,
+) -> np.ndarray:
+    r"""The plan :math:`P = \mathrm{diag}(a)\,e^{(f ⊕ g - C)/\mathrm{reg}}\,\mathrm{diag}(b)` of
+    :math:`\min_P ⟨C, P⟩ + \mathrm{reg}\,KL(P \,|\, a ⊗ b)` with marginals ``a`` and ``b``.
+
+    Sinkhorn's scalings in the kernel domain with the potentials absorbed into the kernel whenever
+    the scalings grow (log-stabilised), and ε-scaling: the regularisation halves from the cost's
+    range down to ``reg``, each stage warm-starting the next (Schmitzer, "Stabilized sparse
+    scaling algorithms for entropy regularized transport problems", SIAM J. Sci. Comput. 41(3),
+    2019). Stops when the rows' marginal error (ℓ¹) is below ``tolerance``; raises
+    :class:`SolverFailure` when ``max_iterations`` or ``deadline`` (``time.perf_counter()``) come
+    first. POT's ε-scaling stopped with marginal errors near 1 on a 1024 × 1024 case where this
+    converges."""
+    import time
+
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    f, g = np.zeros(len(a)), np.zeros(len(b))
+    r = max(float(cost.max() - cost.min()), reg)
+    done, err = 0, np.inf
+    while True:
+        last = r <= reg
+        K = np.exp((f[:, None] + g[None, :] - cost) / r)
+        u, v = np.ones(len(a)), np.ones(len(b))
+        for it in range(max_iterations - done):
+            Kv = K @ (b * v)
+            u = 1.0 / Kv
+            v = 1.0 / (K.T @ (a * u))
+            if it % 10 == 9:
+                err = float(np.abs(a * u * (K @ (b * v)) - a).sum())
+                if err < (tolerance if last else 1e-3) or not np.isfinite(err):
+                    break
+                if deadline is not None and time.perf_counter() > deadline:
+                    raise SolverFailure(f"Sinkhorn ran out of time (marginal error {err:.2g} at reg {r:.3g})")
+            if max(np.abs(np.log(u)).max(), np.abs(np.log(v)).max()) > 30:  # absorb
+                f, g = f + r * np.log(u), g + r * np.log(v)
+                K = np.exp((f[:, None] + g[None, :] - cost) / r)
+                u, v = np.ones(len(a)), np.ones(len(b))
+        done += it + 1
+        f, g = f + r * np.log(u), g + r * np.log(v)
+        if not np.isfinite(err) or done >= max_iterations:
+            raise SolverFailure(f"Sinkhorn did not converge (marginal error {err:.2g} after {done} iterations)")
+        if last:
+            return a[:, None] * np.exp((f[:, None] + g[None, :] - cost) / r) * b[None, :]
+        r = max(r / 2.0, reg)
