@@ -27,6 +27,7 @@ from models.arrays import (
 )
 from models.base import (
     AffineMap,
+    GridArray,
     OutMatrix,
     OutVector,
     SolverReport,
@@ -34,7 +35,7 @@ from models.base import (
     _l,
     _Request,
 )
-from models.densities import Density, Gaussian
+from models.densities import Density, Gaussian, Grid
 from models.systems import LinearSystem
 from ocp.control.feedback import FeedbackHorizon
 
@@ -346,12 +347,23 @@ class Dynamics(StrEnum):
 
 
 class DensitySteeringMethod(StrEnum):
-    """``auto`` (default): by the densities' kind — ``bures`` for Gaussians (the closed form in
-    reduced coordinates), ``lp`` for samples (the exact LP on the reduced cost, POT)."""
+    """How the end points are coupled, in reduced coordinates. ``bures``: Gaussians, the closed
+    form (with noise: the Schrödinger bridge's, the entropic Bures formula); ``lp``: samples, or
+    the cell masses of grids, the exact LP (POT); ``static``: grids resampled onto a regular grid
+    in reduced coordinates, the back-and-forth engine; ``sinkhorn``: grids with noise, the discrete
+    Schrödinger bridge between the cell masses (POT, log domain). ``auto`` (default): ``bures``
+    for Gaussians, ``lp`` for samples; for grids ``sinkhorn`` with noise, else ``lp`` while both
+    have at most ``LP_CELLS`` cells with mass, ``static`` beyond."""
 
     auto = "auto"
     bures = "bures"
     lp = "lp"
+    static = "static"
+    sinkhorn = "sinkhorn"
+
+
+#: grids of at most this many cells with mass each are coupled by the exact LP under ``auto``
+LP_CELLS = 1024
 
 
 class EvaluateAt(BaseModel):
@@ -375,6 +387,11 @@ class DensitySteeringRequest(_Request):
         None, ge=0, allow_inf_nan=False, description="ε: dx = (Ax + Bu) dt + √ε B dw (continuous time)"
     )
     control_weight: Matrix | None = Field(None, description="R, m×m positive definite; default I")
+    grid: Grid | None = Field(
+        None,
+        description="grid densities: the grid of the returned feedback; default as many cells as the finer "
+        "density's on the box the paths sweep",
+    )
     method: DensitySteeringMethod = DensitySteeringMethod.auto
     evaluate: list[EvaluateAt] | None = Field(None, max_length=64, description="the policy's controls at these states")
 
@@ -404,24 +421,44 @@ class DensitySteeringRequest(_Request):
             raise FieldError(
                 ("target",), f"initial and target must be of one kind, got {self.initial.kind} and {self.target.kind}"
             )
-        if self.initial.kind == "grid":
-            raise FieldError(("initial",), "grid densities are not served yet: give Gaussians or samples")
         if self.dynamics is Dynamics.continuous and self.horizon is None:
             raise FieldError(("horizon",), "continuous dynamics need a horizon T")
         if self.dynamics is Dynamics.discrete and self.horizon is not None:
             raise FieldError(("horizon",), "a horizon is for continuous dynamics; discrete time counts steps")
+        kind = self.initial.kind
         if self.noise:
             if self.dynamics is Dynamics.discrete:
                 raise FieldError(("noise",), "noise (the Schrödinger bridge) is for continuous dynamics")
-            raise FieldError(
-                ("noise",), "noise > 0 (the Schrödinger bridge) is not served yet: give noise 0 or omit it"
-            )
-        wanted = {"gaussian": DensitySteeringMethod.bures, "samples": DensitySteeringMethod.lp}[self.initial.kind]
-        if self.method not in (DensitySteeringMethod.auto, wanted):
+            if kind == "samples":
+                raise FieldError(
+                    ("noise",),
+                    "noise > 0 is served for gaussian and grid densities (a bridge between point masses has "
+                    "no finite energy): give the samples as a grid density, or noise 0",
+                )
+        if self.grid is not None:
+            if kind != "grid":
+                raise FieldError(("grid",), "grid is the grid of a grid policy: for grid densities only")
+            if self.grid.dim != d:
+                raise FieldError(("grid",), f"grid is {self.grid.dim}-dimensional but the state is {d}-dimensional")
+            if any(n < 2 for n in self.grid.shape):
+                raise FieldError(("grid", "shape"), "a policy's grid needs at least 2 cells per axis")
+        allowed = {
+            "gaussian": {DensitySteeringMethod.bures},
+            "samples": {DensitySteeringMethod.lp},
+            "grid": {DensitySteeringMethod.sinkhorn}
+            if self.noise
+            else {DensitySteeringMethod.lp, DensitySteeringMethod.static},
+        }[kind]
+        if self.method is not DensitySteeringMethod.auto and self.method not in allowed:
+            names = " or ".join(sorted(m.value for m in allowed))
+            extra = " with noise" if self.noise else ""
             raise FieldError(
                 ("method",),
-                f"method {self.method.value} does not apply to {self.initial.kind} densities: use auto or {wanted.value}",
+                f"method {self.method.value} does not apply to {kind} densities{extra}: use auto or {names}",
             )
+        if kind == "grid" and self.resolved_method() in (DensitySteeringMethod.lp, DensitySteeringMethod.sinkhorn):
+            for name, cells in zip(("initial", "target"), self.cells_with_mass(), strict=True):
+                limits.check("max_samples", cells, f"number of {name} cells with mass ({self.resolved_method().value})")
         if self.control_weight is not None:
             W = self.control_weight
             if len(W) != m or len(W[0]) != m:
@@ -435,6 +472,23 @@ class DensitySteeringRequest(_Request):
             if any(len(x) != d for x in e.states):
                 raise FieldError(("evaluate", i, "states"), f"states must be {d}-dimensional")
         return self
+
+    def resolved_method(self) -> DensitySteeringMethod:
+        """The method ``auto`` stands for (see :class:`DensitySteeringMethod`)."""
+        if self.method is not DensitySteeringMethod.auto:
+            return self.method
+        kind = self.initial.kind
+        if kind == "gaussian":
+            return DensitySteeringMethod.bures
+        if kind == "samples":
+            return DensitySteeringMethod.lp
+        if self.noise:
+            return DensitySteeringMethod.sinkhorn
+        return DensitySteeringMethod.lp if max(self.cells_with_mass()) <= LP_CELLS else DensitySteeringMethod.static
+
+    def cells_with_mass(self) -> tuple[int, int]:
+        """Grid densities: the initial's and the target's cells with positive values."""
+        return tuple(int(np.count_nonzero(as_array(getattr(d, "values", [])))) for d in (self.initial, self.target))  # type: ignore[return-value]
 
     def reach(self):
         """The least-energy transfers' :class:`~ocp.control.density_steering.Reach`."""
@@ -468,6 +522,15 @@ class SamplesPolicyResult(BaseModel):
     controls: list[OutMatrix] = Field(description="N × (n×m): the inputs of each path")
 
 
+class GridPolicyResult(BaseModel):
+    kind: Literal["grid"] = "grid"
+    grid: Grid
+    controls: list[GridArray] = Field(
+        description="N × (m arrays nested following grid.shape): the feedback u_k at the cell centres, "
+        "multilinear between them, the nearest centre's value outside them"
+    )
+
+
 class Evaluated(BaseModel):
     step: int
     states: OutMatrix
@@ -478,19 +541,27 @@ class DensitySteeringResponse(BaseModel):
     cost: float = Field(description="E Σ_k u_kᵀ R u_k (discrete) or E ∫ uᵀ R u dt (continuous)")
     method: str
     times: OutVector = Field(description="the N + 1 steps (discrete) or times (continuous) of the policy")
-    policy: Annotated[AffinePolicyResult | SamplesPolicyResult, Field(discriminator="kind")]
+    policy: Annotated[AffinePolicyResult | SamplesPolicyResult | GridPolicyResult, Field(discriminator="kind")]
     evaluated: list[Evaluated] | None = Field(None, exclude_if=lambda v: v is None)
 
     @classmethod
     def of(cls, r, evaluate) -> DensitySteeringResponse:
-        from ocp.control.density_steering import AffinePolicy
+        from ocp.control.density_steering import AffinePolicy, GridPolicy
 
         p = r.policy
+        policy: AffinePolicyResult | SamplesPolicyResult | GridPolicyResult
         if isinstance(p, AffinePolicy):
-            policy: AffinePolicyResult | SamplesPolicyResult = AffinePolicyResult(
+            policy = AffinePolicyResult(
                 gains=_l(p.gains), feedforward=_l(p.feedforward), means=_l(p.means), covariances=_l(p.covariances)
             )
             at = p.controls
+        elif isinstance(p, GridPolicy):
+            g = p.grid
+            policy = GridPolicyResult(
+                grid=Grid.model_construct(lower=list(g.lower), upper=list(g.upper), shape=list(g.shape)),
+                controls=list(p.controls),
+            )
+            at = p.controls_at
         else:
             policy = SamplesPolicyResult(states=_l(p.states), controls=_l(p.controls))
             at = p.controls_at

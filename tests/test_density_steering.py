@@ -260,3 +260,227 @@ def test_density_steering_is_a_job_kind(client):
     np.testing.assert_allclose(
         client.get(f"/v1/jobs/{job['id']}/result").json()["cost"], post(client, body)["cost"], rtol=1e-12
     )
+
+
+# -- grids and noise ------------------------------------------------------------------------------
+
+
+def grid_density(lower, upper, shape, pdf):
+    """A grid density of ``pdf`` (a function of (n, d) points) at the cell centres, and the centres."""
+    axes = [lo + (np.arange(n) + 0.5) * (hi - lo) / n for lo, hi, n in zip(lower, upper, shape, strict=True)]
+    centres = np.stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")], axis=1)
+    values = pdf(centres).reshape(shape)
+    return {
+        "kind": "grid",
+        "grid": {"lower": lower, "upper": upper, "shape": shape},
+        "values": values.tolist(),
+    }, centres
+
+
+def bumps(centres, sd):
+    return lambda x: sum(np.exp(-((x - np.array(c)) ** 2).sum(axis=1) / (2 * sd**2)) for c in centres)
+
+
+def gaussian_pdf(mean, cov):
+    P = np.linalg.inv(cov)
+    return lambda x: np.exp(-0.5 * np.einsum("ij,jk,ik->i", x - mean, P, x - mean))
+
+
+def draw(density, k, rng):
+    """k fresh draws of a grid density: a cell by its mass, then uniform in the cell."""
+    g = density["grid"]
+    lower, upper, shape = (np.array(g[key], float) for key in ("lower", "upper", "shape"))
+    h = (upper - lower) / shape
+    values = np.asarray(density["values"]).ravel()
+    cell = rng.choice(values.size, size=k, p=values / values.sum())
+    idx = np.stack(np.unravel_index(cell, tuple(shape.astype(int))), axis=1)
+    return lower + (idx + rng.random((k, len(shape)))) * h
+
+
+def feedback(policy):
+    """The grid policy as the contract states it: multilinear between the centres, the nearest
+    centre's value outside them (scipy's interpolator on clamped points)."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    g = policy["grid"]
+    lower, upper, shape = (np.array(g[key], float) for key in ("lower", "upper", "shape"))
+    axes = [
+        lo + (np.arange(n) + 0.5) * (hi - lo) / n for lo, hi, n in zip(lower, upper, shape.astype(int), strict=True)
+    ]
+    steps = [[RegularGridInterpolator(axes, np.asarray(c)) for c in u] for u in policy["controls"]]
+
+    def u(k, x):
+        x = np.clip(x, [a[0] for a in axes], [a[-1] for a in axes])
+        return np.stack([f(x) for f in steps[k]], axis=1)
+
+    return u
+
+
+def w2(x, y):
+    return float(np.sqrt(ot.emd2([], [], ot.dist(x, y))))
+
+
+DRIFT = {"A": [[1.0, 0.02], [0.0, 1.0]], "B": [[0.02, 0.0], [0.0, 0.02]]}
+SQUARE = ([-2.0, -2.0], [2.0, 2.0])
+
+
+@pytest.mark.parametrize(("method", "n"), [("lp", 32), ("static", 64)])
+def test_a_grid_policy_lands_on_the_target_as_closely_as_a_fresh_draw(client, method, n):
+    """One bump onto two that touch, 50 steps of a drifting system: the closed loop from fresh draws
+    of the initial density, the feedback evaluated as the contract says, ends as close (W₂) to a
+    draw of the target as another draw of the target is."""
+    initial, _ = grid_density(*SQUARE, [n, n], bumps([(-1.0, 0.0)], 0.35))
+    target, _ = grid_density(*SQUARE, [n, n], bumps([(0.8, 0.4), (0.8, -0.4)], 0.35))
+    out = post(client, {"system": DRIFT, "steps": 50, "initial": initial, "target": target, "method": method})
+    assert out["method"] == method and out["policy"]["kind"] == "grid"
+    u = feedback(out["policy"])
+    A, B = np.array(DRIFT["A"]), np.array(DRIFT["B"])
+    rng = np.random.default_rng(11)
+    x = draw(initial, 1000, rng)
+    for k in range(50):
+        x = x @ A.T + u(k, x) @ B.T
+    y, fresh = draw(target, 1000, rng), draw(target, 1000, rng)
+    assert w2(x, y) <= 1.5 * w2(fresh, y), (w2(x, y), w2(fresh, y))
+
+
+def test_grid_costs_the_exact_lp_on_cell_masses_and_static_within_three_percent(client):
+    n = 32
+    initial, x0 = grid_density(*SQUARE, [n, n], bumps([(-1.0, 0.0)], 0.35))
+    target, x1 = grid_density(*SQUARE, [n, n], bumps([(0.8, 0.4), (0.8, -0.4)], 0.35))
+    A, B = np.array(DRIFT["A"]), np.array(DRIFT["B"])
+    Phi, W, _ = stacked([A] * 50, [B] * 50, np.eye(2))
+    gap = x1[None, :, :] - (x0 @ Phi.T)[:, None, :]
+    a, b = (np.asarray(d["values"]).ravel() for d in (initial, target))
+    exact = ot.emd2(a / a.sum(), b / b.sum(), np.einsum("ijk,kl,ijl->ij", gap, W, gap), numItermax=10**7)
+    body = {"system": DRIFT, "steps": 50, "initial": initial, "target": target}
+    lp = post(client, {**body, "method": "lp"})
+    np.testing.assert_allclose(lp["cost"], exact, rtol=1e-8)
+    assert post(client, body)["method"] == "lp"  # auto, 1024 cells
+    np.testing.assert_allclose(post(client, {**body, "method": "static"})["cost"], exact, rtol=0.03)
+
+
+CONTINUOUS = {"A": [[0.0, 1.0], [0.0, 0.0]], "B": [[0.0], [1.0]]}
+M0, S0 = np.array([1.0, 0.0]), np.array([[0.5, 0.1], [0.1, 0.4]])
+M1, S1 = np.array([0.0, 0.5]), np.array([[0.2, 0.0], [0.0, 0.3]])
+
+
+def bridge_body(noise, steps=10, **extra):
+    return {
+        "system": CONTINUOUS,
+        "steps": steps,
+        "dynamics": "continuous",
+        "horizon": 1.0,
+        "noise": noise,
+        "initial": gaussian(M0, S0),
+        "target": gaussian(M1, S1),
+        **extra,
+    }
+
+
+def test_the_gaussian_bridge_is_the_limit_of_covariance_steering_with_process_noise(client):
+    """dx = (Ax + Bu) dt + √ε B dw sampled exactly at N steps (zero-order-hold input, the noise's
+    exact covariance over a step): covariance steering's cost tends to the bridge's."""
+    eps, A, B = 0.2, np.array(CONTINUOUS["A"]), np.array(CONTINUOUS["B"])
+    bridge = post(client, bridge_body(eps))
+    gaps = []
+    for N in (100, 400):
+        dt = 1.0 / N
+        Ad = scipy.linalg.expm(A * dt)
+        Bd = scipy.integrate.quad_vec(lambda s: scipy.linalg.expm(A * s) @ B, 0, dt)[0]
+        Qd = eps * scipy.integrate.quad_vec(lambda s: (e := scipy.linalg.expm(A * s)) @ B @ B.T @ e.T, 0, dt)[0]
+        r = client.post(
+            "/v1/control/covariance-steering",
+            json={
+                "system": {"A": Ad.tolist(), "B": Bd.tolist(), "D": np.linalg.cholesky(Qd).tolist()},
+                "steps": N,
+                "initial": {"mean": M0.tolist(), "cov": S0.tolist()},
+                "target": {"mean": M1.tolist(), "cov": S1.tolist()},
+                "terminal": "exact",
+                "control_weight": [[dt]],
+            },
+        )
+        assert r.status_code == 200, r.text
+        gaps.append(r.json()["cost"] / bridge["cost"] - 1)
+    assert 0 < gaps[1] < gaps[0] / 3 and gaps[1] < 5e-5, gaps
+
+
+def test_the_gaussian_bridge_policy_by_monte_carlo_and_its_noiseless_limit(client):
+    eps, N = 0.2, 400
+    out = post(client, bridge_body(eps, steps=N))
+    p = out["policy"]
+    K, v, mu = (np.array(p[key]) for key in ("gains", "feedforward", "means"))
+    A, B = np.array(CONTINUOUS["A"]), np.array(CONTINUOUS["B"])
+    rng = np.random.default_rng(5)
+    x = rng.multivariate_normal(M0, S0, size=20_000)
+    dt, energy = 1.0 / N, 0.0
+    for k in range(N):  # Euler–Maruyama with the returned affine feedback
+        u = (x - mu[k]) @ K[k].T + v[k]
+        energy += float((u**2).sum(axis=1).mean()) * dt
+        x = x + (x @ A.T + u @ B.T) * dt + np.sqrt(eps * dt) * rng.standard_normal((len(x), 1)) @ B.T
+    np.testing.assert_allclose(x.mean(axis=0), M1, atol=0.02)
+    np.testing.assert_allclose(np.cov(x.T), S1, atol=0.02)
+    np.testing.assert_allclose(energy, out["cost"], rtol=0.03)
+    costs = [post(client, bridge_body(e))["cost"] for e in (1e-2, 1e-3)]
+    noiseless = post(client, {**bridge_body(0.0)})["cost"]
+    gaps = [c - noiseless for c in costs]
+    assert 0 < gaps[1] < gaps[0] / 5, gaps
+
+
+def test_grids_with_noise_cost_the_gaussian_bridge_and_tend_to_the_noiseless_cost(client):
+    """Gaussians given on a grid: the discrete bridge (Sinkhorn on the cell masses) costs the
+    closed form's within 0.3 % at each noise, and tends to the noiseless closed form as ε → 0."""
+    n = 24
+    lower, upper = [-2.5, -3.0], [3.5, 3.0]
+    initial, _ = grid_density(lower, upper, [n, n], gaussian_pdf(M0, S0))
+    target, _ = grid_density(lower, upper, [n, n], gaussian_pdf(M1, S1))
+    noiseless = post(client, bridge_body(0.0))["cost"]
+    gaps = []
+    for eps in (0.5, 0.2, 0.05):
+        grid = post(client, bridge_body(eps, initial=initial, target=target))
+        assert grid["method"] == "sinkhorn" and grid["policy"]["kind"] == "grid"
+        np.testing.assert_allclose(grid["cost"], post(client, bridge_body(eps))["cost"], rtol=3e-3)
+        gaps.append(grid["cost"] / noiseless - 1)
+    assert gaps[0] > gaps[1] > gaps[2] > 0 and gaps[2] < 2e-3, gaps
+
+
+@pytest.mark.parametrize(
+    ("change", "where", "says"),
+    [
+        (
+            {"noise": 0.1, "initial": samples([[0.0, 0.0]]), "target": samples([[1.0, 0.0]])},
+            "noise",
+            "gaussian and grid",
+        ),
+        ({"method": "static"}, "method", "sinkhorn"),
+        (
+            {
+                "grid": {"lower": [0.0, 0.0], "upper": [1.0, 1.0], "shape": [4, 4]},
+                "noise": 0.0,
+                "initial": gaussian(M0, S0),
+                "target": gaussian(M1, S1),
+            },
+            "grid",
+            "grid densities only",
+        ),
+        (
+            {"initial": gaussian(M0, S0), "target": gaussian(M1, [[1.0, 0.0], [0.0, 0.0]])},
+            "target",
+            "positive definite",
+        ),
+    ],
+)
+def test_bad_noise_and_grid_requests_are_422(client, change, where, says):
+    initial, _ = grid_density([-2.0, -2.0], [2.0, 2.0], [8, 8], gaussian_pdf(M0, S0))
+    target, _ = grid_density([-2.0, -2.0], [2.0, 2.0], [8, 8], gaussian_pdf(M1, S1))
+    body = {**bridge_body(0.1, initial=initial, target=target), **change}
+    r = client.post("/v1/control/density-steering", json=body)
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+    assert says in r.text, r.text
+    assert any(where in map(str, e["loc"]) for e in r.json().get("errors", [{"loc": [where]}])), r.text
+
+
+def test_the_lp_on_grids_is_bounded_by_max_samples(client):
+    initial, _ = grid_density(*SQUARE, [80, 80], bumps([(-1.0, 0.0)], 0.35))
+    body = {"system": DRIFT, "steps": 5, "initial": initial, "target": initial, "method": "lp"}
+    r = client.post("/v1/control/density-steering", json=body)
+    assert r.status_code == 413 and "max_samples" in r.json()["detail"], r.text

@@ -16,8 +16,9 @@ from models.control import (
     TerminalCondition,
 )
 from ocp.control.covariance_steering import steer
-from ocp.control.density_steering import steer_gaussian, steer_samples
+from ocp.control.density_steering import MAX_PAIRS, steer_gaussian, steer_gaussian_bridge, steer_grid, steer_samples
 from ocp.control.feedback import density_feedback
+from ocp.core.grid import GridDensity
 from ocp.errors import DomainError
 from ocp.transport.discrete import Empirical
 from ocp.transport.gaussian import Gaussian
@@ -43,20 +44,39 @@ def covariance_steering_cost(body: CovarianceSteeringRequest) -> float:
 
 
 def density_steering_cost(body: DensitySteeringRequest) -> float:
-    """The reach (N small products of d×d matrices; continuous: N + 1 matrix exponentials) and
-    the closed form or POT's LP on the reduced cost."""
+    """The reach (N small products of d×d matrices; continuous: N + 1 matrix exponentials), the
+    coupling (closed form; POT's LP; Sinkhorn ≈ 1e-6 s per pair of cells with mass; the static
+    engine on twice the finer grid's cells ≈ 4e-5 s per cell) and a grid policy's feedback
+    (≈ 1e-7 s per pair and step)."""
     d = body.initial.dim
     reach = body.steps * d**3 * (2e-7 if body.dynamics.value == "continuous" else 2e-8)
-    return BASE_COST + reach + _lp_cost(_points(body.initial), _points(body.target))
+    if body.initial.kind != "grid":
+        return BASE_COST + reach + _lp_cost(_points(body.initial), _points(body.target))
+    n0, n1 = body.cells_with_mass()
+    method = body.resolved_method().value
+    if method == "lp":
+        coupling, pairs = _lp_cost(n0, n1), n0 + n1
+    elif method == "sinkhorn":
+        coupling, pairs = 1e-6 * n0 * n1, min(n0 * n1, MAX_PAIRS)
+    else:
+        coupling, pairs = 4e-5 * 2 * max(_points(body.initial), _points(body.target)), min(9 * n0, MAX_PAIRS)
+    return BASE_COST + reach + coupling + 1e-7 * pairs * body.steps
 
 
 def density_steering_json(body: DensitySteeringRequest, time_limit: float) -> bytes:
     reach = body.reach()
     initial, target = body.initial.to_ocp(), body.target.to_ocp()  # of one kind (the request says)
+    noise = body.noise or 0.0
     if isinstance(initial, Gaussian) and isinstance(target, Gaussian):
-        result = steer_gaussian(reach, initial, target)
+        result = (
+            steer_gaussian_bridge(reach, initial, target, noise) if noise else steer_gaussian(reach, initial, target)
+        )
     elif isinstance(initial, Empirical) and isinstance(target, Empirical):
         result = steer_samples(reach, initial, target)
+    elif isinstance(initial, GridDensity) and isinstance(target, GridDensity):
+        grid = None if body.grid is None else body.grid.to_ocp()
+        options = {"time_limit": time_limit}
+        result = steer_grid(reach, initial, target, body.resolved_method().value, noise, options, grid)
     else:  # refused by the request's validation
         raise DomainError(f"density steering does not serve {body.initial.kind} densities")
     return DensitySteeringResponse.of(finite(result), body.evaluate).model_dump_json().encode()
