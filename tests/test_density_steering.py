@@ -484,3 +484,77 @@ def test_the_lp_on_grids_is_bounded_by_max_samples(client):
     body = {"system": DRIFT, "steps": 5, "initial": initial, "target": initial, "method": "lp"}
     r = client.post("/v1/control/density-steering", json=body)
     assert r.status_code == 413 and "max_samples" in r.json()["detail"], r.text
+
+
+# -- density feedback for any targets -------------------------------------------------------------
+
+
+def feedback_post(client, body, status=200):
+    r = client.post("/v1/control/density-feedback", json=body)
+    assert r.status_code == status, r.text
+    return r.json()
+
+
+def test_density_feedback_between_samples_realises_the_lp_map_where_b_reaches_it(client):
+    rng = np.random.default_rng(2)
+    x0, x1 = rng.normal(size=(40, 2)), rng.normal(size=(40, 2)) * [0.5, 1.5] + [2.0, 0.0]
+    A = np.array([[1.0, 0.1], [0.0, 0.9]])
+    plan = ot.emd([], [], ot.dist(x0, x1))
+    images = plan @ x1 / plan.sum(axis=1, keepdims=True)
+    body = {"targets": [samples(x0), samples(x1)]}
+    full = feedback_post(client, {**body, "systems": [{"A": A.tolist(), "B": np.eye(2).tolist()}]})["horizons"][0]
+    assert full["exists"] and full["unique"] and full["policy"]["kind"] == "samples" and "gain" not in full
+    np.testing.assert_allclose(full["policy"]["states"][1], images, atol=1e-10)
+    np.testing.assert_allclose(full["policy"]["controls"][0], images - x0 @ A.T, atol=1e-10)
+    np.testing.assert_allclose(full["cost"], ot.emd2([], [], ot.dist(x0, x1)), rtol=1e-9)
+    assert full["residual"] < 1e-6
+
+    B = np.array([[0.0], [1.0]])  # only the second coordinate: least squares
+    part = feedback_post(client, {**body, "systems": [{"A": A.tolist(), "B": B.tolist()}]})["horizons"][0]
+    u = (images - x0 @ A.T) @ np.linalg.pinv(B).T
+    moved = x0 @ A.T + u @ B.T
+    assert not part["exists"] and part["leftover"] > 0.1
+    np.testing.assert_allclose(part["policy"]["controls"][0], u, atol=1e-10)
+    np.testing.assert_allclose(part["residual"], np.sqrt(ot.emd2([], [], ot.dist(moved, x1))), rtol=1e-8)
+    np.testing.assert_allclose(part["control_energy"], np.mean(u**2) * 1, rtol=1e-9)
+
+
+def test_density_feedback_on_a_grid_lands_as_closely_as_a_fresh_draw(client):
+    n = 32
+    eta0, x = grid_density(*SQUARE, [n, n], bumps([(-0.8, 0.0)], 0.35))
+    eta1, _ = grid_density(*SQUARE, [n, n], bumps([(0.6, 0.5), (0.6, -0.5)], 0.3))
+    A = np.array([[1.0, 0.05], [0.0, 1.0]])
+    out = feedback_post(client, {"systems": [{"A": A.tolist(), "B": np.eye(2).tolist()}], "targets": [eta0, eta1]})
+    h = out["horizons"][0]
+    assert h["exists"] and h["method"] == "lp" and h["policy"]["kind"] == "grid"
+    a, b = (np.asarray(d["values"]).ravel() for d in (eta0, eta1))
+    exact = ot.emd2(a / a.sum(), b / b.sum(), ot.dist(x, x), numItermax=10**7)
+    np.testing.assert_allclose(h["transport_cost"], exact, rtol=0.03)
+    u = feedback(h["policy"])
+    rng = np.random.default_rng(4)
+    start = draw(eta0, 1000, rng)
+    end = start @ A.T + u(0, start)
+    y, fresh = draw(eta1, 1000, rng), draw(eta1, 1000, rng)
+    assert w2(end, y) <= 1.5 * w2(fresh, y), (w2(end, y), w2(fresh, y))
+
+
+@pytest.mark.parametrize(
+    ("targets", "extra", "says"),
+    [
+        ([samples([[0.0, 0.0]]), gaussian([0.0, 0.0], np.eye(2))], {}, "one kind"),
+        ([samples([[0.0, 0.0]]), samples([[1.0, 0.0]])], {"objective": "control_energy"}, "density-steering"),
+        (
+            [
+                grid_density(*SQUARE, [8, 8], bumps([(0.0, 0.0)], 0.5))[0],
+                grid_density([-2.0, -2.0], [3.0, 3.0], [8, 8], bumps([(0.0, 0.0)], 0.5))[0],
+            ],
+            {},
+            "one grid",
+        ),
+    ],
+)
+def test_density_feedback_refuses_mixed_or_unserved_targets(client, targets, extra, says):
+    body = {"systems": [{"A": np.eye(2).tolist(), "B": np.eye(2).tolist()}], "targets": targets, **extra}
+    r = client.post("/v1/control/density-feedback", json=body)
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+    assert says in r.text, r.text

@@ -4,6 +4,9 @@ their costs, solve functions, examples and registry entries.
 
 from __future__ import annotations
 
+import time
+from typing import Any
+
 from models.control import (
     CovarianceSteeringRequest,
     CovarianceSteeringResponse,
@@ -17,6 +20,7 @@ from models.control import (
 )
 from ocp.control.covariance_steering import steer
 from ocp.control.density_steering import MAX_PAIRS, steer_gaussian, steer_gaussian_bridge, steer_grid, steer_samples
+from ocp.control.density_steering.feedback import grid_feedback_map, samples_feedback
 from ocp.control.feedback import density_feedback
 from ocp.core.grid import GridDensity
 from ocp.errors import DomainError
@@ -83,10 +87,32 @@ def density_steering_json(body: DensitySteeringRequest, time_limit: float) -> by
 
 
 def density_feedback_json(body: DensityFeedbackRequest, time_limit: float) -> bytes:
-    horizons = finite(
-        density_feedback([s.to_ocp() for s in body.systems], [t.to_ocp() for t in body.targets], body.objective.value)
+    systems = [s.to_ocp() for s in body.systems]
+    targets: list[Any] = [t.to_ocp() for t in body.targets]  # of one kind (the request says)
+    objective: Any = body.objective.value
+    kind = body.kind_of(body.targets[0])
+    horizons: list[Any]
+    if kind == "gaussian":
+        horizons = density_feedback(systems, targets, objective)
+    else:
+        deadline = time.perf_counter() + time_limit
+        horizons = []
+        for j in range(len(targets) - 1):
+            system = systems[j if len(systems) > 1 else 0]
+            if kind == "samples":
+                horizons.append(samples_feedback(j, system, targets[j], targets[j + 1], objective))
+            else:
+                options = (
+                    {"time_limit": max(deadline - time.perf_counter(), 1.0)} if body.grid_method() == "static" else {}
+                )
+                horizons.append(
+                    grid_feedback_map(j, system, targets[j], targets[j + 1], objective, body.grid_method(), options)
+                )
+    return (
+        DensityFeedbackResponse(horizons=[FeedbackHorizonResult.of(h) for h in finite(horizons)])
+        .model_dump_json()
+        .encode()
     )
-    return DensityFeedbackResponse(horizons=[FeedbackHorizonResult.of(h) for h in horizons]).model_dump_json().encode()
 
 
 def covariance_steering_json(body: CovarianceSteeringRequest, time_limit: float) -> bytes:
@@ -164,6 +190,35 @@ DENSITY_STEERING = {
             "evaluate": [{"step": 0, "states": [[0.0, 0.0], [0.5, 0.5]]}],
         },
     ),
+    "grids": Example(
+        summary="A 1-D density splits in two under a feedback on a grid (the exact LP on the cell masses)",
+        value={
+            "system": {"A": [[1.0]], "B": [[0.1]]},
+            "steps": 10,
+            "initial": {
+                "kind": "grid",
+                "grid": {"lower": [-1.0], "upper": [1.0], "shape": [8]},
+                "values": [0.0, 0.5, 1.0, 2.0, 2.0, 1.0, 0.5, 0.0],
+            },
+            "target": {
+                "kind": "grid",
+                "grid": {"lower": [-1.0], "upper": [1.0], "shape": [8]},
+                "values": [1.0, 2.0, 1.0, 0.0, 0.0, 1.0, 2.0, 1.0],
+            },
+        },
+    ),
+    "bridge": Example(
+        summary="The Schrödinger bridge between Gaussians through a double integrator with noise",
+        value={
+            "system": {"A": [[0.0, 1.0], [0.0, 0.0]], "B": [[0.0], [1.0]]},
+            "steps": 10,
+            "dynamics": "continuous",
+            "horizon": 1.0,
+            "noise": 0.2,
+            "initial": {"kind": "gaussian", "mean": [1.0, 0.0], "cov": _I2},
+            "target": {"kind": "gaussian", "mean": [0.0, 0.5], "cov": [[0.2, 0.0], [0.0, 0.3]]},
+        },
+    ),
 }
 
 
@@ -174,9 +229,10 @@ register(
         "density_feedback",
         "/v1/control/density-feedback",
         "control",
-        "Affine feedback realising the Brenier map (Problem 1.1)",
+        "Feedback realising the Brenier map (Problem 1.1)",
         "Per horizon j, ``u_j = K_j x_j + κ_j`` with ``A_j + B_j K_j = G`` and ``B_j κ_j = g`` for the "
-        "map (G, g) the objective calls for; existence, uniqueness and the residual reported.",
+        "map (G, g) the objective calls for; existence, uniqueness and the residual reported. Samples or "
+        "grid targets: the feedback u_j(x) = B_j⁺ (T_j(x) − A_j x) of the Brenier map T_j as a policy.",
         DensityFeedbackRequest,
         DensityFeedbackResponse,
         density_feedback_json,
@@ -212,8 +268,10 @@ register(
         "The least expected energy E Σ u_kᵀ R u_k (or E ∫ uᵀ R u dt) that carries ``initial`` onto "
         "``target`` through ``x⁺ = A_k x + B_k u`` (or ``ẋ = Ax + Bu``): optimal transport with the cost "
         "(x_N − Φx_0)ᵀ G⁻¹ (x_N − Φx_0) of the least-energy transfer (G the reachability Gramian), "
-        "solved in reduced coordinates by the Bures formula (Gaussians: an affine feedback) or the "
-        "exact LP (samples: each sample's path and inputs). Chen, Georgiou & Pavon, IEEE TAC 62(5), 2017.",
+        "solved in reduced coordinates by the Bures formula (Gaussians: an affine feedback), the "
+        "exact LP (samples: each sample's path and inputs) or, for grids, the LP on the cell masses or "
+        "the static engine (a feedback on a grid). With noise in continuous time, the Schrödinger "
+        "bridge (Gaussians: closed form; grids: Sinkhorn). Chen, Georgiou & Pavon, IEEE TAC 62(5), 2017.",
         DensitySteeringRequest,
         DensitySteeringResponse,
         density_steering_json,
