@@ -6,8 +6,12 @@ One run prints, for each case, the service's wall time (request to parsed answer
 repeats) next to its reference measured in the same run: ``samples`` (n → n samples in d = 2
 over N steps) beside ``ot.emd2`` called directly on the same reduced cost matrix; ``gaussians``
 (d = 6, N = 100) beside ``POST /v1/control/covariance-steering`` on the same problem with an
-exact terminal covariance (the same optimum, found by its dual Newton method). Goals (issue
-31): samples 1000 → 1000 over 50 steps ≤ 3 s, Gaussians d = 6, N = 100 ≤ 0.2 s.
+exact terminal covariance (the same optimum, found by its dual Newton method); ``grid`` (one
+bump onto two on 128², N = 50, the static engine in reduced coordinates, the feedback returned as
+base64 float32 arrays) beside ``POST /v1/brenier-map`` (``static``) on the same pair, with the
+W₂ from a closed loop of 2000 fresh draws to a target draw next to a fresh draw's. Goals (issue
+31): samples 1000 → 1000 over 50 steps ≤ 3 s, a 128² grid pair over 50 steps ≤ 5 s, Gaussians
+d = 6, N = 100 ≤ 0.2 s.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=1000)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--grid", type=int, default=128, help="cells per axis of the grid case")
     args = ap.parse_args()
     print(f"machine: {machine()}")
     rng = np.random.default_rng(0)
@@ -100,7 +105,85 @@ def main() -> None:
         rows.append(
             [f"gaussians d = {d}, N = {N}", f"{t_ds:.3f}", "covariance steering (dual), same problem", f"{t_cs:.3f}"]
         )
+        rows += grid_rows(c, args.repeats, args.grid, args.steps)
     print(table(["case", "service s", "reference", "reference s"], rows))
+
+
+def bumps(n: int, centres, sd: float) -> np.ndarray:
+    ax = -2.0 + (np.arange(n) + 0.5) * 4.0 / n
+    X, Y = np.meshgrid(ax, ax, indexing="ij")
+    return sum(np.exp(-((X - a) ** 2 + (Y - b) ** 2) / (2 * sd**2)) for a, b in centres)
+
+
+def decode(a) -> np.ndarray:
+    import base64
+
+    dtype = {"float32": "<f4", "float64": "<f8"}[a["dtype"]]
+    return np.frombuffer(base64.b64decode(a["data"]), dtype=dtype).reshape(a["shape"])
+
+
+def grid_rows(c: httpx.Client, repeats: int, n: int, N: int) -> list[list[str]]:
+    from scipy.interpolate import RegularGridInterpolator
+
+    grid = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]}
+    v0, v1 = bumps(n, [(-1.0, 0.0)], 0.35), bumps(n, [(0.8, 0.4), (0.8, -0.4)], 0.35)
+    dt = 1.0 / N
+    A, B = np.array([[1.0, dt], [0.0, 1.0]]), np.eye(2) * dt
+    body = {
+        "system": {"A": A.tolist(), "B": B.tolist()},
+        "steps": N,
+        "initial": {"kind": "grid", "grid": grid, "values": v0.tolist()},
+        "target": {"kind": "grid", "grid": grid, "values": v1.tolist()},
+    }
+
+    def steer():
+        r = c.post("/v1/control/density-steering?arrays=base64_float32", json=body)
+        r.raise_for_status()
+        return r.json()
+
+    def brenier():
+        r = c.post(
+            "/v1/brenier-map?arrays=base64_float32",
+            json={"source": body["initial"], "target": body["target"], "method": "static"},
+        )
+        r.raise_for_status()
+        return r.json()
+
+    steer()
+    t_steer, out = timed(steer, repeats)
+    brenier()
+    t_map, _ = timed(brenier, repeats)
+    # the closed loop from fresh draws, the feedback multilinear between the centres
+    g = out["policy"]["grid"]
+    axes = [
+        lo + (np.arange(k) + 0.5) * (hi - lo) / k for lo, hi, k in zip(g["lower"], g["upper"], g["shape"], strict=True)
+    ]
+    lo, hi = [a[0] for a in axes], [a[-1] for a in axes]
+    controls = [decode(u) for u in out["policy"]["controls"]]
+    rng = np.random.default_rng(1)
+    h = 4.0 / n
+
+    def draw(v, k):
+        cell = rng.choice(v.size, size=k, p=(v / v.sum()).ravel())
+        idx = np.stack(np.unravel_index(cell, v.shape), axis=1)
+        return -2.0 + (idx + rng.random((k, 2))) * h
+
+    x = draw(v0, 2000)
+    for k in range(N):
+        xc = np.clip(x, lo, hi)
+        u = np.stack([RegularGridInterpolator(axes, controls[k][a])(xc) for a in range(len(controls[k]))], axis=1)
+        x = x @ A.T + u @ B.T
+    y, fresh = draw(v1, 2000), draw(v1, 2000)
+    w_loop, w_fresh = (float(np.sqrt(ot.emd2([], [], ot.dist(p, y)))) for p in (x, fresh))
+    return [
+        [
+            f"grid {n}² → {n}², N = {N} ({out['method']})",
+            f"{t_steer:.3f}",
+            "POST /v1/brenier-map static",
+            f"{t_map:.3f}",
+        ],
+        [f"  closed loop W₂ to a target draw: {w_loop:.4f}", "", "a fresh draw's", f"{w_fresh:.4f}"],
+    ]
 
 
 if __name__ == "__main__":
