@@ -331,9 +331,22 @@ def test_a_grid_policy_lands_on_the_target_as_closely_as_a_fresh_draw(client, me
     draw of the target as another draw of the target is."""
     initial, _ = grid_density(*SQUARE, [n, n], bumps([(-1.0, 0.0)], 0.35))
     target, _ = grid_density(*SQUARE, [n, n], bumps([(0.8, 0.4), (0.8, -0.4)], 0.35))
-    out = post(client, {"system": DRIFT, "steps": 50, "initial": initial, "target": target, "method": method})
+    at = np.array([[-1.0, 0.0], [-0.7, 0.3], [5.0, -5.0]])  # the last outside every grid
+    out = post(
+        client,
+        {
+            "system": DRIFT,
+            "steps": 50,
+            "initial": initial,
+            "target": target,
+            "method": method,
+            "evaluate": [{"step": 0, "states": at.tolist()}, {"step": 30, "states": at.tolist()}],
+        },
+    )
     assert out["method"] == method and out["policy"]["kind"] == "grid"
     u = feedback(out["policy"])
+    for e in out["evaluated"]:
+        np.testing.assert_allclose(e["controls"], u(e["step"], at), atol=1e-9)
     A, B = np.array(DRIFT["A"]), np.array(DRIFT["B"])
     rng = np.random.default_rng(11)
     x = draw(initial, 1000, rng)
