@@ -230,6 +230,18 @@ CASES = [
         422,
         ["rescale"],
     ),
+    (  # a tag that is not a string (found by schemathesis: it crashed the error's explanation)
+        "feedback-kind-an-object",
+        "/v1/control/density-feedback",
+        fb(
+            targets=[
+                {"grid": {"lower": [0.0], "shape": [4], "upper": [1.0]}, "kind": {}, "values": [0.5, 1.5, 1.5, 0.5]},
+                {"cov": [], "mean": [0.0]},
+            ]
+        ),
+        422,
+        ["targets.0.kind", "does not go with the kind"],
+    ),
     (
         "huge-feedback",
         "/v1/control/density-feedback",

@@ -4,12 +4,14 @@
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import (
     BaseModel,
+    Discriminator,
     Field,
+    Tag,
     model_validator,
 )
 
@@ -26,8 +28,23 @@ from models.base import (
     _Request,
 )
 from models.control.policies import LP_CELLS, GridPolicyResult, SamplesPolicyResult, _policy_result
-from models.densities import Density, Gaussian
+from models.densities import Gaussian, GridDensity, SamplesDensity
 from models.systems import LinearSystem
+
+
+def _target_kind(value: Any) -> str:
+    kind = value.get("kind") if isinstance(value, dict) else getattr(value, "kind", None)
+    return kind if kind in ("samples", "grid") else "gaussian"
+
+
+#: a target: a Gaussian with or without ``kind`` (as before), or samples or a grid density, told
+#: apart by ``kind`` so that an error names the one that was meant
+FeedbackTarget = Annotated[
+    Annotated[Gaussian, Tag("gaussian")]
+    | Annotated[SamplesDensity, Tag("samples")]
+    | Annotated[GridDensity, Tag("grid")],
+    Discriminator(_target_kind),
+]
 
 
 class Objective(StrEnum):
@@ -40,11 +57,11 @@ class Objective(StrEnum):
 
 class DensityFeedbackRequest(_Request):
     systems: Annotated[list[LinearSystem], Field(min_length=1), _cap_length("max_horizons", "number of systems")]
-    targets: Annotated[
-        list[Gaussian | Density], Field(min_length=2), _cap_length("max_horizons", "number of targets")
-    ] = Field(
-        description="η_0 … η_M, all of one kind: Gaussians ({mean, cov}, with or without kind) or any Density "
-        "kind (grids all on one grid)"
+    targets: Annotated[list[FeedbackTarget], Field(min_length=2), _cap_length("max_horizons", "number of targets")] = (
+        Field(
+            description="η_0 … η_M, all of one kind: Gaussians ({mean, cov}, with or without kind) or any Density "
+            "kind (grids all on one grid)"
+        )
     )
     objective: Objective = Objective.transport
 

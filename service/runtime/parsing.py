@@ -154,11 +154,14 @@ def request_errors(model: Any, raw: bytes, errors: Sequence[Any]) -> list[dict[s
 
             allowed = sorted(_properties(*parent))
             close = difflib.get_close_matches(loc[-1], allowed, n=1, cutoff=0.6)
-            msg = (
-                f"unknown field {loc[-1]!r}"
-                + (f"; did you mean {close[0]!r}?" if close else "")
-                + (f" (allowed here: {', '.join(allowed)})" if allowed else "")
-            )
+            if loc[-1] in allowed:  # a union member takes it, not the one the value was read as
+                msg = f"field {loc[-1]!r} does not go with the kind given here (give the kind that takes it)"
+            else:
+                msg = (
+                    f"unknown field {loc[-1]!r}"
+                    + (f"; did you mean {close[0]!r}?" if close else "")
+                    + (f" (allowed here: {', '.join(allowed)})" if allowed else "")
+                )
         elif kind in ("union_tag_not_found", "union_tag_invalid"):
             tags = _tags(node, value)
             found = value.get("kind") if isinstance(value, dict) else None
@@ -191,9 +194,10 @@ def _resolve(node: Any, schema_root: dict, value: Any) -> list[dict]:
     branches = node.get("oneOf") or node.get("anyOf") or node.get("allOf")
     if branches:
         disc = node.get("discriminator")
-        if disc and isinstance(value, dict) and value.get(disc["propertyName"]) in disc.get("mapping", {}):
-            ref = disc["mapping"][value[disc["propertyName"]]]
-            return _resolve({"$ref": ref}, schema_root, value)
+        mapping = disc.get("mapping", {}) if disc else {}
+        tag = value.get(disc["propertyName"]) if disc and isinstance(value, dict) else None
+        if isinstance(tag, str) and tag in mapping:  # a tag of any JSON type may come
+            return _resolve({"$ref": mapping[tag]}, schema_root, value)
         out = []
         for b in branches:
             out.extend(_resolve(b, schema_root, value))
