@@ -21,7 +21,6 @@ from models.arrays import (
     Vector,
     _cap_length,
     as_array,
-    check_symmetric,
     symmetric_array,
 )
 from models.base import (
@@ -31,6 +30,7 @@ from models.base import (
     _l,
     _Request,
 )
+from models.control.common import check_state_dims, check_weight, per_step_systems
 from models.densities import Gaussian
 
 
@@ -118,28 +118,12 @@ class CovarianceSteeringRequest(_Request):
 
     @model_validator(mode="after")
     def _consistent(self):
-        from models import limits
 
-        limits.check("max_steering_steps", self.steps, "number of steps")
-        if (self.system is None) == (self.systems is None):
-            raise ValueError("give either system (one for all steps) or systems (one per step)")
-        systems = self.systems or ([self.system] if self.system is not None else [])
-        if self.systems is not None and len(self.systems) != self.steps:
-            raise ValueError(f"systems: {len(self.systems)} systems for {self.steps} steps")
+        systems = per_step_systems(self, lambda s: (s.dim, len(s.B[0]), len(s.D[0]) if s.D is not None else None))
         n, m = systems[0].dim, len(systems[0].B[0])
-        p = len(systems[0].D[0]) if systems[0].D is not None else None
-        for i, s in enumerate(systems):
-            if s.dim != n or len(s.B[0]) != m or (len(s.D[0]) if s.D is not None else None) != p:
-                raise ValueError(f"systems[{i}] has other dimensions than systems[0]")
-        for name in ("initial", "target"):
-            if getattr(self, name).dim != n:
-                raise ValueError(f"{name} is {getattr(self, name).dim}-dimensional but the state is {n}-dimensional")
-        for name, size in (("control_weight", m), ("state_weight", n)):
-            W = getattr(self, name)
-            if W is not None and (len(W) != size or len(W[0]) != size):
-                raise ValueError(f"{name} must be {size}×{size}")
-            if W is not None:
-                check_symmetric(as_array(W), name)
+        check_state_dims(self, ("initial", "target"), n)
+        check_weight(self.control_weight, m, "control_weight")
+        check_weight(self.state_weight, n, "state_weight")
         for i, c in enumerate(self.chance_constraints or []):
             size, last = (n, self.steps) if c.on == "state" else (m, self.steps - 1)
             if len(c.a) != size:

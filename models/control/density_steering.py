@@ -18,7 +18,6 @@ from models.arrays import (
     Matrix,
     _cap_length,
     as_array,
-    check_symmetric,
     symmetric_array,
 )
 from models.base import (
@@ -28,6 +27,7 @@ from models.base import (
     _l,
     _Request,
 )
+from models.control.common import check_state_dims, check_weight, per_step_systems
 from models.control.policies import LP_CELLS, AffinePolicyResult, GridPolicyResult, SamplesPolicyResult, _policy_result
 from models.densities import Density, Grid
 from models.systems import LinearSystem
@@ -91,26 +91,11 @@ class DensitySteeringRequest(_Request):
 
     @model_validator(mode="after")
     def _consistent(self):
-        from models import limits
-
-        limits.check("max_steering_steps", self.steps, "number of steps")
-        if (self.system is None) == (self.systems is None):
-            raise ValueError("give either system (one for all steps) or systems (one per step)")
-        systems = self.systems or ([self.system] if self.system is not None else [])
-        if self.systems is not None:
-            if self.dynamics is Dynamics.continuous:
-                raise FieldError(("systems",), "continuous dynamics take one system (system), not one per step")
-            if len(self.systems) != self.steps:
-                raise FieldError(("systems",), f"{len(self.systems)} systems for {self.steps} steps")
+        if self.systems is not None and self.dynamics is Dynamics.continuous:
+            raise FieldError(("systems",), "continuous dynamics take one system (system), not one per step")
+        systems = per_step_systems(self, lambda s: (s.dim, len(s.B[0])))
         d, m = systems[0].dim, len(systems[0].B[0])
-        for i, s in enumerate(systems):
-            if s.dim != d or len(s.B[0]) != m:
-                raise FieldError(("systems", i), f"systems[{i}] has other dimensions than systems[0]")
-        for name in ("initial", "target"):
-            if getattr(self, name).dim != d:
-                raise FieldError(
-                    (name,), f"{name} is {getattr(self, name).dim}-dimensional but the state is {d}-dimensional"
-                )
+        check_state_dims(self, ("initial", "target"), d)
         if self.initial.kind != self.target.kind:
             raise FieldError(
                 ("target",), f"initial and target must be of one kind, got {self.initial.kind} and {self.target.kind}"
@@ -151,15 +136,11 @@ class DensitySteeringRequest(_Request):
                 f"method {self.method.value} does not apply to {kind} densities{extra}: use auto or {names}",
             )
         if kind == "grid" and self.resolved_method() in (DensitySteeringMethod.lp, DensitySteeringMethod.sinkhorn):
+            from models import limits
+
             for name, cells in zip(("initial", "target"), self.cells_with_mass(), strict=True):
                 limits.check("max_samples", cells, f"number of {name} cells with mass ({self.resolved_method().value})")
-        if self.control_weight is not None:
-            W = self.control_weight
-            if len(W) != m or len(W[0]) != m:
-                raise FieldError(("control_weight",), f"control_weight must be {m}×{m}")
-            check_symmetric(as_array(W), "control_weight")
-            if np.linalg.eigvalsh(symmetric_array(W)).min() <= 0:
-                raise FieldError(("control_weight",), "control_weight must be positive definite")
+        check_weight(self.control_weight, m, "control_weight", definite=True)
         for i, e in enumerate(self.evaluate or []):
             if e.step >= self.steps:
                 raise FieldError(("evaluate", i, "step"), f"step {e.step} is past the last step {self.steps - 1}")
