@@ -23,12 +23,20 @@ class DomainError(ValueError):
 
 
 class NoBrenierMap(DomainError):
+    """No map pushes one Gaussian onto the other: the source covariance is singular in a direction
+    the target's spreads into."""
+
     title = "No Brenier map between these Gaussians"
 
 
 class UnsupportedCombination(DomainError):
+    """The densities given together are of kinds no method here takes as a pair."""
+
     title = "Unsupported combination of densities"
 
 
 class SolverFailure(DomainError):
+    """A solver stopped without an answer (an iteration or time limit, a numerical breakdown); the
+    detail says which."""
+
     title = "The solver did not reach a solution"

@@ -65,6 +65,9 @@ class LinearSystem:
 
 @dataclass(frozen=True)
 class FeedbackHorizon:
+    """One horizon of Problem 1.1 for Gaussian targets: the affine feedback u = Kx + κ, its closed
+    loop, whether it exists and is unique, its residuals and costs."""
+
     index: int
     exists: bool
     unique: bool

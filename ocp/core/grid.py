@@ -13,6 +13,9 @@ from ocp.errors import DomainError
 
 @dataclass(frozen=True)
 class Grid:
+    """A regular grid of ``shape`` cells on the box [``lower``, ``upper``]; values live at the cell
+    centres, axis 0 outermost."""
+
     lower: tuple[float, ...]
     upper: tuple[float, ...]
     shape: tuple[int, ...]

@@ -244,6 +244,9 @@ class GeodesicResult:
 
 @dataclass
 class Frame:
+    """The geodesic at synthetic time s: the density on the grid, the Eulerian velocity, and the
+    negative mass clipped."""
+
     s: float
     density: np.ndarray  # grid.shape, ≥ 0, unit mass (unbalanced: its own)
     velocity: np.ndarray  # (d, *grid.shape)

@@ -46,6 +46,9 @@ from ocp.geodesic.problem import BenamouBrenierProblem, GeodesicResult, Progress
 
 @dataclass(frozen=True, eq=False)
 class Staggered:
+    """The staggered space-time discretisation of a problem: cells, time steps, spacings normalised
+    by the unit of length ``length``, and the units of mass and length the solvers work in."""
+
     shape: tuple[int, ...]  # spatial cells n₁ … n_d
     time_steps: int
     spacing: tuple[float, ...]  # normalised h_i

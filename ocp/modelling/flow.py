@@ -23,11 +23,17 @@ from ocp.errors import DomainError, SolverFailure
 
 @dataclass
 class Horizon:
+    """One horizon's velocity field: the frame times (physical time) and the velocities at them on
+    the grid."""
+
     times: np.ndarray  # (F,) increasing frame times, first = t_j, last = t_{j+1}
     velocities: np.ndarray  # (F, d, *grid.shape)
 
 
 class PiecewiseField:
+    """The velocity field of consecutive horizons as one function of (t, x): multilinear in space on
+    the grid (clamped outside it), linear in time between a horizon's frames."""
+
     def __init__(self, grid: Grid, horizons: list[Horizon]):
         self.grid = grid
         self.horizons = horizons

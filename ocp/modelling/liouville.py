@@ -44,6 +44,9 @@ class ContinuousSystem:
 
 @dataclass
 class Snapshot:
+    """Propagated characteristics at one time: the points, the log-density carried along them
+    (Liouville) and the outputs there."""
+
     time: float
     points: np.ndarray  # (N, n)
     log_density: np.ndarray  # (N,)

@@ -13,6 +13,9 @@ from ocp.core.grid import Grid
 
 
 class OutputMap(Protocol):
+    """What an output map is to the refinement: its input and output dimensions and its value at
+    states (n, input_dim) → (n, output_dim)."""
+
     input_dim: int
     output_dim: int
 

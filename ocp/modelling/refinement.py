@@ -41,6 +41,9 @@ class GridPathPoint:
 
 @dataclass(frozen=True)
 class Refinement:
+    """Problem 1.3's answer: the Brenier map β from the predicted to the measured output density, W
+    before and after, the refined output map β ∘ h and the displacement interpolation."""
+
     map: GaussianMap | DiscreteMap | GridMap
     distance_before: float
     distance_after: float  # W(β♯prediction, measurement): 0 up to rounding for Gaussians

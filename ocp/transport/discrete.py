@@ -51,6 +51,8 @@ class Empirical:
 
 @dataclass(frozen=True)
 class DiscretePlan:
+    """The exact LP's optimal plan between weighted samples and its value, W₂²."""
+
     squared_distance: float
     plan: np.ndarray  # (n, m), rows sum to the source weights
 

@@ -35,6 +35,8 @@ GRID = "grid"
 
 @dataclass(frozen=True)
 class DistanceResult:
+    """W₂² by the method that computed it (closed form, exact LP, quantiles, grid engine)."""
+
     squared_distance: float
     method: str
 
@@ -72,6 +74,9 @@ class DiscretePathPoint:
 
 @dataclass(frozen=True)
 class BrenierResult:
+    """A Brenier map (Gaussians: affine; samples: the plan's barycentric projection), W₂ and the
+    displacement interpolation along it."""
+
     map: GaussianMap | DiscreteMap
     distance: float
     path: list[PathPoint] | list[DiscretePathPoint]

@@ -229,6 +229,9 @@ def build(
 
 @dataclass(frozen=True)
 class ChanceSolution:
+    """The joint NLP's answer with chance constraints: the gains (N, m, n) and feed-forward (N, m),
+    and how IPOPT ended."""
+
     gains: np.ndarray
     feedforward: np.ndarray
     status: str

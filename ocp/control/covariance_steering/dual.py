@@ -20,6 +20,9 @@ from ocp.control.covariance_steering.transcription import _tril_index
 
 @dataclass(frozen=True)
 class DualPoint:
+    """The Lagrange dual at one terminal multiplier Λ: its value g(Λ), the Riccati gains and closed
+    loops, and the G_k⁻¹ its gradient needs."""
+
     value: float  # g(Λ)
     gains: list[np.ndarray]  # K_k = −G_k⁻¹ B_kᵀ P_{k+1} A_k
     loops: list[np.ndarray]  # A_k + B_k K_k

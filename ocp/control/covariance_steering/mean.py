@@ -16,6 +16,8 @@ from ocp.core.report import SolverReport
 
 @dataclass(frozen=True)
 class MeanSolution:
+    """The mean part of covariance steering: OSQP's feed-forward, the means it gives and their cost."""
+
     feedforward: np.ndarray  # (N, m): v_k
     means: np.ndarray  # (N+1, n)
     cost: float

@@ -29,6 +29,9 @@ from ocp.errors import DomainError
 
 @dataclass(frozen=True)
 class CovarianceSolution:
+    """The covariance part: the gains, the covariances they propagate, the cost, and how the solve
+    ended (IPOPT or the dual), with the duality gap that certifies it."""
+
     gains: np.ndarray  # (N, m, n)
     covariances: np.ndarray  # (N+1, n, n), propagated exactly with the gains
     cost: float
@@ -159,6 +162,9 @@ def solve_covariance(
 
 @dataclass(frozen=True)
 class CovarianceSteeringResult:
+    """The whole steering answer: the policy u_k = K_k (x_k − μ_k) + v_k, the means and covariances
+    it gives, the costs of both parts and their solves."""
+
     gains: np.ndarray  # (N, m, n)
     feedforward: np.ndarray  # (N, m)
     means: np.ndarray  # (N+1, n)

@@ -24,6 +24,9 @@ from ocp.transport.discrete import Empirical, barycentric_images, exact_plan, ex
 
 @dataclass(frozen=True)
 class MapFeedbackHorizon:
+    """One horizon of density feedback for non-Gaussian targets: the feedback of the Brenier map as
+    a policy, whether it realises the map, and its residuals and costs."""
+
     index: int
     exists: bool
     unique: bool

@@ -59,6 +59,9 @@ class GridPolicy:
 
 @dataclass(frozen=True)
 class SteeringResult:
+    """A density-steering answer: its cost, the method that coupled the end points, the reported
+    times and the policy."""
+
     cost: float  # E Σ u_kᵀ R u_k (discrete), E ∫ uᵀ R u dt (continuous)
     method: str
     times: np.ndarray
