@@ -35,4 +35,7 @@ def warm_up() -> None:
     for d in (1, 2, 3):
         grid = Grid((0.0,) * d, (1.0,) * d, (4,) * d)
         x = grid.centres[:, 0].reshape(grid.shape)
-        StaticSolver(max_iterations=2)(StaticTransportProblem(grid, 1.0 + x, 2.0 - x)).frame(0.5)
+        # one density onto itself: every kernel runs (and compiles) as on any pair, but the maps
+        # stay tame — a pair two iterations from its optimum has wild maps whose push-forward
+        # splits each cell into max_split^d pieces (a 3-D warm-up: 1.3 s against 0.01 s)
+        StaticSolver(max_iterations=2)(StaticTransportProblem(grid, 1.0 + x, 1.0 + x)).frame(0.5)
