@@ -148,6 +148,15 @@ def _job_state(lines: list[str]) -> str | None:
     return body.get("state") if isinstance(body, dict) and "kind" in body and "created" in body else None
 
 
+def _progress(lines: list[str]) -> object:
+    """A job status's state and progress (what changes while it moves), or None."""
+    try:
+        body = json.loads("\n".join(lines))
+    except ValueError:
+        return None
+    return (body.get("state"), body.get("progress")) if isinstance(body, dict) else None
+
+
 @pytest.fixture(scope="module")
 def served():
     from tests.conftest import start_server, stop_server
@@ -165,14 +174,18 @@ def test_every_example_gives_the_output_shown(served, path):
     for number, command, expected in cases:
         actual = run(command, served, ids)
         # a job shown in a state it passes through (queued, running): wait for the worker to
-        # reach it, however loaded the machine is (bounded by the slowest start measured)
+        # reach it, however loaded the machine is — as long as the job moves (its progress
+        # changes) within the slowest start measured; a niced batch worker beside busy processes
+        # gets a tenth of a core, so a total bound would be one on the machine's load
         documented = _job_state(expected) if " -d " not in command and " -X " not in command else None  # GETs only
-        t0 = time.monotonic()
+        t0, seen = time.monotonic(), _progress(actual)
         while (
             documented and _job_state(actual) in _BEFORE.get(documented, ()) and time.monotonic() - t0 < start_bound()
         ):
             time.sleep(0.02)
             actual = run(command, served, ids)
+            if _progress(actual) != seen:
+                t0, seen = time.monotonic(), _progress(actual)
         try:
             compare(expected, actual, ids, " -si " in f" {command} " or "curl -si" in command)
         except AssertionError as exc:
