@@ -39,8 +39,8 @@ def stacked(As, Bs, R):
     return Phi, np.linalg.inv(C @ Rinv @ C.T), C
 
 
-def post(client, body, status=200):
-    r = client.post("/v1/control/density-steering", json=body)
+def post(client, body, status=200, path="/v1/control/density-steering"):
+    r = client.post(path, json=body)
     assert r.status_code == status, r.text
     return r.json()
 
@@ -502,10 +502,8 @@ def test_the_lp_on_grids_is_bounded_by_max_samples(client):
 # -- density feedback for any targets -------------------------------------------------------------
 
 
-def feedback_post(client, body, status=200):
-    r = client.post("/v1/control/density-feedback", json=body)
-    assert r.status_code == status, r.text
-    return r.json()
+def feedback_post(client, body):
+    return post(client, body, path="/v1/control/density-feedback")
 
 
 def test_density_feedback_between_samples_realises_the_lp_map_where_b_reaches_it(client):

@@ -107,11 +107,11 @@ def grid_feedback_map(
         pushed = deposit(grid, moved, m)
         return solve(StaticTransportProblem(grid, pushed, target.values), method, **options).squared_distance
 
-    def policy(_x, _moved, u):
-        return GridPolicy(grid, u.T.reshape(1, -1, *grid.shape))
+    # the feedback at every centre; the support's points give the horizon's statistics
+    u_all = (images - x @ system.A.T) @ np.linalg.pinv(system.B).T
+    feedback = GridPolicy(grid, u_all.T.reshape(1, -1, *grid.shape))
 
     support = masses > 0
-    horizon = _horizon(index, system, x[support], masses[support], images[support], distance, objective, method, policy)
-    # the feedback on every centre (the support's computation above gives its statistics)
-    u_all = (images - x @ system.A.T) @ np.linalg.pinv(system.B).T
-    return MapFeedbackHorizon(**{**horizon.__dict__, "policy": policy(None, None, u_all)})
+    return _horizon(
+        index, system, x[support], masses[support], images[support], distance, objective, method, lambda *_: feedback
+    )
