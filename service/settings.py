@@ -137,6 +137,17 @@ class Settings(BaseSettings):
         description="Run again the jobs whose process stopped under them (default: mark them failed, `interrupted`).",
     )
     max_wait: float = Field(60.0, ge=0, description="Longest `wait` a job request may ask for, seconds.")
+    max_figure_side: int = Field(
+        2400, ge=100, description="Largest width or height of a job's figure (GET /v1/jobs/{id}/figure), pixels."
+    )
+    figure_time_limit: float = Field(
+        30.0, gt=0, description="Longest a figure may take to draw, seconds; then 503 (its worker is stopped)."
+    )
+    figure_cache_bytes: int = Field(
+        64 * 1024 * 1024,
+        ge=0,
+        description="Memory for figures already drawn, per service process (least recently used go first); 0: none kept.",
+    )
     cors_origins: list[str] = Field(
         default_factory=list,
         description='Origins allowed to call the API from a browser (CORS), as a JSON list, e.g. `["https://app.example.org"]`; `["*"]` for any. Empty: no CORS headers (browsers refuse cross-origin calls).',
