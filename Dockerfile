@@ -38,6 +38,8 @@ WORKDIR /home/densitrack
 # then loads them at start)
 ENV NUMBA_CACHE_DIR=/home/densitrack/.cache/numba
 RUN python -c "from ocp import warm_up; warm_up()"
+# and matplotlib's font cache (the figures of job results), built once
+RUN python -c "import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot"
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 CMD ["densitrack", "healthcheck"]
 CMD ["densitrack", "serve"]

@@ -24,7 +24,7 @@ from service.http import problem_details as problems
 from service.http.metrics import Metrics, RequestMetrics
 from service.http.middleware import BodyLimit
 from service.http.problem_details import PROBLEM_MEDIA_TYPE
-from service.http.routers import add_body_schemas, figures, jobs, ops, solves
+from service.http.routers import add_body_schemas, figures, jobs, ops, solves, ui
 from service.jobs.manager import JobManager
 from service.jobs.store import open_store
 from service.logs import RequestIds
@@ -210,6 +210,7 @@ def create_app(settings: Settings | None = None, endpoints: dict[str, Endpoint] 
     for router in (solves.router(endpoints.values()), jobs.router(endpoints), figures.router(settings)):
         app.include_router(router, dependencies=guarded, responses=auth_errors)
     app.include_router(ops.router)
+    app.include_router(ui.router)
     app.mount(ops.STATIC, StaticFiles(directory=Path(__file__).parent / "static" / "vendor"), name="static")
     app.state.metrics = Metrics(lanes, job_manager)
     if settings.cors_origins:

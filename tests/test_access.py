@@ -39,6 +39,18 @@ def test_with_keys_on_every_v1_route_needs_one_and_health_stays_open(guarded):
             r = c.post("/v1/wasserstein", json=GAUSS, headers={"Authorization": f"Bearer {key}"})
             assert r.status_code == 200, r.text
         assert c.get("/v1/jobs").status_code == 401
+        # a job's figure too, and the jobs page stays open (it asks for a key)
+        job = c.post(
+            "/v1/jobs?wait=30",
+            json={"kind": "wasserstein", "request": GAUSS},
+            headers={"Authorization": "Bearer alpha-key-1"},
+        ).json()
+        figure = f"/v1/jobs/{job['id']}/figure"
+        assert c.get(figure).status_code == 401
+        assert c.get(figure, headers={"Authorization": "Bearer wrong"}).status_code == 403
+        r = c.get(figure, headers={"Authorization": "Bearer beta-key-2"}, timeout=120)
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+        assert c.get("/ui").status_code == 200
         for path in ("/healthz", "/readyz", "/metrics", "/openapi.json", "/docs"):
             assert c.get(path).status_code == 200, path
         spec = c.get("/openapi.json").json()

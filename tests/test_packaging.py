@@ -177,6 +177,12 @@ def test_the_wheel_serves_from_a_fresh_venv_as_a_non_root_user(image_venv):
         job = httpx.post(f"{url}/v1/jobs?wait=30", json={"kind": "wasserstein", "request": SAMPLES})
         assert job.status_code == 200 and job.json()["result"]["squared_distance"] == r.json()["squared_distance"]
         assert (image_venv.home / "data" / "jobs.sqlite3").stat().st_size > 0
+        # the figures' drawing (matplotlib, a dependency of the wheel) and the jobs page's files
+        figure = httpx.get(f"{url}/v1/jobs/{job.json()['id']}/figure", timeout=120)
+        assert figure.status_code == 200 and figure.content[:8] == b"\x89PNG\r\n\x1a\n", figure.text
+        page = httpx.get(f"{url}/ui").text
+        for asset in re.findall(r"""(?:src|href)=["'](/(?:ui|static)/[^"']+)""", page):
+            assert httpx.get(f"{url}{asset}").status_code == 200, asset
     finally:
         log = stop_server(proc)
     assert "Traceback" not in log, log
