@@ -6,6 +6,7 @@ import io
 import re
 import time
 import xml.etree.ElementTree as ET
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -19,12 +20,10 @@ from tests.test_jobs import finished, geodesic, jobs_client, submit, wait_for
 
 
 def _job(c, kind: str, request: dict) -> str:
-    t0 = time.monotonic()
     r = c.post("/v1/jobs?wait=120", json={"kind": kind, "request": request})
     assert r.status_code in (200, 202), r.text
     job = r.json()
     assert job["state"] == "succeeded", job
-    print(kind, f"{time.monotonic() - t0:.2f} s")
     return job["id"]
 
 
@@ -175,3 +174,44 @@ def test_large_densities_are_averaged_down_before_they_are_drawn():
     np.testing.assert_allclose(c[:-1], b[:1025].reshape(205, 5).mean(axis=1))
     np.testing.assert_allclose(c[-1], b[1025:].mean())
     assert pick(range(100), 6) == [0, 20, 40, 59, 79, 99] and pick(range(3), 6) == [0, 1, 2]
+
+
+def test_chance_constraints_are_drawn_with_their_lines_and_margins(client):
+    from tests.test_chance_steering import request_body
+
+    detour = {"on": "state", "a": [0.0, -1.0, 0.0, 0.0], "b": -0.15, "risk": 0.05, "steps": list(range(8, 13))}
+    job = _job(client, "covariance_steering", request_body([detour]))
+    svg = client.get(f"/v1/jobs/{job}/figure", params={"format": "svg"}).text
+    assert "aᵀx = b" in svg and "chance constraints" in svg and "constraint 0" in svg
+    plain = _job(client, "covariance_steering", request_body([]))
+    svg = client.get(f"/v1/jobs/{plain}/figure", params={"format": "svg"}).text
+    assert "aᵀx = b" not in svg and "chance constraints" not in svg
+
+
+def test_a_deleted_result_is_gone_and_a_large_result_is_drawn_while_the_service_answers(client):
+    job = _job(client, "wasserstein", _gaussians([3.0, 0.0]))
+    store = client.app.state.jobs.store
+    client.portal.call(store._rows, "UPDATE payloads SET result = NULL WHERE id = ?", (job,))
+    r = client.get(f"/v1/jobs/{job}/figure")
+    assert r.status_code == 410 and "deleted" in r.json()["detail"]
+    # a 256² geodesic with 9 frames: its figure is drawn in a worker while the loop answers
+    n = 256
+    body = {
+        "source": {"kind": "gaussian", "mean": [-0.8, -0.5], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+        "target": {"kind": "gaussian", "mean": [0.8, 0.5], "cov": [[0.2, 0.05], [0.05, 0.1]]},
+        "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [n, n]},
+        "method": "static",
+        "frames": [i / 8 for i in range(9)],
+    }
+    big = _job(client, "geodesic", body)
+    with ThreadPoolExecutor(1) as pool:
+        drawing = pool.submit(client.get, f"/v1/jobs/{big}/figure")
+        answers = []
+        while not drawing.done():
+            t0 = time.monotonic()
+            assert client.get("/healthz").status_code == 200
+            answers.append(time.monotonic() - t0)
+        r = drawing.result()
+    assert r.status_code == 200 and _png(r.content).shape == (600, 800, 3)
+    print(f"{len(answers)} answers while drawing, median {np.median(answers):.4f} s")
+    assert answers and np.median(answers) < 0.25, answers  # the loop was not drawing

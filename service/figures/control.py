@@ -49,9 +49,9 @@ def gaussian_path(ax: Axes, means: list, covariances: list, steps: list | None =
 
 
 def _constraint_lines(ax: Axes, constraints: list[dict]) -> None:
-    """The half-planes aᵀx ≤ b of state constraints that involve only the first two coordinates."""
+    """The half-planes aᵀx ≤ b of state constraints that involve only the first two coordinates,
+    drawn across the view without widening it."""
     x0, x1 = ax.get_xlim()
-    y0, y1 = ax.get_ylim()
     for c in constraints:
         a = np.asarray(c["a"], float)
         if c.get("on", "state") != "state" or len(a) < 2 or np.any(a[2:] != 0):
@@ -59,12 +59,10 @@ def _constraint_lines(ax: Axes, constraints: list[dict]) -> None:
         b = float(c["b"])
         if abs(a[1]) > 1e-12:
             xs = np.array([x0, x1])
-            ax.plot(xs, (b - a[0] * xs) / a[1], "k--", linewidth=1)
+            ax.plot(xs, (b - a[0] * xs) / a[1], "k--", linewidth=1, scalex=False, scaley=False)
         elif abs(a[0]) > 1e-12:
             ax.axvline(b / a[0], color="k", linestyle="--", linewidth=1)
     ax.plot([], [], "k--", linewidth=1, label="aᵀx = b")
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
 
 
 def covariance_steering(fig: Figure, request: dict, result: dict) -> None:

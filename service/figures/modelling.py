@@ -49,7 +49,10 @@ def _clouds(fig: Figure, times: list[dict], colour: str | None) -> None:
         idx = thin(p)
         c = None if colour is None else np.asarray(times[k][colour], float)[idx]
         y = p[idx, 1] if p.shape[1] > 1 else np.zeros(len(idx))
-        dots = ax.scatter(p[idx, 0], y, c=c, s=5, cmap="viridis", vmin=0 if c is not None else None, vmax=high)
+        if c is None:
+            ax.scatter(p[idx, 0], y, s=5)
+        else:
+            dots = ax.scatter(p[idx, 0], y, c=c, s=5, cmap="viridis", vmin=0, vmax=high)
         ax.set_title(f"t = {times[k]['time']:.3g}", fontsize="small")
         ax.set_xlabel("x₁")
         ax.set_ylabel("x₂" if p.shape[1] > 1 else "")

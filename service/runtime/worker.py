@@ -112,6 +112,8 @@ def main(fd: int, nice: int = 0, warm: bool = True) -> None:
             progress.cancelled.discard(task_id)
         try:
             send_frame(sock, reply)
+        except ConnectionError:  # the pool has gone (the service stops): nobody to answer
+            return
         except (pickle.PicklingError, TypeError, AttributeError) as exc:
             send_frame(sock, ("error", task_id, RuntimeError(f"unpicklable reply: {exc!r}"), traceback.format_exc()))
 
