@@ -80,7 +80,9 @@ def refine_on_grid(
     ``problem``). ``distance_after`` is W₂ between the push-forward of the prediction on the grid
     (:meth:`~ocp.maps.GridMap.pushforward`) and the measurement: by the exact LP between their cell
     masses on grids of at most ``EXACT_AFTER_CELLS`` cells, by the back-and-forth method on larger
-    ones (which refines a small grid into up to 2¹⁸ sub-cells: 8–13 s for 12² on 2 cores)."""
+    ones, between the same cell masses (no sub-cells: the two densities are close, and sub-cells
+    would measure the grid's bias of the push-forward at up to 2¹⁸ sub-cells, 8–13 s at 64², where
+    the LP of the small grids does not)."""
     w = float(np.sqrt(max(grid_map.squared_distance, 0.0)))
     pushed = grid_map.pushforward()
     if problem.grid.size <= EXACT_AFTER_CELLS:
@@ -91,7 +93,7 @@ def refine_on_grid(
     else:
         from ocp.static import StaticSolver
 
-        after = StaticSolver()(StaticTransportProblem(problem.grid, pushed, problem.target)).squared_distance
+        after = StaticSolver(subcells=1)(StaticTransportProblem(problem.grid, pushed, problem.target)).squared_distance
     path = [GridPathPoint(s, s * w, (1 - s) * w, grid_map.frame(s).density) for s in steps]
     return Refinement(grid_map, w, float(np.sqrt(max(after, 0.0))), _refined(grid_map, output_map), path)
 

@@ -39,3 +39,4 @@ def warm_up() -> None:
         # stay tame — a pair two iterations from its optimum has wild maps whose push-forward
         # splits each cell into max_split^d pieces (a 3-D warm-up: 1.3 s against 0.01 s)
         StaticSolver(max_iterations=2)(StaticTransportProblem(grid, 1.0 + x, 1.0 + x)).frame(0.5)
+    import scipy.interpolate  # noqa: F401  (the sub-cell probe's prolongation: 0.17 s at its first use)

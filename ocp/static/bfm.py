@@ -207,7 +207,10 @@ class StaticSolver:
     ``max_refined_cells`` cells (or the problem's own), and the refined solve starts from the
     coarse one's potential; where the two agree within ``REFINE_TARGET`` (the estimate assumes a
     bias that an integer shift of cells, say, does not have) the solve on the problem's own grid
-    is returned.
+    is returned. That case is told first, for the price of two Legendre transforms
+    (:func:`_drop_at_two_subcells`, an upper bound of W₂²'s drop at 2 sub-cells; the drop at k is
+    at most 4/3 of it under the 1/k² law): a one-cell shift at 64² took 0.74 s for the refined
+    solve it then threw away, 18 times a 13-cell shift.
 
     ``min_subcells``: at least this many (within ``max_refined_cells``), kept whatever W₂² does —
     for a map: its value on a cell is then its mean over the cell, which where the map jumps
@@ -292,7 +295,10 @@ class StaticSolver:
         k = int(np.ceil(h * np.sqrt(GRID_BIAS * g.d / (REFINE_TARGET * w2))))
         cells = int(np.prod(g.shape))
         most = int(np.floor((max(self.max_refined_cells, cells) / cells) ** (1 / g.d) + 1e-9))
-        return max(1, min(max(k, self.min_subcells), most))
+        k = max(1, min(max(k, self.min_subcells), most))
+        if k > 1 and self.min_subcells == 1 and _drop_at_two_subcells(level) * 4 / 3 <= REFINE_TARGET * w2:
+            return 1  # the bias the estimate assumes is not there: the refined solve would be kept out
+        return k
 
 
 class _Level:
@@ -397,6 +403,19 @@ class _Level:
             history=history,
             subcells=k,
         )
+
+
+def _drop_at_two_subcells(level: _Level) -> float:
+    """How much lower W₂² is on the grid of 2 sub-cells per cell than on ``level``'s, at most —
+    without solving there: ``level``'s potential brought onto that grid is a dual point of it,
+    so twice its dual value bounds that grid's W₂² from below (within 0.2 % of it, measured, on
+    a density at 64² shifted by 0.5, 1, 3.3 and 13 cells). Two Legendre transforms of the finer
+    grid, where the refined solve costs dozens: a shift by whole cells, whose W₂² sub-cells do not
+    change, is told from a shift by fractions of a cell before anything is paid for it."""
+    g2, mu2, nu2 = _refine(level.g, level.mu, level.nu, 2)
+    fine = _Level(g2, mu2, nu2, level.tolerance, 0, None)
+    phi = g2.conjugate(_prolong(level.g, level.psi, g2))
+    return max(0.0, 2 * level.value - 2 * fine.dual(phi, g2.conjugate(phi)))
 
 
 def _moment_potential(g: _Grid, mu: np.ndarray, nu: np.ndarray) -> np.ndarray:
