@@ -6,10 +6,10 @@ overflow to infinity are refused; so are strings and booleans where numbers belo
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BeforeValidator, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, Field, PlainSerializer
 
 from models import limits
 
@@ -105,7 +105,7 @@ def symmetric_array(rows: list[list[float]]) -> np.ndarray:
 ENCODED_ARRAY_SCHEMA = {
     "type": "object",
     "title": "EncodedArray",
-    "description": "a numeric array as little-endian C-order bytes, base64 (`?arrays=base64`)",
+    "description": "a numeric array as little-endian C-order bytes, base64: in answers with `?arrays=base64`, and in requests for any large array",
     "properties": {
         "dtype": {"type": "string", "enum": ["float64", "float32"]},
         "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
@@ -118,6 +118,13 @@ ENCODED_ARRAY_SCHEMA = {
 def decode_array(value: Any) -> Any:
     """An encoded array (``{"dtype", "shape", "data"}``) as nested lists; anything else as it is.
     Lets a client send back what ``?arrays=base64`` gave it (an identify result to simulate)."""
+    a = decode_ndarray(value)
+    return a.tolist() if isinstance(a, np.ndarray) else a
+
+
+def decode_ndarray(value: Any) -> Any:
+    """An encoded array (``{"dtype", "shape", "data"}``) as a float64 ndarray; anything else as
+    it is."""
     if not isinstance(value, dict):
         return value
     import base64
@@ -140,4 +147,42 @@ def decode_array(value: Any) -> Any:
         raise ValueError(
             f"data of an encoded array holds {a.size} numbers, its shape {shape} needs {int(np.prod(shape))}"
         )
-    return a.reshape(shape).astype(float).tolist()
+    return a.reshape(shape).astype(float)
+
+
+def encode_ndarray(value: Any) -> Any:
+    """An ndarray as an encoded array (float64, exact); anything else as it is: how a request that
+    holds a decoded array is stored (a job's request) and read back."""
+    if not isinstance(value, np.ndarray):
+        return value
+    import base64
+
+    a = np.ascontiguousarray(value, dtype="<f8")
+    return {"dtype": "float64", "shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+class EncodedArray(BaseModel):
+    """A numeric array as the base64 of its little-endian C-order bytes: what ``?arrays=base64``
+    answers, and what a request may send for a large array (the OpenAPI document's component is
+    :data:`ENCODED_ARRAY_SCHEMA`)."""
+
+    dtype: Literal["float64", "float32"]
+    shape: list[Annotated[int, Field(ge=0)]]
+    data: Annotated[str, Field(json_schema_extra={"contentEncoding": "base64"})]
+
+
+def encodable(json_form: Any) -> BeforeValidator:
+    """The mark of a request field that also takes an :class:`EncodedArray` besides its JSON form
+    ``json_form``, decoded to nested lists and validated as the JSON form is (sample points,
+    evaluation points: at most ``max_samples`` rows); the OpenAPI document offers both."""
+    return BeforeValidator(decode_array, json_schema_input_type=json_form | EncodedArray)
+
+
+#: an array on a grid in a request: nested lists following the grid's shape, or one encoded array,
+#: decoded to a float ndarray (checked as a whole by the model against its grid: 1024² at once,
+#: not a million list items) and stored back encoded (a job's request)
+GridValues = Annotated[
+    Any,
+    BeforeValidator(decode_ndarray, json_schema_input_type=list[Any] | EncodedArray),
+    PlainSerializer(encode_ndarray),
+]

@@ -20,6 +20,7 @@ from pydantic import (
 from models.arrays import (
     FiniteFloat,
     _cap_length,
+    encodable,
 )
 from models.densities import Grid
 from models.encoding import _dump_grid_array
@@ -129,6 +130,7 @@ EvaluatePoints = Annotated[
     list[Annotated[list[FiniteFloat], Field(min_length=1)]],
     Field(min_length=1, description="points x at which to evaluate the map, n × d"),
     _cap_length("max_samples", "number of points to evaluate"),
+    encodable(list[list[float]]),
 ]
 
 
@@ -136,6 +138,7 @@ States = Annotated[
     list[Annotated[list[FiniteFloat], Field(min_length=1)]],
     Field(min_length=1, description="states x, n × d"),
     _cap_length("max_samples", "number of states"),
+    encodable(list[list[float]]),
 ]
 
 OutMatrix = list[list[float]]

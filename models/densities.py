@@ -9,7 +9,17 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from models import limits
-from models.arrays import Covariance, FiniteFloat, Vector, _cap_length, as_array, symmetric_array
+from models.arrays import (
+    Covariance,
+    FieldError,
+    FiniteFloat,
+    GridValues,
+    Vector,
+    _cap_length,
+    as_array,
+    encodable,
+    symmetric_array,
+)
 from ocp.core import grid as ogrid
 from ocp.errors import DomainError
 from ocp.transport import discrete
@@ -79,11 +89,15 @@ class SamplesDensity(_Model):
     """
 
     kind: Literal["samples"]
-    points: Annotated[list[Point], Field(min_length=1), _cap_length("max_samples", "number of samples")] = Field(
-        description="n×d sample points"
+    points: Annotated[
+        list[Point], Field(min_length=1), _cap_length("max_samples", "number of samples"), encodable(list[Point])
+    ] = Field(description="n×d sample points")
+    weights: Annotated[list[NonNegative], encodable(list[NonNegative])] | None = Field(
+        None, description="n probability masses ≥ 0, not all 0"
     )
-    weights: list[NonNegative] | None = Field(None, description="n probability masses ≥ 0, not all 0")
-    density: list[NonNegative] | None = Field(None, description="n PDF values ≥ 0 at the points")
+    density: Annotated[list[NonNegative], encodable(list[NonNegative])] | None = Field(
+        None, description="n PDF values ≥ 0 at the points"
+    )
 
     model_config = ConfigDict(
         extra="forbid",
@@ -191,9 +205,16 @@ def _non_negative(value: Any, path: str) -> None:
         raise ValueError(f"{path} must be finite and ≥ 0, got {value}")
 
 
+#: what the leaves of a decoded array must be, by the leaf check of nested lists: a test, and what it says
+_ARRAY_LEAVES: dict[Any, tuple[Any, str]] = {}
+
+
 def _check_nested(values: Any, shape: list[int], path: str = "values", leaf=_non_negative) -> None:
     """``values`` must be nested lists following ``shape`` with leaves ``leaf`` accepts (by
-    default finite numbers ≥ 0)."""
+    default finite numbers ≥ 0), or an array decoded from its encoded form, checked as a whole."""
+    if isinstance(values, np.ndarray):
+        _check_array(values, shape, path, leaf)
+        return
     if len(shape) == 0:
         leaf(values, path)
         return
@@ -204,13 +225,31 @@ def _check_nested(values: Any, shape: list[int], path: str = "values", leaf=_non
         _check_nested(v, shape[1:], f"{path}[{i}]", leaf)
 
 
+def _check_array(values: np.ndarray, shape: list[int], path: str, leaf) -> None:
+    if list(values.shape) != list(shape):
+        raise ValueError(f"{path}: an encoded array of shape {list(values.shape)} where grid.shape is {list(shape)}")
+    test, words = _ARRAY_LEAVES[leaf]
+    bad = ~test(values)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        where = "".join(f"[{i}]" for i in first)
+        raise ValueError(
+            f"{path}: {int(bad.sum())} entries are not {words}, the first {path}{where} = {float(values[first])}"
+        )
+
+
+_ARRAY_LEAVES[_non_negative] = (lambda a: np.isfinite(a) & (a >= 0), "finite and ≥ 0")
+
+
 class GridDensity(_Model):
     """Non-negative density values at the cell centres of ``grid``, nested following ``grid.shape``
     (axis 0 outermost). The service normalises the mass to 1 and reports the mass it was given."""
 
     kind: Literal["grid"]
     grid: Grid
-    values: list[Any] = Field(description="nested arrays following grid.shape, values ≥ 0")
+    values: GridValues = Field(
+        description="nested arrays following grid.shape, values ≥ 0 (or one encoded array of that shape)"
+    )
 
     model_config = ConfigDict(
         extra="forbid",
@@ -227,7 +266,10 @@ class GridDensity(_Model):
 
     @model_validator(mode="after")
     def _values_follow_grid(self):
-        _check_nested(self.values, list(self.grid.shape))
+        try:
+            _check_nested(self.values, list(self.grid.shape))
+        except ValueError as exc:
+            raise FieldError(("values",), str(exc)) from None
         mass = float(np.sum(as_array(self.values)))
         if not mass > 0:
             raise ValueError("values: all zero; a density needs positive mass")

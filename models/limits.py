@@ -23,13 +23,14 @@ from dataclasses import dataclass
 class Limits:
     max_dimension: int = 64
     max_samples: int = 5000
-    max_grid_cells: int = 262_144
+    max_grid_cells: int = 1_048_576
+    max_monge_ampere_cells: int = 262_144
     max_horizons: int = 1000
     max_path_steps: int = 1000
     max_steering_steps: int = 512
     max_space_time_cells: int = 2_097_152
     max_ipopt_space_time_cells: int = 16_384
-    max_response_values: int = 4_194_304
+    max_response_values: int = 8_388_608
     max_simulation_steps: int = 1_000_000
 
 

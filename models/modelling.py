@@ -24,6 +24,7 @@ from models.arrays import (
     _cap_length,
     as_array,
     decode_array,
+    encodable,
     symmetric_array,
 )
 from models.base import (
@@ -309,6 +310,7 @@ class SimulateRequest(_Request):
             list[Annotated[list[FiniteFloat], Field(min_length=1)]],
             Field(min_length=1),
             _cap_length("max_samples", "number of points"),
+            encodable(list[list[float]]),
         ]
         | None
     ) = None

@@ -20,6 +20,7 @@ from models import limits
 from models.arrays import (
     FieldError,
     FiniteFloat,
+    GridValues,
     as_array,
 )
 from models.base import (
@@ -38,7 +39,7 @@ from models.base import (
     _Request,
     _same_dim,
 )
-from models.densities import Density, Grid, _check_nested
+from models.densities import _ARRAY_LEAVES, Density, Grid, _check_nested
 from ocp.core.report import Outcome
 from ocp.transport.distances import BrenierResult, DistanceResult
 from ocp.transport.gaussian import GaussianMap
@@ -105,6 +106,7 @@ def _check_monge_ampere(grid: Grid) -> None:
         )
     if min(grid.shape) < 4:
         raise FieldError(("grid", "shape"), "method monge_ampere needs at least 4 cells along each axis")
+    limits.check("max_monge_ampere_cells", math.prod(grid.shape), "number of grid cells for method monge_ampere")
     h = [(hi - lo) / n for lo, hi, n in zip(grid.lower, grid.upper, grid.shape, strict=True)]
     if not math.isclose(h[0], h[1], rel_tol=1e-9):
         raise FieldError(
@@ -203,18 +205,22 @@ def _finite(value, path: str) -> None:
         raise ValueError(f"{path} must be a finite number, got {value!r}")
 
 
+_ARRAY_LEAVES[_boolean] = (lambda a: (a == 0) | (a == 1), "0 or 1")
+_ARRAY_LEAVES[_finite] = (np.isfinite, "finite")
+
 DYNAMIC_ONLY = ("obstacle", "potential", "unbalanced")
 
 
 class _DynamicOptions(_Request):
     """The fields only the dynamic (Benamou–Brenier) methods honour."""
 
-    obstacle: list | None = Field(
+    obstacle: GridValues | None = Field(
         None,
         description="booleans nested following grid.shape: true where no mass may be at any time "
-        "(a density's mass there up to 1e-6 of it, a rasterised tail, is removed; more is refused)",
+        "(a density's mass there up to 1e-6 of it, a rasterised tail, is removed; more is refused); "
+        "or an encoded array of 0 and 1",
     )
-    potential: list | None = Field(
+    potential: GridValues | None = Field(
         None, description="V at the cell centres, nested following grid.shape: the running cost ∫∫ V ρ dx ds"
     )
     unbalanced: Unbalanced | None = Field(

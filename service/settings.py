@@ -162,7 +162,12 @@ class Settings(BaseSettings):
     )
     max_dimension: int = Field(64, ge=1, description="Largest dimension d of a state, output or point.")
     max_samples: int = Field(5000, ge=1, description="Most sample points in one density.")
-    max_grid_cells: int = Field(262_144, ge=1, description="Most cells in one grid.")
+    max_grid_cells: int = Field(
+        1_048_576,
+        ge=1,
+        description="Most cells in one grid (1024²: a static solve of a 1024² pair takes about 0.9 GB; the other methods have their own bounds).",
+    )
+    max_monge_ampere_cells: int = Field(262_144, ge=1, description="Most cells in one grid solved by monge_ampere.")
     max_horizons: int = Field(1000, ge=1, description="Most targets/systems in one density-feedback request.")
     max_path_steps: int = Field(1000, ge=1, description="Most synthetic times s in one path.")
     max_steering_steps: int = Field(512, ge=1, description="Longest covariance-steering horizon N.")
@@ -173,7 +178,7 @@ class Settings(BaseSettings):
         16_384, ge=1, description="Most grid cells × time steps of one geodesic solved by IPOPT."
     )
     max_response_values: int = Field(
-        4_194_304,
+        8_388_608,
         ge=1,
         description="Most numbers in the arrays of one response (geodesic frames × cells × (1 + d); propagated samples × times × (2n + p), and the like).",
     )
@@ -203,6 +208,7 @@ class Settings(BaseSettings):
             max_dimension=self.max_dimension,
             max_samples=self.max_samples,
             max_grid_cells=self.max_grid_cells,
+            max_monge_ampere_cells=self.max_monge_ampere_cells,
             max_horizons=self.max_horizons,
             max_path_steps=self.max_path_steps,
             max_steering_steps=self.max_steering_steps,

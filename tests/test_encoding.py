@@ -107,3 +107,125 @@ def test_an_encoded_identify_result_simulates_as_the_plain_one(client):
 def test_gzip_is_not_applied_to_small_answers(client):
     r = client.get("/healthz", headers={"Accept-Encoding": "gzip"})
     assert "content-encoding" not in r.headers
+
+
+# -- encoded arrays in requests ----------------------------------------------------------------
+
+
+def encode(a, dtype: str = "float64") -> dict:
+    a = np.ascontiguousarray(a, dtype={"float64": "<f8", "float32": "<f4"}[dtype])
+    return {"dtype": dtype, "shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def _bumps(n: int):
+    x = (np.arange(n) + 0.5) / n
+    X, Y = np.meshgrid(x, x, indexing="ij")
+    return np.exp(-((X - 0.3) ** 2 + (Y - 0.5) ** 2) / 0.01), np.exp(-((X - 0.7) ** 2 + (Y - 0.4) ** 2) / 0.02)
+
+
+def _grids(a, b, n: int) -> dict:
+    grid = {"lower": [0.0, 0.0], "upper": [1.0, 1.0], "shape": [n, n]}
+    return {
+        "source": {"kind": "grid", "grid": grid, "values": a},
+        "target": {"kind": "grid", "grid": grid, "values": b},
+    }
+
+
+def test_requests_take_encoded_arrays_and_answer_as_for_the_lists(client):
+    n = 24
+    a, b = _bumps(n)
+    plain = client.post("/v1/transport/geodesic", json={**_grids(a.tolist(), b.tolist(), n), "method": "static"}).json()
+    exact = client.post("/v1/transport/geodesic", json={**_grids(encode(a), encode(b), n), "method": "static"})
+    assert exact.status_code == 200, exact.text
+    timeless = {k: v for k, v in exact.json().items() if k != "convergence"}
+    assert timeless == {k: v for k, v in plain.items() if k != "convergence"}  # float64 is exact
+    half = client.post(
+        "/v1/transport/geodesic", json={**_grids(encode(a, "float32"), encode(b, "float32"), n), "method": "static"}
+    ).json()
+    np.testing.assert_allclose(half["squared_distance"], plain["squared_distance"], rtol=1e-5)
+    # samples: points and weights; evaluation points; as a job, stored and run again from the store
+    rng = np.random.default_rng(4)
+    x, y, w = rng.normal(size=(40, 2)), rng.normal(1.0, 0.5, size=(30, 2)), rng.random(40)
+    lists = {
+        "source": {"kind": "samples", "points": x.tolist(), "weights": w.tolist()},
+        "target": {"kind": "samples", "points": y.tolist()},
+    }
+    coded = {
+        "source": {"kind": "samples", "points": encode(x), "weights": encode(w)},
+        "target": {"kind": "samples", "points": encode(y, "float32")},
+    }
+    r1, r2 = client.post("/v1/wasserstein", json=lists).json(), client.post("/v1/wasserstein", json=coded).json()
+    np.testing.assert_allclose(r2["squared_distance"], r1["squared_distance"], rtol=1e-6)
+    points = rng.normal(size=(5, 2))
+    body = {
+        "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+        "target": {"kind": "gaussian", "mean": [1.0, 0.0], "cov": [[2.0, 0.0], [0.0, 1.0]]},
+    }
+    m1 = client.post("/v1/brenier-map", json={**body, "evaluate": points.tolist()}).json()["evaluated"]
+    m2 = client.post("/v1/brenier-map", json={**body, "evaluate": encode(points)}).json()["evaluated"]
+    assert m1 == m2
+    job = client.post(
+        "/v1/jobs?wait=60",
+        json={"kind": "geodesic", "request": {**_grids(encode(a), encode(b), n), "method": "static"}},
+    ).json()
+    assert job["state"] == "succeeded" and job["result"]["squared_distance"] == plain["squared_distance"]
+
+
+def test_an_encoded_obstacle_is_the_boolean_one(client):
+    n = 16
+    a, b = _bumps(n)
+    wall = np.zeros((n, n))
+    wall[0:2, 12:16] = 1  # a corner without mass
+    body = {**_grids(a.tolist(), b.tolist(), n), "time_steps": 8, "max_iterations": 200}
+    r1 = client.post("/v1/transport/geodesic", json={**body, "obstacle": (wall > 0).tolist()})
+    r2 = client.post("/v1/transport/geodesic", json={**body, "obstacle": encode(wall)})
+    assert r1.status_code == r2.status_code == 200, r2.text
+    assert r1.json()["squared_distance"] == r2.json()["squared_distance"]
+
+
+def test_a_bad_encoded_array_is_a_422_at_its_field(client):
+    n = 8
+    a, b = _bumps(n)
+    good = encode(a)
+    nan = a.copy()
+    nan[2, 3] = np.nan
+    cases = [
+        ({**good, "data": "not base64!"}, "base64"),
+        ({**good, "shape": [n, n + 1]}, "holds 64 numbers"),
+        ({**good, "dtype": "int16"}, "dtype float64 or float32"),
+        (encode(nan), "values[2][3] = nan"),
+        (encode(np.full((n, n), np.inf)), "not finite"),
+        (encode(a[:, :4]), "shape [8, 4] where grid.shape is [8, 8]"),
+    ]
+    for value, words in cases:
+        r = client.post("/v1/transport/geodesic", json={**_grids(value, b.tolist(), n), "method": "static"})
+        assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+        errors = r.json()["errors"]
+        assert any(e["loc"] == ["body", "source", "values"] and words in e["msg"] for e in errors), (words, errors)
+    r = client.post(
+        "/v1/wasserstein",
+        json={
+            "source": {"kind": "samples", "points": encode(np.full((3, 2), np.nan))},
+            "target": {"kind": "samples", "points": [[0.0, 0.0]]},
+        },
+    )
+    assert r.status_code == 422 and r.json()["errors"][0]["loc"][:4] == ["body", "source", "points", 0]
+
+
+def test_the_openapi_document_offers_the_encoded_form_of_every_large_request_array(client):
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    encoded = {"$ref": "#/components/schemas/EncodedArray"}
+    fields = [
+        ("GridDensity", "values"),
+        ("SamplesDensity", "points"),
+        ("SamplesDensity", "weights"),
+        ("SamplesDensity", "density"),
+        ("GeodesicRequest", "obstacle"),
+        ("GeodesicRequest", "potential"),
+        ("BrenierMapRequest", "evaluate"),
+        ("SimulateRequest", "points"),
+        ("OutputsRequest", "states"),
+    ]
+    for model, field in fields:
+        assert encoded in schemas[model]["properties"][field]["anyOf"], (model, field)
+    assert schemas["EncodedArray"]["properties"]["dtype"]["enum"] == ["float64", "float32"]

@@ -8,6 +8,7 @@ import ot
 import pytest
 
 from ocp.transport.gaussian import Gaussian, brenier_matrix
+from service.settings import Settings
 from tests.factories import gaussian_json, rng, samples_json
 
 BOX = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [32, 32]}
@@ -227,7 +228,8 @@ def test_the_lp_on_too_many_cells_is_refused_before_any_work(client):
 
 def test_a_path_too_large_to_answer_is_refused_before_any_work(client):
     big = {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [512, 512]}
-    r = _refine(client, method="static", grid=big, steps=[i / 20 for i in range(21)])
+    frames = Settings().max_response_values // 512**2 + 1  # the path's densities alone are over it
+    r = _refine(client, method="static", grid=big, steps=[i / frames for i in range(frames + 1)])
     assert r.status_code == 413 and "max_response_values" in r.text
 
 
