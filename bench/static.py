@@ -11,7 +11,11 @@ Rows:
 * 3-D: a Gaussian translated and rescaled on 64³ (W² against its closed form);
 * a 128² geodesic with 5 frames (split), static against proximal (T = 32) on the same
   densities: seconds of each, the speed-up, and W² between their midpoints over W² (POT, on a
-  32² restriction: the LP of 128² is out of reach).
+  32² restriction: the LP of 128² is out of reach);
+* two bumps at 64² shifted by 13, 3, 1 and 0 cells (where the sub-cell refinement once paid
+  for nothing): seconds and W² against shift²;
+* split and disk → ring at 1024² (the speed goal's cases), with 2 numba threads, with 1, and as
+  the engine was before (1 thread, no coarse-to-fine), against their reference W².
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 from _harness import machine, table
+from numba import config, set_num_threads
+from scipy.integrate import quad
 
 from ocp.core.grid import Grid, gaussian_on_grid
 from ocp.geodesic import BenamouBrenierProblem, ProximalSolver
@@ -108,6 +114,20 @@ def main() -> None:
             f"{ref_sec:.1f}",
             f"{100 * (r.squared_distance / ref - 1):+.3f} %",
         )
+    grid, shifted = shift_case(64)
+    for cells in (13, 3, 1, 0):
+        sec, r = timed(lambda cells=cells: StaticSolver()(StaticTransportProblem(grid, shifted(0), shifted(cells))))
+        exact = (cells / 64) ** 2
+        row(
+            f"two bumps shifted by {cells} cell{'s' if cells != 1 else ''}, 64²",
+            "static",
+            r.iterations,
+            f"{sec:.3f}",
+            f"{r.squared_distance:.3e}",
+            f"{exact:.3e} (shift²)",
+            "—",
+            f"{100 * (r.squared_distance / exact - 1):+.3f} %" if cells else f"{r.squared_distance:.1e}",
+        )
     if not args.quick:
         grid = Grid((-4.0,) * 3, (4.0,) * 3, (64,) * 3)
         a3 = Gaussian(np.array([-0.6, 0.2, 0.0]), np.diag([0.5, 0.4, 0.6]))
@@ -151,8 +171,72 @@ def main() -> None:
             f"{100 * (s_r.squared_distance / p_r.squared_distance - 1):+.3f} %; {p_sec / s_sec:.0f}× faster; "
             f"W²(midpoints) / W² = {between / s_r.squared_distance:.4f}",
         )
+        for name, grid, a, b in large_cases(1024):
+            for label, threads, coarsest in (
+                ("static, 2 threads", 2, "auto"),
+                ("static, 1 thread", 1, "auto"),
+                ("before: 1 thread, one level", 1, None),
+            ):
+                set_num_threads(min(threads, config.NUMBA_NUM_THREADS))
+                sec, r = timed(
+                    lambda grid=grid, a=a, b=b, coarsest=coarsest: StaticSolver(coarsest=coarsest)(
+                        StaticTransportProblem(grid, a, b)
+                    ),
+                    1,
+                )
+                row(
+                    f"{name} 1024²",
+                    label,
+                    r.iterations,
+                    f"{sec:.2f}",
+                    f"{r.squared_distance:.6f}",
+                    f"{LARGE_REFERENCE[name]:.6f}",
+                    "—",
+                    f"{100 * (r.squared_distance / LARGE_REFERENCE[name] - 1):+.3f} %",
+                )
+            set_num_threads(config.NUMBA_NUM_THREADS)
     print()
     print(table(["case", "method", "iterations", "seconds", "W²", "reference", "reference s", "W² vs reference"], rows))
+
+
+def shift_case(n: int):
+    """The unit square at n², and the sum of two bumps shifted along x₁ by a number of cells."""
+    grid = Grid((0.0, 0.0), (1.0, 1.0), (n, n))
+    x = grid.centres
+
+    def shifted(cells: int):
+        dx = cells / n
+        return (
+            np.exp(-np.sum((x - [0.3 + dx, 0.4]) ** 2, axis=1) / (2 * 0.06**2))
+            + 0.7 * np.exp(-np.sum((x - [0.45 + dx, 0.65]) ** 2, axis=1) / (2 * 0.05**2))
+        ).reshape(grid.shape)
+
+    return grid, shifted
+
+
+def large_cases(n: int):
+    """The cases of the static engine's speed goal, on the unit square at cell centres: one bump
+    (0.5, 0.5), sd 0.1 → two bumps (0.25, 0.7) and (0.75, 0.3), sd 0.06, equal mass; the disk
+    r < 0.2 → the ring 0.25 < r < 0.35 (indicators)."""
+    grid = Grid((0.0, 0.0), (1.0, 1.0), (n, n))
+    x = grid.centres
+
+    def bump(m, sd):
+        return np.exp(-0.5 * np.sum(((x - np.asarray(m)) / sd) ** 2, axis=1)).reshape(grid.shape)
+
+    r = np.linalg.norm(x - 0.5, axis=1).reshape(grid.shape)
+    return [
+        ("split", grid, bump([0.5, 0.5], 0.1), bump([0.25, 0.7], 0.06) + bump([0.75, 0.3], 0.06)),
+        ("disk → ring", grid, (r < 0.2).astype(float), ((r > 0.25) & (r < 0.35)).astype(float)),
+    ]
+
+
+#: W² of the large cases: split, the authors' code run to 251 iterations (ours agrees to 0.04 %);
+#: disk → ring, the radial monotone map T(r) = √(0.0625 + 1.5 r²) by quadrature
+LARGE_REFERENCE = {
+    "split": 0.05963,
+    "disk → ring": quad(lambda r: (np.sqrt(0.0625 + 1.5 * r * r) - r) ** 2 * 2 * r / 0.04, 0, 0.2)[0],
+}
 
 
 if __name__ == "__main__":

@@ -165,7 +165,7 @@ class Settings(BaseSettings):
     max_grid_cells: int = Field(
         1_048_576,
         ge=1,
-        description="Most cells in one grid (1024²: a static solve of a 1024² pair takes about 0.9 GB; the other methods have their own bounds).",
+        description="Most cells in one grid (1024²: a static solve of a 1024² pair peaks at about 0.45 GB in its worker; monge_ampere, IPOPT and the LP have their own bounds).",
     )
     max_monge_ampere_cells: int = Field(262_144, ge=1, description="Most cells in one grid solved by monge_ampere.")
     max_horizons: int = Field(1000, ge=1, description="Most targets/systems in one density-feedback request.")

@@ -294,3 +294,42 @@ def test_a_grid_with_one_cell_along_an_axis_is_refused():
     grid = Grid((0.0, 0.0), (1.0, 1.0), (16, 1))
     with pytest.raises(DomainError, match="at least 2 cells"):
         StaticSolver()(StaticTransportProblem(grid, np.ones((16, 1)), np.ones((16, 1))))
+
+
+@pytest.mark.parametrize("cells", [1, 3, 13])
+def test_a_shift_by_whole_cells_is_not_refined_and_costs_its_shift_squared(cells):
+    """Where mass moves by whole cells the grid has no bias: the sub-cell probe sees W² would not
+    drop and the solve stays on the problem's grid (a one-cell shift once paid a 512² solve)."""
+    grid, a = _shifted(64, 0)
+    _, b = _shifted(64, cells)
+    r = StaticSolver()(StaticTransportProblem(grid, a, b))
+    assert r.subcells == 1
+    np.testing.assert_allclose(r.squared_distance, (cells / 64) ** 2, rtol=1e-3)
+    same = StaticSolver()(StaticTransportProblem(grid, a, a))
+    assert abs(same.squared_distance) <= 1e-12
+
+
+def test_a_fractional_shift_is_still_refined():
+    grid, a = _shifted(32, 0)
+    _, b = _shifted(32, 0.5)
+    r = StaticSolver()(StaticTransportProblem(grid, a, b))
+    assert r.subcells > 1  # the bias of half a cell is most of W² here
+    np.testing.assert_allclose(r.squared_distance, (0.5 / 32) ** 2, rtol=0.02)
+
+
+def test_coarse_to_fine_agrees_with_one_level():
+    grid, a, b = geodesic_case("split", 256)
+    levels = StaticSolver()(StaticTransportProblem(grid, a, b))  # 256² and up: from 64² by default
+    one = StaticSolver(coarsest=None)(StaticTransportProblem(grid, a, b))
+    np.testing.assert_allclose(levels.squared_distance, one.squared_distance, rtol=5e-4)
+    assert levels.iterations > one.iterations / 2  # the coarse levels' iterations are counted too
+
+
+def _shifted(n: int, cells: float):
+    grid = Grid((0.0, 0.0), (1.0, 1.0), (n, n))
+    x = grid.centres
+    dx = cells / n
+    return grid, (
+        np.exp(-np.sum((x - [0.3 + dx, 0.4]) ** 2, axis=1) / (2 * 0.06**2))
+        + 0.7 * np.exp(-np.sum((x - [0.45 + dx, 0.65]) ** 2, axis=1) / (2 * 0.05**2))
+    ).reshape(grid.shape)

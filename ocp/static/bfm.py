@@ -67,6 +67,11 @@ BACK_OFF = 0.5
 UPPER, LOWER = 0.75, 0.25
 MAX_SPLIT = 32  # at most this many sub-cells per axis and cell in a push-forward
 STALL_WINDOW = 5
+MIN_WARM_ITERATIONS = 3  # iterations at least on a grid started from the next coarser one's solve
+# coarse to fine by default on grids of at least COARSE_FROM cells along every axis, from about
+# COARSEST (see StaticSolver)
+COARSEST, COARSE_FROM = 64, 256
+PARALLEL_CELLS = 128 * 128  # grids at least this large share their kernels among numba's threads
 # Sub-cell refinement (see StaticSolver): the grid's bias of W₂², measured ≈ GRID_BIAS · d · h²
 # (h the longest cell side) on the Duffing horizons at 64² whatever their W₂² (k = 1, 2, 4, 8
 # sub-cells: 0.00654, 0.00527, 0.00485, 0.00476 on [t9, t10]; 0.04396, 0.04241, 0.04207, 0.04200
@@ -83,6 +88,10 @@ class _Grid:
     def __init__(self, grid) -> None:
         self.grid = grid
         self.shape = tuple(int(n) for n in grid.shape)
+        # threads of the kernels and transforms: numba's (NUMBA_NUM_THREADS, which the service's
+        # workers set to blas_threads), on grids large enough to share (a thread's start costs
+        # more than a 64² transform)
+        self.threads = kernels.get_num_threads() if int(np.prod(self.shape)) >= PARALLEL_CELLS else 1
         if min(self.shape) < 2:
             from ocp.errors import DomainError
 
@@ -107,19 +116,32 @@ class _Grid:
         eig.flat[0] = 1.0
         self.inv_laplacian = 1.0 / eig
         self.inv_laplacian.flat[0] = 0.0
+        self.inv_laplacian32 = self.inv_laplacian.astype(np.float32)
 
     def solve_poisson(self, f: np.ndarray) -> np.ndarray:
-        """(−Δ)⁻¹ f with Neumann conditions on the box, mean zero (f's mean is ignored)."""
-        return fft.idctn(fft.dctn(f, type=2, norm="ortho") * self.inv_laplacian, type=2, norm="ortho")
+        """(−Δ)⁻¹ f with Neumann conditions on the box, mean zero (f's mean is ignored); in
+        float32: the result is a search direction, whose step the Armijo rule scales (W₂² agrees
+        with float64's to 1e-6 on the bench cases; the transforms take 40 % less)."""
+        w = self.threads
+        spectrum = fft.dctn(f.astype(np.float32), type=2, norm="ortho", workers=w) * self.inv_laplacian32
+        return fft.idctn(spectrum, type=2, norm="ortho", workers=w).astype(float)
 
     def conjugate(self, u: np.ndarray) -> np.ndarray:
         """u*(y) = max_x x·y − u(x) on the grid."""
-        return kernels.legendre(u.ravel(), self.shape_arr, self.axes_flat, self.offsets).reshape(self.shape)
+        return kernels.legendre(u.ravel(), self.shape_arr, self.axes_flat, self.offsets, self.threads).reshape(
+            self.shape
+        )
 
     def corner_map(self, u: np.ndarray) -> np.ndarray:
         """∇u at the cell corners, (d, *(shape + 1)): along axis a the difference of the two
         cells across the corner (averaged over the 2^(d−1) such pairs), extrapolated linearly to the
         faces."""
+        if self.d == 2:
+            corners = np.empty((2, self.shape[0] + 1, self.shape[1] + 1))
+            kernels.corner_map_2d(
+                np.ascontiguousarray(u, float), float(self.spacing[0]), float(self.spacing[1]), corners
+            )
+            return corners
         out = []
         for a in range(self.d):
             g = np.diff(u, axis=a) / self.spacing[a]
@@ -155,8 +177,7 @@ class _Grid:
         moved mass times T(x) − x. Densities in, densities out."""
         rho = np.zeros(density.size)
         mom = np.zeros((self.d, density.size)) if momentum else np.zeros((self.d, 0))
-        kernel = kernels.push_2d if self.d == 2 else kernels.push
-        kernel(
+        args = (
             (density * self.cell).ravel(),
             corners.reshape(self.d, -1),
             self.shape_arr,
@@ -168,6 +189,10 @@ class _Grid:
             mom,
             momentum,
         )
+        if self.d == 2:
+            kernels.push_2d(*args, self.threads)
+        else:
+            kernels.push(*args)
         rho = rho.reshape(self.shape) / self.cell
         if momentum:
             return rho, mom.reshape((self.d, *self.shape)) / self.cell
@@ -226,7 +251,7 @@ class StaticSolver:
         tolerance: float = 1e-4,
         max_iterations: int = 300,
         time_limit: float | None = None,
-        coarsest: int | None = None,
+        coarsest: int | str | None = "auto",
         start: str = "moments",
         subcells: int | None = None,
         max_refined_cells: int = MAX_REFINED_CELLS,
@@ -248,10 +273,13 @@ class StaticSolver:
         if not isinstance(problem, StaticTransportProblem):
             problem = StaticTransportProblem(problem.grid, problem.source, problem.target)
         levels = [(problem.grid, problem.source, problem.target)]
+        coarsest = self.coarsest
+        if coarsest == "auto":
+            coarsest = COARSEST if min(problem.grid.shape) >= COARSE_FROM else None
         while (
             warm_start is None
-            and self.coarsest is not None
-            and all(n % 2 == 0 and n // 2 >= self.coarsest for n in levels[-1][0].shape)
+            and coarsest is not None
+            and all(n % 2 == 0 and n // 2 >= int(coarsest) for n in levels[-1][0].shape)
         ):
             levels.append(_restrict(*levels[-1]))
         levels = [(_Grid(grid), mu, nu) for grid, mu, nu in reversed(levels)]
@@ -261,14 +289,17 @@ class StaticSolver:
         deadline = None if self.time_limit is None else t0 + self.time_limit
         history: list[StaticProgress] = []
         iterations, previous = 0, None
+        carried: list[float] = []
         for k, (g, mu, nu) in enumerate(levels):
             fine = k == len(levels) - 1
             if previous is not None:
                 assert psi is not None  # the coarser level's result
                 psi = _prolong(previous, psi, g)
             level = _Level(g, mu, nu, self.tolerance if fine else 10 * self.tolerance, self.max_iterations, deadline)
-            out = level.run(psi, progress if fine else None, history, iterations, t0)
-            psi, iterations, previous = out.psi, iterations + out.iterations, g
+            # the finest level's stopping window reaches back into the one before (see _Level.run);
+            # the coarser ones run their own, to their looser tolerance
+            out = level.run(psi, progress if fine else None, history, iterations, t0, carried if fine else None)
+            psi, iterations, previous, carried = out.psi, iterations + out.iterations, g, out.bests[-STALL_WINDOW:]
             if out.status == "time_limit":
                 break
         k = self._subcells(out)
@@ -323,7 +354,12 @@ class _Level:
         conjugate = g.conjugate(u)
         return g.conjugate(conjugate), conjugate, g.integral(step * (pushed - density))
 
-    def run(self, psi, progress, history, done: int, t0: float) -> _Level:
+    def run(self, psi, progress, history, done: int, t0: float, carried: list[float] | None = None) -> _Level:
+        """Iterate from ``psi`` until the stopping test, the iteration bound or the deadline.
+        ``carried``: the best dual values of the last iterations on the next coarser grid, where
+        this one's start comes from; the stopping test's window then reaches back into them (the
+        coarse levels have done the slow, large-scale part of the ascent, which the window is
+        there to wait for), after at least ``MIN_WARM_ITERATIONS`` here."""
         g, mu, nu, tol = self.g, self.mu, self.nu, self.tolerance
         if psi is None:
             psi = g.half_sq.copy()
@@ -333,7 +369,8 @@ class _Level:
         value = self.dual(phi, psi)
         rho = g.push(mu, g.corner_map(psi))  # ∇ψ#μ
         best = (value, phi, psi)
-        bests = [value]
+        bests = [*(carried or []), value]
+        least = MIN_WARM_ITERATIONS if carried else STALL_WINDOW
         self.status, it = "max_iterations", 0
         for it in range(1, self.max_iterations + 1):
             phi, psi, grad_sq = self.ascend(phi, rho, nu, sigma)  # forth: φ against ν
@@ -355,14 +392,14 @@ class _Level:
                 history.append(report)
                 progress(report)
             bests.append(best[0])
-            if it >= STALL_WINDOW and bests[-1] - bests[-1 - STALL_WINDOW] <= tol * abs(bests[-1]):
+            if it >= least and bests[-1] - bests[-1 - STALL_WINDOW] <= tol * abs(bests[-1]):
                 self.status = "converged"
                 break
             if self.deadline is not None and time.perf_counter() > self.deadline:
                 self.status = "time_limit"
                 break
         self.value, self.phi, self.psi = best
-        self.iterations = it
+        self.iterations, self.bests = it, bests
         return self
 
     def result(self, problem, iterations: int, history, seconds: float, subcells: int = 1) -> StaticTransportResult:

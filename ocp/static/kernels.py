@@ -24,7 +24,9 @@ All arrays are flat, C order (axis 0 outermost); ``shape`` gives the grid.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import get_num_threads, njit, prange
+
+__all__ = ["get_num_threads", "legendre", "legendre_1d", "push", "push_2d"]
 
 CACHE = True  # compiled once per machine (numba's on-disk cache beside this file, or NUMBA_CACHE_DIR)
 
@@ -59,32 +61,54 @@ def legendre_1d(x: np.ndarray, f: np.ndarray, y: np.ndarray, out: np.ndarray, hu
         out[i] = y[i] * x[j] - f[j]
 
 
-@njit(cache=CACHE, nogil=True)
-def _legendre_axis(values: np.ndarray, shape: np.ndarray, axis: int, x: np.ndarray, out: np.ndarray) -> None:
+#: lines of a strided axis gathered together: one cache line of doubles
+BLOCK = 8
+
+
+@njit(cache=CACHE, nogil=True, parallel=True)
+def _legendre_axis(
+    values: np.ndarray, shape: np.ndarray, axis: int, x: np.ndarray, out: np.ndarray, threads: int
+) -> None:
     """The 1-D transform along ``axis`` of every line of ``values`` (negated on the way in when
-    this is not the first axis transformed — see :func:`legendre`); y on the same axis x."""
+    this is not the first axis transformed — see :func:`legendre`); y on the same axis x. The
+    lines are independent: they are shared among ``threads`` of numba's (``NUMBA_NUM_THREADS``,
+    which the service's workers set to ``blas_threads``). Along a strided axis, ``BLOCK`` lines
+    side by side are gathered and scattered together, a cache line at a time (one line at a time,
+    every read is a cache miss: 1.7× the time at 1024²)."""
     n = shape[axis]
     stride = 1
     for a in range(axis + 1, shape.shape[0]):
         stride *= shape[a]
     total = values.shape[0]
-    lines = total // n
-    line = np.empty(n)
-    res = np.empty(n)
-    hull = np.empty(n, np.int64)
-    for q in range(lines):
-        outer = q // stride
-        inner = q % stride
-        base = outer * n * stride + inner
-        for j in range(n):
-            line[j] = values[base + j * stride]
-        legendre_1d(x, line, x, res, hull)
-        for j in range(n):
-            out[base + j * stride] = res[j]
+    width = BLOCK if stride % BLOCK == 0 else 1
+    groups = total // (n * width)  # groups of `width` lines with consecutive inner indices
+    for t in prange(threads):
+        lines = np.empty((width, n))
+        res = np.empty(n)
+        hull = np.empty(n, np.int64)
+        for gq in range(t * groups // threads, (t + 1) * groups // threads):
+            q = gq * width
+            outer = q // stride
+            inner = q % stride
+            base = outer * n * stride + inner
+            for j in range(n):
+                at = base + j * stride
+                for w in range(width):
+                    lines[w, j] = values[at + w]
+            for w in range(width):
+                legendre_1d(x, lines[w], x, res, hull)
+                for j in range(n):
+                    lines[w, j] = res[j]
+            for j in range(n):
+                at = base + j * stride
+                for w in range(width):
+                    out[at + w] = lines[w, j]
 
 
 @njit(cache=CACHE, nogil=True)
-def legendre(u: np.ndarray, shape: np.ndarray, axes_flat: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def legendre(
+    u: np.ndarray, shape: np.ndarray, axes_flat: np.ndarray, offsets: np.ndarray, threads: int = 1
+) -> np.ndarray:
     """u*(y) = max_x (x·y − u(x)) on the grid whose axis a has coordinates
     ``axes_flat[offsets[a]:offsets[a + 1]]`` (cell centres), y on the same grid."""
     d = shape.shape[0]
@@ -93,7 +117,7 @@ def legendre(u: np.ndarray, shape: np.ndarray, axes_flat: np.ndarray, offsets: n
     for a in range(d - 1, -1, -1):
         if a != d - 1:
             cur = -cur
-        _legendre_axis(cur, shape, a, axes_flat[offsets[a] : offsets[a + 1]], tmp)
+        _legendre_axis(cur, shape, a, axes_flat[offsets[a] : offsets[a + 1]], tmp, threads)
         cur, tmp = tmp, cur
     return cur
 
@@ -214,7 +238,7 @@ def push(
                         momentum[a, flat] += wq * disp[a]
 
 
-@njit(cache=CACHE, nogil=True)
+@njit(cache=CACHE, nogil=True, parallel=True)
 def push_2d(
     mass: np.ndarray,
     corners: np.ndarray,
@@ -226,14 +250,47 @@ def push_2d(
     rho: np.ndarray,
     momentum: np.ndarray,
     with_momentum: bool,
+    threads: int = 1,
 ) -> None:
-    """:func:`push` written out for d = 2 (the common case; 3× faster than the general loop at 256²)."""
+    """:func:`push` written out for d = 2 (the common case; 3× faster than the general loop at
+    256²); the source's rows in as many bands as numba has threads, each deposited into its own
+    buffer (a deposit lands anywhere), the buffers summed."""
+    if threads <= 1:
+        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, 0, shape[0])
+        return
+    bands = np.zeros((threads, rho.shape[0]))
+    moments = np.zeros((threads, momentum.shape[0], momentum.shape[1]))
+    for t in prange(threads):
+        lo, hi = t * shape[0] // threads, (t + 1) * shape[0] // threads
+        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
+    for t in range(threads):
+        rho += bands[t]
+        if with_momentum:
+            momentum += moments[t]
+
+
+@njit(cache=CACHE, nogil=True)
+def _push_2d_rows(
+    mass: np.ndarray,
+    corners: np.ndarray,
+    shape: np.ndarray,
+    lower: np.ndarray,
+    spacing: np.ndarray,
+    s: float,
+    max_split: int,
+    rho: np.ndarray,
+    momentum: np.ndarray,
+    with_momentum: bool,
+    first: int,
+    last: int,
+) -> None:
+    """:func:`push_2d` of the source's rows ``first`` ≤ i < ``last``."""
     n0, n1 = shape[0], shape[1]
     c1 = n1 + 1
     l0, l1 = lower[0], lower[1]
     h0, h1 = spacing[0], spacing[1]
     X, Y = corners[0], corners[1]
-    for i in range(n0):
+    for i in range(first, last):
         for j in range(n1):
             m = mass[i * n1 + j]
             if m <= 0.0:
@@ -304,3 +361,45 @@ def push_2d(
                             if f1 > 0.0:
                                 momentum[0, p + n1 + 1] += e11 * dx
                                 momentum[1, p + n1 + 1] += e11 * dy
+
+
+@njit(cache=CACHE, nogil=True)
+def corner_map_2d(u: np.ndarray, h0: float, h1: float, out: np.ndarray) -> None:
+    """∇u at the cell corners of a 2-D grid, ``out`` (2, n0 + 1, n1 + 1): along each axis the
+    difference of the two cells across the corner, averaged over the two such pairs beside it
+    (one at the box's faces), extrapolated linearly to the faces — ``_Grid.corner_map`` of
+    :mod:`.bfm` in one pass (its numpy form costs 20 ms at 1024², a tenth of an iteration)."""
+    n0, n1 = u.shape
+    # g0: differences along axis 0 at the faces between rows, extrapolated: (n0 + 1) × n1
+    g0 = np.empty((n0 + 1, n1))
+    for i in range(1, n0):
+        for j in range(n1):
+            g0[i, j] = (u[i, j] - u[i - 1, j]) / h0
+    for j in range(n1):
+        if n0 >= 3:
+            g0[0, j] = 2 * g0[1, j] - g0[2, j]
+            g0[n0, j] = 2 * g0[n0 - 1, j] - g0[n0 - 2, j]
+        else:
+            g0[0, j] = g0[1, j]
+            g0[n0, j] = g0[n0 - 1, j]
+    g1 = np.empty((n0, n1 + 1))
+    for i in range(n0):
+        for j in range(1, n1):
+            g1[i, j] = (u[i, j] - u[i, j - 1]) / h1
+        if n1 >= 3:
+            g1[i, 0] = 2 * g1[i, 1] - g1[i, 2]
+            g1[i, n1] = 2 * g1[i, n1 - 1] - g1[i, n1 - 2]
+        else:
+            g1[i, 0] = g1[i, 1]
+            g1[i, n1] = g1[i, n1 - 1]
+    # the mean of the two neighbours across the other axis (the edge value repeated at the faces)
+    for i in range(n0 + 1):
+        for j in range(n1 + 1):
+            a = j - 1 if j > 0 else 0
+            b = j if j < n1 else n1 - 1
+            out[0, i, j] = 0.5 * (g0[i, a] + g0[i, b])
+    for i in range(n0 + 1):
+        a = i - 1 if i > 0 else 0
+        b = i if i < n0 else n0 - 1
+        for j in range(n1 + 1):
+            out[1, i, j] = 0.5 * (g1[a, j] + g1[b, j])

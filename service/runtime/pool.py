@@ -44,7 +44,16 @@ log = logging.getLogger("densitrack")
 #: seconds between the log lines that say a worker is still starting
 START_NOTICE = 30.0
 
-BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+#: the thread counts a worker's libraries take from the environment: BLAS and OpenMP, and numba's
+#: parallel loops (the static engine's Legendre transforms and push-forwards)
+BLAS_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "BLIS_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMBA_NUM_THREADS",
+)
 
 
 class WorkerLost(ServiceUnavailable):
