@@ -131,11 +131,24 @@ def chance_steering_sdp(problem, start, iterations: int = 40, accuracy: float = 
 
 
 def grid_lp(grid, a: np.ndarray, b: np.ndarray) -> float:
-    """Exact discrete W₂² between two densities on ``grid`` as masses on the cell centres."""
+    """Exact discrete W₂² between two densities on ``grid`` as masses on the cell centres — of
+    the cells with mass above 1e-12 of the largest: a Gaussian's far tail (10⁻³⁰ a cell) changes
+    W₂² by at most its share of the mass times the box's squared diameter (checked below 1e-9
+    of W₂²) and made the LP 6× larger (translate at 64²: 32 s against 5 s)."""
     import ot
 
     x = grid.centres
-    return float(ot.emd2(a.ravel() / a.sum(), b.ravel() / b.sum(), ot.dist(x, x), numItermax=10**8))
+    p, q = a.ravel() / a.sum(), b.ravel() / b.sum()
+    keep_p, keep_q = p > 1e-12 * p.max(), q > 1e-12 * q.max()
+    dropped = max(p[~keep_p].sum(), q[~keep_q].sum())
+    value = float(
+        ot.emd2(
+            p[keep_p] / p[keep_p].sum(), q[keep_q] / q[keep_q].sum(), ot.dist(x[keep_p], x[keep_q]), numItermax=10**8
+        )
+    )
+    diameter_sq = float(np.sum((np.asarray(grid.upper) - np.asarray(grid.lower)) ** 2))
+    assert dropped * diameter_sq <= 1e-9 * max(value, 1e-12), "the dropped tails would move the reference"
+    return value
 
 
 def pushforward_lp(problem, images: np.ndarray) -> float:

@@ -139,9 +139,10 @@ def test_around_a_wall_w_is_the_shortest_path_through_the_gap():
 
 
 @pytest.mark.slow
-def test_around_a_wall_ipopt_and_proximal_agree_at_32():
-    """32² × 8 (IPOPT takes about two minutes here; measured +0.32 %)."""
-    grid, a, b, wall, _ = wall_case(32)
+def test_around_a_wall_ipopt_and_proximal_agree_at_24():
+    """24² × 8 (IPOPT 11 s here, measured +0.20 %; at 32² it took 72–207 s for +0.32 %, the
+    suite's longest test)."""
+    grid, a, b, wall, _ = wall_case(24)
     problem = BenamouBrenierProblem(grid, a, b, 8, obstacle=wall)
     exact = IpoptSolver()(problem)
     assert exact.converged
