@@ -134,7 +134,7 @@ def grid_lp(grid, a: np.ndarray, b: np.ndarray) -> float:
     """Exact discrete W₂² between two densities on ``grid`` as masses on the cell centres — of
     the cells with mass above 1e-12 of the largest: a Gaussian's far tail (10⁻³⁰ a cell) changes
     W₂² by at most its share of the mass times the box's squared diameter (checked below 1e-9
-    of W₂²) and made the LP 6× larger (translate at 64²: 32 s against 5 s)."""
+    of W₂², or 1e-11) and made the LP 6× larger (translate at 64²: 32 s against 5 s)."""
     import ot
 
     x = grid.centres
@@ -147,7 +147,8 @@ def grid_lp(grid, a: np.ndarray, b: np.ndarray) -> float:
         )
     )
     diameter_sq = float(np.sum((np.asarray(grid.upper) - np.asarray(grid.lower)) ** 2))
-    assert dropped * diameter_sq <= 1e-9 * max(value, 1e-12), "the dropped tails would move the reference"
+    # (at most 1e-9 of W², or 1e-11 absolutely: below any test's tolerance of a W² that small)
+    assert dropped * diameter_sq <= max(1e-9 * value, 1e-11), "the dropped tails would move the reference"
     return value
 
 

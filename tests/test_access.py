@@ -13,6 +13,9 @@ from tests.conftest import start_server, stop_server
 from tests.test_jobs import GAUSS
 from tests.test_openapi import generated_client
 
+# the module on one xdist worker: one keyed server
+pytestmark = pytest.mark.xdist_group("access")
+
 
 @pytest.fixture(scope="module")
 def guarded(tmp_path_factory):

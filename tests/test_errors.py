@@ -60,7 +60,8 @@ def test_an_error_is_located_by_the_path_in_the_requests_own_json(client):
     grid = {"kind": "grid", "grid": {"lower": [0.0], "upper": [1.0], "shape": [2]}, "values": [1.0, -1.0]}
     good = {**grid, "values": [1.0, 1.0]}
     ((loc, msg),) = errors_of(client.post("/v1/wasserstein", json={"source": grid, "target": good}))
-    assert loc == ["body", "source"] and msg.startswith("values[1] must be finite and ≥ 0")  # the member's check
+    # the member's check, at the field it checks
+    assert loc == ["body", "source", "values"] and msg.startswith("values[1] must be finite and ≥ 0")
     job = {"kind": "wasserstein", "request": {"source": bad, "target": GAUSS}}
     ((loc, _),) = errors_of(client.post("/v1/jobs", json=job))
     assert loc == ["body", "request", "source", "cov"]  # nor the job's kind

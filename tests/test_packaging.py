@@ -26,7 +26,8 @@ from tests.conftest import ROOT, free_port, fresh_database, stop_server, wait_he
 #: at 91 s. Ready within that budget is what the service promises; this waits for all of it.
 READY_SECONDS = 30 + 60 * CONNECT_ATTEMPTS
 
-pytestmark = pytest.mark.slow
+# the module on one xdist worker: the wheel and its venv are built once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("packaging")]
 
 
 def dockerfile_final_stage() -> dict:

@@ -17,7 +17,9 @@ from service.settings import Settings
 from tests.conftest import ROOT, job_db, wait_warm
 from tests.test_jobs import GAUSS, finished, geodesic, submit, wait_for
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+# one Ray instance: the module's tests on one xdist worker (two local instances at once lost
+# their raylets)
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.xdist_group("ray")]
 
 
 def duffing_identify(client) -> dict:

@@ -20,6 +20,9 @@ from selenium.webdriver.support.ui import Select, WebDriverWait
 from tests.conftest import start_bound, start_server, stop_server
 from tests.test_jobs import GAUSS, geodesic
 
+# the module on one xdist worker: one browser and one keyed server
+pytestmark = pytest.mark.xdist_group("ui")
+
 KEY = "ui-test-key"
 CHROMIUM, DRIVER = (
     shutil.which("chromium") or "/usr/bin/chromium",

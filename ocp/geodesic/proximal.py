@@ -175,7 +175,7 @@ class ProximalSolver:
             kernels.reflect(z, w, r)
             disc.project_graph(rU, rV, out=(yU, yV))
             step2 = kernels.relax(w, y, z, alpha)  # |y − z|²: w moves by α(y − z)
-            if it % self.check_every == 0:
+            if it % self.check_every == 0 or it == self.max_iterations:  # the last one is checked too
                 residual = float(np.sqrt(step2) / max(float(np.linalg.norm(z)), 1e-300))
                 energy = disc.squared_distance(zV)
                 energies.append(energy)
