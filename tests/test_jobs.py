@@ -18,6 +18,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
+from service.endpoints import ENDPOINTS
 from service.endpoints import modelling as examples
 from service.settings import Settings
 from tests.conftest import fresh_database, job_db, start_bound, start_server, stop_server, wait_warm
@@ -466,16 +467,21 @@ def test_events_stream_a_jobs_progress_until_its_final_state():
 
 def test_a_client_that_leaves_stops_its_solve_and_frees_the_worker():
     # a live server: the in-process client cannot hang up
+    # every geodesic in the batch lane (a quick cost of 0.05 s), so that the next one, a second's
+    # solve, needs the batch worker the abandoned one held
     proc, url = start_server(
-        [str(Path(sys.executable).with_name("densitrack")), "serve"], env={"DENSITRACK_WORKERS": "1"}
+        [str(Path(sys.executable).with_name("densitrack")), "serve"],
+        env={"DENSITRACK_WORKERS": "1", "DENSITRACK_QUICK_COST": "0.05"},
     )
     try:
         with pytest.raises(httpx.ReadTimeout):  # a long solve, given up after a second
             httpx.post(f"{url}/v1/transport/geodesic", json=geodesic(128, long=True), timeout=1.0)
-        # the one batch worker is free again: the next batch solve (estimated 3.6 s: over the quick
-        # lane's 3 s) is not queued behind the abandoned one, which had minutes to go
+        # the one batch worker is free again: the next batch solve is not queued behind the
+        # abandoned one, which had minutes to go
         t0 = time.monotonic()
-        body = {**geodesic(96), "tolerance": 1e-9, "max_iterations": 2000}
+        body = geodesic(32)
+        endpoint = ENDPOINTS["geodesic"]
+        assert endpoint.cost(endpoint.request.model_validate(body)) > 0.05  # the batch lane's (0.36 s)
         r = httpx.post(f"{url}/v1/transport/geodesic", json=body, timeout=120)
         assert r.status_code == 200, r.text
         # not queued: the wall time is the solve's own plus the round trip (the abandoned solve had
