@@ -209,6 +209,8 @@ _ARRAY_LEAVES[_boolean] = (lambda a: (a == 0) | (a == 1), "0 or 1")
 _ARRAY_LEAVES[_finite] = (np.isfinite, "finite")
 
 DYNAMIC_ONLY = ("obstacle", "potential", "unbalanced")
+#: the smallest δ of unbalanced transport, in cells of the grid
+MIN_LENGTH_SCALE = 1e-6
 
 
 class _DynamicOptions(_Request):
@@ -238,6 +240,16 @@ class _DynamicOptions(_Request):
                 "the dynamic methods proximal and ipopt can",
             )
         shape = list(grid.shape)
+        if self.unbalanced is not None:
+            cell = min((hi - lo) / n for lo, hi, n in zip(grid.lower, grid.upper, grid.shape, strict=True))
+            if self.unbalanced.length_scale < MIN_LENGTH_SCALE * cell:
+                # below it growth costs nothing the solver can represent (δ = 5e-324, found by
+                # schemathesis, divided by zero); the distance is then 0 whatever the densities
+                raise FieldError(
+                    ("unbalanced", "length_scale"),
+                    f"length_scale {self.unbalanced.length_scale:g} is below {MIN_LENGTH_SCALE:g} of the grid's "
+                    f"smallest cell ({cell:g}): growth would cost nothing; use a larger δ",
+                )
         if self.obstacle is not None:
             try:
                 _check_nested(self.obstacle, shape, "obstacle", _boolean)

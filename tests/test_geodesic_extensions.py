@@ -282,3 +282,19 @@ def test_identify_with_an_obstacle_and_unbalanced_counts(client):
     assert 300.0 < masses[1] < 600.0
     for f in horizon["frames"]:
         assert np.abs(np.asarray(f["density"])[wall]).max() == 0.0
+
+
+def test_a_length_scale_too_small_to_cost_anything_is_refused(client):
+    """Found by schemathesis: δ = 5e-324 divided by zero in the solver (a 500)."""
+    body = {
+        "source": {"kind": "gaussian", "mean": [-0.5, 0.0], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+        "target": {"kind": "gaussian", "mean": [0.5, 0.0], "cov": [[0.1, 0.0], [0.0, 0.1]]},
+        "grid": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0], "shape": [16, 16]},
+        "time_steps": 8,
+    }
+    for delta in (5e-324, 1e-8):
+        r = client.post("/v1/transport/geodesic", json={**body, "unbalanced": {"length_scale": delta}})
+        assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+        assert r.json()["errors"][0]["loc"] == ["body", "unbalanced", "length_scale"]
+    r = client.post("/v1/transport/geodesic", json={**body, "unbalanced": {"length_scale": 0.5}, "max_iterations": 50})
+    assert r.status_code == 200, r.text
