@@ -45,16 +45,26 @@ def duffing_identify(client) -> dict:
     }
 
 
+#: a solve's time limit far above its time (a few seconds): on a loaded machine the default 60 s
+#: stopped one side's horizon early, and the two answers differed by 3 % instead of 1e-12
+TIME_LIMIT = 300.0
+
+
 @pytest.fixture(scope="module")
 def ray_client():
-    app = create_app(Settings(jobs_db=job_db(), executor="ray", workers=2, cancel_grace=0.3))
+    app = create_app(
+        Settings(jobs_db=job_db(), executor="ray", workers=2, cancel_grace=0.3, solver_time_limit=TIME_LIMIT)
+    )
     with TestClient(app, raise_server_exceptions=False) as c:
         yield wait_warm(c)
 
 
-def test_the_duffing_horizons_run_as_parallel_ray_tasks_with_the_local_pools_results(client, ray_client):
-    body = duffing_identify(client)
-    local = client.post("/v1/models/identify", json=body)
+def test_the_duffing_horizons_run_as_parallel_ray_tasks_with_the_local_pools_results(ray_client):
+    local_app = create_app(Settings(jobs_db=job_db(), workers=2, solver_time_limit=TIME_LIMIT))
+    with TestClient(local_app, raise_server_exceptions=False) as c:
+        client = wait_warm(c)
+        body = duffing_identify(client)
+        local = client.post("/v1/models/identify", json=body)
     assert local.status_code == 200, local.text
     ready = ray_client.get("/readyz").json()
     assert ready["executor"] == "ray" and ready["workers"] == 2
