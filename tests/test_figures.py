@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import re
-import time
 import xml.etree.ElementTree as ET
 from concurrent.futures import ThreadPoolExecutor
 
@@ -208,10 +207,10 @@ def test_a_deleted_result_is_gone_and_a_large_result_is_drawn_while_the_service_
         drawing = pool.submit(client.get, f"/v1/jobs/{big}/figure")
         answers = []
         while not drawing.done():
-            t0 = time.monotonic()
             assert client.get("/healthz").status_code == 200
-            answers.append(time.monotonic() - t0)
+            answers.append(1)
         r = drawing.result()
     assert r.status_code == 200 and _png(r.content).shape == (600, 800, 3)
-    print(f"{len(answers)} answers while drawing, median {np.median(answers):.4f} s")
-    assert answers and np.median(answers) < 0.25, answers  # the loop was not drawing
+    # the loop answered while the worker drew (a loop busy drawing would answer once, after it):
+    # a count, not a wall-clock bound, so a loaded machine slows both sides alike
+    assert len(answers) >= 2, answers

@@ -16,6 +16,7 @@ from fastapi import APIRouter, Query, Request, Response
 
 from service.figures import FORMATS, KINDS, render
 from service.http.problem_details import Problem, problem_response
+from service.http.routers.jobs import NOT_FOUND, _missing
 from service.jobs.store import FINAL, SUCCEEDED
 from service.settings import Settings
 
@@ -101,11 +102,7 @@ def router(settings: Settings) -> APIRouter:
         jobs = request.app.state.jobs
         rec = await jobs.get(job_id)
         if rec is None:
-            return problem_response(
-                404,
-                f"no job {job_id} (unknown, or expired after the retention time)",
-                type_="urn:densitrack:problem:no-such-job",
-            )
+            return _missing(job_id)
         if rec.kind not in KINDS:
             return problem_response(
                 422,
@@ -149,7 +146,7 @@ def router(settings: Settings) -> APIRouter:
             "content": {"image/png": {}, "image/svg+xml": {}},
             "description": "The figure, PNG or SVG as `format` asks",
         },
-        404: {"model": Problem, "description": "No such job (or it has expired)"},
+        **NOT_FOUND,
         409: {"model": Problem, "description": "The job has not succeeded (yet)"},
         410: {"model": Problem, "description": "The job's result has been deleted"},
         422: {
