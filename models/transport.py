@@ -61,7 +61,7 @@ class BrenierMethod(StrEnum):
     geodesics and the map is a ``GridMap``, defined everywhere (the paper's Table I):
     ``lp`` the exact LP between the cell masses (without a grid, between the samples as by
     default), ``static`` the back-and-forth method, ``monge_ampere`` Newton on the Monge–Ampère
-    equation (2-D, square cells; densities floored at 1e-4 of their maximum)."""
+    equation (1-D and 2-D grids, cells of any sides; densities floored at 1e-4 of their maximum)."""
 
     lp = "lp"
     static = "static"
@@ -100,19 +100,13 @@ class _MapRequest(_GridPair):
 
 
 def _check_monge_ampere(grid: Grid) -> None:
-    if grid.dim != 2:
+    if grid.dim > 2:
         raise FieldError(
-            ("method",), f"method monge_ampere is implemented on 2-D grids, not {grid.dim}-D (use static or lp)"
+            ("method",), f"method monge_ampere is implemented on 1-D and 2-D grids, not {grid.dim}-D (use static or lp)"
         )
     if min(grid.shape) < 4:
         raise FieldError(("grid", "shape"), "method monge_ampere needs at least 4 cells along each axis")
     limits.check("max_monge_ampere_cells", math.prod(grid.shape), "number of grid cells for method monge_ampere")
-    h = [(hi - lo) / n for lo, hi, n in zip(grid.lower, grid.upper, grid.shape, strict=True)]
-    if not math.isclose(h[0], h[1], rel_tol=1e-9):
-        raise FieldError(
-            ("grid",),
-            f"method monge_ampere needs square cells; grid's are {h[0]:g} × {h[1]:g} (make shape proportional to the box)",
-        )
 
 
 def _positive_cells_bound(density, grid: Grid) -> int:

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from ocp import maps
-from ocp.core.grid import Grid
+from ocp.core.grid import Grid, gaussian_on_grid
 from ocp.core.grid_map import deposit, evaluate_on_grid
 from ocp.maps.monge_ampere import MongeAmpereSolver, dual_squared_distance
 from ocp.static import StaticTransportProblem
 from ocp.transport.gaussian import bures_squared
 from tests.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian_map_case, geodesic_case
-from tests.references import pushforward_lp
+from tests.references import piecewise_constant_w2_1d, pushforward_lp
 
 G0, G1 = MAP_SOURCE, MAP_TARGET
 
@@ -171,3 +171,44 @@ def test_evaluation_interpolates_between_centres_and_clamps_outside_the_box():
         evaluate_on_grid(grid, images, points),
         [[1.5, 6.5], [0.0, 5.0], [1.0, 5.0], [2.0, 7.0]],
     )
+
+
+def test_monge_ampere_on_oblong_cells_is_as_accurate_as_on_square_ones():
+    """The Gaussian pair on 48 × 32 cells of [−1, 1]² (h₁ ≠ h₂): W² and the map as on 64² square
+    cells (−0.30 % and 0.016 cells measured; square 32²: −0.26 %, 0.010)."""
+    grid = Grid((-1.0, -1.0), (1.0, 1.0), (48, 32))
+    problem = StaticTransportProblem(
+        grid,
+        *(gaussian_on_grid(g.mean, g.cov, grid).values for g in (G0, G1)),
+    )
+    r = maps.solve(problem, "monge_ampere")
+    assert r.converged and r.scheme == "centred", (r.status, r.scheme)
+    np.testing.assert_allclose(r.squared_distance, bures_squared(G0, G1), rtol=0.005)
+    assert bulk_error_in_cells(problem, r) <= 0.1
+    square = maps.solve(gaussian_pair(32), "monge_ampere")
+    np.testing.assert_allclose(r.squared_distance, square.squared_distance, rtol=0.002)
+
+
+def test_monge_ampere_in_1d_is_the_quantile_map():
+    """A bump into two on [0, 1] (200 cells) against the exact W² of the piecewise-constant
+    densities (their quantile functions): within the floor's bias (−0.14 % measured)."""
+    grid = Grid((0.0,), (1.0,), (200,))
+    x = grid.axes()[0]
+    a = np.exp(-0.5 * ((x - 0.3) / 0.05) ** 2)
+    b = np.exp(-0.5 * ((x - 0.6) / 0.1) ** 2) + 0.5 * np.exp(-0.5 * ((x - 0.85) / 0.04) ** 2)
+    problem = StaticTransportProblem(grid, a, b)
+    r = maps.solve(problem, "monge_ampere")
+    assert r.converged and r.scheme == "centred"
+    exact = piecewise_constant_w2_1d(np.linspace(0, 1, 201), problem.source, problem.target)
+    np.testing.assert_allclose(r.squared_distance, exact, rtol=0.003)
+    assert np.all(np.diff(r.images[0]) > 0)  # monotone, as a 1-D Brenier map is
+
+
+def test_a_stalled_continuation_stops_by_its_own_test():
+    """disk → ring at 32² (the ring three cells wide) cannot reach the floor: the continuation stops
+    itself, long before the iteration limit, with the last admissible map (89 Newton steps measured;
+    189 before the stall tests, and 12 s on a fuzzed request)."""
+    r = MongeAmpereSolver()(StaticTransportProblem(*geodesic_case("disk_ring", 32)))
+    assert r.status == "stalled" and not r.converged and 0 < r.continuation < 1
+    assert r.iterations <= 120
+    assert np.all(np.isfinite(r.images))

@@ -56,7 +56,15 @@ def test_grid_methods_return_an_evaluable_grid_map_near_the_affine_one(client, m
         np.testing.assert_allclose(entry["distance_from_source"], entry["s"] * out["distance"], rtol=1e-12)
 
 
-def test_a_nonlinear_output_map_refined_from_samples_outputs_like_the_measurement(client):
+@pytest.mark.parametrize(
+    "method, grid",
+    [
+        ("static", {"lower": [-2.5, -2.5], "upper": [2.5, 2.5], "shape": [32, 32]}),
+        # the bench's box at 48²: oblong cells (0.198 × 0.146)
+        ("monge_ampere", {"lower": [-3.5, -3.5], "upper": [6.0, 3.5], "shape": [48, 48]}),
+    ],
+)
+def test_a_nonlinear_output_map_refined_from_samples_outputs_like_the_measurement(client, method, grid):
     """h(x) = (x₁ + 0.3x₂², x₂); the true output is h sheared and shifted. β∘h at fresh states is as
     close to the measured samples as a fresh draw of the measurement is (within 50 %); h is far."""
     r = rng(1)
@@ -76,8 +84,8 @@ def test_a_nonlinear_output_map_refined_from_samples_outputs_like_the_measuremen
             "prediction": samples_json(predicted),
             "measurement": samples_json(measured),
             "output_map": {"kind": "expression", "states": ["x1", "x2"], "outputs": H},
-            "method": "static",
-            "grid": {"lower": [-2.5, -2.5], "upper": [2.5, 2.5], "shape": [32, 32]},
+            "method": method,
+            "grid": grid,
             "rasterise": "kernel",
             "steps": [0.0, 1.0],
         },
@@ -196,10 +204,9 @@ def test_a_method_that_cannot_take_the_densities_is_a_422_naming_the_field(clien
     three_d = {"lower": [0, 0, 0], "upper": [1, 1, 1], "shape": [8, 8, 8]}
     g3 = gaussian_json([0.5, 0.5, 0.5], np.eye(3) * 0.01)
     r = client.post("/v1/brenier-map", json={"source": g3, "target": g3, "method": "monge_ampere", "grid": three_d})
-    assert ["body", "method"] in _loc(r) and "2-D" in r.text
-    oblong = {"lower": [-2, -2], "upper": [2, 2], "shape": [32, 16]}
-    r = _refine(client, method="monge_ampere", grid=oblong)
-    assert ["body", "grid"] in _loc(r) and "square cells" in r.text
+    assert ["body", "method"] in _loc(r) and "1-D and 2-D" in r.text
+    r = client.post("/v1/brenier-map", json={"source": g3, "target": g3, "method": "sqp", "grid": three_d})
+    assert ["body", "method"] in _loc(r) and all(m in r.text for m in ("'lp'", "'static'", "'monge_ampere'"))
     r = _refine(client, grid=BOX)
     assert ["body", "grid"] in _loc(r)
 

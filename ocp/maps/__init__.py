@@ -10,9 +10,9 @@ method              computation                                               wh
 ``lp``              the exact LP between the cell masses (POT), barycentric   ≤ ``max_samples``
                     projection; empty cells by the dual's c-transform         positive cells each
 ``static``          the back-and-forth method (Jacobs & Léger), dual ascent    1-, 2-, 3-D
-``monge_ampere``    Newton on the Monge–Ampère equation with the second        2-D, square cells,
-                    boundary condition (:mod:`.monge_ampere`): monotone       densities floored
-                    scheme, then the centred one where the map is smooth
+``monge_ampere``    Newton on the Monge–Ampère equation with the second        1-D and 2-D (cells
+                    boundary condition (:mod:`.monge_ampere`): monotone       of any sides),
+                    scheme, then the centred one where the map is smooth      densities floored
 ==================  ========================================================  ==================
 """
 

@@ -1,4 +1,4 @@
-r"""The Brenier map on a 2-D grid from the Monge–Ampère equation (Table I's third row).
+r"""The Brenier map on a 1-D or 2-D grid from the Monge–Ampère equation (Table I's third row).
 
 With u = ½|x|² + ψ convex and T = ∇u, the push-forward condition T#ρ₀ = ρ₁ is the Monge–Ampère
 equation with the second boundary condition (T maps the box onto the box),
@@ -10,7 +10,8 @@ Hamilton–Jacobi form H(∇u) = 0, H the signed distance to the target's bounda
 face to the normal component of T being that face's coordinate, i.e. the homogeneous Neumann
 condition ∂ψ/∂n = 0, which the discretisation imposes by reflecting ψ across the faces.
 
-ψ lives at the cell centres (square cells). Both schemes below are solved in logarithmic form,
+ψ lives at the cell centres; cells may have any sides (h₁ ≠ h₂), and 1-D grids are the same
+schemes with one axis (MA[ψ] = 1 + ψ'', monotone as it is). Both schemes below are solved in logarithmic form,
 log MA[ψ] − log ρ₀ + log ρ₁(T) + c = 0, with the unknown constant c (the discrete solvability
 condition: e^{−c} balances the mass the discrete images miss or double-count; ≈ 0 at a good
 solution) and the gauge Σψ = 0, by Newton's method with sparse Jacobians (scipy.sparse, SuperLU:
@@ -19,9 +20,12 @@ the stencil's directions, every image inside the box, and decreases the ρ₀-we
 
 **1. The monotone scheme, with continuation in the floor** (after Benamou, Froese & Oberman,
 J. Comput. Phys. 2014). MA[ψ] is the wide-stencil monotone operator on the 9-point stencil: the
-smallest, over the frames {axes, diagonals}, of the product of the second differences of u along
-the frame's two directions — a soft minimum (log-sum-exp of width ``SOFTMIN``) so that Newton sees
-a smooth function — which is ≥ det D²u and exact when the Hessian's eigenvectors lie along a frame.
+smallest, over the frames {axes, diagonals}, of Π_k v_kᵀD²u v_k / det(V)², the second differences
+of u along the frame's two stencil vectors v_k = (o₁h₁, o₂h₂) over the squared determinant of
+V = [v₁ v₂] — a soft minimum (log-sum-exp of width ``SOFTMIN``) so that Newton sees a smooth
+function. By Hadamard's inequality each frame's value is ≥ det D²u, with equality when the v_k are
+conjugate under D²u (on square cells: when the Hessian's eigenvectors lie along the frame; on
+oblong cells the diagonals are not orthogonal and the axes frame is the exact one at the identity).
 ρ₁(T) is the mean of ρ₁ at the cell's four one-sided images (forward and backward differences of ψ
 along each axis; their mean is the centred image, so this is consistent to second order where u is
 smooth): where u has a kink — a ridge that splits one bump into two, the cone that opens a hole —
@@ -58,12 +62,21 @@ map: 0.40 %). A cell the kink passes through has no side of its own: split's rid
 the diagonal's centres, which still land in the gap (3.78 % at 48²; the LP's own map 2.61 %: it
 sends each of the ridge's cells, whole, to one side or the other).
 
+**Stopping.** Newton gives up on a continuation step when its merit fell by less than
+``STALL_RATIO`` over ``STALL_WINDOW`` iterations (a crawl: a shorter step serves better), and the
+continuation stops ``stalled`` when ``UNSOLVABLE_TRIES`` steps in a row, each half the last, reached
+a solution whose |c| is over the bound — the floor at which the discrete equation stops balancing
+mass lies within the last step.
+
 **What it cannot do.** The equation needs positive densities: both are floored at ``floor`` × their
 maximum (``DENSITY_FLOOR`` = 1e-4 by default) and renormalised before solving; the floor biases W₂²
 (Gaussians on [−1, 1]²: −0.36 % at 1e-4, +0.03 % at 1e-6 on 64²). Where Newton cannot follow the
 continuation (disk → ring at 32²: the ring is three cells wide and the cone's tip sits between four
 cells) the solve ends ``stalled`` with the last admissible map (``converged: false``) and says how
-far it got (``continuation``: the fraction of log ε reached).
+far it got (``continuation``: the fraction of log ε reached). 3-D is refused: on the 27-point
+stencil with its four frames, the sparse LU of each Newton step took 17 s in all at 20³ (85 s at
+24³) for a W² still 2.5 % above the closed form on a Gaussian pair (the back-and-forth method:
+0.4 %); ``static`` is the method for 3-D grids.
 """
 
 from __future__ import annotations
@@ -86,6 +99,13 @@ DENSITY_FLOOR = 1e-4
 TOLERANCE = 1e-8  # ρ₀-weighted RMS of the log-residual
 NEWTON_ITERATIONS = 30  # per continuation step
 SMALLEST_STEP = 1e-3  # of the continuation parameter t (log ε = t log floor)
+#: Newton gives up when its merit fell by less than this factor over the last STALL_WINDOW steps
+#: (a crawl that a shorter continuation step serves better: disk → ring at 32² spent 1 s so)
+STALL_WINDOW, STALL_RATIO = 4, 0.8
+#: the continuation stops when this many steps in a row, each half the last, reached a solution
+#: whose |c| is over the bound (c grows with the floor's decrease: the bound is crossed within
+#: the last step, and halving further gains little: disk → ring at 32² stopped after 189 Newton steps, now 89)
+UNSOLVABLE_TRIES = 2
 #: the largest |c| the centred scheme's solution may have (its spurious solutions balance a mass
 #: defect e^{−c} − 1 by sending the bulk of ρ₀ all over the box; the bench's: |c| ≈ 4.5)
 SOLVABILITY = 0.05
@@ -107,36 +127,103 @@ def _reflect(i: np.ndarray, n: int) -> np.ndarray:
     return np.where(i >= n, 2 * n - 1 - i, i)
 
 
-def _shift(shape, a: int, b: int) -> sp.csr_matrix:
-    """(S ψ)[i, j] = ψ[i + a, j + b], ψ reflected across the faces (the Neumann condition)."""
-    nx, ny = shape
-    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    rows = (i * ny + j).ravel()
-    cols = (_reflect(i + a, nx) * ny + _reflect(j + b, ny)).ravel()
-    return sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(nx * ny, nx * ny))
+def _shift(shape, offset) -> sp.csr_matrix:
+    """(S ψ)[i] = ψ[i + offset], ψ reflected across the faces (the Neumann condition)."""
+    index = np.meshgrid(*(np.arange(n) for n in shape), indexing="ij")
+    rows = np.ravel_multi_index(index, shape).ravel()
+    cols = np.ravel_multi_index([_reflect(i + o, n) for i, o, n in zip(index, offset, shape, strict=True)], shape)
+    size = int(np.prod(shape))
+    return sp.csr_matrix((np.ones(size), (rows, cols.ravel())), shape=(size, size))
+
+
+#: the monotone operator's frames per dimension: d index directions of the 3^d stencil whose
+#: physical vectors v_k = (o_a h_a)_a span the space (orthogonal on cubic cells)
+FRAMES = {
+    1: [((1,),)],
+    2: [((1, 0), (0, 1)), ((1, 1), (1, -1))],
+}
+
+
+@dataclass
+class _Frame:
+    """d directions v_k of the stencil: Δ_k ψ = ψ(i + o_k) − 2ψ + ψ(i − o_k) ≈ v_kᵀD²ψ v_k, and the
+    frame's value Σ_k log(|v_k|² + Δ_k ψ) − log det(V)² (Hadamard: ≥ log det D²u, equal when the
+    v_k are conjugate under D²u)."""
+
+    second: list[sp.csr_matrix]  # Δ_k (unscaled)
+    norms: np.ndarray  # |v_k|²
+    log_det: float  # log det(V)²
 
 
 class _Operators:
-    """The finite differences on the grid (ψ reflected across the faces)."""
+    """The finite differences on the grid (ψ reflected across the faces), any dimension and any
+    cell sides."""
 
     def __init__(self, grid) -> None:
-        shape, h = grid.shape, float(grid.spacing[0])
+        shape, h, d = grid.shape, np.asarray(grid.spacing, float), grid.dim
         eye = sp.identity(grid.size, format="csr")
+        unit = [tuple(int(a == k) for a in range(d)) for k in range(d)]
+        minus = [tuple(-o for o in e) for e in unit]
+        self.first = [((_shift(shape, unit[k]) - _shift(shape, minus[k])) / (2 * h[k])).tocsr() for k in range(d)]
 
-        def second(a: int, b: int) -> sp.csr_matrix:  # along the unit vector ∝ (a, b)
-            return ((_shift(shape, a, b) - 2 * eye + _shift(shape, -a, -b)) / (h * h * (a * a + b * b))).tocsr()
+        def raw_second(offset) -> sp.csr_matrix:
+            return (_shift(shape, offset) - 2 * eye + _shift(shape, tuple(-o for o in offset))).tocsr()
 
-        self.dx = ((_shift(shape, 1, 0) - _shift(shape, -1, 0)) / (2 * h)).tocsr()
-        self.dy = ((_shift(shape, 0, 1) - _shift(shape, 0, -1)) / (2 * h)).tocsr()
-        self.dxx, self.dyy = second(1, 0), second(0, 1)
-        self.dxy = (self.dx @ self.dy).tocsr()
-        #: the monotone operator's frames: pairs of orthogonal directions of the 9-point stencil
-        self.frames = [(self.dxx, self.dyy), (second(1, 1), second(1, -1))]
-        forward_x, backward_x = ((_shift(shape, 1, 0) - eye) / h).tocsr(), ((eye - _shift(shape, -1, 0)) / h).tocsr()
-        forward_y, backward_y = ((_shift(shape, 0, 1) - eye) / h).tocsr(), ((eye - _shift(shape, 0, -1)) / h).tocsr()
-        #: ∇ψ by the four one-sided differences (their mean is the centred one)
-        self.one_sided = [(gx, gy) for gx in (forward_x, backward_x) for gy in (forward_y, backward_y)]
+        #: D²ψ: the 3-point second differences on the diagonal, products of centred ones off it
+        self.hessian = {
+            (k, m): (raw_second(unit[k]) / h[k] ** 2 if k == m else self.first[k] @ self.first[m]).tocsr()
+            for k in range(d)
+            for m in range(k, d)
+        }
+        self.frames = []
+        for directions in FRAMES[d]:
+            vectors = np.array(directions, float) * h  # rows v_k
+            self.frames.append(
+                _Frame(
+                    [raw_second(o) for o in directions],
+                    np.sum(vectors**2, axis=1),
+                    float(np.log(np.linalg.det(vectors) ** 2)),
+                )
+            )
+        forward = [((_shift(shape, unit[k]) - eye) / h[k]).tocsr() for k in range(d)]
+        backward = [((eye - _shift(shape, minus[k])) / h[k]).tocsr() for k in range(d)]
+        #: ∇ψ by the 2^d one-sided differences (their mean is the centred one)
+        self.one_sided = [
+            tuple(forward[k] if side else backward[k] for k, side in enumerate(sides))
+            for sides in np.ndindex(*(2,) * d)
+        ]
         self.gauge = sp.csr_matrix(np.ones((grid.size, 1)))
+        #: the Jacobians' linear combinations: the monotone scheme's (frames' directions, then the
+        #: one-sided differences image by image) and the centred one's (D²ψ's entries, then ∇ψ)
+        self.monotone = _Combination(
+            [D for f in self.frames for D in f.second] + [G for operators in self.one_sided for G in operators]
+        )
+        self.centred = _Combination(list(self.hessian.values()) + self.first)
+
+    def gradient(self, psi: np.ndarray) -> list[np.ndarray]:
+        return [D @ psi for D in self.first]
+
+
+class _Combination:
+    """Σ_i diag(w_i) D_i for fixed sparse D_i and weights that change: assembled by one bincount
+    into the union pattern (scipy's sum of products cost 10 ms a Jacobian at 32²)."""
+
+    def __init__(self, operators: list[sp.csr_matrix]) -> None:
+        coo = [D.tocoo() for D in operators]
+        self.rows = [m.row for m in coo]
+        self.values = [m.data for m in coo]
+        rows, cols = np.concatenate(self.rows), np.concatenate([m.col for m in coo])
+        size = operators[0].shape[0]
+        key = rows.astype(np.int64) * size + cols
+        unique, self.slot = np.unique(key, return_inverse=True)
+        self.pattern = sp.csr_matrix((np.zeros(unique.size), (unique // size, unique % size)), shape=operators[0].shape)
+        self.pattern.sort_indices()  # the csr data order is the sorted keys' order
+
+    def __call__(self, weights: list[np.ndarray]) -> sp.csr_matrix:
+        data = np.concatenate([w[r] * v for w, r, v in zip(weights, self.rows, self.values, strict=True)])
+        out = self.pattern.copy()
+        out.data = np.bincount(self.slot, weights=data, minlength=out.data.size)
+        return out
 
 
 class _Box:
@@ -148,99 +235,105 @@ class _Box:
         self.lo, self.hi = np.array([a[0] for a in axes]), np.array([a[-1] for a in axes])
         self.lower, self.upper = np.asarray(grid.lower, float), np.asarray(grid.upper, float)
 
-    def images(self, gx: np.ndarray, gy: np.ndarray) -> np.ndarray | None:
-        moved = self.x + np.stack([gx, gy], axis=1)
+    def images(self, gradient: list[np.ndarray]) -> np.ndarray | None:
+        moved = self.x + np.stack(gradient, axis=1)
         if np.any(moved < self.lower) or np.any(moved > self.upper):
             return None  # the map leaves the box: not the second boundary condition's map
         return moved
 
-    def log_density(self, spline, moved: np.ndarray):
+    def log_density(self, spline, moved: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """log ρ₁ and its gradient at the images (the value at the nearest centre's box outside it)."""
         inside = (moved >= self.lo) & (moved <= self.hi)
         m = np.clip(moved, self.lo, self.hi)
-        return (
-            spline.ev(m[:, 0], m[:, 1]),
-            spline.ev(m[:, 0], m[:, 1], dx=1) * inside[:, 0],
-            spline.ev(m[:, 0], m[:, 1], dy=1) * inside[:, 1],
-        )
+        d = m.shape[1]
+        return spline(m), [spline(m, tuple(int(a == k) for a in range(d))) * inside[:, k] for k in range(d)]
 
 
-class _QuasiInterpolant:
+def _quasi_interpolant(axes, values: np.ndarray):
     """The cubic B-spline whose coefficients are the cell values (edge-padded): C², within the
-    values' range, exact for linear data, an O(h²) smoothing otherwise."""
+    values' range, exact for linear data, an O(h²) smoothing otherwise. (points, ν) → values."""
+    from scipy.interpolate import NdBSpline
 
-    def __init__(self, axes, values: np.ndarray) -> None:
-        from scipy.interpolate import NdBSpline
+    def knots(a: np.ndarray) -> np.ndarray:  # basis function i centred on centre i − 2
+        return a[0] + (np.arange(len(a) + 8) - 4) * (a[1] - a[0])
 
-        def knots(a: np.ndarray) -> np.ndarray:  # basis function i centred on centre i − 2
-            return a[0] + (np.arange(len(a) + 8) - 4) * (a[1] - a[0])
+    spline = NdBSpline(tuple(knots(a) for a in axes), np.pad(values, 2, mode="edge"), 3)
+    return lambda points, nu=None: spline(points, nu=nu)
 
-        self.spline = NdBSpline(tuple(knots(a) for a in axes), np.pad(values, 2, mode="edge"), 3)
 
-    def ev(self, x: np.ndarray, y: np.ndarray, dx: int = 0, dy: int = 0) -> np.ndarray:
-        return self.spline(np.stack([x, y], axis=1), nu=(dx, dy))
+def _interpolant(axes, values: np.ndarray):
+    """The interpolating cubic spline of the cell values on 1-D and 2-D grids (second-order
+    accurate, as the centred scheme); the quasi-interpolant in 3-D. (points, ν) → values."""
+    if len(axes) == 1:
+        from scipy.interpolate import make_interp_spline
+
+        spline = make_interp_spline(axes[0], values, k=3)
+        return lambda points, nu=None: spline(points[:, 0], nu=0 if nu is None else nu[0])
+    if len(axes) == 2:
+        from scipy.interpolate import RectBivariateSpline
+
+        spline2 = RectBivariateSpline(axes[0], axes[1], values, kx=3, ky=3)
+        return lambda points, nu=None: spline2.ev(points[:, 0], points[:, 1], *(nu or (0, 0)))
+    return _quasi_interpolant(axes, values)
 
 
 def _centred(ops: _Operators, box: _Box, log0: np.ndarray, spline) -> Residual:
+    d = len(ops.first)
+
     def residual(psi: np.ndarray, c: float):
-        a, b, d = 1 + ops.dxx @ psi, ops.dxy @ psi, 1 + ops.dyy @ psi
-        det = a * d - b * b
-        if not (np.all(a > 0) and np.all(det > 0) and all(np.all(1 + D @ psi > 0) for D in ops.frames[1])):
-            return None  # u not convex along the stencil's four directions, or I + D²ψ not definite
-        moved = box.images(ops.dx @ psi, ops.dy @ psi)
+        if not all(np.all(norm + D @ psi > 0) for f in ops.frames for D, norm in zip(f.second, f.norms, strict=True)):
+            return None  # u not convex along the stencil's directions
+        hess = np.empty((psi.size, d, d))
+        for (k, m), D in ops.hessian.items():
+            hess[:, k, m] = hess[:, m, k] = (k == m) + D @ psi
+        sign, logdet = np.linalg.slogdet(hess)
+        if np.any(sign <= 0) or np.any(np.linalg.eigvalsh(hess)[:, 0] <= 0):
+            return None  # I + D²ψ not definite
+        moved = box.images(ops.gradient(psi))
         if moved is None:
             return None
-        value, gx, gy = box.log_density(spline, moved)
+        value, grad = box.log_density(spline, moved)
 
         def jacobian() -> sp.csr_matrix:
-            return (
-                sp.diags(d / det) @ ops.dxx
-                + sp.diags(a / det) @ ops.dyy
-                - sp.diags(2 * b / det) @ ops.dxy
-                + sp.diags(gx) @ ops.dx
-                + sp.diags(gy) @ ops.dy
-            )
+            inverse = np.linalg.inv(hess)  # ∂ log det M / ∂M = M⁻¹
+            return ops.centred([(1 if k == m else 2) * inverse[:, k, m] for k, m in ops.hessian] + grad)
 
-        return np.log(det) - log0 + value + c, jacobian
+        return logdet - log0 + value + c, jacobian
 
     return residual
 
 
 def _monotone(ops: _Operators, box: _Box, log0: np.ndarray, spline) -> Residual:
     def residual(psi: np.ndarray, c: float):
-        seconds = []
-        for pair in ops.frames:
-            values = [1 + D @ psi for D in pair]
+        seconds, logs = [], []
+        for frame in ops.frames:
+            values = [norm + D @ psi for D, norm in zip(frame.second, frame.norms, strict=True)]
             if not all(np.all(v > 0) for v in values):
-                return None  # u not convex along the stencil's four directions
+                return None  # u not convex along the stencil's directions
             seconds.append(values)
-        logs = np.stack([np.log(p) + np.log(q) for p, q in seconds])
+            logs.append(sum(np.log(v) for v in values) - frame.log_det)
+        logs = np.stack(logs)
         low = logs.min(axis=0)
         e = np.exp(-(logs - low) / SOFTMIN)
         weights = e / e.sum(axis=0)
         log_ma = low - SOFTMIN * np.log(e.sum(axis=0))
-        if box.images(ops.dx @ psi, ops.dy @ psi) is None:
+        if box.images(ops.gradient(psi)) is None:
             return None
-        # ρ₁ as the mean over the four one-sided images (clamped to the box: a one-sided image
+        # ρ₁ as the mean over the 2^d one-sided images (clamped to the box: a one-sided image
         # may leave it by O(h) where the centred one does not)
         total, parts = np.zeros(psi.size), []
-        for gx_op, gy_op in ops.one_sided:
-            moved = box.x + np.stack([gx_op @ psi, gy_op @ psi], axis=1)
-            value, gx, gy = box.log_density(spline, moved)
+        for operators in ops.one_sided:
+            moved = box.x + np.stack([G @ psi for G in operators], axis=1)
+            value, grad = box.log_density(spline, moved)
             rho = np.exp(value)
             total += rho
-            parts.append((gx_op, gy_op, rho * gx, rho * gy))
+            parts.append((operators, [rho * g for g in grad]))
 
         def jacobian() -> sp.csr_matrix:
-            jac = sp.csr_matrix((psi.size, psi.size))
-            for w, pair, values in zip(weights, ops.frames, seconds, strict=True):
-                for D, v in zip(pair, values, strict=True):
-                    jac = jac + sp.diags(w / v) @ D
-            for gx_op, gy_op, dx, dy in parts:
-                jac = jac + sp.diags(dx / total) @ gx_op + sp.diags(dy / total) @ gy_op
-            return jac
+            frame_weights = [w / v for w, values in zip(weights, seconds, strict=True) for v in values]
+            return ops.monotone(frame_weights + [g / total for _, grads in parts for g in grads])
 
-        return log_ma - log0 + np.log(total / 4) + c, jacobian
+        return log_ma - log0 + np.log(total / len(ops.one_sided)) + c, jacobian
 
     return residual
 
@@ -258,21 +351,27 @@ class _Newton:
     def merit(self, r: np.ndarray) -> float:
         return float(np.sqrt(np.sum(self.weight * r * r)))
 
-    def __call__(self, residual: Residual, psi: np.ndarray, c: float) -> tuple[np.ndarray, float, bool]:
-        """(ψ, c, converged) after at most ``NEWTON_ITERATIONS`` steps from (ψ, c), fewer when
-        ``on_iteration`` says stop."""
+    def __call__(self, residual: Residual, psi: np.ndarray, c: float) -> tuple[np.ndarray, float, str]:
+        """(ψ, c, outcome) after at most ``NEWTON_ITERATIONS`` steps from (ψ, c), fewer when
+        ``on_iteration`` says stop or the merit stalls. The outcome is ``converged``,
+        ``unsolvable`` (converged, but with |c| over ``solvability``: the discrete equation balances
+        mass only by the constant, which a smaller continuation step does not cure) or ``failed``."""
         state = residual(psi, c)
         if state is None:
-            return psi, c, False
+            return psi, c, "failed"
+        merits: list[float] = []
         for _ in range(NEWTON_ITERATIONS):
             r, jacobian = state
             before = self.merit(r)
             if before < self.tolerance:
-                return psi, c, abs(c) <= self.solvability
+                return psi, c, "converged" if abs(c) <= self.solvability else "unsolvable"
+            merits.append(before)
+            if len(merits) > STALL_WINDOW and before > STALL_RATIO * merits[-1 - STALL_WINDOW]:
+                return psi, c, "failed"
             system = sp.bmat([[jacobian(), self.gauge], [self.gauge.T, None]], format="csc")
             step = spla.spsolve(system, -np.concatenate([r, [psi.sum()]]))
             if not np.all(np.isfinite(step)):
-                return psi, c, False
+                return psi, c, "failed"
             lam = 1.0
             while lam > 1e-4:
                 new = residual(psi + lam * step[:-1], c + lam * step[-1])
@@ -280,11 +379,13 @@ class _Newton:
                     break
                 lam /= 2
             else:
-                return psi, c, False
+                return psi, c, "failed"
             psi, c, state = psi + lam * step[:-1], c + lam * step[-1], new
             if self.on_iteration(psi, self.merit(state[0])):
-                return psi, c, False
-        return psi, c, self.merit(state[0]) < self.tolerance and abs(c) <= self.solvability
+                return psi, c, "failed"
+        if self.merit(state[0]) >= self.tolerance:
+            return psi, c, "failed"
+        return psi, c, "converged" if abs(c) <= self.solvability else "unsolvable"
 
 
 class MongeAmpereSolver:
@@ -304,8 +405,6 @@ class MongeAmpereSolver:
         self.time_limit = time_limit
 
     def __call__(self, problem: StaticTransportProblem, progress=None) -> GridMap:
-        from scipy.interpolate import RectBivariateSpline
-
         t0 = time.perf_counter()
         grid = problem.grid
         _check(grid)
@@ -317,7 +416,7 @@ class MongeAmpereSolver:
             nonlocal iterations, status
             iterations += 1
             if progress is not None:
-                shift = np.stack([ops.dx @ psi, ops.dy @ psi])
+                shift = np.stack(ops.gradient(psi))
                 w2 = float(np.sum(problem.source.ravel() * np.sum(shift**2, axis=0)) * grid.cell_volume)
                 progress(StaticProgress(iterations, merit, w2, time.perf_counter() - t0, self.max_iterations))
             if deadline is not None and time.perf_counter() > deadline:
@@ -328,17 +427,21 @@ class MongeAmpereSolver:
 
         # 1. the monotone scheme, the floor continued from 1 to self.floor
         psi, c = np.zeros(grid.size), 0.0
-        t, dt, reached = 0.0, 1.0, 0.0
+        t, dt, reached, unsolvable = 0.0, 1.0, 0.0, 0
         while t < 1.0 and status == "converged":
             target_t = min(1.0, t + dt)
             f0, f1 = (_floored(grid, r, self.floor**target_t) for r in (problem.source, problem.target))
             newton = _Newton(f0.ravel() / f0.sum(), ops.gauge, self.tolerance, MONOTONE_SOLVABILITY, on_iteration)
-            residual = _monotone(ops, box, np.log(f0).ravel(), _QuasiInterpolant(axes, np.log(f1)))
-            trial, trial_c, ok = newton(residual, psi, c)
-            if ok:
+            residual = _monotone(ops, box, np.log(f0).ravel(), _quasi_interpolant(axes, np.log(f1)))
+            trial, trial_c, outcome = newton(residual, psi, c)
+            if outcome == "converged":
                 psi, c, t, reached = trial, trial_c, target_t, target_t
                 dt = min(1.0, 2 * dt)
+                unsolvable = 0
+            elif outcome == "unsolvable" and unsolvable == UNSOLVABLE_TRIES - 1:
+                status = "stalled" if status == "converged" else status
             else:
+                unsolvable = unsolvable + 1 if outcome == "unsolvable" else 0
                 dt /= 2
                 if dt < SMALLEST_STEP and status == "converged":
                     status = "stalled"
@@ -347,17 +450,19 @@ class MongeAmpereSolver:
         if reached == 1.0 and status == "converged":
             f0, f1 = (_floored(grid, r, self.floor) for r in (problem.source, problem.target))
             newton = _Newton(f0.ravel() / f0.sum(), ops.gauge, self.tolerance, SOLVABILITY, on_iteration)
-            spline = RectBivariateSpline(axes[0], axes[1], np.log(f1), kx=3, ky=3)
-            polished, polished_c, ok = newton(_centred(ops, box, np.log(f0).ravel(), spline), psi, c)
-            if ok:
+            spline = _interpolant(axes, np.log(f1))
+            polished, polished_c, outcome = newton(_centred(ops, box, np.log(f0).ravel(), spline), psi, c)
+            if outcome == "converged":
                 psi, c, scheme = polished, polished_c, "centred"
             status = "converged"  # the monotone solution stands if the centred scheme ran out
         x = grid.centres
         if scheme == "centred":  # the gradient the scheme's equation takes
-            shift = np.stack([ops.dx @ psi, ops.dy @ psi]).reshape(2, *grid.shape)
+            shift = np.stack(ops.gradient(psi)).reshape(grid.dim, *grid.shape)
         else:
-            shift = np.stack([_weighted_gradient(psi.reshape(grid.shape), float(grid.spacing[0]), a) for a in (0, 1)])
-        images = x.T.reshape(2, *grid.shape) + shift
+            shift = np.stack(
+                [_weighted_gradient(psi.reshape(grid.shape), float(h), a) for a, h in enumerate(grid.spacing)]
+            )
+        images = x.T.reshape(grid.dim, *grid.shape) + shift
         potential = (0.5 * np.sum(x**2, axis=1) + psi).reshape(grid.shape)
         result = GridMap(
             grid=grid,
@@ -414,16 +519,10 @@ def dual_squared_distance(problem: StaticTransportProblem, u: np.ndarray) -> flo
 
 
 def _check(grid) -> None:
-    if grid.dim != 2:
-        raise DomainError(f"monge_ampere is implemented on 2-D grids, not {grid.dim}-D", ("method",))
+    if grid.dim not in FRAMES:
+        raise DomainError(f"monge_ampere is implemented on 1-D and 2-D grids, not {grid.dim}-D", ("method",))
     if min(grid.shape) < 4:
         raise DomainError("monge_ampere needs at least 4 cells along each axis", ("grid", "shape"))
-    hx, hy = grid.spacing
-    if not np.isclose(hx, hy, rtol=1e-9):
-        raise DomainError(
-            f"monge_ampere needs square cells; this grid's are {hx:g} × {hy:g} (choose shape ∝ the box's sides)",
-            ("grid",),
-        )
 
 
 def _floored(grid, rho: np.ndarray, floor: float) -> np.ndarray:
