@@ -24,6 +24,10 @@ def test_the_readme_is_short_and_every_relative_link_resolves():
             assert (page.parent / target).exists(), (page.name, target)
 
 
+def test_the_benchmarks_page_is_tables_not_a_log():
+    assert len((ROOT / "docs" / "benchmarks.md").read_text().encode()) <= 25_000
+
+
 def test_the_readme_names_every_endpoint():
     from service.endpoints import ENDPOINTS
 

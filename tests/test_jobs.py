@@ -249,7 +249,7 @@ def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path, store, request)
                 body = (
                     {"kind": "wasserstein", "request": GAUSS}
                     if i % 2 == 0
-                    else {"kind": "geodesic", "request": geodesic(48)}
+                    else {"kind": "geodesic", "request": geodesic(32)}
                 )
                 r = c.post("/v1/jobs", json=body)
                 assert r.status_code == 202

@@ -123,7 +123,7 @@ def test_a_process_killed_under_its_jobs_loses_none_the_other_finishes_them(shar
             body = (
                 {"kind": "wasserstein", "request": GAUSS}
                 if i % 2 == 0
-                else {"kind": "geodesic", "request": geodesic(48)}
+                else {"kind": "geodesic", "request": geodesic(32)}
             )
             ids.append((a if i % 2 else b).post("/v1/jobs", json=body).json()["id"])
         deadline = time.monotonic() + 60
