@@ -3,13 +3,16 @@ the Dockerfile's environment, CMD and HEALTHCHECK, as a non-root user, from an u
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -198,6 +201,31 @@ SAMPLES = {
 }
 
 
+def _stop_processes_mentioning(*markers: str, grace: float = 10.0) -> None:
+    """SIGTERM every process whose command line holds one of ``markers``, then SIGKILL what is
+    left after ``grace`` seconds."""
+
+    def matching() -> list[int]:
+        pids = []
+        for entry in Path("/proc").iterdir():
+            if entry.name.isdigit() and int(entry.name) != os.getpid():
+                try:
+                    cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                except OSError:
+                    continue
+                if any(m in cmdline for m in markers):
+                    pids.append(int(entry.name))
+        return pids
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid in matching():
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, sig)
+        deadline = time.monotonic() + grace
+        while matching() and time.monotonic() < deadline:
+            time.sleep(0.1)
+
+
 def test_the_compose_layout_runs_from_the_image_venv(image_venv, postgres_url):
     """compose.yaml's commands and settings, each as its container would run it (the image's
     user, its venv): a Ray head and a worker node, two service replicas on one PostgreSQL store
@@ -296,7 +324,9 @@ def test_the_compose_layout_runs_from_the_image_venv(image_venv, postgres_url):
         raise
     finally:
         logs = [stop_server(p) for p in started]
-        subprocess.run([image_venv.bin("ray"), "stop", "--force"], env=ray_env, capture_output=True, check=False)
+        # this cluster's processes only: `ray stop` ends every Ray process it may signal, and the
+        # Ray tests' own cluster may be running on the other xdist worker (its raylet died so)
+        _stop_processes_mentioning(str(ray_tmp), f"127.0.0.1:{gcs}")
         shutil.rmtree(secrets, ignore_errors=True)
         shutil.rmtree(ray_tmp, ignore_errors=True)
     for log in logs:

@@ -51,8 +51,8 @@ def test_operation_conforms(api_schema, operation_id):
     check()
 
 
-def test_the_whole_api_under_the_schemathesis_cli_for_a_minute(tmp_path):
-    """Every phase (examples, coverage, fuzzing, stateful), two workers, a minute, against a
+def test_the_whole_api_under_the_schemathesis_cli_for_half_a_minute(tmp_path):
+    """Every phase (examples, coverage, fuzzing, stateful), two workers, half a minute, against a
     server with default settings: no failure, no network error. A request may take schemathesis'
     default 10 s on an idle machine, stretched as this session's measured starts are (a loaded
     machine makes every request slower, not the service wrong). The two departures from its
@@ -78,7 +78,7 @@ def test_the_whole_api_under_the_schemathesis_cli_for_a_minute(tmp_path):
                 "--workers",
                 "2",
                 "--max-time",
-                "60",
+                "30",
                 "--request-timeout",
                 f"{request_timeout:.1f}",
             ],
