@@ -188,6 +188,24 @@ def stop_server(proc: subprocess.Popen) -> str:
     return _read_log(proc)
 
 
+#: the keys of :func:`keyed_server` (its file also has a comment and blank, padded lines)
+ACCESS_KEYS, UI_KEY = ("alpha-key-1", "beta-key-2"), "ui-test-key"
+
+
+@pytest.fixture(scope="session")
+def keyed_server(tmp_path_factory):
+    """``densitrack serve`` with API keys on and JSON logs; (process, base URL). One per session:
+    the access and the jobs-page tests share it (both modules are in the xdist group "keyed")."""
+    keys = tmp_path_factory.mktemp("keys") / "keys.txt"
+    keys.write_text(f"# densitrack keys\n{ACCESS_KEYS[0]}\n\n  {ACCESS_KEYS[1]}  \n{UI_KEY}\n")
+    exe = Path(sys.executable).with_name("densitrack")
+    proc, url = start_server(
+        [str(exe), "serve"], env={"DENSITRACK_API_KEYS_FILE": str(keys), "DENSITRACK_LOG_FORMAT": "json"}
+    )
+    yield proc, url
+    stop_server(proc)
+
+
 @pytest.fixture(scope="session")
 def live_server():
     """The installed ``densitrack serve`` command on a free port; yields its base URL."""

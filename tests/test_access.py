@@ -3,30 +3,20 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import httpx
 import pytest
 
-from tests.conftest import start_server, stop_server
 from tests.test_jobs import GAUSS
 from tests.test_openapi import generated_client
 
-# the module on one xdist worker: one keyed server
-pytestmark = pytest.mark.xdist_group("access")
+# the module on one xdist worker with the jobs page's tests: one keyed server for both
+pytestmark = pytest.mark.xdist_group("keyed")
 
 
 @pytest.fixture(scope="module")
-def guarded(tmp_path_factory):
-    keys = tmp_path_factory.mktemp("keys") / "keys.txt"
-    keys.write_text("# densitrack keys\nalpha-key-1\n\n  beta-key-2  \n")
-    exe = Path(sys.executable).with_name("densitrack")
-    proc, url = start_server(
-        [str(exe), "serve"], env={"DENSITRACK_API_KEYS_FILE": str(keys), "DENSITRACK_LOG_FORMAT": "json"}
-    )
-    yield proc, url
-    stop_server(proc)
+def guarded(keyed_server):
+    return keyed_server
 
 
 def test_with_keys_on_every_v1_route_needs_one_and_health_stays_open(guarded):

@@ -583,6 +583,10 @@ def test_table_is_large_enough():
     assert len(CASES) >= 40
 
 
+# the module on one xdist worker: its module-scoped app with small limits starts once
+pytestmark = pytest.mark.xdist_group("bad_input")
+
+
 @pytest.fixture(scope="module")
 def small_client():
     settings = Settings(

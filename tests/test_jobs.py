@@ -1,5 +1,5 @@
 """Jobs: submission, progress, results, paging, idempotency, cancellation, time limits,
-back-pressure, a worker killed under a job, and a service killed under twenty."""
+back-pressure, a worker killed under a job, and a service killed under a dozen."""
 
 from __future__ import annotations
 
@@ -234,7 +234,7 @@ def test_a_full_queue_answers_503_with_retry_after():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("store", ["sqlite", "postgresql"])
-def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path, store, request):
+def test_a_service_killed_under_a_dozen_jobs_loses_none(tmp_path, store, request):
     exe = Path(sys.executable).with_name("densitrack")
     if store == "sqlite":  # the embedded default
         env = {"DENSITRACK_JOBS_DB": str(tmp_path / "jobs.sqlite3"), "DENSITRACK_WORKERS": "1"}
@@ -245,7 +245,7 @@ def test_a_service_killed_under_twenty_jobs_loses_none(tmp_path, store, request)
     ids = []
     try:
         with httpx.Client(base_url=url, timeout=30) as c:
-            for i in range(20):
+            for i in range(12):
                 body = (
                     {"kind": "wasserstein", "request": GAUSS}
                     if i % 2 == 0

@@ -3,6 +3,8 @@ other; the push-forward, the frames and the evaluation rule every grid map share
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -16,10 +18,26 @@ from tests.cases import MAP_SOURCE, MAP_TARGET, affine_map_error_cells, gaussian
 from tests.references import piecewise_constant_w2_1d, pushforward_lp
 
 G0, G1 = MAP_SOURCE, MAP_TARGET
+pytestmark = pytest.mark.xdist_group("maps")  # on one worker: the 48² LPs below are solved once
 
 
 def gaussian_pair(n: int) -> StaticTransportProblem:
     return StaticTransportProblem(*gaussian_map_case(n))
+
+
+@functools.cache
+def kinked(case: str):
+    """The 48² bench case ``case``, its exact LP's map and its static map, solved once per worker
+    (three tests compare against them; the module runs on one xdist worker)."""
+    problem = StaticTransportProblem(*geodesic_case(case, 48))
+    return problem, maps.solve(problem, "lp"), maps.solve(problem, "static")
+
+
+@functools.cache
+def lp_pushforward(case: str) -> float:
+    """How far the exact LP's own map pushes the source from the target, over W² (48²)."""
+    problem, lp, _ = kinked(case)
+    return pushforward_lp(problem, lp.images) / lp.squared_distance
 
 
 def bulk_error_in_cells(problem, result) -> float:
@@ -61,11 +79,10 @@ def test_lp_and_static_agree_on_disjoint_supports_at_48_squared(case):
     target — or, where the optimal plan splits cells (one bump into two), as close as a map of the
     cells can: the exact LP's own barycentric map misses the split target by 2.6 % of W² at 48²
     (3.6 % at 32², 1.8 % at 64²)."""
-    problem = StaticTransportProblem(*geodesic_case(case, 48))
-    lp, static = maps.solve(problem, "lp"), maps.solve(problem, "static")
+    _, lp, static = kinked(case)
     np.testing.assert_allclose(static.squared_distance, lp.squared_distance, rtol=0.01)
     assert lp.primal_squared_distance <= lp.squared_distance * (1 + 1e-9)  # projection shortens moves
-    lp_push = pushforward_lp(problem, lp.images) / lp.squared_distance
+    lp_push = lp_pushforward(case)
     assert lp_push < (0.03 if case == "split" else 0.01)
 
 
@@ -74,9 +91,8 @@ def test_the_static_map_pushes_as_well_as_the_grid_allows(case):
     """Within 1 % of W² of the target, or twice what the exact LP's own map achieves (split).
     (The map on a cell is its mean over 2² sub-cells; its value at the centre sent 1.10 % of W²
     of the ring's mass into the hole.)"""
-    problem = StaticTransportProblem(*geodesic_case(case, 48))
-    lp, static = maps.solve(problem, "lp"), maps.solve(problem, "static")
-    lp_push = pushforward_lp(problem, lp.images) / lp.squared_distance
+    problem, _, static = kinked(case)
+    lp_push = lp_pushforward(case)
     assert pushforward_lp(problem, static.images) / static.squared_distance < max(2 * lp_push, 0.01)
 
 
@@ -89,8 +105,7 @@ def test_monge_ampere_agrees_with_the_lp_where_the_map_has_a_kink(case):
     the item is ill-posed: the LP's own map misses by 2.6 %, sending each cell of the ridge, whole,
     to one side or the other, which no map continuous off the ridge does; there the bound is twice the
     LP's (3.78 % measured)."""
-    problem = StaticTransportProblem(*geodesic_case(case, 48))
-    lp = maps.solve(problem, "lp")
+    problem, lp, _ = kinked(case)
     r = maps.solve(problem, "monge_ampere")
     assert r.converged and r.continuation == 1.0 and r.scheme == "monotone", (r.status, r.scheme)
     np.testing.assert_allclose(r.squared_distance, lp.squared_distance, rtol=0.01)
@@ -100,7 +115,7 @@ def test_monge_ampere_agrees_with_the_lp_where_the_map_has_a_kink(case):
     if case == "disk_ring":
         assert push < 0.01, push
     else:
-        assert push < 2 * pushforward_lp(problem, lp.images) / lp.squared_distance, push
+        assert push < 2 * lp_pushforward(case), push
 
 
 def test_monge_ampere_says_when_it_ran_out():

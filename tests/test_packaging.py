@@ -148,8 +148,8 @@ def image_venv():
         shutil.rmtree(work, ignore_errors=True)
 
 
-def serve(image: ImageVenv, command: list[str], *, ready: float = 90, **env) -> tuple[subprocess.Popen, str, dict]:
-    """``command`` of the image run as the non-root user from its home, on a free port."""
+def launch(image: ImageVenv, command: list[str], **env) -> tuple[subprocess.Popen, str, dict]:
+    """``command`` of the image started as the non-root user from its home, on a free port."""
     port = free_port()
     full = {**image.env, "DENSITRACK_PORT": str(port), **env}
     log_file = tempfile.TemporaryFile()  # noqa: SIM115 (a file, not a pipe nobody reads; see conftest.start_server)
@@ -157,12 +157,21 @@ def serve(image: ImageVenv, command: list[str], *, ready: float = 90, **env) -> 
         command, env=full, cwd=image.home, stdout=log_file, stderr=subprocess.STDOUT, **image.as_nobody
     )
     proc.log = log_file
-    url = f"http://127.0.0.1:{port}"
+    return proc, f"http://127.0.0.1:{port}", full
+
+
+def ready_or_log(proc: subprocess.Popen, url: str, ready: float) -> None:
     try:
         wait_healthy(url, proc, timeout=ready)
     except Exception:
         print(stop_server(proc))
         raise
+
+
+def serve(image: ImageVenv, command: list[str], *, ready: float = 90, **env) -> tuple[subprocess.Popen, str, dict]:
+    """``command`` of the image run as the non-root user from its home, on a free port, once ready."""
+    proc, url, full = launch(image, command, **env)
+    ready_or_log(proc, url, ready)
     return proc, url, full
 
 
@@ -202,8 +211,8 @@ SAMPLES = {
 
 
 def _stop_processes_mentioning(*markers: str, grace: float = 10.0) -> None:
-    """SIGTERM every process whose command line holds one of ``markers``, then SIGKILL what is
-    left after ``grace`` seconds."""
+    """SIGKILL every process whose command line holds one of ``markers`` (as ``ray stop --force``
+    does to every Ray process), and wait up to ``grace`` seconds for them to be gone."""
 
     def matching() -> list[int]:
         pids = []
@@ -217,13 +226,12 @@ def _stop_processes_mentioning(*markers: str, grace: float = 10.0) -> None:
                     pids.append(int(entry.name))
         return pids
 
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        for pid in matching():
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.kill(pid, sig)
-        deadline = time.monotonic() + grace
-        while matching() and time.monotonic() < deadline:
-            time.sleep(0.1)
+    for pid in matching():
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + grace
+    while matching() and time.monotonic() < deadline:
+        time.sleep(0.1)
 
 
 def test_the_compose_layout_runs_from_the_image_venv(image_venv, postgres_url):
@@ -288,15 +296,12 @@ def test_the_compose_layout_runs_from_the_image_venv(image_venv, postgres_url):
             RAY_AUTH_TOKEN_PATH=ray_env["RAY_AUTH_TOKEN_PATH"],
         )
         replicas = []
-        for _ in range(spec["densitrack"]["deploy"]["replicas"]):
-            proc, url, _ = serve(
-                image_venv,
-                [image_venv.bin("densitrack"), *spec["densitrack"]["command"][1:]],
-                ready=READY_SECONDS,
-                **env,
-            )
+        for _ in range(spec["densitrack"]["deploy"]["replicas"]):  # started together, as compose does
+            proc, url, _ = launch(image_venv, [image_venv.bin("densitrack"), *spec["densitrack"]["command"][1:]], **env)
             started.append(proc)
             replicas.append(url)
+        for proc, url in zip(started, replicas, strict=True):
+            ready_or_log(proc, url, READY_SECONDS)
         key = {"Authorization": "Bearer compose-key"}
         a, b = (httpx.Client(base_url=u, headers=key, timeout=60) for u in replicas)
         ready = b.get("/readyz").json()

@@ -5,7 +5,6 @@ and ``chromium-driver``, which ``.ci/run`` and the README's set-up install), aga
 from __future__ import annotations
 
 import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -17,13 +16,13 @@ from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import Select, WebDriverWait
 
-from tests.conftest import start_bound, start_server, stop_server
+from tests.conftest import UI_KEY, start_bound
 from tests.test_jobs import GAUSS, geodesic
 
-# the module on one xdist worker: one browser and one keyed server
-pytestmark = pytest.mark.xdist_group("ui")
+# the module on one xdist worker with the access tests: one browser, one keyed server for both
+pytestmark = pytest.mark.xdist_group("keyed")
 
-KEY = "ui-test-key"
+KEY = UI_KEY
 CHROMIUM, DRIVER = (
     shutil.which("chromium") or "/usr/bin/chromium",
     shutil.which("chromedriver") or "/usr/bin/chromedriver",
@@ -31,13 +30,8 @@ CHROMIUM, DRIVER = (
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    keys = tmp_path_factory.mktemp("keys") / "keys.txt"
-    keys.write_text(KEY + "\n")
-    exe = Path(sys.executable).with_name("densitrack")
-    proc, url = start_server([str(exe), "serve"], env={"DENSITRACK_API_KEYS_FILE": str(keys)})
-    yield url
-    stop_server(proc)
+def server(keyed_server):
+    return keyed_server[1]
 
 
 @pytest.fixture(scope="module")
