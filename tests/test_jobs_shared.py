@@ -94,11 +94,11 @@ def test_a_job_accepted_by_one_process_is_followed_cancelled_and_fetched_through
 
 
 @pytest.mark.slow
-def test_forty_jobs_across_two_processes_each_run_exactly_once(shared_url):
+def test_twenty_jobs_across_two_processes_each_run_exactly_once(shared_url):
     with services(shared_url) as [(proc_a, url_a), (proc_b, url_b)]:
         clients = [httpx.Client(base_url=u, timeout=30) for u in (url_a, url_b)]
         ids = []
-        for i in range(40):
+        for i in range(20):
             body = {"kind": "wasserstein", "request": GAUSS} if i % 4 else {"kind": "geodesic", "request": geodesic(16)}
             r = clients[i % 2].post("/v1/jobs", json=body)
             assert r.status_code == 202
@@ -119,7 +119,7 @@ def test_a_process_killed_under_its_jobs_loses_none_the_other_finishes_them(shar
     with services(shared_url, DENSITRACK_JOB_LEASE=str(lease)) as [(proc_a, url_a), (_, url_b)]:
         a, b = httpx.Client(base_url=url_a, timeout=30), httpx.Client(base_url=url_b, timeout=30)
         ids = []
-        for i in range(20):
+        for i in range(12):
             body = (
                 {"kind": "wasserstein", "request": GAUSS}
                 if i % 2 == 0

@@ -23,7 +23,8 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.xdist_group("ray")]
 
 
 def duffing_identify(client) -> dict:
-    """The Duffing example's identify request (examples/duffing.py at 32², T = 16)."""
+    """The Duffing example's identify request at 32², T = 8 (examples/duffing.py's data; a size
+    whose horizons still take long enough to overlap on two Ray workers)."""
     spec = importlib.util.spec_from_file_location("duffing_example", ROOT / "examples" / "duffing.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
@@ -40,7 +41,7 @@ def duffing_identify(client) -> dict:
     return {
         "observations": observations,
         "grid": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0], "shape": [32, 32]},
-        "time_steps": 16,
+        "time_steps": 8,
         "frames_per_horizon": 3,
     }
 
@@ -53,7 +54,14 @@ TIME_LIMIT = 300.0
 @pytest.fixture(scope="module")
 def ray_client():
     app = create_app(
-        Settings(jobs_db=job_db(), executor="ray", workers=2, cancel_grace=0.3, solver_time_limit=TIME_LIMIT)
+        Settings(
+            jobs_db=job_db(),
+            executor="ray",
+            workers=2,
+            cancel_grace=0.3,
+            solver_time_limit=TIME_LIMIT,
+            quick_cost=0.1,  # the test's identify (under the default 3 s) is batch work, for Ray
+        )
     )
     with TestClient(app, raise_server_exceptions=False) as c:
         yield wait_warm(c)

@@ -77,13 +77,13 @@ def test_workers_print_nothing_to_the_services_stdout(capfd):
 
 def test_blas_threads_are_bounded_in_workers():
     async def scenario():
-        pool = SolverPool(1, blas_threads=1)
+        pool = SolverPool(1, blas_threads=2)  # not the tests' own 1: the pool sets it
         try:
-            return await pool.run(os.getenv, "OPENBLAS_NUM_THREADS")
+            return await pool.run(os.getenv, "OPENBLAS_NUM_THREADS"), await pool.run(os.getenv, "NUMBA_NUM_THREADS")
         finally:
             await pool.close()
 
-    assert run(scenario()) == "1"
+    assert run(scenario()) == ("2", "2")
 
 
 def test_workers_are_recycled_after_max_tasks_and_the_queue_is_bounded():
