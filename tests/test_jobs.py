@@ -45,7 +45,9 @@ def geodesic(n: int, long: bool = False) -> dict:
 
 @contextmanager
 def jobs_client(**settings):
-    app = create_app(Settings(jobs_db=job_db(), **{"workers": 1, **settings}))
+    """An app on a fresh job store with one batch and one quick worker (these tests are about the
+    jobs' lifecycle; each worker more is a second of the suite's two cores at every start)."""
+    app = create_app(Settings(jobs_db=job_db(), **{"workers": 1, "interactive_workers": 1, **settings}))
     with TestClient(app, raise_server_exceptions=False) as c:
         yield wait_warm(c)
 
@@ -241,6 +243,7 @@ def test_a_service_killed_under_a_dozen_jobs_loses_none(tmp_path, store, request
     else:
         url = fresh_database(request.getfixturevalue("postgres_url"))
         env = {"DENSITRACK_JOBS_URL": url, "DENSITRACK_WORKERS": "1"}
+    env["DENSITRACK_INTERACTIVE_WORKERS"] = "1"
     proc, url = start_server([str(exe), "serve"], env=env)
     ids = []
     try:

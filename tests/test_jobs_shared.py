@@ -33,7 +33,7 @@ def shared_url(postgres_url) -> str:
 @contextmanager
 def services(url: str, n: int = 2, **env):
     """``n`` service processes on the store ``url``; their processes and base URLs."""
-    common = {"DENSITRACK_JOBS_URL": url, "DENSITRACK_WORKERS": "1", **env}
+    common = {"DENSITRACK_JOBS_URL": url, "DENSITRACK_WORKERS": "1", "DENSITRACK_INTERACTIVE_WORKERS": "1", **env}
     started = []
     try:
         for _ in range(n):

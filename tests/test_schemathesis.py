@@ -53,17 +53,21 @@ def test_operation_conforms(api_schema, operation_id):
 
 def test_the_whole_api_under_the_schemathesis_cli_for_half_a_minute(tmp_path):
     """Every phase (examples, coverage, fuzzing, stateful), two workers, half a minute, against a
-    server with default settings: no failure, no network error. A request may take schemathesis'
-    default 10 s on an idle machine, stretched as this session's measured starts are (a loaded
-    machine makes every request slower, not the service wrong). The two departures from its
-    checks' defaults are in tests/schemathesis.toml, with their reasons."""
+    server with default settings but a solver time limit of 2 s: no failure, no network error. A
+    request may take schemathesis' default 10 s on an idle machine, stretched as this session's
+    measured starts are (a loaded machine makes every request slower, not the service wrong); a
+    valid request may ask for a long solve (an IPOPT identify at 16² × 32 took 13.5 s idle), and
+    the limit, which ends a solve with its best iterate and a 200, keeps it within that. The two
+    departures from its checks' defaults are in tests/schemathesis.toml, with their reasons."""
     import subprocess
     import sys
     from pathlib import Path
 
     from tests.conftest import ROOT, start_bound, start_server, stop_server
 
-    proc, url = start_server([str(Path(sys.executable).with_name("densitrack")), "serve"])
+    proc, url = start_server(
+        [str(Path(sys.executable).with_name("densitrack")), "serve"], env={"DENSITRACK_SOLVER_TIME_LIMIT": "2"}
+    )
     # start_bound() is 60 s (10 s of requests) until starts measured in this session exceed 6 s
     request_timeout = 10.0 * start_bound() / 60.0
     try:
