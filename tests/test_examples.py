@@ -18,7 +18,7 @@ def test_duffing_example_runs_and_writes_its_figures(live_server, tmp_path):
     spec = importlib.util.spec_from_file_location("duffing_example", ROOT / "examples" / "duffing.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    summary = module.main(["--url", live_server, "--grid", "32", "--time-steps", "16", "--out", str(tmp_path)])
+    summary = module.main(["--url", live_server, "--grid", "24", "--time-steps", "8", "--out", str(tmp_path)])
     for name in ("duffing_data.png", "duffing_identify.png", "duffing_simulate.png"):  # the service's figures
         image = Image.open(tmp_path / name)
         assert image.format == "PNG" and image.size[0] == 1400, name

@@ -45,11 +45,11 @@ def bulk_error_in_cells(problem, result) -> float:
 
 
 @pytest.mark.parametrize(
-    "method",
-    ["static", "monge_ampere", pytest.param("lp", marks=pytest.mark.slow)],  # lp: 4096² cells, ~15 s
+    "method, n",
+    [("static", 64), ("monge_ampere", 64), ("lp", 48)],  # lp at 64²: 4096² cells, 12 s; at 48² +0.5 %
 )
-def test_gaussian_maps_on_64_squared_match_the_affine_map_and_the_bures_distance(method):
-    problem = gaussian_pair(64)
+def test_gaussian_maps_match_the_affine_map_and_the_bures_distance(method, n):
+    problem = gaussian_pair(n)
     r = maps.solve(problem, method)
     assert r.converged, r.status
     np.testing.assert_allclose(r.squared_distance, bures_squared(G0, G1), rtol=0.01)

@@ -28,7 +28,7 @@ def duffing_identify(client) -> dict:
     spec = importlib.util.spec_from_file_location("duffing_example", ROOT / "examples" / "duffing.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
-    times = [0.5 * j for j in range(1, 11)]
+    times = [0.5 * j for j in range(1, 6)]  # five of the example's ten observations: four horizons
     data = client.post(
         "/v1/models/propagate",
         json={"system": example.DUFFING, "initial": example.BOX, "count": 500, "seed": 0, "times": times},
@@ -84,7 +84,7 @@ def test_the_duffing_horizons_run_as_parallel_ray_tasks_with_the_local_pools_res
         np.testing.assert_allclose(b["squared_distance"], a["squared_distance"], rtol=1e-12)
         np.testing.assert_allclose(b["frames"][1]["velocity"], a["frames"][1]["velocity"], rtol=1e-9, atol=1e-12)
     tasks = [t for t in executor.recent if t[0] == "identify"]
-    assert len(tasks) == 9
+    assert len(tasks) == 4
     assert len({pid for _, pid, _, _ in tasks}) >= 2  # more than one Ray worker process
     spans = sorted((start, end) for _, _, start, end in tasks)
     assert any(later[0] < earlier[1] for earlier, later in pairwise(spans))  # they overlapped

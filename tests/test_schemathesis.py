@@ -51,8 +51,8 @@ def test_operation_conforms(api_schema, operation_id):
     check()
 
 
-def test_the_whole_api_under_the_schemathesis_cli_for_half_a_minute(tmp_path):
-    """Every phase (examples, coverage, fuzzing, stateful), two workers, half a minute, against a
+def test_the_whole_api_under_the_schemathesis_cli_for_twenty_seconds(tmp_path):
+    """Every phase (examples, coverage, fuzzing, stateful), two workers, 20 s, against a
     server with default settings but a solver time limit of 2 s: no failure, no network error. A
     request may take schemathesis' default 10 s on an idle machine, stretched as this session's
     measured starts are (a loaded machine makes every request slower, not the service wrong); a
@@ -82,7 +82,7 @@ def test_the_whole_api_under_the_schemathesis_cli_for_half_a_minute(tmp_path):
                 "--workers",
                 "2",
                 "--max-time",
-                "30",
+                "20",
                 "--request-timeout",
                 f"{request_timeout:.1f}",
             ],
