@@ -60,8 +60,8 @@ def test_grid_methods_return_an_evaluable_grid_map_near_the_affine_one(client, m
     "method, grid",
     [
         ("static", {"lower": [-2.5, -2.5], "upper": [2.5, 2.5], "shape": [32, 32]}),
-        # the bench's box at 48²: oblong cells (0.198 × 0.146)
-        ("monge_ampere", {"lower": [-3.5, -3.5], "upper": [6.0, 3.5], "shape": [48, 48]}),
+        # the bench's box at 40²: oblong cells (0.238 × 0.175), a solve for the quick lane
+        ("monge_ampere", {"lower": [-3.5, -3.5], "upper": [6.0, 3.5], "shape": [40, 40]}),
     ],
 )
 def test_a_nonlinear_output_map_refined_from_samples_outputs_like_the_measurement(client, method, grid):

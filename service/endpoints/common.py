@@ -87,17 +87,18 @@ def _geodesic_cost(
 
 def _map_cost(body: Any) -> float:
     """A grid method's map (``body.on_grid()``): static as its geodesic; lp the simplex on the
-    cells; monge_ampere ≈ 0.02 s + 2.5e-5 s per cell a Newton iteration (AMD EPYC), of which a smooth
-    map takes 10–30 (Gaussians 64²: 0.84 s, 128²: 4.0 s), a map with a kink 20–300 (split 48²: 0.8 s,
-    disk → ring 48²: 8 s, 64²: 30 s) and a continuation that stalls 100–400 (Gaussians at a box's
-    corner, 12²: 2.4 s, 32²: 8 s): estimated at 100, or ``max_iterations`` if fewer."""
+    cells; monge_ampere ≈ 0.005 s + 1.2e-5 s per cell a Newton iteration (AMD EPYC, `bench/maps.py`
+    2026-12-20: 12 ms at 32², 41 ms at 64², 0.2 s at 128²), of which a smooth map takes 10–30
+    (Gaussians 64²: 0.53 s, 128²: 2.7 s), a map with a kink 20–200 (split 64²: 1.2 s, disk → ring
+    64²: 8.4 s) and a continuation that stalls up to ~100 before its stall test ends it (disk →
+    ring 32²: 89, 1.1 s): estimated at 100, or ``max_iterations`` if fewer."""
     cells = _cells(body.resolved_grid())
     if body.method is BrenierMethod.static:
         return _geodesic_cost("static", cells, 0, len(body.steps), body.tolerance, body.max_iterations)
     if body.method is BrenierMethod.lp:
         return BASE_COST + 2 * _lp_cost(cells, cells)
     iterations = min(body.max_iterations or 100, 100)
-    return BASE_COST + iterations * (0.02 + 2.5e-5 * cells) * (1 + len(body.steps) / 20)
+    return BASE_COST + iterations * (0.005 + 1.2e-5 * cells) * (1 + len(body.steps) / 20)
 
 
 def _extensions_factor(body) -> float:
