@@ -138,7 +138,7 @@ def _shift(shape, offset) -> sp.csr_matrix:
 
 #: the monotone operator's frames per dimension: d index directions of the 3^d stencil whose
 #: physical vectors v_k = (o_a h_a)_a span the space (orthogonal on cubic cells)
-FRAMES = {
+FRAMES: dict[int, list[tuple[tuple[int, ...], ...]]] = {
     1: [((1,),)],
     2: [((1, 0), (0, 1)), ((1, 1), (1, -1))],
 }
@@ -175,7 +175,7 @@ class _Operators:
             for k in range(d)
             for m in range(k, d)
         }
-        self.frames = []
+        self.frames: list[_Frame] = []
         for directions in FRAMES[d]:
             vectors = np.array(directions, float) * h  # rows v_k
             self.frames.append(
@@ -305,14 +305,15 @@ def _centred(ops: _Operators, box: _Box, log0: np.ndarray, spline) -> Residual:
 
 def _monotone(ops: _Operators, box: _Box, log0: np.ndarray, spline) -> Residual:
     def residual(psi: np.ndarray, c: float):
-        seconds, logs = [], []
+        seconds: list[list[np.ndarray]] = []
+        frame_logs: list[np.ndarray] = []
         for frame in ops.frames:
             values = [norm + D @ psi for D, norm in zip(frame.second, frame.norms, strict=True)]
             if not all(np.all(v > 0) for v in values):
                 return None  # u not convex along the stencil's directions
             seconds.append(values)
-            logs.append(sum(np.log(v) for v in values) - frame.log_det)
-        logs = np.stack(logs)
+            frame_logs.append(np.sum([np.log(v) for v in values], axis=0) - frame.log_det)
+        logs = np.stack(frame_logs)
         low = logs.min(axis=0)
         e = np.exp(-(logs - low) / SOFTMIN)
         weights = e / e.sum(axis=0)
