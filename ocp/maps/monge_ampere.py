@@ -262,19 +262,17 @@ def _quasi_interpolant(axes, values: np.ndarray):
 
 
 def _interpolant(axes, values: np.ndarray):
-    """The interpolating cubic spline of the cell values on 1-D and 2-D grids (second-order
-    accurate, as the centred scheme); the quasi-interpolant in 3-D. (points, ν) → values."""
+    """The interpolating cubic spline of the cell values on a 1-D or 2-D grid (second-order
+    accurate, as the centred scheme). (points, ν) → values."""
     if len(axes) == 1:
         from scipy.interpolate import make_interp_spline
 
         spline = make_interp_spline(axes[0], values, k=3)
         return lambda points, nu=None: spline(points[:, 0], nu=0 if nu is None else nu[0])
-    if len(axes) == 2:
-        from scipy.interpolate import RectBivariateSpline
+    from scipy.interpolate import RectBivariateSpline
 
-        spline2 = RectBivariateSpline(axes[0], axes[1], values, kx=3, ky=3)
-        return lambda points, nu=None: spline2.ev(points[:, 0], points[:, 1], *(nu or (0, 0)))
-    return _quasi_interpolant(axes, values)
+    spline2 = RectBivariateSpline(axes[0], axes[1], values, kx=3, ky=3)
+    return lambda points, nu=None: spline2.ev(points[:, 0], points[:, 1], *(nu or (0, 0)))
 
 
 def _centred(ops: _Operators, box: _Box, log0: np.ndarray, spline) -> Residual:
@@ -286,9 +284,10 @@ def _centred(ops: _Operators, box: _Box, log0: np.ndarray, spline) -> Residual:
         hess = np.empty((psi.size, d, d))
         for (k, m), D in ops.hessian.items():
             hess[:, k, m] = hess[:, m, k] = (k == m) + D @ psi
-        sign, logdet = np.linalg.slogdet(hess)
-        if np.any(sign <= 0) or np.any(np.linalg.eigvalsh(hess)[:, 0] <= 0):
+        eigenvalues = np.linalg.eigvalsh(hess)  # ascending, per cell
+        if np.any(eigenvalues[:, 0] <= 0):
             return None  # I + D²ψ not definite
+        logdet = np.sum(np.log(eigenvalues), axis=1)
         moved = box.images(ops.gradient(psi))
         if moved is None:
             return None
@@ -437,15 +436,13 @@ class MongeAmpereSolver:
             trial, trial_c, outcome = newton(residual, psi, c)
             if outcome == "converged":
                 psi, c, t, reached = trial, trial_c, target_t, target_t
-                dt = min(1.0, 2 * dt)
-                unsolvable = 0
-            elif outcome == "unsolvable" and unsolvable == UNSOLVABLE_TRIES - 1:
-                status = "stalled" if status == "converged" else status
-            else:
-                unsolvable = unsolvable + 1 if outcome == "unsolvable" else 0
-                dt /= 2
-                if dt < SMALLEST_STEP and status == "converged":
-                    status = "stalled"
+                dt, unsolvable = min(1.0, 2 * dt), 0
+                continue
+            unsolvable = unsolvable + 1 if outcome == "unsolvable" else 0
+            dt /= 2
+            # (a limit met inside Newton has set the status already: it stands)
+            if status == "converged" and (unsolvable == UNSOLVABLE_TRIES or dt < SMALLEST_STEP):
+                status = "stalled"
         scheme = "monotone"
         # 2. the centred scheme from the monotone solution, at the given densities
         if reached == 1.0 and status == "converged":
