@@ -16,7 +16,7 @@ from fastapi import APIRouter, Query, Request, Response
 
 from service.figures import FORMATS, KINDS, render
 from service.http.problem_details import Problem, problem_response
-from service.http.routers.jobs import NOT_FOUND, _missing
+from service.http.routers.jobs import NOT_FOUND, no_such_job
 from service.jobs.store import FINAL, SUCCEEDED
 from service.settings import Settings
 
@@ -102,7 +102,7 @@ def router(settings: Settings) -> APIRouter:
         jobs = request.app.state.jobs
         rec = await jobs.get(job_id)
         if rec is None:
-            return _missing(job_id)
+            return no_such_job(job_id)
         if rec.kind not in KINDS:
             return problem_response(
                 422,

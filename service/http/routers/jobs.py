@@ -43,7 +43,8 @@ def _status_response(status: JobStatus, code: int, result: bytes | None = None) 
     return Response(body, status_code=code, media_type="application/json", headers=headers)
 
 
-def _missing(job_id: str) -> JSONResponse:
+def no_such_job(job_id: str) -> JSONResponse:
+    """The 404 of every job route (the figure route's too): the job is unknown or has expired."""
     return problem_response(
         404,
         f"no job {job_id} (unknown, or expired after the retention time)",
@@ -125,7 +126,7 @@ async def get_job(
         await jobs.wait(job_id, min(wait, request.app.state.settings.max_wait))
     rec = await jobs.get(job_id)
     if rec is None:
-        return _missing(job_id)
+        return no_such_job(job_id)
     return _status_response(jobs.status(rec), 200)
 
 
@@ -133,7 +134,7 @@ async def get_job_result(job_id: str, request: Request) -> Response:
     jobs = _manager(request)
     rec = await jobs.get(job_id)
     if rec is None:
-        return _missing(job_id)
+        return no_such_job(job_id)
     status = jobs.status(rec)
     if status.state.value != SUCCEEDED:
         why = f": {status.error.detail}" if status.error is not None else ""
@@ -160,7 +161,7 @@ async def cancel_job(job_id: str, request: Request) -> Response:
     jobs = _manager(request)
     rec = await jobs.get(job_id)
     if rec is None:
-        return _missing(job_id)
+        return no_such_job(job_id)
     if not await jobs.cancel(job_id):
         return problem_response(
             409, f"job {job_id} has already finished ({rec.state})", type_="urn:densitrack:problem:job-finished"
@@ -178,7 +179,7 @@ async def job_events(job_id: str, request: Request) -> Response:
     ends. A job that has finished already gives that one event."""
     jobs = _manager(request)
     if await jobs.get(job_id) is None:
-        return _missing(job_id)
+        return no_such_job(job_id)
 
     async def stream():
         last, quiet = None, 0.0
