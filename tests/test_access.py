@@ -7,6 +7,7 @@ import json
 import httpx
 import pytest
 
+from tests.conftest import ACCESS_KEYS
 from tests.test_jobs import GAUSS
 from tests.test_openapi import generated_client
 
@@ -27,8 +28,8 @@ def test_with_keys_on_every_v1_route_needs_one_and_health_stays_open(guarded):
         assert r.headers["www-authenticate"] == "Bearer" and "API key" in r.json()["detail"]
         r = c.post("/v1/wasserstein", json=GAUSS, headers={"Authorization": "Bearer wrong"})
         assert r.status_code == 403 and r.headers["content-type"] == "application/problem+json"
-        assert c.get("/v1/jobs", headers={"Authorization": "Basic alpha-key-1"}).status_code == 401
-        for key in ("alpha-key-1", "beta-key-2"):
+        assert c.get("/v1/jobs", headers={"Authorization": f"Basic {ACCESS_KEYS[0]}"}).status_code == 401
+        for key in ACCESS_KEYS:
             r = c.post("/v1/wasserstein", json=GAUSS, headers={"Authorization": f"Bearer {key}"})
             assert r.status_code == 200, r.text
         assert c.get("/v1/jobs").status_code == 401
@@ -36,12 +37,12 @@ def test_with_keys_on_every_v1_route_needs_one_and_health_stays_open(guarded):
         job = c.post(
             "/v1/jobs?wait=30",
             json={"kind": "wasserstein", "request": GAUSS},
-            headers={"Authorization": "Bearer alpha-key-1"},
+            headers={"Authorization": f"Bearer {ACCESS_KEYS[0]}"},
         ).json()
         figure = f"/v1/jobs/{job['id']}/figure"
         assert c.get(figure).status_code == 401
         assert c.get(figure, headers={"Authorization": "Bearer wrong"}).status_code == 403
-        r = c.get(figure, headers={"Authorization": "Bearer beta-key-2"}, timeout=120)
+        r = c.get(figure, headers={"Authorization": f"Bearer {ACCESS_KEYS[1]}"}, timeout=120)
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
         assert c.get("/ui").status_code == 200
         for path in ("/healthz", "/readyz", "/metrics", "/openapi.json", "/docs"):
@@ -67,7 +68,7 @@ def test_a_generated_client_sends_the_key(guarded, tmp_path):
         wasserstein, submit_job = load("api.transport.wasserstein"), load("api.jobs.submit_job")
         body = m.WassersteinRequest.from_dict(GAUSS)
         assert wasserstein.sync_detailed(client=pkg.Client(base_url=url), body=body).status_code == 401
-        authed = pkg.AuthenticatedClient(base_url=url, token="beta-key-2")
+        authed = pkg.AuthenticatedClient(base_url=url, token=ACCESS_KEYS[1])
         res = wasserstein.sync(client=authed, body=body)
         assert isinstance(res, m.WassersteinResponse) and res.distance > 0
         job = m.WassersteinJob.from_dict({"kind": "wasserstein", "request": GAUSS})
@@ -78,7 +79,7 @@ def test_a_generated_client_sends_the_key(guarded, tmp_path):
 
 def test_logs_are_json_lines_with_request_and_job_ids(guarded):
     proc, url = guarded
-    headers = {"Authorization": "Bearer alpha-key-1", "X-Request-ID": "trace-42"}
+    headers = {"Authorization": f"Bearer {ACCESS_KEYS[0]}", "X-Request-ID": "trace-42"}
     with httpx.Client(base_url=url, headers=headers) as c:
         r = c.post("/v1/jobs?wait=10", json={"kind": "wasserstein", "request": GAUSS})
         assert r.status_code == 200 and r.headers["x-request-id"] == "trace-42"

@@ -205,12 +205,12 @@ def test_a_deleted_result_is_gone_and_a_large_result_is_drawn_while_the_service_
     big = _job(client, "geodesic", body)
     with ThreadPoolExecutor(1) as pool:
         drawing = pool.submit(client.get, f"/v1/jobs/{big}/figure")
-        answers = []
+        answers = 0
         while not drawing.done():
             assert client.get("/healthz").status_code == 200
-            answers.append(1)
+            answers += 1
         r = drawing.result()
     assert r.status_code == 200 and _png(r.content).shape == (600, 800, 3)
     # the loop answered while the worker drew (a loop busy drawing would answer once, after it):
     # a count, not a wall-clock bound, so a loaded machine slows both sides alike
-    assert len(answers) >= 2, answers
+    assert answers >= 2, answers
