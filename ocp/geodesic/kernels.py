@@ -14,7 +14,8 @@ the continuity projection 2.8 → 2.1 ms (its DCTs stay numpy's), a whole iterat
   (Id + I*I) x = I* R on the interior faces, by the Thomas algorithm (the matrix is constant
   and diagonally dominant, tridiag(¼, 3/2, ¼), so no pivoting), x added to those faces.
 
-Arrays are the solver's own views (C order); the caller reshapes them as documented (:func:`view`).
+Arrays are the solver's own views (C order); the caller reshapes them as documented (:func:`view`). Each kernel
+is declared with its signatures, in both precisions (:mod:`ocp.core.compiled`).
 """
 
 from __future__ import annotations
@@ -24,15 +25,23 @@ import math
 import numpy as np
 from numba import njit
 
-from ocp.static.kernels import CACHE
+from ocp.core.compiled import kernel
 
 # written so that LLVM vectorises the loops: no branch but selects, 1-D arrays, no Python
 # division checks (error_model), and a/b may become a·(1/b) (fastmath's arcp; not nnan or ninf:
 # infinities and NaN keep their meaning)
 _FAST = {"nsz", "arcp", "contract"}
 
+#: both precisions the solver runs in (float32 iterations, the float64 iterate returned)
+_TYPES = ("float32", "float64")
 
-@njit(cache=CACHE, nogil=True, error_model="numpy", fastmath=_FAST)
+
+def _each(signature: str) -> list[str]:
+    """``signature`` for each of :data:`_TYPES` (written with ``{T}``)."""
+    return [signature.format(T=t) for t in _TYPES]
+
+
+@kernel(_each("void({T}[::1], {T}[::1], float64, float64[::1])"), error_model="numpy", fastmath=_FAST)
 def cardano_cubes(f: np.ndarray, m2: np.ndarray, beta: float, u3: np.ndarray) -> None:
     """Cardano's u³ = a³/27 + c/2 + √(c (a³/27 + c/4)) of the cubic g³ − a g² − c = 0 with
     a = max(f̃ + β, 0), c = β|m̃|²/2, in a form without cancellation. Its cube root is left to
@@ -45,7 +54,9 @@ def cardano_cubes(f: np.ndarray, m2: np.ndarray, beta: float, u3: np.ndarray) ->
         u3[i] = a3 + 0.5 * c + math.sqrt(c * (a3 + 0.25 * c))
 
 
-@njit(cache=CACHE, nogil=True, error_model="numpy", fastmath=_FAST)
+@kernel(
+    _each("int64({T}[::1], {T}[::1], float64, float64[::1], {T}[::1], {T}[::1])"), error_model="numpy", fastmath=_FAST
+)
 def prox_ratio(f: np.ndarray, m2: np.ndarray, beta: float, u: np.ndarray, f_out: np.ndarray, ratio: np.ndarray) -> int:
     """The prox of (β/2)|m|²/f per cell where f̃ + β ≥ 0: the cubic's root g = u + a²/(9u) + a/3
     from Cardano's u (the cube roots of :func:`cardano_cubes`), polished by one Newton step;
@@ -70,7 +81,7 @@ def prox_ratio(f: np.ndarray, m2: np.ndarray, beta: float, u: np.ndarray, f_out:
     return negative
 
 
-@njit(cache=CACHE, nogil=True, error_model="numpy")
+@kernel(_each("void({T}[::1], float64, float64[::1], {T}[::1], {T}[::1])"), error_model="numpy")
 def prox_negative(m2: np.ndarray, beta: float, a: np.ndarray, f_out: np.ndarray, ratio: np.ndarray) -> None:
     """The cells with a = f̃ + β < 0 (``a`` as :func:`prox_ratio` left it): g > β iff
     β²(β − a) < c, and then g by Newton's method from the upper bound min(c^⅓, √(c/|a|)), which
@@ -98,7 +109,7 @@ def prox_negative(m2: np.ndarray, beta: float, a: np.ndarray, f_out: np.ndarray,
         ratio[i] = (g - beta) / g
 
 
-@njit(cache=CACHE, nogil=True, error_model="numpy")
+@kernel(["UniTuple(float64[::1], 2)(int64)"], error_model="numpy")
 def thomas_factors(n: int) -> tuple[np.ndarray, np.ndarray]:
     """For tridiag(¼, 3/2, ¼) of order n: the eliminated super-diagonal c'_j and the pivots'
     inverses 1/(3/2 − ¼ c'_{j−1})."""
@@ -115,7 +126,26 @@ def thomas_factors(n: int) -> tuple[np.ndarray, np.ndarray]:
 _BLOCK = 32  # lines swept together along the last axis
 
 
-@njit(cache=CACHE, nogil=True, error_model="numpy", fastmath=_FAST)
+@njit(error_model="numpy", fastmath=_FAST, inline="always")  # inlined where it is called
+def _sweep(R: np.ndarray, faces: np.ndarray, cp: np.ndarray, inv: np.ndarray, x: np.ndarray) -> None:
+    """The Thomas sweeps of :func:`graph_update` for the lines of R (n, lines) and faces
+    (n + 1, lines) together; ``x`` scratch of at least (n − 1, lines)."""
+    n, lines = R.shape
+    m = n - 1
+    for q in range(lines):
+        x[0, q] = 0.5 * (float(R[0, q]) + float(R[1, q])) * inv[0]
+    for j in range(1, m):
+        for q in range(lines):
+            x[j, q] = (0.5 * (float(R[j, q]) + float(R[j + 1, q])) - 0.25 * x[j - 1, q]) * inv[j]
+    for j in range(m - 2, -1, -1):
+        for q in range(lines):
+            x[j, q] -= cp[j] * x[j + 1, q]
+    for j in range(m):
+        for q in range(lines):
+            faces[j + 1, q] += x[j, q]
+
+
+@kernel(_each("void({T}[:, :, ::1], {T}[:, :, ::1], float64[::1], float64[::1])"), error_model="numpy", fastmath=_FAST)
 def graph_update(R: np.ndarray, faces: np.ndarray, cp: np.ndarray, inv: np.ndarray) -> None:
     """faces[:, 1:n, :] += x with tridiag(¼, 3/2, ¼) x = ½(R[:, :-1, :] + R[:, 1:, :]) along
     axis 1: R of shape (outer, n, inner) on the cells, ``faces`` (outer, n + 1, inner) on the
@@ -136,33 +166,14 @@ def graph_update(R: np.ndarray, faces: np.ndarray, cp: np.ndarray, inv: np.ndarr
         _sweep(R[start:stop, :, 0].T, faces[start:stop, :, 0].T, cp, inv, x)
 
 
-@njit(cache=CACHE, nogil=True, error_model="numpy", fastmath=_FAST, inline="always")
-def _sweep(R: np.ndarray, faces: np.ndarray, cp: np.ndarray, inv: np.ndarray, x: np.ndarray) -> None:
-    """The Thomas sweeps of :func:`graph_update` for the lines of R (n, lines) and faces
-    (n + 1, lines) together; ``x`` scratch of at least (n − 1, lines)."""
-    n, lines = R.shape
-    m = n - 1
-    for q in range(lines):
-        x[0, q] = 0.5 * (float(R[0, q]) + float(R[1, q])) * inv[0]
-    for j in range(1, m):
-        for q in range(lines):
-            x[j, q] = (0.5 * (float(R[j, q]) + float(R[j + 1, q])) - 0.25 * x[j - 1, q]) * inv[j]
-    for j in range(m - 2, -1, -1):
-        for q in range(lines):
-            x[j, q] -= cp[j] * x[j + 1, q]
-    for j in range(m):
-        for q in range(lines):
-            faces[j + 1, q] += x[j, q]
-
-
-@njit(cache=CACHE, nogil=True, fastmath=_FAST)
+@kernel(_each("void({T}[::1], {T}[::1], {T}[::1])"), fastmath=_FAST)
 def reflect(z: np.ndarray, w: np.ndarray, out: np.ndarray) -> None:
     """out = 2z − w (Douglas–Rachford's reflection), in one pass."""
     for i in range(z.shape[0]):
         out[i] = 2.0 * z[i] - w[i]
 
 
-@njit(cache=CACHE, nogil=True, fastmath=_FAST | {"reassoc"})
+@kernel(_each("float64({T}[::1], {T}[::1], {T}[::1], float64)"), fastmath=_FAST | {"reassoc"})
 def relax(w: np.ndarray, y: np.ndarray, z: np.ndarray, alpha: float) -> float:
     """w += α(y − z) in one pass; returns |y − z|² (the fixed-point residual's square; summed
     in any order)."""
@@ -174,7 +185,7 @@ def relax(w: np.ndarray, y: np.ndarray, z: np.ndarray, alpha: float) -> float:
     return total
 
 
-@njit(cache=CACHE, nogil=True, error_model="numpy", fastmath=_FAST)
+@kernel(_each("void({T}[:, :, ::1], {T}[:, :, ::1], float64, {T}[:, :, ::1])"), error_model="numpy", fastmath=_FAST)
 def add_gradient(u: np.ndarray, p: np.ndarray, scale: float, out: np.ndarray) -> None:
     """out = u − D*p on one variable: out[:, j, :] = u[:, j, :] + scale · (p[:, j, :] −
     p[:, j − 1, :]) on the interior faces j = 1 … n − 1, u's values on the two end faces;

@@ -509,6 +509,7 @@ def dual_squared_distance(problem: StaticTransportProblem, u: np.ndarray) -> flo
         np.asarray(grid.shape, np.int64),
         np.concatenate(axes),
         np.cumsum([0] + [len(a) for a in axes]).astype(np.int64),
+        1,
     )
     m0 = problem.source.ravel() / problem.source.sum()
     m1 = problem.target.ravel() / problem.target.sum()

@@ -16,8 +16,9 @@ __all__ = ["Displacement", "StaticProgress", "StaticSolver", "StaticTransportPro
 
 
 def __getattr__(name: str):
-    # the solver's compiled kernels (numba: 0.5 s of imports) load when it is first asked for, so
-    # that describing a problem (the service validating a request) does not pay for them
+    # the solver's compiled kernels (about a second to load from numba's cache) load when it is
+    # first asked for, so that describing a problem (the service validating a request) does not
+    # pay for them
     if name == "StaticSolver":
         from ocp.static.bfm import StaticSolver
 

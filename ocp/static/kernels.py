@@ -18,20 +18,22 @@
   (cloud in cell), clamped to the box. Every sub-cell deposits weights summing to 1, so the
   total mass is conserved exactly.
 
-All arrays are flat, C order (axis 0 outermost); ``shape`` gives the grid.
+All arrays are flat, C order (axis 0 outermost); ``shape`` gives the grid. Each kernel is declared
+with its numba signatures and compiled (or loaded from numba's cache) when this module is imported:
+see :mod:`ocp.core.compiled` for why.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import get_num_threads, njit, prange
+from numba import get_num_threads, prange
+
+from ocp.core.compiled import kernel
 
 __all__ = ["get_num_threads", "legendre", "legendre_1d", "push", "push_2d"]
 
-CACHE = True  # compiled once per machine (numba's on-disk cache beside this file, or NUMBA_CACHE_DIR)
 
-
-@njit(cache=CACHE, nogil=True)
+@kernel(["void(float64[::1], float64[::1], float64[::1], float64[::1], int64[::1])"])
 def legendre_1d(x: np.ndarray, f: np.ndarray, y: np.ndarray, out: np.ndarray, hull: np.ndarray) -> None:
     """out[i] = max_j (y[i] x[j] − f[j]) for increasing x and increasing y; ``hull`` is
     scratch of len(x) ints."""
@@ -65,7 +67,7 @@ def legendre_1d(x: np.ndarray, f: np.ndarray, y: np.ndarray, out: np.ndarray, hu
 BLOCK = 8
 
 
-@njit(cache=CACHE, nogil=True, parallel=True)
+@kernel(["void(float64[::1], int64[::1], int64, float64[::1], float64[::1], int64)"], parallel=True)
 def _legendre_axis(
     values: np.ndarray, shape: np.ndarray, axis: int, x: np.ndarray, out: np.ndarray, threads: int
 ) -> None:
@@ -105,10 +107,8 @@ def _legendre_axis(
                     out[at + w] = lines[w, j]
 
 
-@njit(cache=CACHE, nogil=True)
-def legendre(
-    u: np.ndarray, shape: np.ndarray, axes_flat: np.ndarray, offsets: np.ndarray, threads: int = 1
-) -> np.ndarray:
+@kernel(["float64[::1](float64[::1], int64[::1], float64[::1], int64[::1], int64)"])
+def legendre(u: np.ndarray, shape: np.ndarray, axes_flat: np.ndarray, offsets: np.ndarray, threads: int) -> np.ndarray:
     """u*(y) = max_x (x·y − u(x)) on the grid whose axis a has coordinates
     ``axes_flat[offsets[a]:offsets[a + 1]]`` (cell centres), y on the same grid."""
     d = shape.shape[0]
@@ -122,7 +122,12 @@ def legendre(
     return cur
 
 
-@njit(cache=CACHE, nogil=True)
+#: the arguments of :func:`push` (mass, corners, shape, lower, spacing, s, max_split, rho,
+#: momentum, with_momentum), as numba types
+_PUSH = "float64[::1], float64[:, ::1], int64[::1], float64[::1], float64[::1], float64, int64, float64[::1], float64[:, ::1], boolean"
+
+
+@kernel([f"void({_PUSH})"])
 def push(
     mass: np.ndarray,
     corners: np.ndarray,
@@ -238,38 +243,7 @@ def push(
                         momentum[a, flat] += wq * disp[a]
 
 
-@njit(cache=CACHE, nogil=True, parallel=True)
-def push_2d(
-    mass: np.ndarray,
-    corners: np.ndarray,
-    shape: np.ndarray,
-    lower: np.ndarray,
-    spacing: np.ndarray,
-    s: float,
-    max_split: int,
-    rho: np.ndarray,
-    momentum: np.ndarray,
-    with_momentum: bool,
-    threads: int = 1,
-) -> None:
-    """:func:`push` written out for d = 2 (the common case; 3× faster than the general loop at
-    256²); the source's rows in as many bands as numba has threads, each deposited into its own
-    buffer (a deposit lands anywhere), the buffers summed."""
-    if threads <= 1:
-        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, 0, shape[0])
-        return
-    bands = np.zeros((threads, rho.shape[0]))
-    moments = np.zeros((threads, momentum.shape[0], momentum.shape[1]))
-    for t in prange(threads):
-        lo, hi = t * shape[0] // threads, (t + 1) * shape[0] // threads
-        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
-    for t in range(threads):
-        rho += bands[t]
-        if with_momentum:
-            momentum += moments[t]
-
-
-@njit(cache=CACHE, nogil=True)
+@kernel([f"void({_PUSH}, int64, int64)"])
 def _push_2d_rows(
     mass: np.ndarray,
     corners: np.ndarray,
@@ -363,7 +337,38 @@ def _push_2d_rows(
                                 momentum[1, p + n1 + 1] += e11 * dy
 
 
-@njit(cache=CACHE, nogil=True)
+@kernel([f"void({_PUSH}, int64)"], parallel=True)
+def push_2d(
+    mass: np.ndarray,
+    corners: np.ndarray,
+    shape: np.ndarray,
+    lower: np.ndarray,
+    spacing: np.ndarray,
+    s: float,
+    max_split: int,
+    rho: np.ndarray,
+    momentum: np.ndarray,
+    with_momentum: bool,
+    threads: int,
+) -> None:
+    """:func:`push` written out for d = 2 (the common case; 3× faster than the general loop at
+    256²); the source's rows in as many bands as numba has threads, each deposited into its own
+    buffer (a deposit lands anywhere), the buffers summed."""
+    if threads <= 1:
+        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, 0, shape[0])
+        return
+    bands = np.zeros((threads, rho.shape[0]))
+    moments = np.zeros((threads, momentum.shape[0], momentum.shape[1]))
+    for t in prange(threads):
+        lo, hi = t * shape[0] // threads, (t + 1) * shape[0] // threads
+        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
+    for t in range(threads):
+        rho += bands[t]
+        if with_momentum:
+            momentum += moments[t]
+
+
+@kernel(["void(float64[:, ::1], float64, float64, float64[:, :, ::1])"])
 def corner_map_2d(u: np.ndarray, h0: float, h1: float, out: np.ndarray) -> None:
     """∇u at the cell corners of a 2-D grid, ``out`` (2, n0 + 1, n1 + 1): along each axis the
     difference of the two cells across the corner, averaged over the two such pairs beside it

@@ -1,0 +1,62 @@
+"""Compiled kernels: numba functions declared with their signatures, compiled once per machine.
+
+numba's on-disk cache (``cache=True``) keeps, per function, an index of its compiled signatures
+and one data file per signature. Two processes that compile *different* signatures of one function
+at the same time can both take the same data file for their own; a later process then loads one
+signature's machine code for the other's arguments and dies of a segmentation fault. (Seen on a
+fresh clone: the suite's two workers and their solver processes compiling at once, a kernel called
+with and without its optional argument.) So every kernel here is declared by :func:`kernel` with
+its signatures: numba compiles them when the kernel's module is imported and nothing later
+(arguments of other types are a ``TypeError``, never a new specialisation), under a lock held
+across the machine's processes, so that one process compiles while the others wait for it and
+then load what it cached.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+
+from numba import config, njit
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: numba's cache is used unlocked
+    fcntl = None  # type: ignore[assignment]
+
+__all__ = ["CACHE", "kernel"]
+
+CACHE = True  # compiled once per machine (numba's on-disk cache beside the module, or NUMBA_CACHE_DIR)
+
+
+@contextlib.contextmanager
+def _machine_lock() -> Iterator[None]:
+    """An exclusive lock on a file in the cache's directory (or the temporary one), for this
+    user; released when the block ends or the process dies."""
+    path = os.path.join(
+        getattr(config, "CACHE_DIR", "") or tempfile.gettempdir(), f"densitrack-numba-{os.getuid()}.lock"
+    )
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:  # no such place to write: compile unlocked, as numba alone would
+        yield
+        return
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def kernel(signatures: list[str], **options) -> Callable[[Callable], Callable]:
+    """``njit(signatures, cache=True, nogil=True, **options)``, compiled (or loaded from the cache)
+    now, under the machine-wide lock."""
+
+    def compile_now(fn: Callable) -> Callable:
+        with _machine_lock():
+            return njit(signatures, cache=CACHE, nogil=True, **options)(fn)
+
+    return compile_now
