@@ -110,15 +110,21 @@ def _measured(seconds: float) -> None:
     _starts.append(seconds)
 
 
+class WorkersFailing(RuntimeError):
+    """A lane's workers exit while they start: waiting longer cannot help."""
+
+
 def _is_ready(response: httpx.Response, warm: bool) -> bool:
-    """``/readyz`` (or another probe) says ready; with ``warm``, nothing is still warming."""
-    if response.status_code != 200:
-        return False
-    return not (
-        warm
-        and response.headers.get("content-type", "").startswith("application/json")
-        and response.json().get("warming")
-    )
+    """``/readyz`` (or another probe) says ready; with ``warm``, nothing is still warming.
+    Raises :class:`WorkersFailing` when a lane says its workers' starts failed."""
+    if "json" not in response.headers.get("content-type", ""):
+        return response.status_code == 200
+    body = response.json()
+    warming = (body.get("warming") or []) if response.status_code == 200 else [str(body.get("detail", ""))]
+    failing = [w for w in warming if "starts failed" in w]
+    if failing:
+        raise WorkersFailing("; ".join(failing))
+    return response.status_code == 200 and not (warm and warming)
 
 
 def wait_healthy(

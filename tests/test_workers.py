@@ -7,6 +7,7 @@ import math
 import operator
 import os
 import signal
+import sys
 import time
 
 import numpy as np
@@ -14,6 +15,7 @@ import pytest
 
 from ocp.errors import DomainError
 from service.runtime.pool import RemoteError, SolverPool, WorkerLost
+from tests.conftest import start_bound
 
 
 def run(coro):
@@ -36,6 +38,34 @@ def test_results_errors_and_overflow_guard():
             assert await pool.run(operator.add, 1, 1) == 2
             await pool.start()  # the second worker may still have been starting (the pool serves meanwhile)
             assert pool.alive == 2 and pool.restarts == 0
+        finally:
+            await pool.close()
+
+    run(scenario())
+
+
+def test_a_worker_that_dies_while_starting_is_retried_and_said_in_warming(monkeypatch):
+    """/readyz's ``warming`` says how many starts failed and why (a worker killed by a signal as
+    it loads, as a corrupt compiled cache once did): a start that cannot succeed is told, not
+    only waited for."""
+    from service.runtime import pool as pool_module
+
+    monkeypatch.setattr(
+        pool_module, "_command", lambda fd, nice, warm: [sys.executable, "-c", "import os; os.kill(os.getpid(), 11)"]
+    )
+
+    async def scenario():
+        pool = SolverPool(1, name="batch")
+        pool.begin()
+        try:
+            t0 = time.monotonic()
+            while pool.failed_starts < 2 and time.monotonic() - t0 < start_bound():
+                await asyncio.sleep(0.02)
+            assert pool.failed_starts >= 2 and not pool.started
+            assert pool.warming is not None
+            assert pool.warming.startswith("batch: 0 of 1 workers up; ")
+            assert "starts failed, the last: batch worker" in pool.warming
+            assert pool.warming.endswith("exited while starting (killed by SIGSEGV)")
         finally:
             await pool.close()
 

@@ -27,6 +27,7 @@ import contextlib
 import logging
 import os
 import pickle
+import signal
 import socket
 import subprocess
 import sys
@@ -222,6 +223,9 @@ class SolverPool:
         self.restarts = 0
         self.kills = 0
         self.recycled = 0
+        #: starts that failed (the worker exited before it was ready), and the last one's reason
+        self.failed_starts = 0
+        self.last_start_failure: str | None = None
         #: called with (kind, seconds, outcome) after every task: "ok", "error" or "lost"
         self.observers: list[Callable[[str, float, str], None]] = []
 
@@ -283,7 +287,10 @@ class SolverPool:
         """What is still starting, for ``/readyz``; None once every worker has come up."""
         if self.started:
             return None
-        return f"{self.name}: {self._up} of {self.workers} workers up"
+        text = f"{self.name}: {self._up} of {self.workers} workers up"
+        if self.failed_starts:
+            text += f"; {self.failed_starts} starts failed, the last: {self.last_start_failure}"
+        return text
 
     def queue_depth(self) -> int:
         """Tasks waiting for a worker (abandoned ones, still in the queue until a slot skips
@@ -355,9 +362,7 @@ class SolverPool:
             hello = hello_read.result()
         except (asyncio.IncompleteReadError, ConnectionError) as exc:
             code = await process.wait()
-            raise RuntimeError(
-                f"{self.name} worker {process.pid} exited while starting (exit {code}): {exc!r}"
-            ) from None
+            raise RuntimeError(f"{self.name} worker {process.pid} exited while starting ({_exit_text(code)})") from exc
         except BaseException:  # cancelled (the service stops while it starts)
             hello_read.cancel()
             worker.kill()
@@ -462,8 +467,10 @@ class SolverPool:
         while True:
             try:
                 return await self._spawn()
-            except RuntimeError:
-                log.exception("could not start a solver worker; retrying in %.1fs", delay)
+            except RuntimeError as exc:
+                self.failed_starts += 1
+                self.last_start_failure = str(exc)
+                log.error("could not start a solver worker (%s); retrying in %.1fs", exc, delay)
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, 10.0)
 
@@ -568,6 +575,16 @@ class SolverPool:
             name = str((label(result) if callable(label) else label) or getattr(fn, "__name__", "call"))
             for observe in self.observers:
                 observe(name, time.perf_counter() - t0, outcome)
+
+
+def _exit_text(code: int) -> str:
+    """A process's exit status in words: ``exit 1``, or the signal that ended it."""
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit {code}"
 
 
 def _is_expected(exc: BaseException) -> bool:

@@ -55,7 +55,9 @@ async def readyz(request: Request) -> Readiness:
     lanes = request.app.state.lanes
     await request.app.state.jobs.store.ping()  # StoreUnavailable: a 503 that says where and why
     if lanes.interactive.alive == 0 and not lanes.interactive.started:
-        raise ServiceUnavailable("warming up: no interactive solver worker has started yet")
+        raise ServiceUnavailable(
+            f"warming up: no interactive solver worker has started yet ({lanes.interactive.warming})"
+        )
     for lane in LANES:
         if lanes[lane].started and lanes[lane].alive == 0:
             raise ServiceUnavailable(f"no {lane} solver worker is alive; they are being restarted")
