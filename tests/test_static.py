@@ -52,12 +52,13 @@ def test_the_2d_push_kernel_is_the_general_one():
     mu = rng(2).random(g.shape) * g.cell
     corners = g.corner_map(1.4 * g.half_sq + 0.03 * np.cos(4 * g.x[0] + g.x[1])).reshape(2, -1)
     out = []
-    for kernel in (kernels.push, kernels.push_2d):
+    for kernel, threads in ((kernels.push, ()), (kernels.push_2d, (1,)), (kernels.push_2d, (3,))):
         rho, mom = np.zeros(mu.size), np.zeros((2, mu.size))
-        kernel(mu.ravel(), corners, g.shape_arr, g.lower, g.spacing, 0.4, 32, rho, mom, True)
+        kernel(mu.ravel(), corners, g.shape_arr, g.lower, g.spacing, 0.4, 32, rho, mom, True, *threads)
         out.append((rho, mom))
-    np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-15)
-    np.testing.assert_allclose(out[0][1], out[1][1], atol=1e-15)
+    for rho, mom in out[1:]:  # one band of rows, and three summed
+        np.testing.assert_allclose(rho, out[0][0], atol=1e-15)
+        np.testing.assert_allclose(mom, out[0][1], atol=1e-15)
 
 
 # -- Gaussian → Gaussian on 256²: the closed forms ------------------------------------------------
