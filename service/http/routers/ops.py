@@ -29,7 +29,9 @@ class Readiness(BaseModel):
     warming: list[str] = Field(
         default_factory=list,
         description="lanes whose workers are still starting, e.g. 'batch: 1 of 2 workers up' (their solves "
-        "wait in their queues until then); empty once every worker is up",
+        "wait in their queues until then), with how many starts failed and the last one's reason if any "
+        "did ('…; 3 starts failed, the last: batch worker 812 exited while starting (killed by SIGSEGV)'); "
+        "empty once every worker is up",
     )
 
 
