@@ -81,7 +81,7 @@ def test_a_second_process_waits_for_the_one_compiling(tmp_path):
         )
     )
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
-    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache").mkdir()  # where the child's lock will be: its NUMBA_CACHE_DIR
     lock = tmp_path / "cache" / f"densitrack-numba-{os.getuid()}.lock"
     fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o600)
     try:

@@ -35,11 +35,10 @@ CACHE = True  # compiled once per machine (numba's on-disk cache beside the modu
 def _machine_lock() -> Iterator[None]:
     """An exclusive lock on a file in the cache's directory (or the temporary one), for this
     user; released when the block ends or the process dies."""
-    path = os.path.join(
-        getattr(config, "CACHE_DIR", "") or tempfile.gettempdir(), f"densitrack-numba-{os.getuid()}.lock"
-    )
+    directory = getattr(config, "CACHE_DIR", "") or tempfile.gettempdir()
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        os.makedirs(directory, exist_ok=True)  # NUMBA_CACHE_DIR, before numba's first write makes it
+        fd = os.open(os.path.join(directory, f"densitrack-numba-{os.getuid()}.lock"), os.O_RDWR | os.O_CREAT, 0o600)
     except OSError:  # no such place to write: compile unlocked, as numba alone would
         yield
         return
