@@ -26,8 +26,15 @@ from service.runtime.pool import BLAS_ENV, QueueFull, RemoteError, WorkerLost, _
 
 log = logging.getLogger("densitrack")
 POLL_SECONDS = 0.25
-#: tries to join a cluster at a ray:// address before the service gives up starting
+#: tries to join a cluster at a ray:// address in one start (a call waits for them all)
 CONNECT_ATTEMPTS = 3
+#: the first and the longest pause between two starts of the background join
+JOIN_PAUSE, MAX_JOIN_PAUSE = 5.0, 60.0
+
+
+def _reason(exc: BaseException) -> str:
+    """An exception's last non-empty line (a Ray Client error carries the head's traceback)."""
+    return next((line.strip() for line in reversed(str(exc).splitlines()) if line.strip()), type(exc).__name__)
 
 
 def _run_task(fn, args, key, board):
@@ -82,6 +89,9 @@ class RayExecutor:
         self._poller: asyncio.Task | None = None
         self._starting: asyncio.Future | None = None
         self._joining: asyncio.Task | None = None
+        #: background joins that failed, and the last one's reason (for /readyz's warming)
+        self.failed_joins = 0
+        self.last_join_failure: str | None = None
 
     # -- lifecycle -------------------------------------------------------------------------
     def _init(self) -> None:
@@ -105,11 +115,7 @@ class RayExecutor:
                     # the second attempt joined); the next attempt gets a fresh one, as a restart would
                     if attempt == CONNECT_ATTEMPTS - 1:
                         raise
-                    # the reason's last line: the whole carries the head's traceback
-                    reason = next(
-                        (line for line in reversed(str(exc).splitlines()) if line.strip()), type(exc).__name__
-                    )
-                    log.warning("joining the Ray cluster at %s failed (%s); trying again", self.address, reason.strip())
+                    log.warning("joining the Ray cluster at %s failed (%s); trying again", self.address, _reason(exc))
                     time.sleep(2.0 * (attempt + 1))
         else:
             ray.init(num_cpus=self.local_cpus, **kwargs)
@@ -138,16 +144,30 @@ class RayExecutor:
             self._joining = asyncio.create_task(self._join())
 
     async def _join(self) -> None:
+        """Start until it succeeds, pausing longer after each failure: a replica whose first joins
+        failed (Ray Client's per-client server can fail to start while another client connects)
+        joins later by itself, rather than at its next batch call."""
+        pause = JOIN_PAUSE
         try:
-            await self.start()
-        except Exception:
-            log.exception("could not join Ray; the batch lane's calls will try again")
+            while not self.started:
+                try:
+                    await self.start()
+                except Exception as exc:
+                    self.failed_joins += 1
+                    self.last_join_failure = _reason(exc)
+                    log.error("could not join Ray (%s); trying again in %.0f s", self.last_join_failure, pause)
+                    await asyncio.sleep(pause)
+                    pause = min(2 * pause, MAX_JOIN_PAUSE)
         finally:
             self._joining = None
 
     @property
     def warming(self) -> str | None:
-        return None if self.started else "batch: joining Ray"
+        if self.started:
+            return None
+        if self.failed_joins:
+            return f"batch: joining Ray; {self.failed_joins} joins failed, the last: {self.last_join_failure}"
+        return "batch: joining Ray"
 
     async def close(self) -> None:
         if self._joining is not None:
