@@ -9,9 +9,9 @@ map between two Gaussians, say) raises :class:`ocp.errors.DomainError`.
 
 def warm_up() -> None:
     """Compile (or load from numba's on-disk cache) the compiled kernels — the static engine's
-    and the proximal splitting's — so that a worker's first real request does not pay for it."""
-    from ocp.geodesic import kernels
+    and the proximal splitting's — so that a worker's first real request does not pay for it.
+    Importing a kernel module compiles or loads its kernels (:mod:`ocp.core.compiled`)."""
+    import ocp.geodesic.kernels  # noqa: F401
     from ocp.static import warm_up as static_warm_up
 
     static_warm_up()
-    kernels.warm_up()

@@ -206,23 +206,3 @@ def view(a: np.ndarray, shape: tuple[int, ...], written: bool = False) -> np.nda
     if written and not a.flags.c_contiguous:
         raise ValueError("the compiled kernels write into C-contiguous arrays only")
     return np.ascontiguousarray(a).reshape(shape)
-
-
-def warm_up() -> None:
-    """Compile (or load from numba's cache) every kernel for both precisions the solver uses
-    (float32 iterations, the float64 iterate returned), on tiny arrays."""
-    for dtype in (np.float32, np.float64):
-        f = np.array([-5.0, 1.0], dtype)
-        m2 = np.array([1.0, 1.0], dtype)
-        u, ratio = np.empty(2), np.empty(2, dtype)
-        cardano_cubes(f, m2, 1.0, u)
-        if prox_ratio(f, m2, 1.0, u, f.copy(), ratio):
-            prox_negative(m2, 1.0, u, f.copy(), ratio)
-        cp, inv = thomas_factors(2)
-        for inner in (1, 2):
-            graph_update(np.zeros((1, 3, inner), dtype), np.zeros((1, 4, inner), dtype), cp, inv)
-            add_gradient(
-                np.zeros((1, 3, inner), dtype), np.zeros((1, 2, inner), dtype), 1.0, np.zeros((1, 3, inner), dtype)
-            )
-        reflect(f, f, f.copy())
-        relax(f.copy(), f, f, 1.0)

@@ -27,8 +27,9 @@ def __getattr__(name: str):
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels of every grid dimension by a tiny solve,
-    so that a worker's first real request does not pay for it."""
+    """Load the solver (its kernels compile, or load from numba's cache, at import) and run a tiny
+    solve on a grid of every dimension, so that what a first solve starts (scipy's transforms,
+    numba's threads) is started before a worker's first real request."""
 
     from ocp.core.grid import Grid
     from ocp.static.bfm import StaticSolver
@@ -36,7 +37,7 @@ def warm_up() -> None:
     for d in (1, 2, 3):
         grid = Grid((0.0,) * d, (1.0,) * d, (4,) * d)
         x = grid.centres[:, 0].reshape(grid.shape)
-        # one density onto itself: every kernel runs (and compiles) as on any pair, but the maps
+        # one density onto itself: every kernel runs as on any pair, but the maps
         # stay tame — a pair two iterations from its optimum has wild maps whose push-forward
         # splits each cell into max_split^d pieces (a 3-D warm-up: 1.3 s against 0.01 s)
         StaticSolver(max_iterations=2)(StaticTransportProblem(grid, 1.0 + x, 1.0 + x)).frame(0.5)
