@@ -184,3 +184,47 @@ def test_a_niced_worker_serves_at_its_lower_priority():
             await pool.close()
 
     run(scenario())
+
+
+def test_a_ray_join_that_fails_is_tried_again_in_the_background(monkeypatch):
+    """The batch lane on Ray joins by itself after failed joins (Ray Client's per-client server
+    can fail to start), and /readyz's warming says meanwhile how many failed and why."""
+    from service.runtime import ray_executor
+
+    seen: list[str | None] = []
+
+    def init(self):  # Ray's connection, failing twice with a Ray Client error's shape
+        seen.append(self.warming)
+        if len(seen) <= 2:
+            raise ConnectionError(
+                "Initialization failure from server:\nTraceback (most recent call last):\n"
+                "RuntimeError: Starting Ray client server failed.\n"
+            )
+
+    async def no_poll(self):
+        await asyncio.Event().wait()
+
+    monkeypatch.setattr(ray_executor.RayExecutor, "_init", init)
+    monkeypatch.setattr(ray_executor.RayExecutor, "_poll", no_poll)
+    monkeypatch.setattr(ray_executor, "JOIN_PAUSE", 0.01)
+
+    async def scenario():
+        executor = ray_executor.RayExecutor("ray://127.0.0.1:1", 1.0, 1)
+        executor.begin()
+        try:
+            t0 = time.monotonic()
+            while not executor.started and time.monotonic() - t0 < start_bound():
+                await asyncio.sleep(0.01)
+            assert executor.started and executor.warming is None
+        finally:
+            await executor.close()
+        return executor
+
+    executor = run(scenario())
+    reason = "RuntimeError: Starting Ray client server failed."
+    assert executor.failed_joins == 2 and executor.last_join_failure == reason
+    assert seen == [
+        "batch: joining Ray",
+        f"batch: joining Ray; 1 joins failed, the last: {reason}",
+        f"batch: joining Ray; 2 joins failed, the last: {reason}",
+    ]
