@@ -116,6 +116,7 @@ def _lanes(settings: Settings) -> Lanes:
         "blas_threads": settings.blas_threads,
         "max_pending": settings.max_pending_solves,
         "cancel_grace": settings.cancel_grace,
+        "start_method": settings.worker_start,
     }
     # interactive calls are short closed forms: recycling (a 1.4 s start on a busy CPU every
     # few seconds under load) would cost more than any leak it bounds

@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "healthcheck":
         return healthcheck(args.port, args.timeout)
 
-    from service.runtime.pool import prestart
+    from service.runtime.launch import prestart
     from service.settings import Settings
 
     overrides = {k: v for k, v in vars(args).items() if k in ("host", "port", "workers") and v is not None}

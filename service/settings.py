@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -79,6 +80,10 @@ class Settings(BaseSettings):
     )
     blas_threads: int = Field(
         1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
+    )
+    worker_start: Literal["fork", "spawn"] = Field(
+        "fork" if sys.platform.startswith("linux") else "spawn",
+        description="How solver workers start: `fork`ed from a zygote process that imported the solvers once (up in tens of milliseconds; the default on Linux), or `spawn`ed as fresh interpreters that each import them (about 2 s of CPU per worker).",
     )
     worker_max_tasks: int = Field(
         1000,

@@ -24,8 +24,11 @@ def test_the_service_serves_while_its_workers_start_and_readiness_says_what_is_w
         "source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]},
         "target": {"kind": "gaussian", "mean": [2.0], "cov": [[1.0]]},
     }
-    with TestClient(create_app(Settings(jobs_db=job_db(), workers=1)), raise_server_exceptions=False) as c:
-        first = c.get("/readyz")  # the start did not wait for the workers (they take seconds)
+    # spawned workers take seconds to start (forked ones, from this process's zygote once it has
+    # imported the solvers, are up before the first request)
+    settings = Settings(jobs_db=job_db(), workers=1, worker_start="spawn")
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        first = c.get("/readyz")  # the start did not wait for the workers
         if first.status_code == 503:
             assert "warming up" in first.json()["detail"] and first.headers["retry-after"]
         else:

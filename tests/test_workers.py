@@ -48,14 +48,14 @@ def test_a_worker_that_dies_while_starting_is_retried_and_said_in_warming(monkey
     """/readyz's ``warming`` says how many starts failed and why (a worker killed by a signal as
     it loads, as a corrupt compiled cache once did): a start that cannot succeed is told, not
     only waited for."""
-    from service.runtime import pool as pool_module
+    from service.runtime import launch
 
     monkeypatch.setattr(
-        pool_module, "_command", lambda fd, nice, warm: [sys.executable, "-c", "import os; os.kill(os.getpid(), 11)"]
+        launch, "worker_command", lambda fd, nice, warm: [sys.executable, "-c", "import os; os.kill(os.getpid(), 11)"]
     )
 
     async def scenario():
-        pool = SolverPool(1, name="batch")
+        pool = SolverPool(1, name="batch", start_method="spawn")  # forked: see test_zygote
         pool.begin()
         try:
             t0 = time.monotonic()
@@ -72,9 +72,10 @@ def test_a_worker_that_dies_while_starting_is_retried_and_said_in_warming(monkey
     run(scenario())
 
 
-def test_a_worker_killed_mid_task_fails_that_task_and_is_replaced():
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_a_worker_killed_mid_task_fails_that_task_and_is_replaced(start_method):
     async def scenario():
-        pool = SolverPool(1)
+        pool = SolverPool(1, start_method=start_method)
         try:
             await pool.start()
             (pid,) = pool._live
@@ -91,9 +92,10 @@ def test_a_worker_killed_mid_task_fails_that_task_and_is_replaced():
     run(scenario())
 
 
-def test_workers_print_nothing_to_the_services_stdout(capfd):
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_workers_print_nothing_to_the_services_stdout(capfd, start_method):
     async def scenario():
-        pool = SolverPool(1)
+        pool = SolverPool(1, start_method=start_method)
         try:
             await pool.run(os.system, "echo from-a-worker")  # a child writing to fd 1
             await pool.run(print, "printed-in-a-worker")
@@ -105,9 +107,10 @@ def test_workers_print_nothing_to_the_services_stdout(capfd):
     assert "from-a-worker" not in out and "printed-in-a-worker" not in out
 
 
-def test_blas_threads_are_bounded_in_workers():
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_blas_threads_are_bounded_in_workers(start_method):
     async def scenario():
-        pool = SolverPool(1, blas_threads=2)  # not the tests' own 1: the pool sets it
+        pool = SolverPool(1, blas_threads=2, start_method=start_method)  # not the tests' own 1: the pool sets it
         try:
             return await pool.run(os.getenv, "OPENBLAS_NUM_THREADS"), await pool.run(os.getenv, "NUMBA_NUM_THREADS")
         finally:
@@ -126,12 +129,12 @@ def test_workers_are_recycled_after_max_tasks_and_the_queue_is_bounded():
             (first,) = pool._live
             pids, slowest = [], 0.0
             deadline = time.monotonic() + 30
-            while pool.recycled < 2 and time.monotonic() < deadline:
+            while len(set(pids)) < 3 and time.monotonic() < deadline:  # the third worker has served
                 t0 = time.perf_counter()
                 pids.append(await pool.run(os.getpid))
                 slowest = max(slowest, time.perf_counter() - t0)
                 await asyncio.sleep(0.01)
-            # the old worker serves on while its successor starts (≈ 1.4 s): no task waits for it
+            # the old worker serves on while its successor starts: no task waits for it
             assert pool.recycled == 2 and len(set(pids)) == 3 and pids[:2] == [first, first]
             assert slowest < 0.5 and pool.restarts == 0 and pool.alive >= 1
             running = asyncio.create_task(pool.run(time.sleep, 0.5))
@@ -170,11 +173,12 @@ def test_a_cancelled_queued_task_never_runs():
     run(scenario())
 
 
-def test_a_niced_worker_serves_at_its_lower_priority():
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_a_niced_worker_serves_at_its_lower_priority(start_method):
     """(It lowers it once ready: its start is not starved by busy processes beside it.)"""
 
     async def scenario():
-        pool = SolverPool(1, nice=7)
+        pool = SolverPool(1, nice=7, start_method=start_method)
         try:
             await pool.start()
             (pid,) = pool._live

@@ -1,8 +1,9 @@
 """Solver worker processes: every solve runs in one, never on the event loop.
 
-Each worker is ``python -P -m service.runtime.worker FD NICE WARM`` (see :mod:`service.runtime.worker`),
-started as a fresh interpreter — no fork of the service's state, no re-import of its ``__main__`` —
-and connected by a socket pair carrying pickle frames. A worker runs one task at a time.
+A worker is forked from the service's zygote (:mod:`service.runtime.zygote`: it imported the
+solvers once) or started as a fresh interpreter, ``python -P -m service.runtime.worker FD NICE
+WARM`` (see :mod:`service.runtime.launch`): never a fork of the service itself. It is connected by
+a socket pair carrying pickle frames and runs one task at a time.
 BLAS/OpenMP threads per worker are bounded by environment variables given to the child. A
 worker that dies is replaced; the task it was running fails with :class:`WorkerLost` (the
 service answers 503 with ``Retry-After``). Workers are recycled after ``max_tasks`` tasks.
@@ -25,13 +26,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import os
 import pickle
-import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -39,22 +34,12 @@ from typing import Any
 
 from service.errors import ServiceUnavailable
 from service.progress import HEADER
+from service.runtime.launch import DEFAULT_START, exit_text, launch
 
 log = logging.getLogger("densitrack")
 
 #: seconds between the log lines that say a worker is still starting
 START_NOTICE = 30.0
-
-#: the thread counts a worker's libraries take from the environment: BLAS and OpenMP, and numba's
-#: parallel loops (the static engine's Legendre transforms and push-forwards)
-BLAS_ENV = (
-    "OMP_NUM_THREADS",
-    "OPENBLAS_NUM_THREADS",
-    "MKL_NUM_THREADS",
-    "BLIS_NUM_THREADS",
-    "VECLIB_MAXIMUM_THREADS",
-    "NUMBA_NUM_THREADS",
-)
 
 
 class WorkerLost(ServiceUnavailable):
@@ -92,7 +77,7 @@ class _Task:
 
 @dataclass
 class _Worker:
-    process: Any  # asyncio's Process, or an adopted prestarted one (:class:`_Adopted`)
+    process: Any  # asyncio's Process, or a :class:`service.runtime.launch.Process`
     reader: asyncio.StreamReader
     writer: asyncio.StreamWriter
     pid: int
@@ -118,73 +103,6 @@ class _Worker:
             self.process.kill()
 
 
-def _command(fd: int, nice: int, warm: bool) -> list[str]:
-    return [sys.executable, "-P", "-m", "service.runtime.worker", str(fd), str(nice), str(int(warm))]
-
-
-def _child_env(blas_threads: int) -> dict[str, str]:
-    env = dict(os.environ)
-    env.update({name: str(blas_threads) for name in BLAS_ENV})
-    return env
-
-
-#: workers started by :func:`prestart`, waiting for a pool of their settings to adopt them
-_prestarted: dict[tuple[int, int, bool], list[tuple[subprocess.Popen, socket.socket]]] = {}
-
-
-def prestart(count: int, blas_threads: int = 1, *, nice: int = 0, warm: bool = True) -> None:
-    """Start ``count`` workers now, before the service imports its app: their imports (a second
-    or two) then run beside the service's own instead of after them. The first pool started
-    with the same ``blas_threads``, ``nice`` and ``warm`` adopts them (``densitrack serve``
-    prestarts the interactive lane, whose first worker is the proof of readiness)."""
-    for _ in range(count):
-        parent, child = socket.socketpair()
-        try:
-            popen = subprocess.Popen(
-                _command(child.fileno(), nice, warm),
-                pass_fds=(child.fileno(),),
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                env=_child_env(blas_threads),
-            )
-        finally:
-            child.close()
-        _prestarted.setdefault((blas_threads, nice, warm), []).append((popen, parent))
-
-
-class _Adopted:
-    """A worker started by :func:`prestart` (a :class:`subprocess.Popen`) behind the part of
-    asyncio's ``Process`` the pool uses; a thread waits for its exit."""
-
-    def __init__(self, popen: subprocess.Popen) -> None:
-        self._popen, self.pid = popen, popen.pid
-        self._exited: asyncio.Future | None = None
-
-    @property
-    def returncode(self) -> int | None:
-        return self._popen.poll()
-
-    def kill(self) -> None:
-        if self._popen.poll() is None:
-            self._popen.kill()
-
-    async def wait(self) -> int:
-        if self._exited is None:
-            loop = asyncio.get_running_loop()
-            exited: asyncio.Future = loop.create_future()
-            self._exited = exited
-
-            def settle(code: int) -> None:
-                if not exited.done():
-                    exited.set_result(code)
-
-            def reap() -> None:
-                loop.call_soon_threadsafe(settle, self._popen.wait())
-
-            threading.Thread(target=reap, name=f"reap worker {self.pid}", daemon=True).start()
-        return await asyncio.shield(self._exited)
-
-
 class SolverPool:
     """``workers`` solver processes fed from one queue; ``await pool.run(fn, *args)``.
 
@@ -192,7 +110,8 @@ class SolverPool:
     solves waiting for a worker — beyond it :meth:`run` raises :class:`QueueFull`;
     ``max_tasks`` (0: never) recycles a worker after that many tasks; ``pipeline`` > 1 sends
     up to that many waiting tasks to a worker at once (for short tasks: the worker need not
-    wait for the loop between two of them); ``warm`` has each worker load the compiled kernels
+    wait for the loop between two of them); ``start_method`` is ``"fork"`` (from the zygote) or
+    ``"spawn"`` (see :mod:`service.runtime.launch`); ``warm`` has each worker load the compiled kernels
     before it says it is ready (not worth it for a lane of closed forms).
     """
 
@@ -208,10 +127,14 @@ class SolverPool:
         cancel_grace: float = 0.5,
         pipeline: int = 1,
         warm: bool = True,
+        start_method: str = DEFAULT_START,
     ) -> None:
         self.workers, self.blas_threads = workers, blas_threads
         self.name, self.nice, self.max_pending, self.max_tasks = name, nice, max_pending, max_tasks
         self.cancel_grace, self.pipeline, self.warm = cancel_grace, pipeline, warm
+        if start_method not in ("fork", "spawn"):
+            raise ValueError(f"start_method must be 'fork' or 'spawn', not {start_method!r}")
+        self.start_method = start_method
         self._queue: asyncio.Queue[_Task] | None = None
         self._slots: list[asyncio.Task] = []
         self._live: dict[int, _Worker] = {}
@@ -328,43 +251,34 @@ class SolverPool:
     def busy(self) -> int:
         return sum(1 for w in self._live.values() if w.current is not None)
 
-    async def _spawn(self) -> _Worker:
-        adopted = _prestarted.get((self.blas_threads, self.nice, self.warm))
-        process: Any
-        if adopted:
-            popen, parent = adopted.pop(0)
-            process = _Adopted(popen)
-        else:
-            parent, child = socket.socketpair()
-            try:
-                process = await asyncio.create_subprocess_exec(
-                    *_command(child.fileno(), self.nice, self.warm),
-                    pass_fds=(child.fileno(),),
-                    stdin=asyncio.subprocess.DEVNULL,
-                    stdout=asyncio.subprocess.DEVNULL,
-                    env=_child_env(self.blas_threads),
+    async def _noting(self, awaited: asyncio.Future, what: str) -> Any:
+        """``awaited``'s result, however long it takes, saying every ``START_NOTICE`` seconds that
+        ``what`` is still starting (cancelled with the caller)."""
+        t0 = time.monotonic()
+        try:
+            while not (await asyncio.wait({awaited}, timeout=START_NOTICE))[0]:
+                log.warning(
+                    "%s: %s still starting after %.0f s (a loaded machine; waiting for it)",
+                    self.name,
+                    what,
+                    time.monotonic() - t0,
                 )
-            finally:
-                child.close()
+        except BaseException:
+            awaited.cancel()
+            raise
+        return awaited.result()
+
+    async def _spawn(self) -> _Worker:
+        parent, process = await launch(self.blas_threads, self.nice, self.warm, self.start_method, self._noting)
         reader, writer = await asyncio.open_connection(sock=parent, limit=1 << 20)
         worker = _Worker(process, reader, writer, process.pid)
         worker.exited = asyncio.ensure_future(process.wait())
-        hello_read = asyncio.ensure_future(worker.read())
-        t0 = time.monotonic()
         try:
-            while not (await asyncio.wait({hello_read}, timeout=START_NOTICE))[0]:
-                log.warning(
-                    "%s worker %s still starting after %.0f s (a loaded machine; waiting for it)",
-                    self.name,
-                    process.pid,
-                    time.monotonic() - t0,
-                )
-            hello = hello_read.result()
+            hello = await self._noting(asyncio.ensure_future(worker.read()), f"worker {process.pid}")
         except (asyncio.IncompleteReadError, ConnectionError) as exc:
             code = await process.wait()
-            raise RuntimeError(f"{self.name} worker {process.pid} exited while starting ({_exit_text(code)})") from exc
+            raise RuntimeError(f"{self.name} worker {process.pid} exited while starting ({exit_text(code)})") from exc
         except BaseException:  # cancelled (the service stops while it starts)
-            hello_read.cancel()
             worker.kill()
             writer.close()
             raise
@@ -575,16 +489,6 @@ class SolverPool:
             name = str((label(result) if callable(label) else label) or getattr(fn, "__name__", "call"))
             for observe in self.observers:
                 observe(name, time.perf_counter() - t0, outcome)
-
-
-def _exit_text(code: int) -> str:
-    """A process's exit status in words: ``exit 1``, or the signal that ended it."""
-    if code < 0:
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
-    return f"exit {code}"
 
 
 def _is_expected(exc: BaseException) -> bool:

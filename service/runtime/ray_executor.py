@@ -22,7 +22,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from service.runtime.pool import BLAS_ENV, QueueFull, RemoteError, WorkerLost, _is_expected
+from service.runtime.launch import BLAS_ENV
+from service.runtime.pool import QueueFull, RemoteError, WorkerLost, _is_expected
 
 log = logging.getLogger("densitrack")
 POLL_SECONDS = 0.25

@@ -28,6 +28,7 @@ task does not stop within its grace time.
 from __future__ import annotations
 
 import gc
+import importlib
 import os
 import pickle
 import signal
@@ -40,14 +41,14 @@ from service import progress
 from service.progress import recv_frame, send_frame
 
 
-def _silence_stdout() -> None:
+def silence_stdout() -> None:
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
     os.close(devnull)
     sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (open for the process's life)
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -60,6 +61,26 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
+#: what a worker's calls need: the endpoints and parsers a call's pickle names, the solvers, POT
+#: (1.5 s of imports), the compiled kernels (loading them, or compiling, is their import) and the
+#: static engine's sub-cell probe (scipy.interpolate: 0.17 s at its first use)
+PRELOAD = (
+    "service.runtime.dispatch",
+    "service.runtime.calls",
+    "ot",
+    "ocp.geodesic.kernels",
+    "ocp.static.bfm",
+    "scipy.interpolate",
+)
+
+
+def preload() -> None:
+    """Import :data:`PRELOAD`, running none of it (what the zygote does before it forks: no
+    thread may exist then)."""
+    for name in PRELOAD:
+        importlib.import_module(name)
+
+
 def _import_pot() -> None:
     import ot  # noqa: F401
 
@@ -67,8 +88,8 @@ def _import_pot() -> None:
 
 
 def main(fd: int, nice: int = 0, warm: bool = True) -> None:
-    _die_with_parent()
-    _silence_stdout()
+    die_with_parent()
+    silence_stdout()
     sock = socket.socket(fileno=fd)
     progress.channel = sock
     import service.runtime.dispatch  # noqa: F401  # what a call's pickle names (endpoints, their parsers): 0.3 s at its first call otherwise
@@ -79,7 +100,7 @@ def main(fd: int, nice: int = 0, warm: bool = True) -> None:
 
         from ocp import warm_up
 
-        warm_up()  # the compiled kernels (static engine, proximal splitting), loaded before a request needs them
+        warm_up()  # the compiled kernels loaded (or, forked from the zygote: their threads started) before a request needs them
     else:
         threading.Thread(target=_import_pot, name="import POT", daemon=True).start()
 
@@ -89,7 +110,10 @@ def main(fd: int, nice: int = 0, warm: bool = True) -> None:
     gc.freeze()
     if nice:  # only now: a start at low priority beside busy processes would take minutes
         os.nice(nice)
-    send_frame(sock, ("ready", os.getpid()))
+    try:
+        send_frame(sock, ("ready", os.getpid()))
+    except ConnectionError:  # the pool stopped waiting for this start (the service stops)
+        return
     while True:
         try:
             data = recv_frame(sock)

@@ -1,0 +1,126 @@
+"""Workers forked from the zygote: one process imports the solvers, forks them, reports their exits."""
+
+from __future__ import annotations
+
+import asyncio
+import operator
+import os
+import signal
+import sys
+import time
+
+import numba
+import numpy as np
+import pytest
+
+from ocp.static import kernels
+from ocp.static.bfm import _Grid
+from service.runtime import launch
+from service.runtime.launch import zygote_for
+from service.runtime.pool import SolverPool, WorkerLost
+from tests.cases import geodesic_case
+from tests.conftest import start_bound
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+def parent_of(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[1])
+
+
+def threads_of(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/task"))
+
+
+def test_the_workers_of_two_pools_are_children_of_one_zygote_that_forks_with_no_thread():
+    """A thread of the zygote's would be missing in its children (a lock it held stays held): the
+    zygote only imports, and every pool of the process (of one thread count) forks from it."""
+
+    async def scenario():
+        pools = [SolverPool(2, name="batch"), SolverPool(1, name="quick", nice=3)]
+        try:
+            for pool in pools:
+                await pool.start()
+            zygote = zygote_for(1)
+            pids = [pid for pool in pools for pid in pool._live]
+            assert len(pids) == 3 and {parent_of(pid) for pid in pids} == {zygote.pid}
+            assert threads_of(zygote.pid) == 1
+            assert parent_of(zygote.pid) == os.getpid()
+            assert await pools[1].run(os.getpriority, os.PRIO_PROCESS, 0) == os.getpriority(os.PRIO_PROCESS, 0) + 3
+            # numba's fork-safe layer (TBB, a dependency here): GNU OpenMP would end the child
+            assert await pools[0].run(numba.threading_layer) == "tbb"
+            assert await pools[0].run(operator.add, 2, 3) == 5
+        finally:
+            for pool in pools:
+                await pool.close()
+
+    run(scenario())
+
+
+def test_a_forked_worker_runs_a_parallel_kernel_on_two_threads_as_a_spawned_one_does():
+    """With two threads a forked worker runs the static engine's parallel Legendre transform (on
+    TBB; a spawned one on OpenMP) and gets what the test's own process gets."""
+    g = _Grid(geodesic_case("split", 128, 2)[0])
+    u = np.random.default_rng(7).normal(size=g.shape) + g.half_sq  # convex plus noise
+    args = (u.ravel(), g.shape_arr, g.axes_flat, g.offsets)
+    here = kernels.legendre(*args, 1)
+
+    async def scenario(start_method: str):
+        pool = SolverPool(1, blas_threads=2, start_method=start_method)
+        try:
+            conjugate = await pool.run(kernels.legendre, *args, 2)
+            return await pool.run(numba.threading_layer), await pool.run(numba.get_num_threads), conjugate
+        finally:
+            await pool.close()
+
+    forked, spawned = run(scenario("fork")), run(scenario("spawn"))
+    assert forked[:2] == ("tbb", 2) and spawned[:2] == ("omp", 2)
+    np.testing.assert_allclose(forked[2], here, rtol=1e-14)
+    np.testing.assert_allclose(spawned[2], here, rtol=1e-14)
+
+
+def test_a_zygote_killed_takes_its_workers_and_the_pool_starts_a_new_one():
+    async def scenario():
+        pool = SolverPool(1, blas_threads=3)  # a zygote of its own (thread count 3)
+        try:
+            await pool.start()
+            zygote = zygote_for(3)
+            first, starts = zygote.pid, zygote.starts
+            (worker,) = pool._live
+            task = asyncio.create_task(pool.run(time.sleep, 30))
+            await asyncio.sleep(0.2)
+            os.kill(first, signal.SIGKILL)
+            with pytest.raises(WorkerLost, match="exit code -9"):
+                await asyncio.wait_for(task, start_bound())
+            assert await asyncio.wait_for(pool.run(os.getppid), start_bound()) == zygote.pid
+            assert zygote.pid != first and zygote.starts == starts + 1
+            assert worker not in pool._live and pool.restarts == 1
+        finally:
+            await pool.close()
+
+    run(scenario())
+
+
+def test_a_zygote_that_dies_while_starting_is_a_failed_start_said_in_warming(monkeypatch):
+    monkeypatch.setattr(
+        launch, "zygote_command", lambda fd: [sys.executable, "-c", "import os; os.kill(os.getpid(), 11)"]
+    )
+
+    async def scenario():
+        pool = SolverPool(1, name="batch", blas_threads=4)  # a zygote of its own, never started before
+        pool.begin()
+        try:
+            t0 = time.monotonic()
+            while pool.failed_starts < 2 and time.monotonic() - t0 < start_bound():
+                await asyncio.sleep(0.02)
+            assert pool.failed_starts >= 2 and not pool.started
+            assert pool.warming is not None and pool.warming.startswith("batch: 0 of 1 workers up; ")
+            assert "the last: the worker zygote" in pool.warming
+            assert pool.warming.endswith("exited (killed by SIGSEGV)")
+        finally:
+            await pool.close()
+
+    run(scenario())
