@@ -83,7 +83,7 @@ class Settings(BaseSettings):
     )
     worker_start: Literal["fork", "spawn"] = Field(
         "fork" if sys.platform.startswith("linux") else "spawn",
-        description="How solver workers start: `fork`ed from a zygote process that imported the solvers once (up in tens of milliseconds; the default on Linux), or `spawn`ed as fresh interpreters that each import them (about 2 s of CPU per worker).",
+        description="How solver workers start: `fork`ed from a zygote process that imported the solvers once (up in tens of milliseconds, with the environment of the zygote's start; the default on Linux), or `spawn`ed as fresh interpreters that each import them (about 3 s of CPU per worker).",
     )
     worker_max_tasks: int = Field(
         1000,

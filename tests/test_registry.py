@@ -141,9 +141,11 @@ ECHO = Endpoint(
 
 
 def test_an_endpoint_declared_in_one_place_is_served_documented_and_run_as_a_job(monkeypatch):
-    # the workers are fresh interpreters: they import this module to unpickle the entry
+    # the workers import this module to unpickle the entry: spawned ones, fresh interpreters, find
+    # it on the PYTHONPATH set here (forked ones have the path of their zygote's start)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
-    app = create_app(Settings(jobs_db=job_db(), workers=1), endpoints={**ENDPOINTS, "echo": ECHO})
+    settings = Settings(jobs_db=job_db(), workers=1, worker_start="spawn")
+    app = create_app(settings, endpoints={**ENDPOINTS, "echo": ECHO})
     with TestClient(app, raise_server_exceptions=False) as c:
         r = c.post("/v1/echo", json={"values": [1.0, 2.5]})
         assert r.status_code == 200, r.text
