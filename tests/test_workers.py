@@ -6,7 +6,9 @@ import asyncio
 import math
 import operator
 import os
+import shutil
 import signal
+import subprocess
 import sys
 import time
 
@@ -188,6 +190,42 @@ def test_a_niced_worker_serves_at_its_lower_priority(start_method):
             await pool.close()
 
     run(scenario())
+
+
+PID_1 = """
+import asyncio, operator, os, sys
+from service.runtime.pool import SolverPool
+
+async def main():
+    pool = SolverPool(1, start_method=sys.argv[1])
+    try:
+        answer = asyncio.ensure_future(pool.run(operator.add, 1, 2))
+        while not answer.done() and not pool.failed_starts:  # a failed start says why at once
+            await asyncio.sleep(0.02)
+        print(os.getpid(), answer.result() if answer.done() else pool.warming)
+    finally:
+        await pool.close()
+
+asyncio.run(main())
+"""
+
+
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_workers_start_under_a_service_that_is_pid_1_as_in_a_container(start_method):
+    """The image runs ``densitrack serve`` as pid 1: a worker whose parent is pid 1 has not lost
+    its parent (it once took that for its parent's death and exited: no worker ever started)."""
+    unshare = shutil.which("unshare")
+    namespace = [unshare, "-pf", "--mount-proc"] if unshare else []
+    if not namespace or subprocess.run([*namespace, "true"], check=False, capture_output=True).returncode:
+        pytest.skip("no new PID namespace here (unshare needs root or user namespaces)")
+    done = subprocess.run(
+        [*namespace, sys.executable, "-c", PID_1, start_method],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=start_bound(),
+    )
+    assert done.stdout.split() == ["1", "3"], done.stdout + done.stderr[-3000:]
 
 
 def test_a_ray_join_that_fails_is_tried_again_in_the_background(monkeypatch):

@@ -5,7 +5,7 @@
 - ``"fork"`` (the default on Linux) asks this process's :mod:`zygote <service.runtime.zygote>`
   for it: up in tens of milliseconds, sharing the zygote's imports, once the zygote has imported
   them (about 2 s, once per service process and thread count);
-- ``"spawn"`` runs ``python -P -m service.runtime.worker FD NICE WARM``: a fresh interpreter
+- ``"spawn"`` runs ``python -P -m service.runtime.worker FD NICE WARM PARENT``: a fresh interpreter
   that imports the solvers itself (about 2 s of CPU per worker);
 - a worker :func:`prestart` started before the service imported its app is adopted first.
 
@@ -69,7 +69,8 @@ DEFAULT_START = "fork" if sys.platform.startswith("linux") else "spawn"
 
 
 def worker_command(fd: int, nice: int, warm: bool) -> list[str]:
-    return [sys.executable, "-P", "-m", "service.runtime.worker", str(fd), str(nice), str(int(warm))]
+    """A spawned worker's command line, serving on the socket ``fd``; this process is its parent."""
+    return [sys.executable, "-P", "-m", "service.runtime.worker", str(fd), str(nice), str(int(warm)), str(os.getpid())]
 
 
 #: workers started by :func:`prestart`, waiting for a pool of their settings to adopt them
@@ -146,8 +147,8 @@ def on_loop(settled_elsewhere: Future) -> asyncio.Future:
 
 
 def zygote_command(fd: int) -> list[str]:
-    """The zygote's command line, serving on the socket ``fd``."""
-    return [sys.executable, "-P", "-m", "service.runtime.zygote", str(fd)]
+    """The zygote's command line, serving on the socket ``fd``; this process is its parent."""
+    return [sys.executable, "-P", "-m", "service.runtime.zygote", str(fd), str(os.getpid())]
 
 
 class ZygoteGone(RuntimeError):

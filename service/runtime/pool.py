@@ -2,8 +2,8 @@
 
 A worker is forked from the service's zygote (:mod:`service.runtime.zygote`: it imported the
 solvers once) or started as a fresh interpreter, ``python -P -m service.runtime.worker FD NICE
-WARM`` (see :mod:`service.runtime.launch`): never a fork of the service itself. It is connected by
-a socket pair carrying pickle frames and runs one task at a time.
+WARM PARENT`` (see :mod:`service.runtime.launch`): never a fork of the service itself. It is
+connected by a socket pair carrying pickle frames and runs one task at a time.
 BLAS/OpenMP threads per worker are bounded by environment variables given to the child. A
 worker that dies is replaced; the task it was running fails with :class:`WorkerLost` (the
 service answers 503 with ``Retry-After``). Workers are recycled after ``max_tasks`` tasks.

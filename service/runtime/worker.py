@@ -1,11 +1,12 @@
-"""The solver worker process: ``python -P -m service.runtime.worker FD [NICE [WARM]]``.
+"""The solver worker process: ``python -P -m service.runtime.worker FD [NICE [WARM [PARENT]]]``.
 
 Reads calls from the socket ``FD`` and answers each with its result or its exception,
 as length-prefixed pickle frames (see :mod:`service.runtime.pool` for the other side). The
 worker's standard output is /dev/null at the file-descriptor level, so nothing a solver
 prints (IPOPT's banner, say) can reach the service's output; its standard error is the
 service's, for tracebacks. On Linux the worker dies with the service (``PR_SET_PDEATHSIG``),
-so a service killed with SIGKILL leaves no solver running; ``NICE`` lowers its CPU priority once
+so a service killed with SIGKILL leaves no solver running (and one whose parent ``PARENT``, a
+pid, is no longer its parent once that is set exits at once: the parent died while it started); ``NICE`` lowers its CPU priority once
 it is ready (batch workers yield the CPU to the service and the interactive lane; their start,
 at normal priority, is not starved by busy processes beside the service); ``WARM`` 1 (the default)
 loads POT and the compiled kernels before the worker says it is ready; 0 says ready at once and
@@ -48,7 +49,9 @@ def silence_stdout() -> None:
     sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (open for the process's life)
 
 
-def die_with_parent() -> None:
+def die_with_parent(parent: int | None) -> None:
+    """Be killed when the parent dies, and exit now if ``parent`` (its pid; None: not checked) is
+    already gone. (Not "the parent is pid 1": in a container the service itself is pid 1.)"""
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -57,7 +60,7 @@ def die_with_parent() -> None:
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
         except (OSError, AttributeError):
             pass
-    if os.getppid() == 1:  # the parent already died while we started
+    if parent is not None and os.getppid() != parent:  # reparented: the parent died while we started
         os._exit(1)
 
 
@@ -87,8 +90,8 @@ def _import_pot() -> None:
     gc.freeze()  # its objects too, out of the collector's sweeps
 
 
-def main(fd: int, nice: int = 0, warm: bool = True) -> None:
-    die_with_parent()
+def main(fd: int, nice: int = 0, warm: bool = True, parent: int | None = None) -> None:
+    die_with_parent(parent)
     silence_stdout()
     sock = socket.socket(fileno=fd)
     progress.channel = sock
@@ -143,4 +146,9 @@ def main(fd: int, nice: int = 0, warm: bool = True) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 0, sys.argv[3:4] != ["0"])
+    main(
+        int(sys.argv[1]),
+        int(sys.argv[2]) if len(sys.argv) > 2 else 0,
+        sys.argv[3:4] != ["0"],
+        int(sys.argv[4]) if len(sys.argv) > 4 else None,
+    )

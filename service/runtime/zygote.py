@@ -1,9 +1,10 @@
 """The worker zygote: one process imports the solvers once and forks solver workers on request.
 
-``python -P -m service.runtime.zygote FD`` imports what a worker needs (the endpoints, POT,
+``python -P -m service.runtime.zygote FD PARENT`` imports what a worker needs (the endpoints, POT,
 casadi, the compiled kernels: about 2 s of CPU, 20 s when numba compiles on a first start),
 then forks a worker for every request on the socket ``FD``. A forked worker is up in tens of
-milliseconds and shares the zygote's memory until it writes to it. The shape is that of the
+milliseconds and shares the zygote's memory until it writes to it; its environment (and
+``sys.path``) is the zygote's, fixed when the zygote started. The shape is that of the
 standard library's ``multiprocessing.forkserver`` (a selector over the request socket and a
 SIGCHLD wake-up pipe; exit codes written back to the client), which cannot serve here because it
 is one per process with the environment of its first start, and a worker's thread counts are
@@ -55,8 +56,8 @@ def _reap(ctrl: socket.socket) -> None:
             ctrl.send(MESSAGE.pack(b"x", pid, os.waitstatus_to_exitcode(status)))
 
 
-def _child(fd: int, nice: int, warm: bool, close: list, handlers: dict) -> None:
-    """In a forked child: drop the zygote's parts, then be a worker on ``fd``."""
+def _child(fd: int, nice: int, warm: bool, zygote: int, close: list, handlers: dict) -> None:
+    """In a forked child of ``zygote`` (its pid): drop the zygote's parts, then be a worker on ``fd``."""
     signal.set_wakeup_fd(-1)
     for sig, handler in handlers.items():
         signal.signal(sig, handler)
@@ -65,7 +66,7 @@ def _child(fd: int, nice: int, warm: bool, close: list, handlers: dict) -> None:
             thing.close() if hasattr(thing, "close") else os.close(thing)
     code = 1
     try:
-        worker.main(fd, nice, warm)
+        worker.main(fd, nice, warm, parent=zygote)
         code = 0
     except BaseException:
         import traceback
@@ -93,9 +94,10 @@ def _load_tbb() -> None:
             return
 
 
-def serve(fd: int) -> None:
-    """The zygote's life: import, then fork a worker per request until EOF on ``fd``."""
-    worker.die_with_parent()
+def serve(fd: int, parent: int) -> None:
+    """The zygote's life: import, then fork a worker per request until EOF on ``fd``; ``parent``
+    is the service's pid (see :func:`service.runtime.worker.die_with_parent`)."""
+    worker.die_with_parent(parent)
     worker.silence_stdout()
     ctrl = socket.socket(fileno=fd)
     _load_tbb()
@@ -131,6 +133,7 @@ def serve(fd: int) -> None:
             if not data:  # the service has gone
                 return
             request, nice, warm = REQUEST.unpack(data)
+            zygote = os.getpid()
             try:
                 pid = os.fork()
             except OSError as exc:
@@ -139,11 +142,11 @@ def serve(fd: int) -> None:
                 ctrl.send(MESSAGE.pack(b"e", request, exc.errno or 0))
                 continue
             if pid == 0:
-                _child(fds[0], nice, warm, [selector, ctrl, sig_r, sig_w], handlers)
+                _child(fds[0], nice, warm, zygote, [selector, ctrl, sig_r, sig_w], handlers)
             for child_fd in fds:
                 os.close(child_fd)
             ctrl.send(MESSAGE.pack(b"f", request, pid))
 
 
 if __name__ == "__main__":
-    serve(int(sys.argv[1]))
+    serve(int(sys.argv[1]), int(sys.argv[2]))
