@@ -388,7 +388,8 @@ def test_a_bad_request_is_refused_at_once_while_the_batch_lane_is_busy():
 
 
 def test_readiness_fails_while_a_lane_has_no_worker():
-    with jobs_client() as c:
+    # spawned: its replacement takes seconds (a forked one is up in about 20 ms, between two probes)
+    with jobs_client(worker_start="spawn") as c:
         assert c.get("/readyz").status_code == 200
         (pid,) = c.app.state.lanes.batch._live
         os.kill(pid, signal.SIGKILL)
