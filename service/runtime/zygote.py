@@ -33,6 +33,7 @@ the zygote at its first request; the frames' layouts are its ``REQUEST`` and ``M
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import selectors
 import signal
@@ -135,6 +136,8 @@ def serve(fd: int, parent: int) -> None:
             request, nice, warm = REQUEST.unpack(data)
             zygote = os.getpid()
             try:
+                if len(fds) != 1:
+                    raise OSError(errno.EBADF, "a request carries one socket")
                 pid = os.fork()
             except OSError as exc:
                 for child_fd in fds:
