@@ -99,11 +99,10 @@ def main(fd: int, nice: int = 0, warm: bool = True, parent: int | None = None) -
     from service.runtime.calls import run_checked  # imports the solvers once, before "ready"
 
     if warm:
-        import ot  # noqa: F401  # POT: 1.5 s of imports, before "ready"
-
+        preload()  # POT and the compiled kernels too, before "ready" (forked: already imported)
         from ocp import warm_up
 
-        warm_up()  # the compiled kernels loaded (or, forked from the zygote: their threads started) before a request needs them
+        warm_up()  # a tiny solve: what a first solve starts (numba's threads) is started
     else:
         threading.Thread(target=_import_pot, name="import POT", daemon=True).start()
 
