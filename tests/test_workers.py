@@ -6,6 +6,7 @@ import asyncio
 import math
 import operator
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -46,30 +47,48 @@ def test_results_errors_and_overflow_guard():
     run(scenario())
 
 
-def test_a_worker_that_dies_while_starting_is_retried_and_said_in_warming(monkeypatch):
-    """/readyz's ``warming`` says how many starts failed and why (a worker killed by a signal as
-    it loads, as a corrupt compiled cache once did): a start that cannot succeed is told, not
-    only waited for."""
+CRASH = [sys.executable, "-c", "import os; os.kill(os.getpid(), 11)"]
+
+
+@pytest.mark.parametrize(
+    ("command", "stands_in", "pool", "last"),
+    [
+        (
+            "worker_command",
+            lambda fd, nice, warm: CRASH,
+            {"start_method": "spawn"},
+            r"batch worker \d+ exited while starting",
+        ),
+        # a thread count of its own: a zygote never started before in this process
+        (
+            "zygote_command",
+            lambda fd: CRASH,
+            {"start_method": "fork", "blas_threads": 4},
+            r"the worker zygote \d+ exited",
+        ),
+    ],
+    ids=["spawned", "zygote"],
+)
+def test_a_start_that_dies_is_retried_and_said_in_warming(monkeypatch, command, stands_in, pool, last):
+    """/readyz's ``warming`` says how many starts failed and why (a worker, or the zygote, killed
+    by a signal as it loads, as a corrupt compiled cache once did): a start that cannot succeed
+    is told, not only waited for."""
     from service.runtime import launch
 
-    monkeypatch.setattr(
-        launch, "worker_command", lambda fd, nice, warm: [sys.executable, "-c", "import os; os.kill(os.getpid(), 11)"]
-    )
+    monkeypatch.setattr(launch, command, stands_in)
 
     async def scenario():
-        pool = SolverPool(1, name="batch", start_method="spawn")  # forked: see test_zygote
-        pool.begin()
+        lane = SolverPool(1, name="batch", **pool)
+        lane.begin()
         try:
             t0 = time.monotonic()
-            while pool.failed_starts < 2 and time.monotonic() - t0 < start_bound():
+            while lane.failed_starts < 2 and time.monotonic() - t0 < start_bound():
                 await asyncio.sleep(0.02)
-            assert pool.failed_starts >= 2 and not pool.started
-            assert pool.warming is not None
-            assert pool.warming.startswith("batch: 0 of 1 workers up; ")
-            assert "starts failed, the last: batch worker" in pool.warming
-            assert pool.warming.endswith("exited while starting (killed by SIGSEGV)")
+            assert lane.failed_starts >= 2 and not lane.started
+            assert lane.warming is not None and lane.warming.startswith("batch: 0 of 1 workers up; ")
+            assert re.search(rf"\d+ starts failed, the last: {last} \(killed by SIGSEGV\)$", lane.warming)
         finally:
-            await pool.close()
+            await lane.close()
 
     run(scenario())
 

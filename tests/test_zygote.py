@@ -6,7 +6,6 @@ import asyncio
 import operator
 import os
 import signal
-import sys
 import time
 
 import numba
@@ -15,7 +14,6 @@ import pytest
 
 from ocp.static import kernels
 from ocp.static.bfm import _Grid
-from service.runtime import launch
 from service.runtime.launch import zygote_for
 from service.runtime.pool import SolverPool, WorkerLost
 from tests.cases import geodesic_case
@@ -98,28 +96,6 @@ def test_a_zygote_killed_takes_its_workers_and_the_pool_starts_a_new_one():
             assert await asyncio.wait_for(pool.run(os.getppid), start_bound()) == zygote.pid
             assert zygote.pid != first and zygote.starts == starts + 1
             assert worker not in pool._live and pool.restarts == 1
-        finally:
-            await pool.close()
-
-    run(scenario())
-
-
-def test_a_zygote_that_dies_while_starting_is_a_failed_start_said_in_warming(monkeypatch):
-    monkeypatch.setattr(
-        launch, "zygote_command", lambda fd: [sys.executable, "-c", "import os; os.kill(os.getpid(), 11)"]
-    )
-
-    async def scenario():
-        pool = SolverPool(1, name="batch", blas_threads=4)  # a zygote of its own, never started before
-        pool.begin()
-        try:
-            t0 = time.monotonic()
-            while pool.failed_starts < 2 and time.monotonic() - t0 < start_bound():
-                await asyncio.sleep(0.02)
-            assert pool.failed_starts >= 2 and not pool.started
-            assert pool.warming is not None and pool.warming.startswith("batch: 0 of 1 workers up; ")
-            assert "the last: the worker zygote" in pool.warming
-            assert pool.warming.endswith("exited (killed by SIGSEGV)")
         finally:
             await pool.close()
 
