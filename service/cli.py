@@ -29,8 +29,11 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {k: v for k, v in vars(args).items() if k in ("host", "port", "workers") and v is not None}
     settings = Settings(**overrides)
     # the first interactive worker (the proof of readiness) imports its modules while this
-    # process imports the app: on 2 cores, one more beside it would slow both
-    prestart(min(1, settings.interactive_workers), settings.blas_threads, warm=False)
+    # process imports the app (forked workers: the zygote does, once for all); on 2 cores, one
+    # more beside it would slow both
+    prestart(
+        min(1, settings.interactive_workers), settings.blas_threads, warm=False, start_method=settings.worker_start
+    )
 
     import uvicorn
 

@@ -58,6 +58,36 @@ def test_the_workers_of_two_pools_are_children_of_one_zygote_that_forks_with_no_
     run(scenario())
 
 
+def loaded(pid: int, library: str) -> bool:
+    with open(f"/proc/{pid}/maps") as f:
+        return library in f.read()
+
+
+def test_the_zygote_forks_its_first_cold_worker_before_it_imports_the_rest():
+    """The proof of readiness (a worker that is not warm, which ``densitrack serve`` asks for
+    before it imports its app) is forked once the zygote has imported what a worker needs to be
+    ready; the rest (numba's LLVM among it) the zygote imports at its next request, before it
+    forks a warm worker."""
+
+    async def scenario():
+        cold, warm = SolverPool(1, blas_threads=5, warm=False), SolverPool(1, blas_threads=5)
+        try:
+            await cold.start()  # a zygote of its own (thread count 5), started by this request
+            zygote = zygote_for(5)
+            (early,) = cold._live
+            assert parent_of(early) == zygote.pid
+            assert not loaded(zygote.pid, "llvmlite") and not loaded(early, "llvmlite")
+            assert await cold.run(operator.add, 2, 3) == 5
+            await warm.start()
+            assert loaded(zygote.pid, "llvmlite") and threads_of(zygote.pid) == 1
+            assert await warm.run(numba.threading_layer) == "tbb"
+        finally:
+            for pool in (cold, warm):
+                await pool.close()
+
+    run(scenario())
+
+
 def test_a_forked_worker_runs_a_parallel_kernel_on_two_threads_as_a_spawned_one_does():
     """With two threads a forked worker runs the static engine's parallel Legendre transform (on
     TBB; a spawned one on OpenMP) and gets what the test's own process gets."""

@@ -7,7 +7,7 @@
   them (about 2 s, once per service process and thread count);
 - ``"spawn"`` runs ``python -P -m service.runtime.worker FD NICE WARM PARENT``: a fresh interpreter
   that imports the solvers itself (about 2 s of CPU per worker);
-- a worker :func:`prestart` started before the service imported its app is adopted first.
+- a worker :func:`prestart` began before the service imported its app is adopted first.
 
 :class:`Zygote` is the service's side of a zygote: it starts the process at its first request and
 learns the exits of the workers it forked (they are not this process's children).
@@ -73,28 +73,39 @@ def worker_command(fd: int, nice: int, warm: bool) -> list[str]:
     return [sys.executable, "-P", "-m", "service.runtime.worker", str(fd), str(nice), str(int(warm)), str(os.getpid())]
 
 
-#: workers started by :func:`prestart`, waiting for a pool of their settings to adopt them
-_prestarted: dict[tuple[int, int, bool], list[tuple[subprocess.Popen, socket.socket]]] = {}
+#: workers :func:`prestart` began, waiting for a pool of their settings to adopt them: a spawned
+#: worker's process, or the zygote's future of a forked one, each with the pool's end of its socket
+_prestarted: dict[tuple[int, int, bool], list[tuple[subprocess.Popen | Future, socket.socket]]] = {}
 
 
-def prestart(count: int, blas_threads: int = 1, *, nice: int = 0, warm: bool = True) -> None:
-    """Start ``count`` workers now, before the service imports its app: their imports (a second
+def prestart(
+    count: int, blas_threads: int = 1, *, nice: int = 0, warm: bool = True, start_method: str = DEFAULT_START
+) -> None:
+    """Begin ``count`` workers now, before the service imports its app: their imports (a second
     or two) then run beside the service's own instead of after them. The first pool started
     with the same ``blas_threads``, ``nice`` and ``warm`` adopts them (``densitrack serve``
-    prestarts the interactive lane, whose first worker is the proof of readiness)."""
+    prestarts the interactive lane, whose first worker is the proof of readiness).
+
+    Forked, the zygote is started now and asked for them at once: it forks a worker that is not
+    ``warm`` as soon as it has imported what a worker needs to be ready, before the rest of what
+    it imports (see :func:`service.runtime.zygote.serve`)."""
     for _ in range(count):
         parent, child = socket.socketpair()
         try:
-            popen = subprocess.Popen(
-                worker_command(child.fileno(), nice, warm),
-                pass_fds=(child.fileno(),),
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                env=environment(blas_threads),
-            )
+            process: subprocess.Popen | Future
+            if start_method == "fork":
+                process = zygote_for(blas_threads).fork(child, nice, warm)
+            else:
+                process = subprocess.Popen(
+                    worker_command(child.fileno(), nice, warm),
+                    pass_fds=(child.fileno(),),
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.DEVNULL,
+                    env=environment(blas_threads),
+                )
         finally:
             child.close()
-        _prestarted.setdefault((blas_threads, nice, warm), []).append((popen, parent))
+        _prestarted.setdefault((blas_threads, nice, warm), []).append((process, parent))
 
 
 class Process:
@@ -288,8 +299,11 @@ async def launch(
     imports before its first fork)."""
     adopted = _prestarted.get((blas_threads, nice, warm))
     if adopted:
-        popen, parent = adopted.pop(0)
-        return parent, Process.of(popen)
+        begun, parent = adopted.pop(0)
+        if isinstance(begun, subprocess.Popen):
+            return parent, Process.of(begun)
+        pid, exited = await waiting(on_loop(begun), "the worker zygote")
+        return parent, Process(pid, exited)
     parent, child = socket.socketpair()
     try:
         if start_method == "fork":

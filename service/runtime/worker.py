@@ -64,23 +64,21 @@ def die_with_parent(parent: int | None) -> None:
         os._exit(1)
 
 
-#: what a worker's calls need: the endpoints and parsers a call's pickle names, the solvers, POT
-#: (1.5 s of imports), the compiled kernels (loading them, or compiling, is their import) and the
-#: static engine's sub-cell probe (scipy.interpolate: 0.17 s at its first use)
-PRELOAD = (
-    "service.runtime.dispatch",
-    "service.runtime.calls",
-    "ot",
-    "ocp.geodesic.kernels",
-    "ocp.static.bfm",
-    "scipy.interpolate",
-)
+#: what a worker imports before it says it is ready: the endpoints and parsers a call's pickle
+#: names, and the solvers
+READY = ("service.runtime.dispatch", "service.runtime.calls")
+
+#: what a worker's calls need: :data:`READY`, POT (1.5 s of imports, 0.8 s of them scipy.stats),
+#: the compiled kernels (loading them, or compiling, is their import: numba first) and the static
+#: engine's sub-cell probe (scipy.interpolate: 0.17 s at its first use). In steps of under a
+#: second: the zygote serves its first request between two
+PRELOAD = (*READY, "scipy.stats", "ot", "numba", "ocp.geodesic.kernels", "ocp.static.bfm", "scipy.interpolate")
 
 
-def preload() -> None:
-    """Import :data:`PRELOAD`, running none of it (what the zygote does before it forks: no
-    thread may exist then)."""
-    for name in PRELOAD:
+def preload(names: tuple[str, ...] = PRELOAD) -> None:
+    """Import ``names``, running none of them (what the zygote does before it forks: no thread
+    may exist then)."""
+    for name in names:
         importlib.import_module(name)
 
 
@@ -95,8 +93,8 @@ def main(fd: int, nice: int = 0, warm: bool = True, parent: int | None = None) -
     silence_stdout()
     sock = socket.socket(fileno=fd)
     progress.channel = sock
-    import service.runtime.dispatch  # noqa: F401  # what a call's pickle names (endpoints, their parsers): 0.3 s at its first call otherwise
-    from service.runtime.calls import run_checked  # imports the solvers once, before "ready"
+    preload(READY)  # what a call's pickle names (0.3 s at its first call otherwise), and the solvers
+    from service.runtime.calls import run_checked
 
     if warm:
         preload()  # POT and the compiled kernels too, before "ready" (forked: already imported)

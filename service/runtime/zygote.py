@@ -97,17 +97,17 @@ def _load_tbb() -> None:
 
 def serve(fd: int, parent: int) -> None:
     """The zygote's life: import, then fork a worker per request until EOF on ``fd``; ``parent``
-    is the service's pid (see :func:`service.runtime.worker.die_with_parent`)."""
+    is the service's pid (see :func:`service.runtime.worker.die_with_parent`).
+
+    The first request for a worker that may load the rest on demand (``warm`` false: the
+    interactive lane, whose first worker is the service's proof of readiness) is served as soon
+    as :data:`~service.runtime.worker.READY` is imported, between the imports of the rest of
+    :data:`~service.runtime.worker.PRELOAD`; the others once all of it is. A zygote that has
+    served that one only (``densitrack serve`` asks for it before it imports its app) imports
+    the rest at its next request, when the service has started its pools."""
     worker.die_with_parent(parent)
     worker.silence_stdout()
     ctrl = socket.socket(fileno=fd)
-    _load_tbb()
-    worker.preload()
-
-    import gc
-
-    gc.collect()
-    gc.freeze()  # what the children inherit stays out of their collector's sweeps (and unwritten)
     sig_r, sig_w = os.pipe()
     os.set_blocking(sig_r, False)
     os.set_blocking(sig_w, False)
@@ -116,39 +116,92 @@ def serve(fd: int, parent: int) -> None:
         signal.SIGINT: signal.signal(signal.SIGINT, signal.SIG_IGN),  # ^C is the service's to handle
     }
     signal.set_wakeup_fd(sig_w)
-    with selectors.DefaultSelector() as selector:
-        selector.register(ctrl, selectors.EVENT_READ)
-        selector.register(sig_r, selectors.EVENT_READ)
+    selector = selectors.DefaultSelector()
+    selector.register(ctrl, selectors.EVENT_READ)
+    selector.register(sig_r, selectors.EVENT_READ)
+    parts = [selector, ctrl, sig_r, sig_w]  # what a child closes
+
+    def receive(block: bool = True) -> tuple[bytes, list[int]] | None:
+        """The next request and its descriptors; None at EOF (the service has gone). Not
+        blocking: BlockingIOError when there is none (``recv_fds`` drops its ``flags`` before
+        Python 3.12, so the socket's mode says it)."""
+        ctrl.setblocking(block)
+        try:
+            data, fds, _, _ = socket.recv_fds(ctrl, REQUEST.size, 1)
+        except BlockingIOError:
+            raise
+        except OSError:
+            return None
+        return (data, fds) if data else None
+
+    def fork(data: bytes, fds: list[int]) -> None:
+        request, nice, warm = REQUEST.unpack(data)
+        zygote = os.getpid()
+        try:
+            if len(fds) != 1:
+                raise OSError(errno.EBADF, "a request carries one socket")
+            pid = os.fork()
+        except OSError as exc:
+            for child_fd in fds:
+                os.close(child_fd)
+            ctrl.send(MESSAGE.pack(b"e", request, exc.errno or 0))
+            return
+        if pid == 0:
+            _child(fds[0], nice, warm, zygote, parts, handlers)
+        for child_fd in fds:
+            os.close(child_fd)
+        ctrl.send(MESSAGE.pack(b"f", request, pid))
+
+    def wait() -> None:
+        """Until a request is there to be read, reporting the children that exit meanwhile."""
         while True:
             ready = {key.fileobj for key, _ in selector.select()}
             if sig_r in ready:
                 with contextlib.suppress(BlockingIOError):
                     os.read(sig_r, 4096)
                 _reap(ctrl)
-            if ctrl not in ready:
-                continue
-            try:
-                data, fds, _, _ = socket.recv_fds(ctrl, REQUEST.size, 1)
-            except OSError:
-                data, fds = b"", []
-            if not data:  # the service has gone
+            if ctrl in ready:
                 return
-            request, nice, warm = REQUEST.unpack(data)
-            zygote = os.getpid()
+
+    _load_tbb()
+    worker.preload(worker.READY)
+    rest = list(worker.PRELOAD[len(worker.READY) :])
+    waiting: list[tuple[bytes, list[int]]] = []
+    early = False  # one early worker at most: on 2 cores, more would slow the imports of both
+    while rest:
+        while True:  # the requests so far: the first cold one forked, the others kept
             try:
-                if len(fds) != 1:
-                    raise OSError(errno.EBADF, "a request carries one socket")
-                pid = os.fork()
-            except OSError as exc:
-                for child_fd in fds:
-                    os.close(child_fd)
-                ctrl.send(MESSAGE.pack(b"e", request, exc.errno or 0))
-                continue
-            if pid == 0:
-                _child(fds[0], nice, warm, zygote, [selector, ctrl, sig_r, sig_w], handlers)
-            for child_fd in fds:
-                os.close(child_fd)
-            ctrl.send(MESSAGE.pack(b"f", request, pid))
+                got = receive(block=False)
+            except BlockingIOError:
+                break
+            if got is None:
+                return
+            if early or REQUEST.unpack(got[0])[2]:
+                waiting.append(got)
+            else:
+                fork(*got)
+                early = True
+        if early and not waiting:
+            # the early worker is the service's proof of readiness; the rest is imported at the
+            # service's next request, not beside its own imports (a third process on 2 cores)
+            wait()
+            continue
+        worker.preload((rest.pop(0),))
+
+    import gc
+
+    gc.collect()
+    gc.freeze()  # what the children inherit stays out of their collector's sweeps (and unwritten)
+    for got in waiting:
+        fork(*got)
+    _reap(ctrl)  # a child forked early may have exited already
+    with selector:
+        while True:
+            wait()
+            got = receive()
+            if got is None:
+                return
+            fork(*got)
 
 
 if __name__ == "__main__":
