@@ -65,7 +65,7 @@ def test_every_kind_with_a_figure_draws_its_examples_as_pngs_of_the_size_asked(c
             pixels = _png(r.content)
             assert pixels.shape == (480, 640, 3), (kind, name)
             # not blank: many distinct colours, and the non-white pixels are a fair share
-            colours = len(np.unique(pixels.reshape(-1, 3), axis=0))
+            colours = len(np.unique(pixels.astype(np.int64) @ [65536, 256, 1]))  # one number per colour
             inked = np.mean(np.any(pixels < 200, axis=2))
             assert colours > 50 and 0.01 < inked < 0.95, (kind, name, colours, inked)
             seen += 1
