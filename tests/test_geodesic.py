@@ -10,7 +10,7 @@ import numpy as np
 import ot
 import pytest
 from scipy.interpolate import RegularGridInterpolator
-from scipy.optimize import minimize
+from scipy.optimize import minimize_scalar
 
 from ocp.core.grid import Grid, gaussian_on_grid
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
@@ -144,27 +144,31 @@ def test_prox_is_the_cubics_largest_root_in_both_precisions(dtype):
 
 
 def test_prox_of_the_energy_minimises_its_objective():
+    """Against the objective minimised numerically: for a fixed f > 0 the best m is m̃·f/(f + 2γ)
+    (a quadratic in m), which leaves φ(f) = ½(f − f̃)² + γ|m̃|²/(f + 2γ), convex on f ≥ 0 and
+    increasing beyond f̃ + |m̃|²/(4γ); bounded Brent on that interval finds its minimum."""
     r = rng(3)
     for _ in range(100):
         V = (r.normal(size=(3, 1)) * r.choice([1e-3, 1.0, 10.0])).astype(float)
         gamma = float(r.choice([0.1, 1.0, 3.0]))
         P = prox_energy(V, gamma)[:, 0]
+        v = V[:, 0]
 
-        def objective(z, V=V, gamma=gamma):
+        def objective(z, v=v, gamma=gamma):
             if z[0] > 0:
-                return 0.5 * np.sum((z - V[:, 0]) ** 2) + gamma * (z[1] ** 2 + z[2] ** 2) / z[0]
-            return 0.5 * np.sum(V[:, 0] ** 2) if not z[1:].any() and z[0] == 0 else np.inf
+                return 0.5 * np.sum((z - v) ** 2) + gamma * (z[1] ** 2 + z[2] ** 2) / z[0]
+            return 0.5 * np.sum(v**2) if not z[1:].any() and z[0] == 0 else np.inf
 
-        best = min(
-            (
-                minimize(
-                    objective, x0, method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-14, "maxiter": 20000}
-                )
-                for x0 in (np.r_[abs(V[0, 0]) + 1.0, V[1:, 0]], np.r_[1e-3, 0.0, 0.0])
-            ),
-            key=lambda res: res.fun,
-        )
-        assert objective(P) <= min(best.fun, objective(np.zeros(3))) + 1e-9 * max(1.0, abs(best.fun))
+        m2 = v[1] ** 2 + v[2] ** 2
+        upper = max(v[0], 0.0) + m2 / (4 * gamma) + 1.0
+        f = minimize_scalar(
+            lambda f, v=v, m2=m2, gamma=gamma: 0.5 * (f - v[0]) ** 2 + gamma * m2 / (f + 2 * gamma),
+            bounds=(0.0, upper),
+            method="bounded",
+            options={"xatol": 1e-13 * upper},
+        ).x
+        best = min(objective(np.r_[f, v[1:] * f / (f + 2 * gamma)]) if f > 0 else np.inf, objective(np.zeros(3)))
+        assert objective(P) <= best + 1e-9 * max(1.0, abs(best))
 
 
 # -- accuracy -----------------------------------------------------------------------------
