@@ -1,11 +1,14 @@
 from __future__ import annotations
 
+import asyncio
 import os
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -68,6 +71,31 @@ def store_url(request) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{job_db()}"
     return fresh_database(request.getfixturevalue("postgres_url"))
+
+
+@contextmanager
+def zygote_stopped(blas_threads: int = 1):
+    """This process's worker zygote (for ``blas_threads``) stopped by SIGSTOP for the block: no
+    worker it would fork starts until the block ends (a start held as long as the test needs,
+    where a fork is otherwise up within 20 ms). Started first if it is not running."""
+    from service.runtime.launch import zygote_for
+    from service.runtime.pool import SolverPool
+
+    zygote = zygote_for(blas_threads)
+    if zygote.pid is None or not Path(f"/proc/{zygote.pid}").exists():
+
+        async def one_worker() -> None:
+            pool = SolverPool(1, blas_threads=blas_threads)
+            await pool.start()
+            await pool.close()
+
+        asyncio.run(one_worker())
+    assert zygote.pid is not None
+    os.kill(zygote.pid, signal.SIGSTOP)
+    try:
+        yield zygote
+    finally:
+        os.kill(zygote.pid, signal.SIGCONT)
 
 
 @pytest.fixture(scope="session")

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import os
 import re
+import signal
+import threading
 
 from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from tests.conftest import job_db, wait_warm
+from tests.conftest import job_db, wait_warm, zygote_stopped
 
 
 def test_health_and_readiness(client):
@@ -24,22 +27,25 @@ def test_the_service_serves_while_its_workers_start_and_readiness_says_what_is_w
         "source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]},
         "target": {"kind": "gaussian", "mean": [2.0], "cov": [[1.0]]},
     }
-    # spawned workers take seconds to start (forked ones, from this process's zygote once it has
-    # imported the solvers, are up before the first request)
-    settings = Settings(jobs_db=job_db(), workers=1, worker_start="spawn")
-    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
-        first = c.get("/readyz")  # the start did not wait for the workers
-        if first.status_code == 503:
-            assert "warming up" in first.json()["detail"] and first.headers["retry-after"]
-        else:
-            assert first.status_code == 200 and first.json()["warming"], first.text
-        assert c.get("/healthz").status_code == 200  # alive all along
-        # a request sent while workers start waits for one, then is answered
-        r = c.post("/v1/wasserstein", json=gauss)
-        assert r.status_code == 200 and abs(r.json()["distance"] - 2.0) < 1e-12
-        wait_warm(c)
-        ready = c.get("/readyz").json()
-        assert ready["status"] == "ready" and ready["warming"] == []
+    # no worker can start while the zygote is stopped (a fork is otherwise up in 20 ms); it goes
+    # on once the first request has been sent
+    with zygote_stopped() as zygote:
+        settings = Settings(jobs_db=job_db(), workers=1)
+        with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+            try:
+                first = c.get("/readyz")  # the start did not wait for the workers
+                assert first.status_code == 503, first.text
+                assert "warming up" in first.json()["detail"] and first.headers["retry-after"]
+                assert c.get("/healthz").status_code == 200  # alive all along
+                # a request sent while workers start waits for one, then is answered
+                threading.Timer(0.5, os.kill, (zygote.pid, signal.SIGCONT)).start()
+                r = c.post("/v1/wasserstein", json=gauss)
+                assert r.status_code == 200 and abs(r.json()["distance"] - 2.0) < 1e-12
+                wait_warm(c)
+                ready = c.get("/readyz").json()
+                assert ready["status"] == "ready" and ready["warming"] == []
+            finally:
+                os.kill(zygote.pid, signal.SIGCONT)  # before the app stops its pools
 
 
 def metric(text: str, name: str, **labels) -> float:
