@@ -187,8 +187,8 @@ def wait_warm(c: TestClient) -> TestClient:
     raise TimeoutError(f"the app's workers not up after {bound:.0f} s (10× the slowest start measured)")
 
 
-def start_server(command: list[str], env: dict | None = None, cwd: str | None = None, probe: str = "/readyz", **popen):
-    """``command`` serving on a free port, once ``probe`` answers 200; the process and its URL."""
+def launch_server(command: list[str], env: dict | None = None, cwd: str | None = None, **popen):
+    """``command`` started serving on a free port (not waited for); the process and its URL."""
     port = free_port()
     full_env = {**os.environ, "DENSITRACK_JOBS_DB": str(job_db()), "DENSITRACK_WORKERS": "2", **(env or {})}
     command = [*command, "--host", "127.0.0.1", "--port", str(port)]
@@ -197,13 +197,24 @@ def start_server(command: list[str], env: dict | None = None, cwd: str | None = 
     log = tempfile.TemporaryFile()  # noqa: SIM115 (closed with the process, by stop_server)
     proc = subprocess.Popen(command, env=full_env, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, **popen)
     proc.log = log
-    url = f"http://127.0.0.1:{port}"
+    return proc, f"http://127.0.0.1:{port}"
+
+
+def wait_started(proc: subprocess.Popen, url: str, probe: str = "/readyz") -> None:
+    """Wait until the server :func:`launch_server` started answers ``probe`` with 200 (and its
+    lanes are warm); a server that does not is killed, and its log is in the error."""
     try:
         wait_healthy(url, proc, probe=probe)
     except Exception:
         proc.kill()
         proc.wait()
         raise RuntimeError(f"server did not start:\n{_read_log(proc)}") from None
+
+
+def start_server(command: list[str], env: dict | None = None, cwd: str | None = None, probe: str = "/readyz", **popen):
+    """``command`` serving on a free port, once ``probe`` answers 200; the process and its URL."""
+    proc, url = launch_server(command, env, cwd, **popen)
+    wait_started(proc, url, probe)
     return proc, url
 
 

@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from tests.conftest import fresh_database, postgres_cluster, start_server, stop_server
+from tests.conftest import fresh_database, launch_server, postgres_cluster, start_server, stop_server, wait_started
 from tests.postgres import free_port
 from tests.test_jobs import GAUSS, finished, geodesic, wait_for
 
@@ -32,12 +32,15 @@ def shared_url(postgres_url) -> str:
 
 @contextmanager
 def services(url: str, n: int = 2, **env):
-    """``n`` service processes on the store ``url``; their processes and base URLs."""
+    """``n`` service processes on the store ``url``, started together; their processes and base
+    URLs."""
     common = {"DENSITRACK_JOBS_URL": url, "DENSITRACK_WORKERS": "1", "DENSITRACK_INTERACTIVE_WORKERS": "1", **env}
     started = []
     try:
         for _ in range(n):
-            started.append(start_server([EXE, "serve"], env=common))
+            started.append(launch_server([EXE, "serve"], env=common))
+        for proc, base in started:
+            wait_started(proc, base)
         yield started
     finally:
         for proc, _ in started:
