@@ -40,10 +40,10 @@ DETOUR = ChanceConstraint("state", np.array([0.0, -1.0, 0.0, 0.0]), -0.15, 0.05,
 THROTTLE = ChanceConstraint("input", np.array([1.0, 0.0]), 0.33, 0.05, tuple(range(N)))
 
 
-def reference(problem: CovarianceSteeringProblem) -> float:
+def reference(problem: CovarianceSteeringProblem, free) -> float:
     """The chance-constrained optimum's cost by the iterated convex relaxation, started at the
-    unconstrained optimum's spreads."""
-    return chance_steering_sdp(problem, steer(double_integrator(terminal=problem.terminal)))[0]
+    spreads of ``free``, the unconstrained optimum."""
+    return chance_steering_sdp(problem, free)[0]
 
 
 def monte_carlo(problem: CovarianceSteeringProblem, result, count: int = 100_000, seed: int = 7):
@@ -80,7 +80,7 @@ def test_chance_constrained_policy_meets_its_risks_and_the_reference_cost(constr
     np.testing.assert_allclose(result.covariances[N], problem.target_cov, atol=1e-8)
     np.testing.assert_allclose(result.means[N], problem.target_mean, atol=1e-8)
     # the cost: within 1 % of the independent reference, never below the unconstrained optimum
-    ref = reference(problem)
+    ref = reference(problem, free)
     assert result.cost >= free.cost - 1e-9 * free.cost
     assert abs(result.cost - ref) <= 0.01 * ref, (result.cost, ref)
     assert result.cost > free.cost * (1 + 1e-6)  # the constraint costs something
