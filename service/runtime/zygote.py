@@ -194,7 +194,6 @@ def serve(fd: int, parent: int) -> None:
     gc.freeze()  # what the children inherit stays out of their collector's sweeps (and unwritten)
     for got in waiting:
         fork(*got)
-    _reap(ctrl)  # a child forked early may have exited already
     with selector:
         while True:
             wait()
