@@ -6,12 +6,13 @@ import os
 import re
 import signal
 import threading
+import time
 
 from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from tests.conftest import job_db, wait_warm, zygote_stopped
+from tests.conftest import job_db, start_bound, wait_warm, zygote_stopped
 
 
 def test_health_and_readiness(client):
@@ -28,7 +29,7 @@ def test_the_service_serves_while_its_workers_start_and_readiness_says_what_is_w
         "target": {"kind": "gaussian", "mean": [2.0], "cov": [[1.0]]},
     }
     # no worker can start while the zygote is stopped (a fork is otherwise up in 20 ms); it goes
-    # on once the first request has been sent
+    # on once the first request is queued
     with zygote_stopped() as zygote:
         settings = Settings(jobs_db=job_db(), workers=1)
         with TestClient(create_app(settings), raise_server_exceptions=False) as c:
@@ -38,8 +39,16 @@ def test_the_service_serves_while_its_workers_start_and_readiness_says_what_is_w
                 assert "warming up" in first.json()["detail"] and first.headers["retry-after"]
                 assert c.get("/healthz").status_code == 200  # alive all along
                 # a request sent while workers start waits for one, then is answered
-                threading.Timer(0.5, os.kill, (zygote.pid, signal.SIGCONT)).start()
-                r = c.post("/v1/wasserstein", json=gauss)
+                answer: list = []
+                sent = threading.Thread(target=lambda: answer.append(c.post("/v1/wasserstein", json=gauss)))
+                sent.start()
+                lane, deadline = c.app.state.lanes.interactive, time.monotonic() + start_bound()
+                while lane.queue_depth() == 0 and sent.is_alive() and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                assert lane.queue_depth() == 1 and not answer  # it waits, queued for a worker
+                os.kill(zygote.pid, signal.SIGCONT)
+                sent.join(start_bound())
+                (r,) = answer
                 assert r.status_code == 200 and abs(r.json()["distance"] - 2.0) < 1e-12
                 wait_warm(c)
                 ready = c.get("/readyz").json()
