@@ -393,7 +393,7 @@ def test_readiness_fails_while_a_lane_has_no_worker():
         assert c.get("/readyz").status_code == 200
         (pid,) = c.app.state.lanes.batch._live
         os.kill(pid, signal.SIGKILL)
-        codes, deadline = [], time.monotonic() + 30
+        codes, deadline = [], time.monotonic() + start_bound()  # until the replacement is up
         while time.monotonic() < deadline:
             r = c.get("/readyz")
             codes.append(r.status_code)
