@@ -43,6 +43,18 @@ def _cap_length(limit: str, what: str):
     return BeforeValidator(check)
 
 
+def _cap_samples(what: str):
+    """:func:`_cap_length` by the sample limit in force (``max_samples``, or a method's own: see
+    :func:`models.limits.samples_limited_by`)."""
+
+    def check(value: Any) -> Any:
+        if isinstance(value, list):
+            limits.check_samples(len(value), what)
+        return value
+
+    return BeforeValidator(check)
+
+
 def _rectangular(rows: list[list[float]]) -> list[list[float]]:
     if not rows or not rows[0]:
         raise ValueError("must be a non-empty list of non-empty rows")

@@ -5,6 +5,7 @@ solver reports that several areas return.
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
 
@@ -14,12 +15,14 @@ from pydantic import (
     ConfigDict,
     Field,
     PlainSerializer,
+    PlainValidator,
     WithJsonSchema,
 )
 
 from models.arrays import (
     FiniteFloat,
     _cap_length,
+    _cap_samples,
     encodable,
 )
 from models.densities import Grid
@@ -29,6 +32,27 @@ from ocp.transport.distances import DiscreteMap as OcpDiscreteMap
 from ocp.transport.gaussian import GaussianMap, PathPoint
 
 DEFAULT_STEPS = [0.0, 0.25, 0.5, 0.75, 1.0]
+
+
+def _epsilon(value: Any) -> float | str:
+    if value == "auto":
+        return "auto"
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f'epsilon must be a positive finite number or "auto", got {value!r}')
+    return float(value)
+
+
+#: ε of an entropic map: a number in the units of ½|x − y|², or ``"auto"`` (chosen from the data);
+#: one validator, so that an error names ``epsilon`` alone (not a member of a union)
+Epsilon = Annotated[
+    float | str,
+    PlainValidator(_epsilon),
+    WithJsonSchema({"anyOf": [{"type": "number", "exclusiveMinimum": 0}, {"type": "string", "enum": ["auto"]}]}),
+]
+EPSILON_DESCRIPTION = (
+    'method entropic: the regularisation ε > 0 in the units of ½|x − y|², or "auto" (the default): chosen by '
+    "hold-out from a ladder of fractions of the median cost (the answer's epsilon_choice says which and why)"
+)
 
 
 MAX_GRID_AXES = 3  # geodesics, identification and simulation are on 1-, 2- or 3-D grids
@@ -129,7 +153,7 @@ class _GridPair(_Request):
 EvaluatePoints = Annotated[
     list[Annotated[list[FiniteFloat], Field(min_length=1)]],
     Field(min_length=1, description="points x at which to evaluate the map, n × d"),
-    _cap_length("max_samples", "number of points to evaluate"),
+    _cap_samples("number of points to evaluate"),
     encodable(list[list[float]]),
 ]
 
@@ -205,7 +229,80 @@ class GridMap(BaseModel):
         return cls(grid=grid, images=np.asarray(m.images, float), potential=potential)
 
 
-Map = Annotated[AffineMap | DiscreteMap | GridMap, Field(discriminator="kind")]
+class EntropicMap(BaseModel):
+    """The entropic map of two samples (Pooladian & Niles-Weed 2021): T(x) = Σ_j w_j y_j e_j(x) /
+    Σ_j w_j e_j(x), e_j(x) = exp((g_j − ½|x − y_j|²)/ε), with y_j = ``points``, w_j = ``weights``,
+    g_j = ``potential`` and ε = ``epsilon`` — defined at every x (the gradient of the convex
+    ε log Σ_j w_j exp((⟨x, y_j⟩ − ½|y_j|² + g_j)/ε)), so any client can evaluate it itself."""
+
+    kind: Literal["entropic"] = "entropic"
+    points: GridArray = Field(description="y_j, the target's points, m × d")
+    weights: GridArray = Field(description="w_j, the target's weights (summing to 1), m")
+    potential: GridArray = Field(description="g_j, Sinkhorn's target potential, m (units of ½|x − y|²)")
+    epsilon: float = Field(description="ε > 0, in the units of ½|x − y|²")
+
+    @classmethod
+    def of(cls, m) -> EntropicMap:
+        """From an :class:`ocp.transport.entropic.EntropicMap`."""
+        return cls(
+            points=np.asarray(m.points, float),
+            weights=np.asarray(m.weights, float),
+            potential=np.asarray(m.potential, float),
+            epsilon=float(m.epsilon),
+        )
+
+
+class EpsilonChoiceReport(BaseModel):
+    """How ``epsilon: "auto"`` chose ε: the rule, and each ε of its ladder with its score."""
+
+    epsilon: float = Field(description="the ε chosen (units of ½|x − y|²)")
+    rule: str = Field(description="the rule, in words")
+    ladder: list[float] = Field(description="the ε tried, from the largest down (the ladder stops past the best)")
+    scores: list[float] = Field(
+        description="each ε's score: exact W₂² between the held-out source points pushed by the map fitted on the "
+        "others and the held-out target points (lower is better)"
+    )
+    scale: float = Field(description="the median of ½|x − y|² over random pairs: the ladder's unit")
+    fit_points: int = Field(description="source points the ladder's maps were fitted on")
+    held_out_points: int = Field(description="source points held out to score them")
+
+    @classmethod
+    def of(cls, c) -> EpsilonChoiceReport:
+        return cls(
+            epsilon=c.epsilon,
+            rule=c.rule,
+            ladder=list(c.ladder),
+            scores=list(c.scores),
+            scale=c.scale,
+            fit_points=c.fit_points,
+            held_out_points=c.held_out_points,
+        )
+
+
+class SinkhornReport(BaseModel):
+    """How the Sinkhorn solve of an entropic map ended."""
+
+    converged: bool
+    outcome: Outcome
+    iterations: int = Field(description="Sinkhorn iterations at every ε of the ε-scaling (the choice's not counted)")
+    marginal_error: float = Field(description="ℓ¹ error of the plan's marginals at the end (the tolerance's unit)")
+    epsilon_stages: int = Field(description="regularisations solved, from the cost's scale down to ε (ε-scaling)")
+    seconds: float = Field(description="the whole solve: the choice of ε included")
+
+    @classmethod
+    def of(cls, r, seconds: float) -> SinkhornReport:
+        s = r.solve
+        return cls(
+            converged=s.converged,
+            outcome=s.report.outcome,
+            iterations=s.report.iterations,
+            marginal_error=s.marginal_error,
+            epsilon_stages=s.stages,
+            seconds=seconds,
+        )
+
+
+Map = Annotated[AffineMap | DiscreteMap | GridMap | EntropicMap, Field(discriminator="kind")]
 
 
 class PathEntry(BaseModel):
@@ -239,7 +336,11 @@ class PathEntry(BaseModel):
         )
 
 
-def _map_of(m, grid: Grid | None = None) -> AffineMap | DiscreteMap | GridMap:
+def _map_of(m, grid: Grid | None = None) -> AffineMap | DiscreteMap | GridMap | EntropicMap:
+    from ocp.transport.entropic import EntropicMap as OcpEntropicMap
+
+    if isinstance(m, OcpEntropicMap):
+        return EntropicMap.of(m)
     if isinstance(m, GaussianMap):
         return AffineMap.of(m.matrix, m.offset)
     if isinstance(m, OcpDiscreteMap):

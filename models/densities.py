@@ -16,6 +16,7 @@ from models.arrays import (
     GridValues,
     Vector,
     _cap_length,
+    _cap_samples,
     as_array,
     encodable,
     symmetric_array,
@@ -89,9 +90,9 @@ class SamplesDensity(_Model):
     """
 
     kind: Literal["samples"]
-    points: Annotated[
-        list[Point], Field(min_length=1), _cap_length("max_samples", "number of samples"), encodable(list[Point])
-    ] = Field(description="n×d sample points")
+    points: Annotated[list[Point], Field(min_length=1), _cap_samples("number of samples"), encodable(list[Point])] = (
+        Field(description="n×d sample points")
+    )
     weights: Annotated[list[NonNegative], encodable(list[NonNegative])] | None = Field(
         None, description="n probability masses ≥ 0, not all 0"
     )

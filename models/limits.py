@@ -23,6 +23,7 @@ from dataclasses import dataclass
 class Limits:
     max_dimension: int = 64
     max_samples: int = 5000
+    max_entropic_samples: int = 20_000
     max_grid_cells: int = 1_048_576
     max_monge_ampere_cells: int = 262_144
     max_horizons: int = 1000
@@ -54,6 +55,9 @@ class LimitViolation(ValueError):
 
 
 current_limits: ContextVar[Limits] = ContextVar("densitrack_limits", default=Limits())  # noqa: B039 (frozen)
+#: the limit on the points of one samples density: ``max_samples``, or within
+#: :func:`samples_limited_by` the limit of the method that takes them (the entropic map's)
+_sample_limit: ContextVar[str] = ContextVar("densitrack_sample_limit", default="max_samples")
 _collecting: ContextVar[bool] = ContextVar("densitrack_limits_collecting", default=False)
 
 
@@ -65,6 +69,23 @@ def collecting():
         yield
     finally:
         _collecting.reset(token)
+
+
+@contextmanager
+def samples_limited_by(limit: str):
+    """Within the block, samples densities (and evaluation points) are bounded by ``limit``
+    instead of ``max_samples``: a request whose method scales to more points validates its
+    densities so."""
+    token = _sample_limit.set(limit)
+    try:
+        yield
+    finally:
+        _sample_limit.reset(token)
+
+
+def check_samples(value: int, what: str) -> None:
+    """:func:`check` of a number of sample points against the sample limit in force."""
+    check(_sample_limit.get(), value, what)
 
 
 def check(limit: str, value: int, what: str) -> None:

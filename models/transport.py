@@ -25,6 +25,10 @@ from models.arrays import (
 )
 from models.base import (
     DEFAULT_STEPS,
+    EPSILON_DESCRIPTION,
+    EntropicMap,
+    Epsilon,
+    EpsilonChoiceReport,
     EvaluatePoints,
     GridArray,
     GridMap,
@@ -32,6 +36,7 @@ from models.base import (
     OutMatrix,
     PathEntry,
     RasterMethod,
+    SinkhornReport,
     Steps,
     _GridPair,
     _l,
@@ -66,6 +71,10 @@ class BrenierMethod(StrEnum):
     lp = "lp"
     static = "static"
     monge_ampere = "monge_ampere"
+    entropic = "entropic"
+
+
+ENTROPIC_ONLY = ("epsilon",)
 
 
 class _MapRequest(_GridPair):
@@ -74,6 +83,24 @@ class _MapRequest(_GridPair):
     if TYPE_CHECKING:
         method: BrenierMethod | None
         grid: Grid | None
+        epsilon: float | str
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _entropic_sample_limit(cls, data, handler):
+        """The entropic map takes more points than the exact LP: its densities are bounded by
+        ``max_entropic_samples``, every other method's by ``max_samples``."""
+        if isinstance(data, dict) and data.get("method") == BrenierMethod.entropic.value:
+            with limits.samples_limited_by("max_entropic_samples"):
+                return handler(data)
+        return handler(data)
+
+    def is_entropic(self) -> bool:
+        return self.method is BrenierMethod.entropic
+
+    def resolved_epsilon(self) -> float | None:
+        """ε of an entropic map, None for ``"auto"``."""
+        return None if self.epsilon == "auto" else float(self.epsilon)
 
     def on_grid(self) -> bool:
         """Whether the map is computed on a grid (a ``GridMap``)."""
@@ -84,6 +111,19 @@ class _MapRequest(_GridPair):
     def _check_method(self) -> None:
         a, b = self._densities()
         _same_dim(a, b, *self._pair)
+        if "epsilon" in self.model_fields_set and not self.is_entropic():
+            raise FieldError(("epsilon",), "epsilon is the regularisation of method entropic; give method entropic")
+        if self.is_entropic():
+            for name, d in zip(self._pair, (a, b), strict=True):
+                if d.kind != "samples":
+                    raise FieldError(
+                        (name,),
+                        f"method entropic maps samples onto samples; {name} is a {d.kind} density "
+                        "(for grids use static, lp or monge_ampere; for two Gaussians leave out method)",
+                    )
+            if self.grid is not None:
+                raise FieldError(("grid",), "method entropic works on the samples themselves: leave out grid")
+            return
         if not self.on_grid():
             if self.grid is not None:
                 raise FieldError(("grid",), "grid is used by the grid methods only (lp, static, monge_ampere)")
@@ -132,21 +172,26 @@ class BrenierMapRequest(_MapRequest):
         None, description="kernel: factor on the data covariance (Scott's rule by default)"
     )
     tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = Field(
-        None, description="static, monge_ampere: the stopping tolerance (each method's default when unset)"
+        None,
+        description="static, monge_ampere: the stopping tolerance (each method's default when unset); "
+        "entropic: the ℓ¹ marginal error of the plan (default 1e-4)",
     )
     max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = Field(
-        None, description="static, monge_ampere: the iteration bound"
+        None, description="static, monge_ampere: the iteration bound; entropic: Sinkhorn's (default 10 000)"
     )
+    epsilon: Epsilon = Field("auto", description=EPSILON_DESCRIPTION)
 
     @model_validator(mode="after")
     def _consistent(self):
         self._check_method()
         if self.evaluate is not None:
-            if not self.on_grid() and not (self.source.kind == self.target.kind == "gaussian"):
+            everywhere = self.on_grid() or self.is_entropic() or self.source.kind == self.target.kind == "gaussian"
+            if not everywhere:
                 raise FieldError(
                     ("evaluate",),
-                    "evaluate needs a map defined everywhere: the affine map of two Gaussians, or a grid method "
-                    "(lp, static, monge_ampere) on a grid (the exact LP's map is defined at the source samples only)",
+                    "evaluate needs a map defined everywhere: the affine map of two Gaussians, a grid method "
+                    "(lp, static, monge_ampere) on a grid, or the entropic map of samples (method entropic); the "
+                    "exact LP's map is defined at the source samples only",
                 )
             bad = [i for i, p in enumerate(self.evaluate) if len(p) != self.source.dim]
             if bad:
@@ -332,6 +377,7 @@ class MapMethod(StrEnum):
     lp = "lp"
     static = "static"
     monge_ampere = "monge_ampere"
+    entropic = "entropic"
 
 
 class WassersteinResponse(BaseModel):
@@ -352,6 +398,26 @@ class BrenierMapResponse(BaseModel):
     path: list[PathEntry]
     evaluated: OutMatrix | None = Field(None, description="the map at the request's `evaluate` points, n × d")
     convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
+    sinkhorn: SinkhornReport | None = Field(None, description="method entropic: how its Sinkhorn solve ended")
+    epsilon_choice: EpsilonChoiceReport | None = Field(
+        None, description="method entropic with epsilon auto: the ε chosen, the rule and its scores"
+    )
+
+    @classmethod
+    def of_entropic(cls, r, steps: list[float], seconds: float, evaluate=None) -> BrenierMapResponse:
+        """From an :class:`ocp.transport.entropic.EntropicResult`: W₂² is the map's cost
+        Σ_i a_i |T_ε(x_i) − x_i|², the path W(s) = s·W."""
+        w = float(np.sqrt(max(r.squared_distance, 0.0)))
+        return cls(
+            map=EntropicMap.of(r.map),
+            distance=w,
+            squared_distance=r.squared_distance,
+            method=MapMethod.entropic,
+            path=[PathEntry(s=s, distance_from_source=s * w, distance_to_target=(1 - s) * w) for s in steps],
+            evaluated=None if evaluate is None else _l(r.map.evaluate(np.asarray(evaluate, float))),
+            sinkhorn=SinkhornReport.of(r, seconds),
+            epsilon_choice=None if r.choice is None else EpsilonChoiceReport.of(r.choice),
+        )
 
     @classmethod
     def of(cls, r: BrenierResult, evaluate=None) -> BrenierMapResponse:

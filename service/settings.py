@@ -167,6 +167,11 @@ class Settings(BaseSettings):
     )
     max_dimension: int = Field(64, ge=1, description="Largest dimension d of a state, output or point.")
     max_samples: int = Field(5000, ge=1, description="Most sample points in one density.")
+    max_entropic_samples: int = Field(
+        20_000,
+        ge=1,
+        description="Most sample points in one density, and evaluation points, of an entropic map (method entropic: memory grows as the points, time as their product; 10 000² in d = 30 takes about 10 s and 0.3 GB).",
+    )
     max_grid_cells: int = Field(
         1_048_576,
         ge=1,
@@ -212,6 +217,7 @@ class Settings(BaseSettings):
         return Limits(
             max_dimension=self.max_dimension,
             max_samples=self.max_samples,
+            max_entropic_samples=self.max_entropic_samples,
             max_grid_cells=self.max_grid_cells,
             max_monge_ampere_cells=self.max_monge_ampere_cells,
             max_horizons=self.max_horizons,

@@ -97,11 +97,25 @@ class GridCorrection:
 
 
 @dataclass(frozen=True)
+class EntropicCorrection:
+    """``β`` the entropic map of weighted samples (:class:`ocp.transport.entropic.EntropicMap`)."""
+
+    map: Any  # ocp.transport.entropic.EntropicMap
+
+    @property
+    def dim(self) -> int:
+        return int(self.map.dim)
+
+    def evaluate(self, points: np.ndarray) -> np.ndarray:
+        return self.map.evaluate(points)
+
+
+@dataclass(frozen=True)
 class ComposedOutput:
     """``y = β(h(x))``: the output map ``output`` followed by the correction ``correction``."""
 
     output: LinearOutput | FunctionOutput
-    correction: AffineCorrection | GridCorrection
+    correction: AffineCorrection | GridCorrection | EntropicCorrection
 
     @property
     def input_dim(self) -> int:

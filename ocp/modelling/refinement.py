@@ -22,10 +22,18 @@ import numpy as np
 
 from ocp.core.grid_map import GridMap
 from ocp.errors import UnsupportedCombination
-from ocp.modelling.outputs import AffineCorrection, ComposedOutput, FunctionOutput, GridCorrection, LinearOutput
+from ocp.modelling.outputs import (
+    AffineCorrection,
+    ComposedOutput,
+    EntropicCorrection,
+    FunctionOutput,
+    GridCorrection,
+    LinearOutput,
+)
 from ocp.static import StaticTransportProblem
 from ocp.transport.discrete import Empirical, exact_squared_distance
 from ocp.transport.distances import BrenierResult, DiscreteMap, Measure, brenier, wasserstein
+from ocp.transport.entropic import EntropicMap, EntropicResult
 from ocp.transport.gaussian import Gaussian, GaussianMap, bures_squared
 
 
@@ -44,12 +52,13 @@ class Refinement:
     """Problem 1.3's answer: the Brenier map β from the predicted to the measured output density, W
     before and after, the refined output map β ∘ h and the displacement interpolation."""
 
-    map: GaussianMap | DiscreteMap | GridMap
+    map: GaussianMap | DiscreteMap | GridMap | EntropicMap
     distance_before: float
     distance_after: float  # W(β♯prediction, measurement): 0 up to rounding for Gaussians
     refined_output_map: LinearOutput | ComposedOutput | None
     path: list
     brenier: BrenierResult | None = None  # the closed-form or sample result, when not on a grid
+    entropic: EntropicResult | None = None  # the entropic map's solve, with method entropic
 
 
 def refine(
@@ -98,6 +107,46 @@ def refine_on_grid(
     return Refinement(grid_map, w, float(np.sqrt(max(after, 0.0))), _refined(grid_map, output_map), path)
 
 
+#: the distances of an entropic refinement by the exact LP on at most this many points per side
+#: (a seeded random subset of larger samples: 2000² in about a second)
+EXACT_POINTS = 2000
+
+
+def subsampled_distance(a: Empirical, b: Empirical, points: int = EXACT_POINTS, seed: int = 0) -> float:
+    """W₂ by the exact LP between ``a`` and ``b``, each a seeded random subset of at most
+    ``points`` of its points (weights renormalised) when larger."""
+    rng = np.random.default_rng(seed)
+
+    def cut(m: Empirical) -> Empirical:
+        if len(m.points) <= points:
+            return m
+        keep = rng.choice(len(m.points), points, replace=False)
+        return Empirical(m.points[keep], m.weights[keep] / m.weights[keep].sum())
+
+    return float(np.sqrt(max(exact_squared_distance(cut(a), cut(b)), 0.0)))
+
+
+def refine_entropic(
+    prediction: Empirical,
+    measurement: Empirical,
+    result: EntropicResult,
+    output_map: LinearOutput | FunctionOutput | None,
+    steps: list[float],
+) -> Refinement:
+    """The refinement by the entropic map ``result`` (from :func:`ocp.transport.entropic.entropic_map`
+    on the pair): ``distance_before`` W₂(prediction, measurement) and ``distance_after``
+    W₂(T_ε♯prediction, measurement), both by the exact LP (:func:`subsampled_distance`); the path's
+    W(s) = s·W of the map's own cost."""
+    from ocp.transport.distances import DiscretePathPoint
+
+    before = subsampled_distance(prediction, measurement)
+    pushed = Empirical(result.map.evaluate(prediction.points), prediction.weights)
+    after = subsampled_distance(pushed, measurement)
+    w = float(np.sqrt(max(result.squared_distance, 0.0)))
+    path = [DiscretePathPoint(s, s * w, (1 - s) * w) for s in steps]
+    return Refinement(result.map, before, after, _refined(result.map, output_map), path, entropic=result)
+
+
 def _refined(bmap, output_map):
     if output_map is None:
         return None
@@ -108,8 +157,11 @@ def _refined(bmap, output_map):
         return ComposedOutput(output_map, AffineCorrection(bmap.matrix, bmap.offset))
     if isinstance(bmap, GridMap):
         return ComposedOutput(output_map, GridCorrection(bmap.grid, bmap.images))
+    if isinstance(bmap, EntropicMap):
+        return ComposedOutput(output_map, EntropicCorrection(bmap))
     raise UnsupportedCombination(
         "a refined output map β∘h needs β defined everywhere: the affine map of two Gaussians, or a map "
-        "on a grid (give method and grid); the exact LP between samples gives β at the samples only",
+        "on a grid (give method and grid), or the entropic map of samples (method entropic); the exact LP "
+        "between samples gives β at the samples only",
         loc=("output_map",),
     )

@@ -101,6 +101,36 @@ def _map_cost(body: Any) -> float:
     return BASE_COST + iterations * (0.005 + 1.2e-5 * cells) * (1 + len(body.steps) / 20)
 
 
+def _entropic_cost(n: int, m: int, d: int, auto: bool) -> float:
+    """Seconds of an entropic map between n and m points in d dimensions (`bench/entropic.py`, AMD
+    EPYC): an iteration is two blocked products and log-sum-exps, ≈ n·m·(2d + 3)·1e-10 s on one
+    core (10 000² in d = 30: 0.8 s); about 15 iterations over the ε-scaling at the default ε, and
+    the choice of ε ("auto") ≈ 2–6 s more at its at most 2000 points per side."""
+    choice = min(n, 2000) * min(m, 2000) * (2 * d + 3) * 1e-10 * 300 if auto else 0.0
+    return BASE_COST + choice + 15 * n * m * (2 * d + 3) * 1e-10
+
+
+def entropic_solve(body, time_limit: float):
+    """The entropic map of the request's pair (``method: entropic``), reporting progress; the
+    seconds it took."""
+    import time
+
+    from ocp.transport.entropic import TOLERANCE, entropic_map
+
+    a, b = body._densities()
+    started = time.perf_counter()
+    result = entropic_map(
+        a.to_ocp(),
+        b.to_ocp(),
+        body.resolved_epsilon(),
+        tolerance=body.tolerance or TOLERANCE,
+        max_iterations=body.max_iterations or 10_000,
+        time_limit=time_limit,
+        progress=report_progress,
+    )
+    return result, time.perf_counter() - started
+
+
 def _extensions_factor(body) -> float:
     """The dynamic-only fields' cost, measured at 64²×32 (`bench/geodesic.py`): an obstacle
     3.0–3.4× (estimated 4×, the upper side: the fine level has to move the path the coarse

@@ -17,6 +17,7 @@ from service.endpoints.common import (
     _I2,
     BASE_COST,
     _cells,
+    _entropic_cost,
     _extensions_factor,
     _geodesic_cost,
     _grid_map,
@@ -24,6 +25,7 @@ from service.endpoints.common import (
     _map_cost,
     _points,
     _solve,
+    entropic_solve,
     finite,
 )
 from service.endpoints.registry import Endpoint, Example, register
@@ -34,6 +36,8 @@ def wasserstein_cost(body: WassersteinRequest) -> float:
 
 
 def brenier_map_cost(body: BrenierMapRequest) -> float:
+    if body.is_entropic():
+        return _entropic_cost(len(body.source.points), len(body.target.points), body.source.dim, body.epsilon == "auto")
     if body.on_grid():
         return _map_cost(body)
     return BASE_COST + _lp_cost(_points(body.source), _points(body.target))
@@ -56,6 +60,10 @@ def wasserstein_json(body: WassersteinRequest, time_limit: float) -> bytes:
 
 
 def brenier_map_json(body: BrenierMapRequest, time_limit: float) -> bytes:
+    if body.is_entropic():
+        result, seconds = entropic_solve(body, time_limit)
+        response = BrenierMapResponse.of_entropic(finite(result), body.steps, seconds, body.evaluate)
+        return response.model_dump_json().encode()
     if body.on_grid():
         _, result = _grid_map(body, time_limit)
         response = BrenierMapResponse.of_grid(result, body.resolved_grid(), body.steps, body.evaluate)
