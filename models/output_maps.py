@@ -13,6 +13,7 @@ import casadi as ca
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, model_validator
 
+from models import limits
 from models.arrays import FieldError, FiniteFloat, Matrix, Vector, as_array, decode_array
 from models.densities import Grid
 from models.expressions import check_names, parse
@@ -159,12 +160,62 @@ class AffineCorrection(_Model):
         return ocp_outputs.AffineCorrection(as_array(self.matrix), as_array(self.offset))
 
 
+class EntropicCorrection(_Model):
+    """``β`` the entropic map of two samples (an ``EntropicMap`` as responses give it): β(y) =
+    Σ_j w_j y_j e_j(y) / Σ_j w_j e_j(y), e_j(y) = exp((g_j − ½|y − y_j|²)/ε)."""
+
+    kind: Literal["entropic"]
+    points: Annotated[list[list[FiniteFloat]], BeforeValidator(decode_array)] = Field(description="y_j, m × p")
+    weights: Annotated[list[Annotated[FiniteFloat, Field(ge=0)]], BeforeValidator(decode_array)] = Field(
+        description="w_j ≥ 0, m, not all 0 (normalised here)"
+    )
+    potential: Annotated[list[FiniteFloat], BeforeValidator(decode_array)] = Field(description="g_j, m")
+    epsilon: Annotated[FiniteFloat, Field(gt=0)]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _bounded(cls, data):
+        if isinstance(data, dict):
+            points = decode_array(data.get("points"))
+            if isinstance(points, list):
+                limits.check("max_entropic_samples", len(points), "number of an entropic map's points")
+        return data
+
+    @model_validator(mode="after")
+    def _shape(self):
+        m = len(self.points)
+        if m == 0 or not self.points[0]:
+            raise ValueError("points must be a non-empty m × p array")
+        p = len(self.points[0])
+        if any(len(row) != p for row in self.points):
+            raise FieldError(("points",), f"points must be m × {p}: every row of {p} coordinates")
+        if len(self.weights) != m or len(self.potential) != m:
+            raise ValueError(
+                f"weights and potential need one entry per point ({m}), got {len(self.weights)}, {len(self.potential)}"
+            )
+        if not sum(self.weights) > 0:
+            raise FieldError(("weights",), "weights are all zero")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return len(self.points[0])
+
+    def to_ocp(self) -> ocp_outputs.EntropicCorrection:
+        from ocp.transport.entropic import EntropicMap
+
+        w = as_array(self.weights)
+        return ocp_outputs.EntropicCorrection(
+            EntropicMap(as_array(self.points), w / w.sum(), as_array(self.potential), float(self.epsilon))
+        )
+
+
 class ComposedOutputMap(_Model):
     """``y = β(h(x))``: ``output`` (linear or expression) followed by ``correction``."""
 
     kind: Literal["composed"]
     output: OutputMap
-    correction: Annotated[GridCorrection | AffineCorrection, Field(discriminator="kind")]
+    correction: Annotated[GridCorrection | AffineCorrection | EntropicCorrection, Field(discriminator="kind")]
 
     @model_validator(mode="after")
     def _dims(self):

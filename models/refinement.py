@@ -19,13 +19,18 @@ from models.arrays import (
 )
 from models.base import (
     DEFAULT_STEPS,
+    EPSILON_DESCRIPTION,
     AffineMap,
+    EntropicMap,
+    Epsilon,
+    EpsilonChoiceReport,
     GridMap,
     Map,
     OutMatrix,
     OutVector,
     PathEntry,
     RasterMethod,
+    SinkhornReport,
     States,
     Steps,
     _l,
@@ -40,7 +45,7 @@ from models.transport import (
     GeodesicResponse,
     _MapRequest,
 )
-from ocp.modelling.refinement import EXACT_AFTER_CELLS, Refinement
+from ocp.modelling.refinement import EXACT_AFTER_CELLS, EXACT_POINTS, Refinement
 
 
 class RefineRequest(_MapRequest):
@@ -64,6 +69,7 @@ class RefineRequest(_MapRequest):
     max_iterations: Annotated[int, Field(strict=True, ge=1, le=100000)] | None = Field(
         None, description="as for /v1/brenier-map"
     )
+    epsilon: Epsilon = Field("auto", description=EPSILON_DESCRIPTION)
 
     @model_validator(mode="after")
     def _dims(self):
@@ -78,11 +84,12 @@ class RefineRequest(_MapRequest):
                     f"measurement) are {p}-dimensional",
                 )
             gaussians = self.prediction.kind == self.measurement.kind == "gaussian"
-            if not self.on_grid() and not gaussians:
+            if not (self.on_grid() or self.is_entropic() or gaussians):
                 raise FieldError(
                     ("output_map",),
                     "output_map: a refined output map β∘h needs β defined everywhere; for densities other than two "
-                    "Gaussians give a grid method (method lp, static or monge_ampere, with grid)",
+                    "Gaussians give a grid method (method lp, static or monge_ampere, with grid) or, for samples "
+                    "in any dimension, method entropic",
                 )
         return self
 
@@ -125,7 +132,7 @@ class ComposedOutputMap(BaseModel):
 
     kind: Literal["composed"] = "composed"
     output: Annotated[OutputMapResult | ExpressionOutputMapResult, Field(discriminator="kind")]
-    correction: Annotated[AffineMap | GridMap, Field(discriminator="kind")]
+    correction: Annotated[AffineMap | GridMap | EntropicMap, Field(discriminator="kind")]
 
 
 class RefineResponse(BaseModel):
@@ -134,7 +141,8 @@ class RefineResponse(BaseModel):
     distance_after: float = Field(
         description="W₂(β♯prediction, measurement): 0 up to rounding for Gaussians; grid maps: the push-forward "
         f"on the grid against the measurement (the exact LP between cell masses up to {EXACT_AFTER_CELLS} cells, "
-        "else the back-and-forth method)"
+        "else the back-and-forth method); entropic: the prediction's points pushed by β against the measurement "
+        f"by the exact LP (on a seeded random {EXACT_POINTS} points per side of larger samples)"
     )
     refined_output_map: Annotated[OutputMapResult | ComposedOutputMap, Field(discriminator="kind")] | None = Field(
         None,
@@ -143,6 +151,25 @@ class RefineResponse(BaseModel):
     )
     path: list[PathEntry]
     convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
+    sinkhorn: SinkhornReport | None = Field(None, description="method entropic: how its Sinkhorn solve ended")
+    epsilon_choice: EpsilonChoiceReport | None = Field(
+        None, description="method entropic with epsilon auto: the ε chosen, the rule and its scores"
+    )
+
+    @classmethod
+    def of_entropic(cls, r: Refinement, output_map, seconds: float) -> RefineResponse:
+        """From :func:`ocp.modelling.refinement.refine_entropic`'s answer."""
+        e = r.entropic
+        assert e is not None
+        return cls(
+            map=_map_of(r.map),
+            distance_before=r.distance_before,
+            distance_after=r.distance_after,
+            refined_output_map=_refined_of(r.refined_output_map, output_map, None),
+            path=[PathEntry.of(p) for p in r.path],
+            sinkhorn=SinkhornReport.of(e, seconds),
+            epsilon_choice=None if e.choice is None else EpsilonChoiceReport.of(e.choice),
+        )
 
     @classmethod
     def of(cls, r: Refinement, output_map=None, grid: Grid | None = None) -> RefineResponse:
@@ -158,7 +185,7 @@ class RefineResponse(BaseModel):
 
 
 def _refined_of(refined, output_map, grid):
-    from ocp.modelling.outputs import AffineCorrection, LinearOutput
+    from ocp.modelling.outputs import AffineCorrection, EntropicCorrection, LinearOutput
 
     if refined is None:
         return None
@@ -173,9 +200,11 @@ def _refined_of(refined, output_map, grid):
             states=list(output_map.states), outputs=list(output_map.outputs), parameters=dict(output_map.parameters)
         )
     c = refined.correction
-    correction: AffineMap | GridMap
+    correction: AffineMap | GridMap | EntropicMap
     if isinstance(c, AffineCorrection):
         correction = AffineMap.of(c.matrix, c.offset)
+    elif isinstance(c, EntropicCorrection):
+        correction = EntropicMap.of(c.map)
     else:
         correction = GridMap(grid=grid, images=np.asarray(c.images, float))
     return ComposedOutputMap(output=output, correction=correction)

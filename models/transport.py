@@ -46,6 +46,7 @@ from models.base import (
 )
 from models.densities import _ARRAY_LEAVES, Density, Grid, _check_nested
 from ocp.core.report import Outcome
+from ocp.transport.discrete import Empirical
 from ocp.transport.distances import BrenierResult, DistanceResult
 from ocp.transport.gaussian import GaussianMap
 
@@ -97,6 +98,12 @@ class _MapRequest(_GridPair):
 
     def is_entropic(self) -> bool:
         return self.method is BrenierMethod.entropic
+
+    def entropic_pair(self) -> tuple[Empirical, Empirical]:
+        """The two samples densities of method entropic as weighted points (ocp's ``Empirical``)."""
+        a, b = self._densities()
+        assert a.kind == b.kind == "samples"
+        return a.to_ocp(), b.to_ocp()
 
     def resolved_epsilon(self) -> float | None:
         """ε of an entropic map, None for ``"auto"``."""

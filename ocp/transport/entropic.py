@@ -370,8 +370,9 @@ def choose_epsilon(
 @dataclass(frozen=True)
 class EntropicResult:
     """The entropic map between two weighted samples: Sinkhorn's solve at the ε used, and how ε was
-    chosen when it was (``choice``); ``squared_distance`` is the map's cost Σ_i a_i |T_ε(x_i) − x_i|²
-    (at most W₂² of the samples: T_ε averages the plan's targets, shrinking towards the mean)."""
+    chosen when it was (``choice``); ``squared_distance`` is the map's cost Σ_i a_i |T_ε(x_i) − x_i|²:
+    at most the entropic plan's Σ_ij P_ij |x_i − y_j|² (Jensen: T_ε averages the plan's targets), which
+    is at least W₂² of the samples; it tends to W₂² as ε → 0."""
 
     solve: EntropicSolve
     squared_distance: float

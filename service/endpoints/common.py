@@ -117,11 +117,9 @@ def entropic_solve(body, time_limit: float):
 
     from ocp.transport.entropic import TOLERANCE, entropic_map
 
-    a, b = body._densities()
     started = time.perf_counter()
     result = entropic_map(
-        a.to_ocp(),
-        b.to_ocp(),
+        *body.entropic_pair(),
         body.resolved_epsilon(),
         tolerance=body.tolerance or TOLERANCE,
         max_iterations=body.max_iterations or 10_000,

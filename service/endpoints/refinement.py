@@ -13,22 +13,27 @@ from models.refinement import (
     RefineResponse,
 )
 from ocp.errors import DomainError
-from ocp.modelling.refinement import refine, refine_on_grid
+from ocp.modelling.refinement import refine, refine_entropic, refine_on_grid
 from service.endpoints.common import (
     _I2,
     BASE_COST,
     _cells,
+    _entropic_cost,
     _geodesic_cost,
     _grid_map,
     _lp_cost,
     _map_cost,
     _points,
+    entropic_solve,
     finite,
 )
 from service.endpoints.registry import Endpoint, Example, register
 
 
 def refine_cost(body: RefineRequest) -> float:
+    if body.is_entropic():
+        n, m = _points(body.prediction), _points(body.measurement)
+        return _entropic_cost(n, m, body.prediction.dim, body.epsilon == "auto") + 2 * _lp_cost(2000, 2000)
     if body.on_grid():  # and a static solve for the distance after
         return _map_cost(body) + _geodesic_cost("static", _cells(body.resolved_grid()), 0, 1)
     return BASE_COST + _lp_cost(_points(body.prediction), _points(body.measurement))
@@ -40,6 +45,10 @@ def outputs_cost(body: OutputsRequest) -> float:
 
 def refine_json(body: RefineRequest, time_limit: float) -> bytes:
     output_map = None if body.output_map is None else body.output_map.to_ocp()
+    if body.is_entropic():
+        result, seconds = entropic_solve(body, time_limit)
+        refined = refine_entropic(*body.entropic_pair(), result, output_map, body.steps)
+        return RefineResponse.of_entropic(finite(refined), body.output_map, seconds).model_dump_json().encode()
     if body.on_grid():
         problem, grid_map = _grid_map(body, time_limit)
         result = refine_on_grid(problem, grid_map, output_map, body.steps)
