@@ -118,8 +118,10 @@ def entropic_solve(body, time_limit: float):
     from ocp.transport.entropic import TOLERANCE, entropic_map
 
     started = time.perf_counter()
+    source, target = body.entropic_pair()
     result = entropic_map(
-        *body.entropic_pair(),
+        source,
+        target,
         body.resolved_epsilon(),
         tolerance=body.tolerance or TOLERANCE,
         max_iterations=body.max_iterations or 10_000,
