@@ -101,3 +101,34 @@ def wall_case(n: int, sigma: float = 0.04):
     corners = np.array([[x0, y0], [x1, y0]])
     path = np.linalg.norm(corners[0] - a) + np.linalg.norm(corners[1] - corners[0]) + np.linalg.norm(b - corners[1])
     return grid, _bump(grid, a, sigma), _bump(grid, b, sigma), obstacle, float(path)
+
+
+class KnownBrenierMap:
+    """T = ∇φ with φ(x) = ½ xᵀSx + bᵀx + Σ_k α_k log cosh(w_kᵀx + c_k), S ≻ 0 and α_k > 0, so φ is
+    smooth and strictly convex and T is the Brenier map from any source to T♯source; the source is
+    a three-component Gaussian mixture (not Gaussian). Seeded: one law per (d, seed)."""
+
+    def __init__(self, d: int, seed: int = 7) -> None:
+        r = np.random.default_rng(seed)
+        q, _ = np.linalg.qr(r.normal(size=(d, d)))
+        self.S = q @ np.diag(r.uniform(0.5, 1.5, d)) @ q.T
+        self.W = r.normal(size=(2 * d, d)) / np.sqrt(d) * 1.5
+        self.c = r.normal(size=2 * d) * 0.5
+        self.alpha = r.uniform(0.5, 1.5, 2 * d)
+        self.b = r.normal(size=d) * 0.5
+        law = np.random.default_rng(seed + 1000)
+        self.centres = law.normal(size=(3, d)) * 1.5
+        self.scales = law.uniform(0.5, 1.2, (3, d))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return x @ self.S + self.b + (self.alpha * np.tanh(x @ self.W.T + self.c)) @ self.W
+
+    def source(self, n: int, seed: int) -> np.ndarray:
+        r = np.random.default_rng(seed)
+        k = r.integers(0, 3, n)
+        return self.centres[k] + r.normal(size=(n, self.centres.shape[1])) * self.scales[k]
+
+    def uvp(self, mapped: np.ndarray, x: np.ndarray) -> float:
+        """L2-UVP (Korotin et al. 2021): 100 · E|T̂ − T|² / Var(T♯μ), in %."""
+        tx = self(x)
+        return float(100 * np.mean(np.sum((mapped - tx) ** 2, axis=1)) / np.sum(np.var(tx, axis=0)))

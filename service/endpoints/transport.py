@@ -126,6 +126,22 @@ BRENIER = {
             "target": {"kind": "samples", "points": [[0.0, 1.0], [1.0, 1.0]]},
         },
     ),
+    "entropic": Example(
+        summary="The entropic map between samples in 3-D, evaluable anywhere",
+        value={
+            "source": {
+                "kind": "samples",
+                "points": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]],
+            },
+            "target": {
+                "kind": "samples",
+                "points": [[2.0, 0.0, 0.0], [3.5, 0.0, 0.0], [2.0, 1.5, 0.0], [2.0, 0.0, 1.5], [3.5, 1.5, 1.5]],
+            },
+            "method": "entropic",
+            "epsilon": 0.1,
+            "evaluate": [[0.5, 0.5, 0.5]],
+        },
+    ),
     "monge_ampere": Example(
         summary="Gaussians on a 16² grid by the Monge–Ampère equation, evaluated at two points",
         value={

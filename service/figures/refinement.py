@@ -8,7 +8,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from service.figures.common import COMPUTED, SOURCE, TARGET, GridAxes, coarsen, density, ellipse, planar, thin, title
-from service.figures.transport import map_panel, path_panels
+from service.figures.transport import entropic_plane, map_panel, path_panels
 
 
 def _refined(ax: Axes, request: dict, result: dict) -> None:
@@ -22,6 +22,15 @@ def _refined(ax: Axes, request: dict, result: dict) -> None:
         ellipse(ax, first["mean"], first["cov"], color=SOURCE, label="prediction", linewidth=1.5)
         ellipse(ax, last["mean"], last["cov"], color=TARGET, label="measurement", linewidth=3, alpha=0.5)
         ellipse(ax, mean, cov, color=COMPUTED, label="β♯prediction", linestyle="--", linewidth=1.5)
+    elif kind == "entropic" and request["prediction"].get("kind") == "samples":
+        p, q, targets, plane = entropic_plane(the_map, request["prediction"])
+        if p.shape[1] == 1:
+            ax.set_visible(False)
+            return
+        ax.scatter(targets[:, 0], targets[:, 1], s=6, color=TARGET, alpha=0.5, label="measurement")
+        ax.scatter(q[:, 0], q[:, 1], s=6, color=COMPUTED, label="β(prediction)")
+        if plane != "first two coordinates":
+            ax.set_title(f"refined outputs ({plane})", fontsize="small")
     elif kind == "discrete":
         q = np.asarray(the_map["images"], float)
         density(ax, request["measurement"], color=TARGET, label="measurement")
@@ -48,14 +57,15 @@ def _refined(ax: Axes, request: dict, result: dict) -> None:
     ax.set_xlabel("y₁")
     ax.set_ylabel("y₂")
     ax.legend(loc="best", fontsize="small")
-    ax.set_title("refined outputs", fontsize="small")
+    if not ax.get_title():
+        ax.set_title("refined outputs", fontsize="small")
 
 
 def refine(fig: Figure, request: dict, result: dict) -> None:
     axes, densities = path_panels(fig, result["path"], result["map"].get("grid"), extra=2)
     for ax, name in zip(densities, ("prediction", "measurement"), strict=False):
         ax.set_title(name, fontsize="small")
-    map_panel(axes[0], result["map"], result["path"])
+    map_panel(axes[0], result["map"], result["path"], request.get("prediction"))
     axes[0].set_title("β", fontsize="small")
     _refined(axes[1], request, result)
     title(fig, "Model refinement", W2_before=result["distance_before"], W2_after=result["distance_after"])

@@ -84,11 +84,54 @@ def wasserstein(fig: Figure, request: dict, result: dict) -> None:
     )
 
 
-def map_panel(ax, the_map: dict, path: list[dict]) -> None:
+def entropic_plane(the_map: dict, source: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """An entropic map's source points, their images and the target's points in a plane — the first
+    two coordinates, or for d > 2 the two principal directions of the source points — and the
+    plane's words for the axes' note."""
+    from models.arrays import decode_ndarray
+    from ocp.transport.entropic import EntropicMap
+
+    def array(v) -> np.ndarray:
+        return np.asarray(decode_ndarray(v), float)
+
+    m = EntropicMap(
+        array(the_map["points"]), array(the_map["weights"]), array(the_map["potential"]), the_map["epsilon"]
+    )
+    x = array(source["points"])
+    x = x[thin(x)]
+    images, targets = m.evaluate(x), m.points[thin(m.points)]
+    if m.dim <= 2:
+        return x, images, targets, "first two coordinates" if m.dim == 2 else "x"
+    centre = x.mean(axis=0)
+    _, _, vt = np.linalg.svd(x - centre, full_matrices=False)
+    basis = vt[:2].T
+    plane = lambda p: (p - centre) @ basis  # noqa: E731
+    return plane(x), plane(images), plane(targets), "the source's two principal directions"
+
+
+def map_panel(ax, the_map: dict, path: list[dict], source: dict | None = None) -> None:
     """A Brenier map over its source: the deformed lattice (affine and grid maps) or the
-    displacement arrows (sample maps), with the source and target where known."""
+    displacement arrows (sample maps, and entropic maps at the request's ``source`` samples), with
+    the source and target where known."""
     kind = the_map["kind"]
     first, last = path[0], path[-1]
+    if kind == "entropic":
+        if source is None or source.get("kind") != "samples":
+            raise Undrawable("an entropic map without its source samples")
+        p, q, targets, plane = entropic_plane(the_map, source)
+        if p.shape[1] == 1:
+            order = np.argsort(p[:, 0])
+            ax.plot(p[order, 0], q[order, 0], ".-", color=COMPUTED, label="T(x)")
+            ax.set_xlabel("x")
+            ax.set_ylabel("T(x)")
+            return
+        ax.scatter(targets[:, 0], targets[:, 1], s=6, color=TARGET, alpha=0.5, label="target")
+        ax.scatter(p[:, 0], p[:, 1], s=6, color=SOURCE, label="source")
+        arrows(ax, p, q)
+        ax.set_xlabel(f"x₁ ({plane})" if plane != "first two coordinates" else "x₁")
+        ax.set_ylabel("x₂")
+        ax.legend(loc="best", fontsize="small")
+        return
     if kind == "affine":
         mean, cov = first.get("mean"), first.get("cov")
         if mean is None or cov is None:
@@ -160,7 +203,7 @@ def path_panels(fig: Figure, path: list[dict], grid: dict | None, extra: int = 1
 def brenier_map(fig: Figure, request: dict, result: dict) -> None:
     grid = result["map"].get("grid")
     (ax,), _ = path_panels(fig, result["path"], grid)
-    map_panel(ax, result["map"], result["path"])
+    map_panel(ax, result["map"], result["path"], request.get("source"))
     ax.set_title("the map", fontsize="small")
     title(fig, f"Brenier map ({result['method']})", W2=result["distance"])
 
