@@ -118,7 +118,7 @@ class _MapRequest(_GridPair):
     def _check_method(self) -> None:
         a, b = self._densities()
         _same_dim(a, b, *self._pair)
-        if "epsilon" in self.model_fields_set and not self.is_entropic():
+        if self.epsilon != "auto" and not self.is_entropic():  # (a stored job request repeats the default)
             raise FieldError(("epsilon",), "epsilon is the regularisation of method entropic; give method entropic")
         if self.is_entropic():
             for name, d in zip(self._pair, (a, b), strict=True):
