@@ -109,6 +109,14 @@ def entropic_plane(the_map: dict, source: dict) -> tuple[np.ndarray, np.ndarray,
     return plane(x), plane(images), plane(targets), "the source's two principal directions"
 
 
+def _curve_1d(ax, points: np.ndarray, images: np.ndarray) -> None:
+    """A 1-D map known at points, as the curve x ↦ T(x)."""
+    order = np.argsort(points[:, 0])
+    ax.plot(points[order, 0], images[order, 0], ".-", color=COMPUTED, label="T(x)")
+    ax.set_xlabel("x")
+    ax.set_ylabel("T(x)")
+
+
 def map_panel(ax, the_map: dict, path: list[dict], source: dict | None = None) -> None:
     """A Brenier map over its source: the deformed lattice (affine and grid maps) or the
     displacement arrows (sample maps, and entropic maps at the request's ``source`` samples), with
@@ -120,10 +128,7 @@ def map_panel(ax, the_map: dict, path: list[dict], source: dict | None = None) -
             raise Undrawable("an entropic map without its source samples")
         p, q, targets, plane = entropic_plane(the_map, source)
         if p.shape[1] == 1:
-            order = np.argsort(p[:, 0])
-            ax.plot(p[order, 0], q[order, 0], ".-", color=COMPUTED, label="T(x)")
-            ax.set_xlabel("x")
-            ax.set_ylabel("T(x)")
+            _curve_1d(ax, p, q)
             return
         ax.scatter(targets[:, 0], targets[:, 1], s=6, color=TARGET, alpha=0.5, label="target")
         ax.scatter(p[:, 0], p[:, 1], s=6, color=SOURCE, label="source")
@@ -152,10 +157,7 @@ def map_panel(ax, the_map: dict, path: list[dict], source: dict | None = None) -
     elif kind == "discrete":
         p, q = np.asarray(the_map["points"], float), np.asarray(the_map["images"], float)
         if p.shape[1] == 1:
-            order = np.argsort(p[:, 0])
-            ax.plot(p[order, 0], q[order, 0], ".-", color=COMPUTED, label="T(x)")
-            ax.set_xlabel("x")
-            ax.set_ylabel("T(x)")
+            _curve_1d(ax, p, q)
             return
         idx = thin(p)
         ax.scatter(p[idx, 0], p[idx, 1], s=8, color=SOURCE, label="source")
