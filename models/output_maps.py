@@ -172,18 +172,10 @@ class EntropicCorrection(_Model):
     potential: Annotated[list[FiniteFloat], BeforeValidator(decode_array)] = Field(description="g_j, m")
     epsilon: Annotated[FiniteFloat, Field(gt=0)]
 
-    @model_validator(mode="before")
-    @classmethod
-    def _bounded(cls, data):
-        if isinstance(data, dict):
-            points = decode_array(data.get("points"))
-            if isinstance(points, list):
-                limits.check("max_entropic_samples", len(points), "number of an entropic map's points")
-        return data
-
     @model_validator(mode="after")
     def _shape(self):
         m = len(self.points)
+        limits.check("max_entropic_samples", m, "number of an entropic map's points")
         if m == 0 or not self.points[0]:
             raise ValueError("points must be a non-empty m × p array")
         p = len(self.points[0])

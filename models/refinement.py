@@ -151,9 +151,13 @@ class RefineResponse(BaseModel):
     )
     path: list[PathEntry]
     convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
-    sinkhorn: SinkhornReport | None = Field(None, description="method entropic: how its Sinkhorn solve ended")
+    sinkhorn: SinkhornReport | None = Field(
+        None, description="method entropic: how its Sinkhorn solve ended", exclude_if=lambda v: v is None
+    )
     epsilon_choice: EpsilonChoiceReport | None = Field(
-        None, description="method entropic with epsilon auto: the ε chosen, the rule and its scores"
+        None,
+        description="method entropic with epsilon auto: the ε chosen, the rule and its scores",
+        exclude_if=lambda v: v is None,
     )
 
     @classmethod

@@ -405,9 +405,13 @@ class BrenierMapResponse(BaseModel):
     path: list[PathEntry]
     evaluated: OutMatrix | None = Field(None, description="the map at the request's `evaluate` points, n × d")
     convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
-    sinkhorn: SinkhornReport | None = Field(None, description="method entropic: how its Sinkhorn solve ended")
+    sinkhorn: SinkhornReport | None = Field(
+        None, description="method entropic: how its Sinkhorn solve ended", exclude_if=lambda v: v is None
+    )
     epsilon_choice: EpsilonChoiceReport | None = Field(
-        None, description="method entropic with epsilon auto: the ε chosen, the rule and its scores"
+        None,
+        description="method entropic with epsilon auto: the ε chosen, the rule and its scores",
+        exclude_if=lambda v: v is None,
     )
 
     @classmethod

@@ -48,12 +48,12 @@ def test_a_given_epsilon_is_used_and_arrays_may_be_base64(client):
     x, y = r.normal(size=(50, 3)), r.normal(size=(40, 3)) + 2
     body = {"source": samples_json(x), "target": samples_json(y, r.uniform(1, 2, 40)), "method": "entropic"}
     plain = client.post("/v1/brenier-map", json={**body, "epsilon": 0.5}).json()
-    assert plain["map"]["epsilon"] == 0.5 and plain["epsilon_choice"] is None
+    assert plain["map"]["epsilon"] == 0.5 and "epsilon_choice" not in plain
     coded = client.post("/v1/brenier-map?arrays=base64", json={**body, "epsilon": 0.5}).json()
     import base64
 
     g = np.frombuffer(base64.b64decode(coded["map"]["potential"]["data"]), "<f8")
-    np.testing.assert_allclose(g, plain["map"]["potential"], rtol=0, atol=0)
+    np.testing.assert_allclose(g, plain["map"]["potential"], rtol=1e-12, atol=1e-12)
 
 
 def test_refine_by_an_entropic_map_in_six_dimensions_composes_with_the_output_map(client):

@@ -171,6 +171,22 @@ def test_cancelling_a_running_solve_frees_its_worker_within_a_second():
         assert c.app.state.lanes.batch.kills == 0  # it stopped at its next progress report
 
 
+def test_a_cancelled_entropic_map_stops_at_its_next_sinkhorn_iteration():
+    """Sinkhorn reports progress every iteration (each at most a fraction of a second), so a cancel
+    ends it there: the worker is not killed, and takes the next job."""
+    r = np.random.default_rng(0)
+    samples = lambda: {"kind": "samples", "points": r.normal(size=(3000, 10)).tolist()}  # noqa: E731
+    body = {"source": samples(), "target": samples(), "method": "entropic", "epsilon": 1e-3, "tolerance": 1e-9}
+    with jobs_client() as c:
+        job = submit(c, "brenier_map", body)
+        running = wait_for(c, job["id"], lambda s: (s.get("progress") or {}).get("residual"))
+        assert running["state"] == "running" and running["progress"]["iteration"] >= 2
+        assert c.delete(f"/v1/jobs/{job['id']}").json()["state"] == "cancelled"
+        after = wait_for(c, submit(c, "wasserstein", GAUSS)["id"], finished)
+        assert after["state"] == "succeeded"
+        assert c.app.state.lanes.batch.kills == 0  # it stopped at a progress report
+
+
 def test_a_solve_that_ignores_cancellation_loses_its_worker_which_is_replaced():
     with jobs_client(cancel_grace=0.3) as c:
         pool = c.app.state.lanes.batch

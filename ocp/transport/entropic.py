@@ -149,11 +149,6 @@ class EntropicSolve:
     def map(self) -> EntropicMap:
         return EntropicMap(self.target.points, self.target.weights, self.g, self.epsilon)
 
-    @property
-    def backward_map(self) -> EntropicMap:
-        """The entropic map from the target to the source (the same plan, read the other way)."""
-        return EntropicMap(self.source.points, self.source.weights, self.f, self.epsilon)
-
     def map_cost(self) -> float:
         """Σ_i a_i |T_ε(x_i) − x_i|²: the squared distance the map moves the source samples."""
         moved = self.map.evaluate(self.source.points) - self.source.points
@@ -182,7 +177,8 @@ def sinkhorn(
 
     Stops when the rows' ℓ¹ marginal error is below ``tolerance``; at ``max_iterations`` or the
     ``deadline`` (``time.perf_counter()``) it returns the last potentials with the outcome saying
-    which. ``progress(dict)`` is called after every iteration (it may raise to cancel)."""
+    which. ``progress(dict)`` is called after every iteration with ``iteration``, ``residual`` (the marginal
+    error, from the second on), ``bound``, ``epsilon`` and ``stage``; it may raise to cancel."""
     if not (math.isfinite(epsilon) and epsilon > 0):
         raise DomainError(f"epsilon must be a positive finite number, got {epsilon}", ("epsilon",))
     t0 = time.perf_counter()
@@ -213,7 +209,10 @@ def sinkhorn(
             iterations += 1
             relax.update(err_rows)
             if progress is not None:
-                progress({"iteration": iterations, "marginal_error": err, "epsilon": reg, "stage": stages})
+                # the jobs' progress vocabulary: the residual is the marginal error (none before the
+                # second iteration), the bound the iteration limit
+                report = {"iteration": iterations, "bound": max_iterations, "epsilon": reg, "stage": stages}
+                progress(report if iterations == 1 else {**report, "residual": err})
             if not math.isfinite(err) and iterations > 1:
                 raise DomainError("Sinkhorn lost all precision (non-finite potentials); rescale the points")
             if err < goal:
@@ -355,7 +354,7 @@ def choose_epsilon(
         ladder.append(epsilon)
         scores.append(score)
         if progress is not None:
-            progress({"stage": "choosing epsilon", "rung": k + 1, "epsilon": epsilon, "score": score})
+            progress({"phase": "choosing epsilon", "rung": k + 1, "epsilon": epsilon, "score": score})
         start = (fit.f, fit.g)
         best = int(np.argmin(scores))
         if len(scores) - 1 - best >= PATIENCE or not fit.converged:

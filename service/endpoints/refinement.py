@@ -13,7 +13,7 @@ from models.refinement import (
     RefineResponse,
 )
 from ocp.errors import DomainError
-from ocp.modelling.refinement import refine, refine_entropic, refine_on_grid
+from ocp.modelling.refinement import EXACT_POINTS, refine, refine_entropic, refine_on_grid
 from service.endpoints.common import (
     _I2,
     BASE_COST,
@@ -33,7 +33,8 @@ from service.endpoints.registry import Endpoint, Example, register
 def refine_cost(body: RefineRequest) -> float:
     if body.is_entropic():
         n, m = _points(body.prediction), _points(body.measurement)
-        return _entropic_cost(n, m, body.prediction.dim, body.epsilon == "auto") + 2 * _lp_cost(2000, 2000)
+        exact = _lp_cost(min(n, EXACT_POINTS), min(m, EXACT_POINTS))  # distance_before and _after
+        return _entropic_cost(n, m, body.prediction.dim, body.epsilon == "auto") + 2 * exact
     if body.on_grid():  # and a static solve for the distance after
         return _map_cost(body) + _geodesic_cost("static", _cells(body.resolved_grid()), 0, 1)
     return BASE_COST + _lp_cost(_points(body.prediction), _points(body.measurement))
