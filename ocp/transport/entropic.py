@@ -211,8 +211,8 @@ def sinkhorn(
             if progress is not None:
                 # the jobs' progress vocabulary: the residual is the marginal error (none before the
                 # second iteration), the bound the iteration limit
-                report = {"iteration": iterations, "bound": max_iterations, "epsilon": reg, "stage": stages}
-                progress(report if iterations == 1 else {**report, "residual": err})
+                step = {"iteration": iterations, "bound": max_iterations, "epsilon": reg, "stage": stages}
+                progress(step if iterations == 1 else {**step, "residual": err})
             if not math.isfinite(err) and iterations > 1:
                 raise DomainError("Sinkhorn lost all precision (non-finite potentials); rescale the points")
             if err < goal:
