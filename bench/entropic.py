@@ -10,8 +10,10 @@ peers in the same run.
   ``ot.da.SinkhornTransport()`` at its defaults and of OTT-JAX's entropic map at its defaults
   (``to_dual_potentials().transport``; run by ``OTT_PYTHON``, a venv with ott-jax and jax[cpu], when
   set).
-* **Refinement** (p = 2, 6; n = 2000): fresh model states pushed through β ∘ h against a fresh draw
-  of the measurement, W₂² over the floor (two fresh draws of the measurement), averaged over 5 draws.
+* **Refinement** (p = 2 with one mode and two, p = 6 with two; n = 2000): fresh model states pushed through β ∘ h against a fresh draw
+  of the measurement, W₂² over the floor (two fresh draws of the measurement), over 5 fits × 3
+  draws; beside it, a bootstrap resample of the measured sample β was fitted to, against the same
+  fresh draws (the floor of what the data allow).
 * **Scale** (n = m = 10 000, d = 30, ε = 0.05 × the median of ½|x − y|²): seconds, peak RSS of the
   process, ℓ¹ marginal error and 10 000 new points evaluated; POT's ``ot.sinkhorn(method=
   "sinkhorn_log")`` on the same problem (its dense cost matrix), and OTT-JAX's, each in a process of
@@ -113,7 +115,10 @@ def accuracy(n: int, dims: list[int]) -> None:
     )
 
 
-def refinement(n: int) -> None:
+def refinement(n: int, repeats: int = 5, draws: int = 3) -> None:
+    """β from ``repeats`` independent training pairs; each scored on ``draws`` fresh draws. Beside the
+    floor (two fresh draws of the measurement) the floor of the data: a bootstrap resample of the
+    measured sample β was fitted to (a model that reproduces the measurement data exactly)."""
     import ot
 
     from ocp.modelling.outputs import ComposedOutput, EntropicCorrection, LinearOutput
@@ -123,12 +128,12 @@ def refinement(n: int) -> None:
         return float(ot.emd2([], [], ot.dist(a, b), numItermax=10**8))
 
     rows = []
-    for p in (2, 6):
+    for p, modes in ((2, 1), (2, 2), (6, 2)):
         r = np.random.default_rng(p)
         q, _ = np.linalg.qr(r.normal(size=(p, p)))
 
-        def states(k, r=r, p=p):
-            side = np.where(r.integers(0, 2, k)[:, None] == 0, 1.0, -1.0)
+        def states(k, r=r, p=p, modes=modes):
+            side = np.where(r.integers(0, modes, k)[:, None] == 0, 1.0, -1.0) if modes == 2 else 0.0
             return r.normal(size=(k, p)) * 0.7 + side * np.ones(p) / np.sqrt(p) * 1.5
 
         def truth(x, q=q):
@@ -136,14 +141,23 @@ def refinement(n: int) -> None:
             return 1.4 * z + 0.4 * np.tanh(2 * z) + 0.8
 
         h = LinearOutput(np.eye(p), np.zeros(p))
-        result = entropic_map(Empirical.from_masses(h(states(n))), Empirical.from_masses(truth(states(n))), None)
-        refined = ComposedOutput(h, EntropicCorrection(result.map))
-        floor = np.mean([w2(truth(states(n)), truth(states(n))) for _ in range(5)])
-        after = np.mean([w2(refined(states(n)), truth(states(n))) for _ in range(5)])
-        before = np.mean([w2(h(states(n)), truth(states(n))) for _ in range(5)])
-        rows.append([p, floor, before, before / floor, after, after / floor])
-    print(f"\nRefinement: W₂² to a fresh draw of the measurement, n = {n}, mean of 5 draws")
-    print(table(["p", "floor", "unrefined", "× floor", "refined (auto ε)", "× floor"], rows))
+        floor, before, after, boot = [], [], [], []
+        for _ in range(repeats):
+            measured = truth(states(n))
+            result = entropic_map(Empirical.from_masses(h(states(n))), Empirical.from_masses(measured), None)
+            refined = ComposedOutput(h, EntropicCorrection(result.map))
+            for _ in range(draws):
+                fresh = truth(states(n))
+                floor.append(w2(truth(states(n)), fresh))
+                before.append(w2(h(states(n)), fresh))
+                after.append(w2(refined(states(n)), fresh))
+                boot.append(w2(measured[r.integers(0, n, n)], fresh))
+        f = np.mean(floor)
+        rows.append([p, modes, f, np.mean(before) / f, np.mean(after) / f, np.mean(boot) / f])
+    print(
+        f"\nRefinement: W₂² to a fresh draw of the measurement over the floor, n = {n}, {repeats} fits × {draws} draws"
+    )
+    print(table(["p", "modes", "floor W₂²", "unrefined", "refined (auto ε)", "bootstrap of the measured sample"], rows))
 
 
 SCALE_SCRIPT = """
@@ -213,11 +227,14 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="n = 500, d = 2 and 8, scale at 2000")
     parser.add_argument("--skip-scale", action="store_true")
+    parser.add_argument("--only", choices=["accuracy", "refinement", "scale"], help="one part alone")
     args = parser.parse_args()
     n = 500 if args.quick else 2000
-    accuracy(n, [2, 8] if args.quick else [2, 8, 32])
-    refinement(n)
-    if not args.skip_scale:
+    if args.only in (None, "accuracy"):
+        accuracy(n, [2, 8] if args.quick else [2, 8, 32])
+    if args.only in (None, "refinement"):
+        refinement(n)
+    if args.only in (None, "scale") and not args.skip_scale:
         scale(2000 if args.quick else 10_000, 30)
 
 

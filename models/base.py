@@ -53,6 +53,11 @@ EPSILON_DESCRIPTION = (
     'method entropic: the regularisation ε > 0 in the units of ½|x − y|², or "auto" (the default): chosen by '
     "hold-out from a ladder of fractions of the median cost (the answer's epsilon_choice says which and why)"
 )
+DEBIAS_DESCRIPTION = (
+    "method entropic: the debiased map T − C + identity, C the source's entropic map onto itself (one more "
+    "Sinkhorn solve): it keeps the push-forward's spread, which the plain map shrinks towards the mean — "
+    "better for refined outputs; the plain map (false) is the gradient of a convex function"
+)
 
 
 MAX_GRID_AXES = 3  # geodesics, identification and simulation are on 1-, 2- or 3-D grids
@@ -229,26 +234,51 @@ class GridMap(BaseModel):
         return cls(grid=grid, images=np.asarray(m.images, float), potential=potential)
 
 
+class EntropicCentre(BaseModel):
+    """The source's entropic map onto itself at the same ε (the centre of a debiased map):
+    C(x) = Σ_i a_i x_i c_i(x) / Σ_i a_i c_i(x), c_i(x) = exp((f_i − ½|x − x_i|²)/ε)."""
+
+    points: GridArray = Field(description="x_i, the source's points, n × d")
+    weights: GridArray = Field(description="a_i, the source's weights (summing to 1), n")
+    potential: GridArray = Field(description="f_i, the source's self-transport potential, n")
+
+
 class EntropicMap(BaseModel):
     """The entropic map of two samples (Pooladian & Niles-Weed 2021): T(x) = Σ_j w_j y_j e_j(x) /
     Σ_j w_j e_j(x), e_j(x) = exp((g_j − ½|x − y_j|²)/ε), with y_j = ``points``, w_j = ``weights``,
     g_j = ``potential`` and ε = ``epsilon`` — defined at every x (the gradient of the convex
-    ε log Σ_j w_j exp((⟨x, y_j⟩ − ½|y_j|² + g_j)/ε)), so any client can evaluate it itself."""
+    ε log Σ_j w_j exp((⟨x, y_j⟩ − ½|y_j|² + g_j)/ε)), so any client can evaluate it itself. With a
+    ``centre`` C (``debias``) the map is T(x) − C(x) + x, C by the same formula on the centre's
+    arrays."""
 
     kind: Literal["entropic"] = "entropic"
     points: GridArray = Field(description="y_j, the target's points, m × d")
     weights: GridArray = Field(description="w_j, the target's weights (summing to 1), m")
     potential: GridArray = Field(description="g_j, Sinkhorn's target potential, m (units of ½|x − y|²)")
     epsilon: float = Field(description="ε > 0, in the units of ½|x − y|²")
+    centre: EntropicCentre | None = Field(
+        None,
+        description="debias: the source's map onto itself; the map is then T − C + identity",
+        exclude_if=lambda v: v is None,
+    )
 
     @classmethod
     def of(cls, m) -> EntropicMap:
         """From an :class:`ocp.transport.entropic.EntropicMap`."""
+        c = m.centre
+        centre = None
+        if c is not None:
+            centre = EntropicCentre(
+                points=np.asarray(c.points, float),
+                weights=np.asarray(c.weights, float),
+                potential=np.asarray(c.potential, float),
+            )
         return cls(
             points=np.asarray(m.points, float),
             weights=np.asarray(m.weights, float),
             potential=np.asarray(m.potential, float),
             epsilon=float(m.epsilon),
+            centre=centre,
         )
 
 
@@ -288,6 +318,9 @@ class SinkhornReport(BaseModel):
     marginal_error: float = Field(description="ℓ¹ error of the plan's marginals at the end (the tolerance's unit)")
     epsilon_stages: int = Field(description="regularisations solved, from the cost's scale down to ε (ε-scaling)")
     seconds: float = Field(description="the whole solve: the choice of ε included")
+    centre_iterations: int | None = Field(
+        None, description="debias: the iterations of the source's solve onto itself", exclude_if=lambda v: v is None
+    )
 
     @classmethod
     def of(cls, r, seconds: float) -> SinkhornReport:
@@ -299,6 +332,7 @@ class SinkhornReport(BaseModel):
             marginal_error=s.marginal_error,
             epsilon_stages=s.stages,
             seconds=seconds,
+            centre_iterations=None if r.centre is None else r.centre.report.iterations,
         )
 
 

@@ -160,9 +160,41 @@ class AffineCorrection(_Model):
         return ocp_outputs.AffineCorrection(as_array(self.matrix), as_array(self.offset))
 
 
+def _check_arrays(m, loc: tuple) -> int:
+    """Points m × p with a weight (not all 0) and a potential each; returns p."""
+    n = len(m.points)
+    limits.check("max_entropic_samples", n, "number of an entropic map's points")
+    if n == 0 or not m.points[0]:
+        raise FieldError((*loc, "points"), "points must be a non-empty m × p array")
+    p = len(m.points[0])
+    if any(len(row) != p for row in m.points):
+        raise FieldError((*loc, "points"), f"points must be m × {p}: every row of {p} coordinates")
+    if len(m.weights) != n or len(m.potential) != n:
+        raise FieldError(
+            loc, f"weights and potential need one entry per point ({n}), got {len(m.weights)}, {len(m.potential)}"
+        )
+    if not sum(m.weights) > 0:
+        raise FieldError((*loc, "weights"), "weights are all zero")
+    return p
+
+
+def _arrays(m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    w = as_array(m.weights)
+    return as_array(m.points), w / w.sum(), as_array(m.potential)
+
+
+class EntropicCentreArrays(_Model):
+    """The centre of a debiased entropic map (an ``EntropicCentre`` as responses give it)."""
+
+    points: Annotated[list[list[FiniteFloat]], BeforeValidator(decode_array)]
+    weights: Annotated[list[Annotated[FiniteFloat, Field(ge=0)]], BeforeValidator(decode_array)]
+    potential: Annotated[list[FiniteFloat], BeforeValidator(decode_array)]
+
+
 class EntropicCorrection(_Model):
     """``β`` the entropic map of two samples (an ``EntropicMap`` as responses give it): β(y) =
-    Σ_j w_j y_j e_j(y) / Σ_j w_j e_j(y), e_j(y) = exp((g_j − ½|y − y_j|²)/ε)."""
+    Σ_j w_j y_j e_j(y) / Σ_j w_j e_j(y), e_j(y) = exp((g_j − ½|y − y_j|²)/ε); with a ``centre`` C,
+    β(y) − C(y) + y."""
 
     kind: Literal["entropic"]
     points: Annotated[list[list[FiniteFloat]], BeforeValidator(decode_array)] = Field(description="y_j, m × p")
@@ -171,22 +203,13 @@ class EntropicCorrection(_Model):
     )
     potential: Annotated[list[FiniteFloat], BeforeValidator(decode_array)] = Field(description="g_j, m")
     epsilon: Annotated[FiniteFloat, Field(gt=0)]
+    centre: EntropicCentreArrays | None = Field(None, description="a debiased map's centre: the map is T − C + x")
 
     @model_validator(mode="after")
     def _shape(self):
-        m = len(self.points)
-        limits.check("max_entropic_samples", m, "number of an entropic map's points")
-        if m == 0 or not self.points[0]:
-            raise ValueError("points must be a non-empty m × p array")
-        p = len(self.points[0])
-        if any(len(row) != p for row in self.points):
-            raise FieldError(("points",), f"points must be m × {p}: every row of {p} coordinates")
-        if len(self.weights) != m or len(self.potential) != m:
-            raise ValueError(
-                f"weights and potential need one entry per point ({m}), got {len(self.weights)}, {len(self.potential)}"
-            )
-        if not sum(self.weights) > 0:
-            raise FieldError(("weights",), "weights are all zero")
+        p = _check_arrays(self, ())
+        if self.centre is not None and _check_arrays(self.centre, ("centre",)) != p:
+            raise FieldError(("centre", "points"), f"the centre's points must have the map's {p} coordinates")
         return self
 
     @property
@@ -196,10 +219,9 @@ class EntropicCorrection(_Model):
     def to_ocp(self) -> ocp_outputs.EntropicCorrection:
         from ocp.transport.entropic import EntropicMap
 
-        w = as_array(self.weights)
-        return ocp_outputs.EntropicCorrection(
-            EntropicMap(as_array(self.points), w / w.sum(), as_array(self.potential), float(self.epsilon))
-        )
+        eps = float(self.epsilon)
+        centre = None if self.centre is None else EntropicMap(*_arrays(self.centre), eps)
+        return ocp_outputs.EntropicCorrection(EntropicMap(*_arrays(self), eps, centre))
 
 
 class ComposedOutputMap(_Model):

@@ -18,6 +18,7 @@ from models.arrays import (
     FiniteFloat,
 )
 from models.base import (
+    DEBIAS_DESCRIPTION,
     DEFAULT_STEPS,
     EPSILON_DESCRIPTION,
     AffineMap,
@@ -70,6 +71,7 @@ class RefineRequest(_MapRequest):
         None, description="as for /v1/brenier-map"
     )
     epsilon: Epsilon = Field("auto", description=EPSILON_DESCRIPTION)
+    debias: bool = Field(False, description=DEBIAS_DESCRIPTION)
 
     @model_validator(mode="after")
     def _dims(self):

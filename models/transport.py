@@ -24,6 +24,7 @@ from models.arrays import (
     as_array,
 )
 from models.base import (
+    DEBIAS_DESCRIPTION,
     DEFAULT_STEPS,
     EPSILON_DESCRIPTION,
     EntropicMap,
@@ -85,6 +86,7 @@ class _MapRequest(_GridPair):
         method: BrenierMethod | None
         grid: Grid | None
         epsilon: float | str
+        debias: bool
 
     @model_validator(mode="wrap")
     @classmethod
@@ -120,6 +122,8 @@ class _MapRequest(_GridPair):
         _same_dim(a, b, *self._pair)
         if self.epsilon != "auto" and not self.is_entropic():  # (a stored job request repeats the default)
             raise FieldError(("epsilon",), "epsilon is the regularisation of method entropic; give method entropic")
+        if self.debias and not self.is_entropic():
+            raise FieldError(("debias",), "debias is an option of method entropic; give method entropic")
         if self.is_entropic():
             for name, d in zip(self._pair, (a, b), strict=True):
                 if d.kind != "samples":
@@ -187,6 +191,7 @@ class BrenierMapRequest(_MapRequest):
         None, description="static, monge_ampere: the iteration bound; entropic: Sinkhorn's (default 10 000)"
     )
     epsilon: Epsilon = Field("auto", description=EPSILON_DESCRIPTION)
+    debias: bool = Field(False, description=DEBIAS_DESCRIPTION)
 
     @model_validator(mode="after")
     def _consistent(self):

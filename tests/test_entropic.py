@@ -61,6 +61,30 @@ def test_the_plans_marginals_meet_the_tolerance():
     assert np.abs(plan.sum(0) - target.weights).sum() < 1e-6
 
 
+def _gaussian_entropic_slope(A: np.ndarray, B: np.ndarray, eps: float) -> np.ndarray:
+    """The slope of the entropic map between centred N(·, A) and N(·, B) (Janati et al. 2020)."""
+    half = np.real(sqrtm(A))
+    C = 0.5 * half @ np.real(sqrtm(4 * half @ B @ half + eps**2 * np.eye(len(A)))) @ np.linalg.inv(half)
+    return (C - eps / 2 * np.eye(len(A))).T @ np.linalg.inv(A)
+
+
+def test_the_debiased_gaussian_map_is_the_closed_form_and_nearer_the_bures_map():
+    """Debiased, T_μν − T_μμ + I: between Gaussians every term is affine in closed form; its slope
+    is nearer the Bures slope than the plain map's (its bias is of higher order in ε)."""
+    A, B = np.array([[1.0, 0.3], [0.3, 0.6]]), np.array([[2.0, -0.4], [-0.4, 0.8]])
+    m0, m1, eps = np.zeros(2), np.array([1.0, -0.5]), 0.5
+    slope = _gaussian_entropic_slope(A, B, eps) - _gaussian_entropic_slope(A, A, eps) + np.eye(2)
+    bures = brenier_matrix(A, B)
+    assert np.linalg.norm(slope - bures) < 0.5 * np.linalg.norm(_gaussian_entropic_slope(A, B, eps) - bures)
+    r = rng(10)
+    x, y = r.multivariate_normal(m0, A, 8000), r.multivariate_normal(m1, B, 8000)  # two estimates: more points
+    result = entropic_map(Empirical.from_masses(x), Empirical.from_masses(y), eps, tolerance=1e-5, debias=True)
+    assert result.centre is not None and result.map.centre is not None
+    test = r.multivariate_normal(m0, A, 1000)
+    error = result.map.evaluate(test) - (m1 + (test - m0) @ slope.T)
+    assert float(np.sqrt(np.mean(np.sum(error**2, axis=1)))) < 0.08
+
+
 def test_the_gaussian_entropic_map_is_the_closed_form():
     """Between N(m0, A) and N(m1, B), cost ½|x − y|² and regularisation ε, the entropic plan is
     Gaussian with cross-covariance C = ½ A^½ (4 A^½ B A^½ + ε² I)^½ A^-½ − ε/2 I (Janati, Muzellec,
@@ -97,10 +121,12 @@ def test_as_epsilon_falls_the_map_tends_to_the_bures_map():
     assert errors[0] > errors[1] > errors[2] and errors[2] < 0.1, errors
 
 
-def test_the_map_is_the_gradient_of_its_convex_potential():
+@pytest.mark.parametrize("debias", [False, True])
+def test_the_map_is_the_gradient_of_its_potential(debias):
+    """T = ∇ψ and its Jacobian by finite differences; the plain map's ψ is convex (∇T ⪰ 0, T monotone)."""
     source, target = _pair(200, 150, 3, seed=5)
-    s = sinkhorn(source, target, 0.05 * median_cost(source.points, target.points))
-    m, r = s.map, rng(6)
+    m = entropic_map(source, target, 0.05 * median_cost(source.points, target.points), debias=debias).map
+    r = rng(6)
     x = r.normal(size=(50, 3))
     value, jacobian = m.evaluate_with_jacobian(x)
     np.testing.assert_allclose(value, m.evaluate(x), rtol=1e-10, atol=1e-12)
@@ -108,11 +134,13 @@ def test_the_map_is_the_gradient_of_its_convex_potential():
     for k in range(3):
         e = np.zeros(3)
         e[k] = h
-        grad = (m.convex_potential(x + e) - m.convex_potential(x - e)) / (2 * h)
+        grad = (m.potential_at(x + e) - m.potential_at(x - e)) / (2 * h)
         np.testing.assert_allclose(grad, value[:, k], rtol=1e-6, atol=1e-6)  # T = ∇ψ
         column = (m.evaluate(x + e) - m.evaluate(x - e)) / (2 * h)
         np.testing.assert_allclose(column, jacobian[:, :, k], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(jacobian, np.transpose(jacobian, (0, 2, 1)), atol=1e-12)
+    if debias:
+        return
     assert np.linalg.eigvalsh(jacobian).min() > -1e-10  # ∇T ⪰ 0: monotone
     z = r.normal(size=(50, 3)) * 3  # far from the samples too
     assert np.all(np.einsum("ij,ij->i", m.evaluate(x) - m.evaluate(z), x - z) >= -1e-12)
@@ -139,7 +167,7 @@ def test_auto_epsilon_recovers_a_known_brenier_map_better_than_fixed_extremes():
     variance = np.sum(np.var(T(test), axis=0))
 
     def uvp(eps):
-        s = sinkhorn(Empirical.from_masses(x), Empirical.from_masses(y), eps)
+        s = sinkhorn(Empirical.from_masses(x), Empirical.from_masses(y), eps, tolerance=1e-3)
         return 100 * np.mean(np.sum((s.map.evaluate(test) - T(test)) ** 2, axis=1)) / variance
 
     chosen = uvp(choice.epsilon)

@@ -13,12 +13,17 @@ from service.settings import Settings
 from tests.factories import rng, samples_json
 
 
-def _evaluate(m: dict, x: np.ndarray) -> np.ndarray:
-    """The map object's formula as docs/api.md states it, evaluated here (not by the service)."""
-    y, w, g, eps = (np.asarray(m[k], float) for k in ("points", "weights", "potential", "epsilon"))
+def _barycentre(arrays: dict, eps: float, x: np.ndarray) -> np.ndarray:
+    y, w, g = (np.asarray(arrays[k], float) for k in ("points", "weights", "potential"))
     logits = np.log(w)[None, :] + (g[None, :] - 0.5 * ot.dist(x, y)) / eps
     p = np.exp(logits - logits.max(axis=1, keepdims=True))
     return (p / p.sum(axis=1, keepdims=True)) @ y
+
+
+def _evaluate(m: dict, x: np.ndarray) -> np.ndarray:
+    """The map object's formula as docs/api.md states it, evaluated here (not by the service)."""
+    value = _barycentre(m, m["epsilon"], x)
+    return value if "centre" not in m else value - _barycentre(m["centre"], m["epsilon"], x) + x
 
 
 def test_an_entropic_map_in_five_dimensions_is_evaluable_anywhere_by_its_own_formula(client):
@@ -41,6 +46,25 @@ def test_an_entropic_map_in_five_dimensions_is_evaluable_anywhere_by_its_own_for
     assert 0.9 * exact < j["squared_distance"] < 1.1 * exact
     for entry in j["path"]:
         np.testing.assert_allclose(entry["distance_from_source"], entry["s"] * j["distance"], rtol=1e-12)
+
+
+def test_a_debiased_map_carries_its_centre_and_keeps_the_targets_spread(client):
+    """Debiased, the map is T − C + x with C the source's map onto itself: the client's formula gives
+    the service's values, and the pushed source keeps the target's variance, which the plain map
+    shrinks."""
+    r = rng(3)
+    x, y = r.normal(size=(400, 2)), 2.0 * r.normal(size=(400, 2)) + 1.0
+    body = {"source": samples_json(x), "target": samples_json(y), "method": "entropic", "epsilon": 0.5}
+    new = r.normal(size=(5, 2))
+    plain = client.post("/v1/brenier-map", json={**body, "evaluate": new.tolist()}).json()
+    debiased = client.post("/v1/brenier-map", json={**body, "debias": True, "evaluate": new.tolist()}).json()
+    assert "centre" not in plain["map"] and "centre" in debiased["map"], debiased
+    assert debiased["sinkhorn"]["centre_iterations"] > 0
+    np.testing.assert_allclose(debiased["evaluated"], _evaluate(debiased["map"], new), rtol=1e-9, atol=1e-9)
+    pushed = {k: _evaluate(j["map"], x) for k, j in (("plain", plain), ("debiased", debiased))}
+    target = np.var(y, axis=0).sum()
+    assert abs(np.var(pushed["debiased"], axis=0).sum() / target - 1) < 0.05  # 0.98 measured
+    assert np.var(pushed["plain"], axis=0).sum() / target < 0.85  # 0.77 measured
 
 
 def test_a_given_epsilon_is_used_and_arrays_may_be_base64(client):
@@ -74,12 +98,13 @@ def test_refine_by_an_entropic_map_in_six_dimensions_composes_with_the_output_ma
             "measurement": samples_json(measured),
             "output_map": {"kind": "expression", "states": [f"x{i + 1}" for i in range(6)], "outputs": outputs},
             "method": "entropic",
+            "debias": True,
         },
     )
     assert out.status_code == 200, out.text
     j = out.json()
     assert j["refined_output_map"]["kind"] == "composed"
-    assert j["refined_output_map"]["correction"]["kind"] == "entropic"
+    assert j["refined_output_map"]["correction"]["kind"] == "entropic" and "centre" in j["map"]
     # the floor: W₂ between the measurement and a fresh draw of its law, as many points
     floor = np.sqrt(ot.emd2([], [], ot.dist(measured, 1.5 * h(r.normal(size=(600, 6))) - 3.0)))
     assert j["distance_after"] < 1.25 * floor < 0.4 * j["distance_before"], (j["distance_after"], floor)
@@ -99,6 +124,7 @@ S2 = {"kind": "samples", "points": [[0.0, 1.0], [1.0, 0.0]]}
         ({"source": S1, "target": S1, "method": "entropic", "epsilon": 0}, "epsilon", "positive finite"),
         ({"source": S1, "target": S1, "method": "entropic", "epsilon": "big"}, "epsilon", "positive finite"),
         ({"source": S1, "target": S1, "epsilon": 0.1}, "epsilon", "method entropic"),
+        ({"source": S1, "target": S1, "debias": True}, "debias", "method entropic"),
         ({"source": S1, "target": S2, "method": "entropic"}, "body", "dimensional"),
         (
             {"source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]}, "target": S1, "method": "entropic"},

@@ -93,12 +93,19 @@ def _barycentre(
 class EntropicMap:
     r"""T_ε(x) = Σ_j b_j y_j e_j(x) / Σ_j b_j e_j(x), e_j(x) = exp((g_j − ½|x − y_j|²)/ε): the
     module's formula with ``points`` y (m, d), ``weights`` b (m, summing to 1), ``potential`` g (m)
-    and ``epsilon`` ε."""
+    and ``epsilon`` ε.
+
+    With a ``centre`` C (the entropic map of the source onto itself at the same ε) the map is the
+    debiased one, T(x) − C(x) + x (Pooladian, Cuturi & Niles-Weed, "Debiaser beware: pitfalls of
+    centering regularized transport maps", ICML 2022): C − I is the shrinkage towards the mean that
+    the regularisation alone causes, and taking it away keeps the push-forward's spread. It is still
+    a gradient, of ψ_T − ψ_C + ½|x|², but no longer of a convex function in general."""
 
     points: np.ndarray
     weights: np.ndarray
     potential: np.ndarray
     epsilon: float
+    centre: EntropicMap | None = None
 
     @property
     def dim(self) -> int:
@@ -109,22 +116,35 @@ class EntropicMap:
         with np.errstate(divide="ignore"):
             return np.log(self.weights) + (self.potential - 0.5 * np.einsum("ij,ij->i", y, y)) / self.epsilon
 
+    def _rows(self, x: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(x, dtype=float).reshape(-1, self.dim)
+
     def evaluate(self, x: np.ndarray) -> np.ndarray:
-        """T_ε at the rows of ``x`` (n, d) → (n, d)."""
-        x = np.ascontiguousarray(x, dtype=float).reshape(-1, self.dim)
-        return _barycentre(x, np.ascontiguousarray(self.points), self._h(), self.epsilon)[0]
+        """The map at the rows of ``x`` (n, d) → (n, d)."""
+        x = self._rows(x)
+        value = _barycentre(x, np.ascontiguousarray(self.points), self._h(), self.epsilon)[0]
+        return value if self.centre is None else value - self.centre.evaluate(x) + x
 
     def evaluate_with_jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """T_ε and its Jacobian ∇T_ε = Cov_p[y]/ε (symmetric PSD) at the rows of ``x``."""
-        x = np.ascontiguousarray(x, dtype=float).reshape(-1, self.dim)
+        """The map and its Jacobian at the rows of ``x``: ∇T_ε = Cov_p[y]/ε (symmetric PSD), and
+        with a centre ∇T_ε − ∇C + I (symmetric)."""
+        x = self._rows(x)
         mean, moment = _barycentre(x, np.ascontiguousarray(self.points), self._h(), self.epsilon, second=True)
         assert moment is not None
-        return mean, (moment - mean[:, :, None] * mean[:, None, :]) / self.epsilon
+        jacobian = (moment - mean[:, :, None] * mean[:, None, :]) / self.epsilon
+        if self.centre is None:
+            return mean, jacobian
+        c, jc = self.centre.evaluate_with_jacobian(x)
+        return mean - c + x, jacobian - jc + np.eye(self.dim)
 
-    def convex_potential(self, x: np.ndarray) -> np.ndarray:
-        """ψ_ε at the rows of ``x``: ε log Σ_j b_j exp((⟨x, y_j⟩ − ½|y_j|² + g_j)/ε), with ∇ψ_ε = T_ε."""
-        x = np.ascontiguousarray(x, dtype=float).reshape(-1, self.dim)
-        return self.epsilon * _lse(x, np.ascontiguousarray(self.points), self._h(), self.epsilon)
+    def potential_at(self, x: np.ndarray) -> np.ndarray:
+        """The map's potential at the rows of ``x``: ψ_ε(x) = ε log Σ_j b_j exp((⟨x, y_j⟩ − ½|y_j|² +
+        g_j)/ε), convex, with ∇ψ_ε = T_ε; with a centre ψ_T − ψ_C + ½|x|²."""
+        x = self._rows(x)
+        value = self.epsilon * _lse(x, np.ascontiguousarray(self.points), self._h(), self.epsilon)
+        if self.centre is None:
+            return value
+        return value - self.centre.potential_at(x) + 0.5 * np.einsum("ij,ij->i", x, x)
 
 
 @dataclass(frozen=True)
@@ -148,11 +168,6 @@ class EntropicSolve:
     @property
     def map(self) -> EntropicMap:
         return EntropicMap(self.target.points, self.target.weights, self.g, self.epsilon)
-
-    def map_cost(self) -> float:
-        """Σ_i a_i |T_ε(x_i) − x_i|²: the squared distance the map moves the source samples."""
-        moved = self.map.evaluate(self.source.points) - self.source.points
-        return float(self.source.weights @ np.einsum("ij,ij->i", moved, moved))
 
 
 def median_cost(x: np.ndarray, y: np.ndarray, pairs: int = 4096, seed: int = 0) -> float:
@@ -316,6 +331,7 @@ def choose_epsilon(
     deadline: float | None = None,
     progress: Callable[[dict], None] | None = None,
     seed: int = 0,
+    debias: bool = False,
 ) -> EpsilonChoice:
     """ε by hold-out: fit on part of the points, push the held-out source points by the fitted map,
     and score their exact W₂² to the held-out target points (:data:`RULE`); needs no ground truth.
@@ -325,7 +341,8 @@ def choose_epsilon(
     score is lowest between the two, where the map's L2 error is too (checked in ``bench/`` against
     known Brenier maps). The choice uses at most :data:`SELECTION_POINTS` points per side, a random
     subset (seeded: the same request gives the same ε); the optimal ε of n points falls slowly with
-    n, so on more points the choice errs towards a smoother map."""
+    n, so on more points the choice errs towards a smoother map. With ``debias`` the rungs' maps are
+    the debiased ones (each rung one more solve, of the fitted source onto itself)."""
     from ocp.transport.discrete import exact_squared_distance
 
     rng = np.random.default_rng(seed)
@@ -345,11 +362,16 @@ def choose_epsilon(
     if not scale > 0:
         raise DomainError("the source and target points coincide: no cost scale to choose epsilon from", ("epsilon",))
     ladder, scores = [], []
-    start = None
+    start = centre_start = centre = None
     for k, fraction in enumerate(LADDER):
         epsilon = fraction * scale
         fit = sinkhorn(fit_x, fit_y, epsilon, tolerance=SELECTION_TOLERANCE, deadline=deadline, start=start)
-        pushed = Empirical(fit.map.evaluate(held_x.points), held_x.weights)
+        if debias:
+            centre = sinkhorn(
+                fit_x, fit_x, epsilon, tolerance=SELECTION_TOLERANCE, deadline=deadline, start=centre_start
+            )
+            centre_start = (centre.f, centre.g)
+        pushed = Empirical(_map_of(fit, centre).evaluate(held_x.points), held_x.weights)
         score = exact_squared_distance(pushed, held_y)
         ladder.append(epsilon)
         scores.append(score)
@@ -363,23 +385,39 @@ def choose_epsilon(
             break
     best = int(np.argmin(scores))
     rule = RULE.format(h=len(held_x.points), h2=len(held_y.points), f=len(fit_x.points), f2=len(fit_y.points))
+    if debias:
+        rule += " (the debiased maps)"
     return EpsilonChoice(ladder[best], rule, ladder, scores, scale, len(fit_x.points), len(held_x.points))
 
 
 @dataclass(frozen=True)
 class EntropicResult:
-    """The entropic map between two weighted samples: Sinkhorn's solve at the ε used, and how ε was
-    chosen when it was (``choice``); ``squared_distance`` is the map's cost Σ_i a_i |T_ε(x_i) − x_i|²:
-    at most the entropic plan's Σ_ij P_ij |x_i − y_j|² (Jensen: T_ε averages the plan's targets), which
-    is at least W₂² of the samples; it tends to W₂² as ε → 0."""
+    """The entropic map between two weighted samples: Sinkhorn's solve at the ε used, the source's
+    solve onto itself when the map is debiased (``centre``), and how ε was chosen when it was
+    (``choice``); ``squared_distance`` is the map's cost Σ_i a_i |T(x_i) − x_i|². Without a centre it
+    is at most the entropic plan's Σ_ij P_ij |x_i − y_j|² (Jensen: T_ε averages the plan's targets),
+    which is at least W₂² of the samples; it tends to W₂² as ε → 0."""
 
     solve: EntropicSolve
     squared_distance: float
     choice: EpsilonChoice | None = None
+    centre: EntropicSolve | None = None
 
     @property
     def map(self) -> EntropicMap:
-        return self.solve.map
+        return _map_of(self.solve, self.centre)
+
+
+def _map_of(solve: EntropicSolve, centre: EntropicSolve | None) -> EntropicMap:
+    plain = solve.map
+    if centre is None:
+        return plain
+    return EntropicMap(plain.points, plain.weights, plain.potential, plain.epsilon, centre.map)
+
+
+def _map_cost(m: EntropicMap, source: Empirical) -> float:
+    moved = m.evaluate(source.points) - source.points
+    return float(source.weights @ np.einsum("ij,ij->i", moved, moved))
 
 
 def entropic_map(
@@ -390,25 +428,32 @@ def entropic_map(
     max_iterations: int = 10_000,
     time_limit: float | None = None,
     progress: Callable[[dict], None] | None = None,
+    debias: bool = False,
 ) -> EntropicResult:
     """The entropic map from ``source`` to ``target`` at ``epsilon`` (in the units of ½|x − y|²), or
-    at the ε :func:`choose_epsilon` picks when ``epsilon`` is None. A solve stopped by
-    ``max_iterations`` or ``time_limit`` (seconds, the choice included) returns its last potentials,
-    its report saying so."""
+    at the ε :func:`choose_epsilon` picks when ``epsilon`` is None; with ``debias`` the debiased map
+    (:class:`EntropicMap`'s centre: one more Sinkhorn solve, of the source onto itself). A solve
+    stopped by ``max_iterations`` or ``time_limit`` (seconds, the choice included) returns its last
+    potentials, its report saying so."""
     if source.dim != target.dim:
         raise DomainError(f"source is {source.dim}-dimensional but target is {target.dim}-dimensional", ("target",))
     deadline = None if time_limit is None else time.perf_counter() + time_limit
     choice = None
     if epsilon is None:
-        choice = choose_epsilon(source, target, deadline=deadline, progress=progress)
+        choice = choose_epsilon(source, target, deadline=deadline, progress=progress, debias=debias)
         epsilon = choice.epsilon
-    solve = sinkhorn(
-        source,
-        target,
-        epsilon,
-        tolerance=tolerance,
-        max_iterations=max_iterations,
-        deadline=deadline,
-        progress=progress,
-    )
-    return EntropicResult(solve, solve.map_cost(), choice)
+
+    def solve_to(target_points: Empirical) -> EntropicSolve:
+        return sinkhorn(
+            source,
+            target_points,
+            epsilon,
+            tolerance=tolerance,
+            max_iterations=max_iterations,
+            deadline=deadline,
+            progress=progress,
+        )
+
+    solve = solve_to(target)
+    centre = solve_to(source) if debias else None
+    return EntropicResult(solve, _map_cost(_map_of(solve, centre), source), choice, centre)

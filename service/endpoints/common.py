@@ -101,13 +101,18 @@ def _map_cost(body: Any) -> float:
     return BASE_COST + iterations * (0.005 + 1.2e-5 * cells) * (1 + len(body.steps) / 20)
 
 
-def _entropic_cost(n: int, m: int, d: int, auto: bool) -> float:
-    """Seconds of an entropic map between n and m points in d dimensions (`bench/entropic.py`, AMD
-    EPYC): an iteration is two blocked products and log-sum-exps, ≈ n·m·(2d + 3)·1e-10 s on one
-    core (10 000² in d = 30: 0.8 s); about 15 iterations over the ε-scaling at the default ε, and
-    the choice of ε ("auto") ≈ 2–6 s more at its at most 2000 points per side."""
-    choice = min(n, 2000) * min(m, 2000) * (2 * d + 3) * 1e-10 * 300 if auto else 0.0
-    return BASE_COST + choice + 15 * n * m * (2 * d + 3) * 1e-10
+def _entropic_cost(body: Any) -> float:
+    """Seconds of the entropic map of a request's pair, n and m points in d dimensions
+    (`bench/entropic.py`, AMD EPYC): an iteration is two blocked products and log-sum-exps,
+    ≈ n·m·(2d + 3)·1e-10 s on one core (10 000² in d = 30: 0.7 s); about 15 iterations over the
+    ε-scaling at the default ε, and the choice of ε ("auto") ≈ 2–7 s more at its at most 2000 points
+    per side; ``debias`` solves the source onto itself too (n·n more)."""
+    a, b = body._densities()
+    n, m, d = _points(a), _points(b), a.dim
+    pairs = n * m + (n * n if body.debias else 0)
+    sub = min(n, 2000) * (min(m, 2000) + (min(n, 2000) if body.debias else 0))
+    choice = sub * (2 * d + 3) * 1e-10 * 300 if body.epsilon == "auto" else 0.0
+    return BASE_COST + choice + 15 * pairs * (2 * d + 3) * 1e-10
 
 
 def entropic_solve(body, time_limit: float):
@@ -127,6 +132,7 @@ def entropic_solve(body, time_limit: float):
         max_iterations=body.max_iterations or 10_000,
         time_limit=time_limit,
         progress=report_progress,
+        debias=body.debias,
     )
     return result, time.perf_counter() - started
 

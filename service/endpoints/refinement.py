@@ -34,7 +34,7 @@ def refine_cost(body: RefineRequest) -> float:
     if body.is_entropic():
         n, m = _points(body.prediction), _points(body.measurement)
         exact = _lp_cost(min(n, EXACT_POINTS), min(m, EXACT_POINTS))  # distance_before and _after
-        return _entropic_cost(n, m, body.prediction.dim, body.epsilon == "auto") + 2 * exact
+        return _entropic_cost(body) + 2 * exact
     if body.on_grid():  # and a static solve for the distance after
         return _map_cost(body) + _geodesic_cost("static", _cells(body.resolved_grid()), 0, 1)
     return BASE_COST + _lp_cost(_points(body.prediction), _points(body.measurement))

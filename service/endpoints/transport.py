@@ -37,7 +37,7 @@ def wasserstein_cost(body: WassersteinRequest) -> float:
 
 def brenier_map_cost(body: BrenierMapRequest) -> float:
     if body.is_entropic():
-        return _entropic_cost(_points(body.source), _points(body.target), body.source.dim, body.epsilon == "auto")
+        return _entropic_cost(body)
     if body.on_grid():
         return _map_cost(body)
     return BASE_COST + _lp_cost(_points(body.source), _points(body.target))

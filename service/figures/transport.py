@@ -89,15 +89,10 @@ def entropic_plane(the_map: dict, source: dict) -> tuple[np.ndarray, np.ndarray,
     two coordinates, or for d > 2 the two principal directions of the source points — and the
     plane's words for the axes' note."""
     from models.arrays import decode_ndarray
-    from ocp.transport.entropic import EntropicMap
+    from models.output_maps import EntropicCorrection
 
-    def array(v) -> np.ndarray:
-        return np.asarray(decode_ndarray(v), float)
-
-    m = EntropicMap(
-        array(the_map["points"]), array(the_map["weights"]), array(the_map["potential"]), the_map["epsilon"]
-    )
-    x = array(source["points"])
+    m = EntropicCorrection.model_validate(the_map).to_ocp().map  # as a client would send it back
+    x = np.asarray(decode_ndarray(source["points"]), float)
     x = x[thin(x)]
     images, targets = m.evaluate(x), m.points[thin(m.points)]
     if m.dim <= 2:
