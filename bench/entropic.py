@@ -12,7 +12,7 @@ peers in the same run.
   set).
 * **Refinement** (p = 2 with one mode and two, p = 6 with two; n = 2000): fresh model states pushed through β ∘ h against a fresh draw
   of the measurement, W₂² over the floor (two fresh draws of the measurement), over 5 fits × 3
-  draws; beside it, a bootstrap resample of the measured sample β was fitted to, against the same
+  draws, for the plain and the debiased map (``epsilon: "auto"`` both); beside them, a bootstrap resample of the measured sample β was fitted to, against the same
   fresh draws (the floor of what the data allow).
 * **Scale** (n = m = 10 000, d = 30, ε = 0.05 × the median of ½|x − y|²): seconds, peak RSS of the
   process, ℓ¹ marginal error and 10 000 new points evaluated; POT's ``ot.sinkhorn(method=
@@ -141,23 +141,29 @@ def refinement(n: int, repeats: int = 5, draws: int = 3) -> None:
             return 1.4 * z + 0.4 * np.tanh(2 * z) + 0.8
 
         h = LinearOutput(np.eye(p), np.zeros(p))
-        floor, before, after, boot = [], [], [], []
+        floor, before, after, debiased, boot = [], [], [], [], []
         for _ in range(repeats):
-            measured = truth(states(n))
-            result = entropic_map(Empirical.from_masses(h(states(n))), Empirical.from_masses(measured), None)
-            refined = ComposedOutput(h, EntropicCorrection(result.map))
+            measured, predicted = truth(states(n)), Empirical.from_masses(h(states(n)))
+            refined = [
+                ComposedOutput(
+                    h, EntropicCorrection(entropic_map(predicted, Empirical.from_masses(measured), None, debias=d).map)
+                )
+                for d in (False, True)
+            ]
             for _ in range(draws):
-                fresh = truth(states(n))
+                fresh, x = truth(states(n)), states(n)
                 floor.append(w2(truth(states(n)), fresh))
-                before.append(w2(h(states(n)), fresh))
-                after.append(w2(refined(states(n)), fresh))
+                before.append(w2(h(x), fresh))
+                after.append(w2(refined[0](x), fresh))
+                debiased.append(w2(refined[1](x), fresh))
                 boot.append(w2(measured[r.integers(0, n, n)], fresh))
         f = np.mean(floor)
-        rows.append([p, modes, f, np.mean(before) / f, np.mean(after) / f, np.mean(boot) / f])
+        rows.append([p, modes, f, *(np.mean(v) / f for v in (before, after, debiased, boot))])
     print(
         f"\nRefinement: W₂² to a fresh draw of the measurement over the floor, n = {n}, {repeats} fits × {draws} draws"
     )
-    print(table(["p", "modes", "floor W₂²", "unrefined", "refined (auto ε)", "bootstrap of the measured sample"], rows))
+    headers = ["p", "modes", "floor W₂²", "unrefined", "refined", "refined, debias", "bootstrap of the measured sample"]
+    print(table(headers, rows))
 
 
 SCALE_SCRIPT = """
