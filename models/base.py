@@ -336,6 +336,17 @@ class SinkhornReport(BaseModel):
         )
 
 
+#: the entropic method's reports in an answer (left out of the other methods' answers)
+SINKHORN_FIELD = Field(
+    None, description="method entropic: how its Sinkhorn solve ended", exclude_if=lambda v: v is None
+)
+EPSILON_CHOICE_FIELD = Field(
+    None,
+    description="method entropic with epsilon auto: the ε chosen, the rule and its scores",
+    exclude_if=lambda v: v is None,
+)
+
+
 Map = Annotated[AffineMap | DiscreteMap | GridMap | EntropicMap, Field(discriminator="kind")]
 
 

@@ -20,7 +20,9 @@ from models.arrays import (
 from models.base import (
     DEBIAS_DESCRIPTION,
     DEFAULT_STEPS,
+    EPSILON_CHOICE_FIELD,
     EPSILON_DESCRIPTION,
+    SINKHORN_FIELD,
     AffineMap,
     EntropicMap,
     Epsilon,
@@ -153,14 +155,8 @@ class RefineResponse(BaseModel):
     )
     path: list[PathEntry]
     convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
-    sinkhorn: SinkhornReport | None = Field(
-        None, description="method entropic: how its Sinkhorn solve ended", exclude_if=lambda v: v is None
-    )
-    epsilon_choice: EpsilonChoiceReport | None = Field(
-        None,
-        description="method entropic with epsilon auto: the ε chosen, the rule and its scores",
-        exclude_if=lambda v: v is None,
-    )
+    sinkhorn: SinkhornReport | None = SINKHORN_FIELD
+    epsilon_choice: EpsilonChoiceReport | None = EPSILON_CHOICE_FIELD
 
     @classmethod
     def of_entropic(cls, r: Refinement, output_map, seconds: float) -> RefineResponse:

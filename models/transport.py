@@ -26,7 +26,9 @@ from models.arrays import (
 from models.base import (
     DEBIAS_DESCRIPTION,
     DEFAULT_STEPS,
+    EPSILON_CHOICE_FIELD,
     EPSILON_DESCRIPTION,
+    SINKHORN_FIELD,
     EntropicMap,
     Epsilon,
     EpsilonChoiceReport,
@@ -410,14 +412,8 @@ class BrenierMapResponse(BaseModel):
     path: list[PathEntry]
     evaluated: OutMatrix | None = Field(None, description="the map at the request's `evaluate` points, n × d")
     convergence: GeodesicConvergence | None = Field(None, description="grid methods: the solver's convergence")
-    sinkhorn: SinkhornReport | None = Field(
-        None, description="method entropic: how its Sinkhorn solve ended", exclude_if=lambda v: v is None
-    )
-    epsilon_choice: EpsilonChoiceReport | None = Field(
-        None,
-        description="method entropic with epsilon auto: the ε chosen, the rule and its scores",
-        exclude_if=lambda v: v is None,
-    )
+    sinkhorn: SinkhornReport | None = SINKHORN_FIELD
+    epsilon_choice: EpsilonChoiceReport | None = EPSILON_CHOICE_FIELD
 
     @classmethod
     def of_entropic(cls, r, steps: list[float], seconds: float, evaluate=None) -> BrenierMapResponse:
