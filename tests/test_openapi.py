@@ -89,13 +89,14 @@ def test_docs_are_served_with_no_internet(client, page):
 @contextmanager
 def generated_client(url: str, where: Path, package: str):
     """``openapi-python-client`` on the live ``/openapi.json``, as package ``package`` in
-    ``where``; yields ``load(module)`` importing ``package.module`` (``""``: the package)."""
+    ``where``; yields ``load(module)`` importing ``package.module`` (``""``: the package), with
+    ``load.output`` the generator's words."""
     spec_file = where / "openapi.json"
     spec_file.write_text(httpx.get(f"{url}/openapi.json").text)
     config = where / "config.json"
     config.write_text(json.dumps({"post_hooks": [], "package_name_override": package}))
     exe = Path(sys.executable).with_name("openapi-python-client")
-    subprocess.run(
+    done = subprocess.run(
         [
             str(exe),
             "generate",
@@ -112,8 +113,13 @@ def generated_client(url: str, where: Path, package: str):
         capture_output=True,
     )
     sys.path.insert(0, str(where))
+
+    def load(module=""):
+        return importlib.import_module(f"{package}.{module}" if module else package)
+
+    load.output = done.stdout.decode() + done.stderr.decode()  # type: ignore[attr-defined]
     try:
-        yield lambda module="": importlib.import_module(f"{package}.{module}" if module else package)
+        yield load
     finally:
         sys.path.remove(str(where))
 
@@ -192,3 +198,29 @@ def test_a_generated_client_gets_a_typed_result_for_a_job_of_each_kind_and_every
             cancel.sync(client=client, job_id=missing),  # 404
         ):
             assert isinstance(problem, m.Problem) and 400 <= problem.status < 500, problem
+
+
+def test_a_generated_client_has_every_operation_and_fetches_a_figure_as_bytes(live_server, tmp_path):
+    """Every operation is generated, none with a warning (the figure route's binary responses
+    among them), and the figure comes back as the PNG's bytes."""
+    with generated_client(live_server, tmp_path, "figure_client") as load:
+        assert "Warning" not in load.output and "Unsupported" not in load.output, load.output
+        pkg, m = load(), load("models")
+        submit, figure = load("api.jobs.submit_job"), load("api.jobs.job_figure")
+        client = pkg.Client(base_url=live_server, timeout=httpx.Timeout(120))
+        request = {
+            "source": {"kind": "gaussian", "mean": [0.0, 0.0], "cov": [[1.0, 0.0], [0.0, 1.0]]},
+            "target": {"kind": "gaussian", "mean": [1.0, 2.0], "cov": [[2.0, 0.5], [0.5, 1.0]]},
+        }
+        status = submit.sync(
+            client=client, body=m.BrenierMapJob.from_dict({"kind": "brenier_map", "request": request}), wait=60
+        )
+        assert status.state == m.JobState.SUCCEEDED, status
+        png = figure.sync(client=client, job_id=status.id)
+        assert isinstance(png, pkg.types.File), png
+        data = png.payload.read()
+        assert data.startswith(b"\x89PNG\r\n\x1a\n")
+        url = f"{live_server}/v1/jobs/{status.id}/figure"
+        raw = httpx.get(url, headers={"Accept": "application/octet-stream"})
+        assert raw.headers["content-type"] == "application/octet-stream" and raw.content == data
+        assert httpx.get(url, headers={"Accept": "image/png, */*"}).headers["content-type"] == "image/png"

@@ -87,6 +87,19 @@ async def _draw(request: Request, key: tuple, kind: str, job_id: str) -> bytes:
         del cache.drawing[key]
 
 
+#: the figure's bytes for a client that takes any binary and no image type (generated clients:
+#: openapi-python-client reads ``application/octet-stream`` as a file, ``image/*`` not at all)
+OCTET_STREAM = "application/octet-stream"
+
+
+def _media_type(request: Request, image: str) -> str:
+    """``image`` (the format's type), unless the request accepts octet-stream and no image type."""
+    accept = request.headers.get("accept", "")
+    if OCTET_STREAM in accept and "image/" not in accept:
+        return OCTET_STREAM
+    return image
+
+
 def router(settings: Settings) -> APIRouter:
     side = settings.max_figure_side
 
@@ -134,7 +147,7 @@ def router(settings: Settings) -> APIRouter:
                 )
         return Response(
             data,
-            media_type=FORMATS[format.value],
+            media_type=_media_type(request, FORMATS[format.value]),
             headers={
                 "Cache-Control": "private, max-age=3600",
                 "Content-Disposition": f'inline; filename="{job_id}.{format.value}"',
@@ -143,8 +156,13 @@ def router(settings: Settings) -> APIRouter:
 
     responses: dict[int | str, dict[str, Any]] = {
         200: {
-            "content": {"image/png": {}, "image/svg+xml": {}},
-            "description": "The figure, PNG or SVG as `format` asks",
+            # binary: generated clients make the operation and give the bytes as a file
+            "content": {
+                m: {"schema": {"type": "string", "format": "binary"}}
+                for m in ("image/png", "image/svg+xml", OCTET_STREAM)
+            },
+            "description": "The figure, PNG or SVG as `format` asks; the same bytes as application/octet-stream "
+            "to a request that accepts that and no image type",
         },
         **NOT_FOUND,
         409: {"model": Problem, "description": "The job has not succeeded (yet)"},
