@@ -78,9 +78,6 @@ class BrenierMethod(StrEnum):
     entropic = "entropic"
 
 
-ENTROPIC_ONLY = ("epsilon",)
-
-
 class _MapRequest(_GridPair):
     """A Brenier map between the pair, by ``method`` (see :class:`BrenierMethod`)."""
 
