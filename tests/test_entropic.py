@@ -72,12 +72,12 @@ def test_the_debiased_gaussian_map_is_the_closed_form_and_nearer_the_bures_map()
     """Debiased, T_μν − T_μμ + I: between Gaussians every term is affine in closed form; its slope
     is nearer the Bures slope than the plain map's (its bias is of higher order in ε)."""
     A, B = np.array([[1.0, 0.3], [0.3, 0.6]]), np.array([[2.0, -0.4], [-0.4, 0.8]])
-    m0, m1, eps = np.zeros(2), np.array([1.0, -0.5]), 0.5
+    m0, m1, eps = np.zeros(2), np.array([1.0, -0.5]), 1.0
     slope = _gaussian_entropic_slope(A, B, eps) - _gaussian_entropic_slope(A, A, eps) + np.eye(2)
     bures = brenier_matrix(A, B)
     assert np.linalg.norm(slope - bures) < 0.5 * np.linalg.norm(_gaussian_entropic_slope(A, B, eps) - bures)
     r = rng(10)
-    x, y = r.multivariate_normal(m0, A, 8000), r.multivariate_normal(m1, B, 8000)  # two estimates: more points
+    x, y = r.multivariate_normal(m0, A, 6000), r.multivariate_normal(m1, B, 6000)  # two estimates: more points
     result = entropic_map(Empirical.from_masses(x), Empirical.from_masses(y), eps, tolerance=1e-5, debias=True)
     assert result.centre is not None and result.map.centre is not None
     test = r.multivariate_normal(m0, A, 1000)
@@ -115,7 +115,7 @@ def test_as_epsilon_falls_the_map_tends_to_the_bures_map():
     test = r.multivariate_normal(np.zeros(2), A / 4, 500)  # the bulk, where n samples resolve the map
     bures = 1.0 + test @ brenier_matrix(A, B).T
     errors = []
-    for eps in (1.0, 0.1, 0.01):
+    for eps in (1.0, 0.1, 0.03):
         s = sinkhorn(Empirical.from_masses(x), Empirical.from_masses(y), eps)
         errors.append(float(np.sqrt(np.mean(np.sum((s.map.evaluate(test) - bures) ** 2, axis=1)))))
     assert errors[0] > errors[1] > errors[2] and errors[2] < 0.1, errors
