@@ -5,20 +5,25 @@
 from __future__ import annotations
 
 import math
+from enum import StrEnum
 from itertools import pairwise
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
+    Discriminator,
     Field,
     PrivateAttr,
+    Tag,
     model_validator,
 )
 
+from models import limits
 from models.arrays import (
+    FieldError,
     FiniteFloat,
     Vector,
     _cap_length,
@@ -28,15 +33,21 @@ from models.arrays import (
     symmetric_array,
 )
 from models.base import (
+    EPSILON_CHOICE_FIELD,
+    EntropicMap,
+    Epsilon,
+    EpsilonChoiceReport,
     GridArray,
     OutMatrix,
     OutVector,
     RasterMethod,
+    SinkhornReport,
     _grid_axes,
     _l,
     _Request,
 )
 from models.densities import Density, GaussianDensity, Grid, SamplesDensity
+from models.output_maps import EntropicMapArrays
 from models.systems import ContinuousSystemModel
 from models.transport import (
     POTENTIAL_ENERGY,
@@ -91,8 +102,6 @@ class PropagateRequest(_Request):
 
     @model_validator(mode="after")
     def _consistent(self):
-        from models import limits
-
         if self.initial.dim != self.system.dim:
             raise ValueError(f"initial is {self.initial.dim}-dimensional but the system has {self.system.dim} states")
         if self.initial.kind == "samples":
@@ -146,14 +155,51 @@ class Observation(_Request):
     density: Density
 
 
+class Coupling(StrEnum):
+    """How identify on samples couples consecutive snapshots: ``lp`` the exact LP (up to
+    ``max_samples`` points a snapshot), ``entropic`` the entropic map (up to
+    ``max_entropic_samples``), ``auto`` the LP up to 1000 points a snapshot and the entropic map
+    above."""
+
+    auto = "auto"
+    lp = "lp"
+    entropic = "entropic"
+
+
+SAMPLES_SPACE = (
+    "without a grid every observation must be samples (identify then works on the points, in any dimension); "
+    "give a grid to put gaussian or grid observations on it"
+)
+
+
+#: the fields identify honours only on a grid, with their defaults (a stored request repeats them)
+_GRID_ONLY = {
+    "method": GeodesicMethod.proximal,
+    "time_steps": 32,
+    "tolerance": None,
+    "max_iterations": None,
+    "rasterise": RasterMethod.auto,
+    "bandwidth": None,
+    "obstacle": None,
+    "potential": None,
+    "unbalanced": None,
+}
+
+
 class IdentifyRequest(_DynamicOptions):
     """Observations η_j at strictly increasing times t_j (any spacing) → per horizon the
-    Benamou–Brenier geodesic between η_j and η_{j+1} on ``grid``, in physical time."""
+    Benamou–Brenier geodesic between η_j and η_{j+1} on ``grid``, in physical time; or, without a
+    grid and with every observation samples, the transport map between consecutive snapshots
+    (``coupling``) and its displacement interpolation, in any dimension."""
 
     observations: Annotated[
         list[Observation], Field(min_length=2), _cap_length("max_horizons", "number of observations")
     ]
-    grid: Grid
+    grid: Grid | None = Field(
+        None,
+        description="the grid the densities are put on; without one, every observation must be samples and "
+        "identify works on the points (`coupling`)",
+    )
     time_steps: Annotated[int, Field(strict=True, ge=2, le=4096)] = 32
     method: GeodesicMethod = GeodesicMethod.proximal
     tolerance: Annotated[FiniteFloat, Field(gt=0, le=0.1)] | None = None
@@ -165,16 +211,39 @@ class IdentifyRequest(_DynamicOptions):
     bandwidth: Annotated[FiniteFloat, Field(gt=0)] | None = Field(
         None, description="kernel: factor on the data covariance (Scott's rule by default)"
     )
+    coupling: Coupling = Field(
+        Coupling.auto,
+        description="on samples (no grid): `lp` the exact LP, `entropic` the entropic map, `auto` the LP up to "
+        "1000 points a snapshot and the entropic map above",
+    )
+    epsilon: Epsilon = Field(
+        "auto",
+        description='coupling entropic: the regularisation ε > 0 in the units of ½|x − y|², or "auto" (the '
+        "default): chosen per horizon by hold-out (each horizon's epsilon_choice says which and why)",
+    )
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _sample_space_limit(cls, data, handler):
+        """On samples the snapshots are bounded by ``max_entropic_samples`` (coupling lp checks
+        ``max_samples`` itself); on a grid by ``max_samples``, as densities put on a grid are."""
+        if isinstance(data, dict) and data.get("grid") is None and data.get("coupling") != Coupling.lp.value:
+            with limits.samples_limited_by("max_entropic_samples"):
+                return handler(data)
+        return handler(data)
 
     @model_validator(mode="after")
     def _consistent(self):
-        from models import limits
-
-        _grid_axes(self.grid, "grid")
         times = [o.time for o in self.observations]
         bad = [j for j in range(1, len(times)) if not times[j] > times[j - 1]]
         if bad:
             raise ValueError(f"observation times must increase strictly; observations[{bad[0]}] does not")
+        if self.grid is None:
+            return self._check_samples()
+        if self.coupling is not Coupling.auto or self.epsilon != "auto":
+            name = "coupling" if self.coupling is not Coupling.auto else "epsilon"
+            raise FieldError((name,), f"{name} is for identify on samples (no grid); on a grid give method instead")
+        _grid_axes(self.grid, "grid")
         for j, o in enumerate(self.observations):
             if o.density.dim != self.grid.dim:
                 raise ValueError(
@@ -190,6 +259,41 @@ class IdentifyRequest(_DynamicOptions):
         self._check_dynamic(self.grid, self.method)
         return self
 
+    def _check_samples(self):
+        for j, o in enumerate(self.observations):
+            if o.density.kind != "samples":
+                raise FieldError(
+                    ("observations", j, "density"), f"observations[{j}] is {o.density.kind}: {SAMPLES_SPACE}"
+                )
+        given = [name for name, default in _GRID_ONLY.items() if getattr(self, name) != default]
+        if given:
+            raise FieldError(
+                (given[0],), f"{given[0]} is for identify on a grid; on samples give coupling (and epsilon)"
+            )
+        d = self.observations[0].density.dim
+        for j, o in enumerate(self.observations):
+            if o.density.dim != d:
+                raise FieldError(
+                    ("observations", j, "density"),
+                    f"observations[{j}] is {o.density.dim}-dimensional, observations[0] {d}-dimensional",
+                )
+        # (the snapshots' sizes are bounded as they are parsed: see _sample_space_limit)
+        sizes = [len(o.density.points) for o in self.observations if isinstance(o.density, SamplesDensity)]
+        if self.epsilon != "auto" and self.coupling is Coupling.lp:
+            raise FieldError(("epsilon",), "epsilon is the regularisation of coupling entropic; give coupling entropic")
+        # frames: the source's points (entropic) or the LP plan's support (at most n + m − 1 points)
+        frames = sum(
+            self.frames_per_horizon * (a + (b - 1 if self.coupling is Coupling.lp else 0)) * (d + 1) + b * (d + 2)
+            for a, b in pairwise(sizes)
+        )
+        limits.check("max_response_values", frames, "numbers in the frames and maps")
+        return self
+
+    @property
+    def on_samples(self) -> bool:
+        """Whether identify works on the samples (no grid)."""
+        return self.grid is None
+
     #: index in the original request of ``observations[0]`` (``horizon`` parts keep two)
     _first: int = PrivateAttr(0)
 
@@ -204,11 +308,22 @@ class IdentifyRequest(_DynamicOptions):
         part._first = self._first + j
         return part
 
+    def horizon_snapshots(self, j: int):
+        """The two snapshots of horizon j as weighted points (ocp's ``Empirical``)."""
+        a, b = (self.observations[k].density for k in (j, j + 1))
+        assert isinstance(a, SamplesDensity) and isinstance(b, SamplesDensity)  # checked by _check_samples
+        return a.to_ocp(), b.to_ocp()
+
+    def resolved_epsilon(self) -> float | None:
+        """ε of an entropic coupling, None for ``"auto"``."""
+        return None if self.epsilon == "auto" else float(self.epsilon)
+
     def horizon_problem(self, j: int):
         """The geodesic problem of horizon j (η_j → η_{j+1}) on the grid."""
         from ocp.errors import DomainError
         from ocp.geodesic import BenamouBrenierProblem
 
+        assert self.grid is not None  # on samples there is no geodesic problem
         grid = self.grid.to_ocp()
         values = []
         for k in (j, j + 1):
@@ -290,6 +405,59 @@ class IdentifiedModel(BaseModel):
         )
 
 
+class SampleModelHorizon(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    start: FiniteFloat
+    end: FiniteFloat
+    map: EntropicMapArrays = Field(description="the horizon's map T, as identify on samples gives it")
+
+
+class SampleModel(BaseModel):
+    """An identify-on-samples result (its horizons' spans and maps; other fields are ignored): on
+    each horizon the McCann interpolation (1 − s) I + s T of its map."""
+
+    model_config = ConfigDict(extra="ignore")
+    horizons: Annotated[list[SampleModelHorizon], Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        previous_end = None
+        d = self.horizons[0].map.dim
+        for j, h in enumerate(self.horizons):
+            if not h.end > h.start:
+                raise ValueError(f"horizons[{j}]: end must exceed start")
+            if previous_end is not None and h.start != previous_end:
+                raise ValueError(
+                    f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({previous_end})"
+                )
+            if h.map.dim != d:
+                raise ValueError(f"horizons[{j}].map is {h.map.dim}-dimensional, horizons[0].map {d}-dimensional")
+            previous_end = h.end
+        return self
+
+    @property
+    def dim(self) -> int:
+        return self.horizons[0].map.dim
+
+    def to_ocp(self):
+        from ocp.modelling.snapshots import HorizonMap, SampleFlow
+
+        return SampleFlow([HorizonMap(h.start, h.end, h.map.to_entropic_map()) for h in self.horizons])
+
+
+def _model_space(value: Any) -> str:
+    """A model on a grid has one; a model on samples has none."""
+    if isinstance(value, dict):
+        return "grid" if "grid" in value else "samples"
+    return "grid" if isinstance(value, IdentifiedModel) else "samples"
+
+
+#: what simulate takes: an identify result on a grid or on samples
+AnyModel = Annotated[
+    Annotated[IdentifiedModel, Tag("grid")] | Annotated[SampleModel, Tag("samples")], Discriminator(_model_space)
+]
+
+
 class VelocityQuery(_Request):
     time: FiniteFloat
     point: Annotated[list[FiniteFloat], Field(min_length=1)]
@@ -301,7 +469,9 @@ class SimulateRequest(_Request):
     of a succeeded identify job) — from ``t0`` (default: its start) to each of ``times``; and
     the model's velocity at ``queries``."""
 
-    model: IdentifiedModel | None = None
+    model: AnyModel | None = Field(
+        None, description="an identify result: on a grid (it has `grid`) or on samples (its horizons have `map`)"
+    )
     model_job: Annotated[str, Field(pattern=r"^[0-9a-f]{32}$")] | None = Field(
         None, description="id of a succeeded identify job whose result is the model (instead of `model`)"
     )
@@ -333,7 +503,7 @@ class SimulateRequest(_Request):
             self._check_against_model()
         return self
 
-    def with_model(self, model: IdentifiedModel) -> SimulateRequest:
+    def with_model(self, model: IdentifiedModel | SampleModel) -> SimulateRequest:
         """This request with the model of ``model_job`` resolved, checked against it."""
         resolved = self.model_copy(update={"model": model, "model_job": None})
         try:
@@ -345,18 +515,17 @@ class SimulateRequest(_Request):
         return resolved
 
     def _check_against_model(self) -> None:
-        from models import limits
-
-        assert self.model is not None
-        d = self.model.grid.dim
+        model = self.model
+        assert model is not None
+        d, space = (model.grid.dim, "grid") if isinstance(model, IdentifiedModel) else (model.dim, "maps")
         if self.points is not None:
             if any(len(p) != d for p in self.points):
-                raise ValueError(f"points must be {d}-dimensional, like the model's grid")
+                raise ValueError(f"points must be {d}-dimensional, like the model's {space}")
             n = len(self.points)
         else:
             assert self.initial is not None  # points or initial: the validator requires one
             if self.initial.dim != d:
-                raise ValueError(f"initial is {self.initial.dim}-dimensional, the model's grid {d}-dimensional")
+                raise ValueError(f"initial is {self.initial.dim}-dimensional, the model's {space} {d}-dimensional")
             if self.initial.kind != "samples" and self.count is None:
                 raise ValueError("count is required to draw points of a gaussian or uniform initial density")
             n = len(self.initial.points) if isinstance(self.initial, SamplesDensity) else int(self.count or 0)
@@ -365,8 +534,9 @@ class SimulateRequest(_Request):
             if len(q.point) != d:
                 raise ValueError(f"queries[{i}].point must be {d}-dimensional")
         limits.check("max_response_values", n * len(self.times) * d, "numbers in the response")
-        intervals = sum(len(h.frames) for h in self.model.horizons) + len(self.times)
-        limits.check("max_simulation_steps", n * intervals, "points × integration intervals")
+        if isinstance(model, IdentifiedModel):
+            intervals = sum(len(h.frames) for h in model.horizons) + len(self.times)
+            limits.check("max_simulation_steps", n * intervals, "points × integration intervals")
 
     def start_points(self) -> np.ndarray:
         if self.points is not None:
@@ -444,6 +614,55 @@ class IdentifyHorizon(BaseModel):
 class IdentifyResponse(BaseModel):
     grid: Grid
     horizons: list[IdentifyHorizon]
+
+
+class SampleFrame(BaseModel):
+    time: float = Field(description="physical time t_j + s Δt_j")
+    points: GridArray = Field(description="the interpolation's points, k × d")
+    weights: GridArray = Field(description="their masses, k, summing to 1")
+
+
+class SampleIdentifyHorizon(BaseModel):
+    start: float
+    end: float
+    coupling: Coupling = Field(description="the coupling used (`auto` resolved): lp or entropic")
+    squared_distance: float = Field(
+        description="lp: W₂² of the snapshots (the exact LP); entropic: the map's cost Σ a_i |T(x_i) − x_i|², "
+        "the kinetic energy of the interpolation (≥ W₂², → W₂² as ε → 0)"
+    )
+    frames: list[SampleFrame] = Field(
+        description="the displacement interpolation: entropic, the source's points moved by s (T − I); lp, the "
+        "optimal plan's pairs (1 − s) x_i + s y_k with their masses"
+    )
+    map: EntropicMap = Field(
+        description="the horizon's map T, defined at every x: the model's velocity is v(x, t) = (T(z) − z)/Δt_j with "
+        "(1 − s) z + s T(z) = x; for lp the entropic map at a small ε started from the LP's duals (the LP's pairing "
+        "extended to every point)"
+    )
+    sinkhorn: SinkhornReport = Field(description="how the Sinkhorn solve of the map ended")
+    epsilon_choice: EpsilonChoiceReport | None = EPSILON_CHOICE_FIELD
+
+    @classmethod
+    def of(cls, h, seconds: float) -> SampleIdentifyHorizon:
+        """From an :class:`ocp.modelling.snapshots.SnapshotHorizon`."""
+        r = h.entropic
+        return cls(
+            start=h.start,
+            end=h.end,
+            coupling=Coupling(h.coupling),
+            squared_distance=h.squared_distance,
+            frames=[SampleFrame(time=f.time, points=f.points, weights=f.weights) for f in h.frames],
+            map=EntropicMap.of(h.map),
+            sinkhorn=SinkhornReport.of(r, seconds),
+            epsilon_choice=None if r.choice is None else EpsilonChoiceReport.of(r.choice),
+        )
+
+
+class SampleIdentifyResponse(BaseModel):
+    """Identify on samples: per horizon the map between consecutive snapshots and its displacement
+    interpolation; as a whole a model ``/v1/models/simulate`` takes."""
+
+    horizons: list[SampleIdentifyHorizon]
 
 
 class SimulatedPoints(BaseModel):

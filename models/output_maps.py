@@ -191,10 +191,9 @@ class EntropicCentreArrays(_Model):
     potential: Annotated[list[FiniteFloat], BeforeValidator(decode_array)]
 
 
-class EntropicCorrection(_Model):
-    """``β`` the entropic map of two samples (an ``EntropicMap`` as responses give it): β(y) =
-    Σ_j w_j y_j e_j(y) / Σ_j w_j e_j(y), e_j(y) = exp((g_j − ½|y − y_j|²)/ε); with a ``centre`` C,
-    β(y) − C(y) + y."""
+class EntropicMapArrays(_Model):
+    """An entropic map as responses give it (an ``EntropicMap``): T(x) = Σ_j w_j y_j e_j(x) /
+    Σ_j w_j e_j(x), e_j(x) = exp((g_j − ½|x − y_j|²)/ε); with a ``centre`` C, T(x) − C(x) + x."""
 
     kind: Literal["entropic"]
     points: Annotated[list[list[FiniteFloat]], BeforeValidator(decode_array)] = Field(description="y_j, m × p")
@@ -216,12 +215,22 @@ class EntropicCorrection(_Model):
     def dim(self) -> int:
         return len(self.points[0])
 
-    def to_ocp(self) -> ocp_outputs.EntropicCorrection:
+    def to_entropic_map(self):
+        """As an :class:`ocp.transport.entropic.EntropicMap`."""
         from ocp.transport.entropic import EntropicMap
 
         eps = float(self.epsilon)
         centre = None if self.centre is None else EntropicMap(*_arrays(self.centre), eps)
-        return ocp_outputs.EntropicCorrection(EntropicMap(*_arrays(self), eps, centre))
+        return EntropicMap(*_arrays(self), eps, centre)
+
+
+class EntropicCorrection(EntropicMapArrays):
+    """``β`` the entropic map of two samples (an ``EntropicMap`` as responses give it): β(y) =
+    Σ_j w_j y_j e_j(y) / Σ_j w_j e_j(y), e_j(y) = exp((g_j − ½|y − y_j|²)/ε); with a ``centre`` C,
+    β(y) − C(y) + y."""
+
+    def to_ocp(self) -> ocp_outputs.EntropicCorrection:
+        return ocp_outputs.EntropicCorrection(self.to_entropic_map())
 
 
 class ComposedOutputMap(_Model):

@@ -214,3 +214,13 @@ def test_a_deleted_result_is_gone_and_a_large_result_is_drawn_while_the_service_
     # the loop answered while the worker drew (a loop busy drawing would answer once, after it):
     # a count, not a wall-clock bound, so a loaded machine slows both sides alike
     assert answers >= 2, answers
+
+
+def test_an_identify_on_samples_is_drawn_in_its_principal_directions(client):
+    """More than two dimensions: the frames' two principal directions, which the figure names."""
+    job = _job(client, "identify", _example("identify", "snapshots"))
+    r = client.get(f"/v1/jobs/{job}/figure", params={"format": "svg"})
+    assert r.status_code == 200
+    root = ET.fromstring(r.content)
+    text = " ".join(t.text or "" for t in root.iter() if t.tag.endswith("text"))
+    assert "principal directions" in text and "3-D" in text and "time" in text

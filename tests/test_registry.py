@@ -30,7 +30,7 @@ def test_every_endpoint_has_its_route_and_every_solve_route_an_endpoint(app):
     for kind, ep in ENDPOINTS.items():
         assert ep.kind == kind
         route = routes[ep.path]
-        assert route.name == kind and route.response_model is ep.response and route.tags == [ep.tag]
+        assert route.name == kind and route.response_model == ep.response_type and route.tags == [ep.tag]
         assert route.summary == ep.summary and route.description == ep.description
     solve_paths = {p for p in routes if p != "/v1/jobs"}
     assert solve_paths == {ep.path for ep in ENDPOINTS.values()}
@@ -46,12 +46,13 @@ def test_the_openapi_document_follows_the_registry(app):
         assert body["schema"] == {"$ref": f"#/components/schemas/{ep.request.__name__}"}
         assert set(body["examples"]) == set(ep.examples)
         ok = op["responses"]["200"]["content"]["application/json"]["schema"]
-        assert ok == {"$ref": f"#/components/schemas/{ep.response.__name__}"}
+        refs = [{"$ref": f"#/components/schemas/{model.__name__}"} for model in ep.responses]
+        assert (ok["anyOf"] if len(refs) > 1 else [ok]) == refs
     submission = spec["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     assert set(submission["discriminator"]["mapping"]) == kinds
     result = spec["paths"]["/v1/jobs/{job_id}/result"]["get"]["responses"]["200"]["content"]["application/json"]
     assert {r["$ref"].rsplit("/", 1)[1] for r in result["schema"]["anyOf"]} == {
-        ep.response.__name__ for ep in ENDPOINTS.values()
+        model.__name__ for ep in ENDPOINTS.values() for model in ep.responses
     }
 
 

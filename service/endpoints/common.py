@@ -102,17 +102,21 @@ def _map_cost(body: Any) -> float:
 
 
 def _entropic_cost(body: Any) -> float:
-    """Seconds of the entropic map of a request's pair, n and m points in d dimensions
-    (`bench/entropic.py`, AMD EPYC): an iteration is two blocked products and log-sum-exps,
-    ≈ n·m·(2d + 3)·1e-10 s on one core (10 000² in d = 30: 0.7 s); about 15 iterations over the
-    ε-scaling at the default ε, and the choice of ε ("auto") ≈ 2–7 s more at its at most 2000 points
-    per side; ``debias`` solves the source onto itself too (n·n more)."""
+    """Seconds of the entropic map of a request's pair (:func:`entropic_seconds`)."""
     a, b = body._densities()
-    n, m, d = _points(a), _points(b), a.dim
-    pairs = n * m + (n * n if body.debias else 0)
-    sub = min(n, 2000) * (min(m, 2000) + (min(n, 2000) if body.debias else 0))
-    choice = sub * (2 * d + 3) * 1e-10 * 300 if body.epsilon == "auto" else 0.0
-    return BASE_COST + choice + 15 * pairs * (2 * d + 3) * 1e-10
+    return BASE_COST + entropic_seconds(_points(a), _points(b), a.dim, body.epsilon == "auto", body.debias)
+
+
+def entropic_seconds(n: int, m: int, d: int, auto: bool, debias: bool = False) -> float:
+    """Seconds of the entropic map between n and m points in d dimensions (`bench/entropic.py`, AMD
+    EPYC): an iteration is two blocked products and log-sum-exps, ≈ n·m·(2d + 3)·1e-10 s on one core
+    (10 000² in d = 30: 0.7 s); about 15 iterations over the ε-scaling at the default ε, and the
+    choice of ε ("auto") ≈ 2–7 s more at its at most 2000 points per side; ``debias`` solves the
+    source onto itself too (n·n more)."""
+    pairs = n * m + (n * n if debias else 0)
+    sub = min(n, 2000) * (min(m, 2000) + (min(n, 2000) if debias else 0))
+    choice = sub * (2 * d + 3) * 1e-10 * 300 if auto else 0.0
+    return choice + 15 * pairs * (2 * d + 3) * 1e-10
 
 
 def entropic_solve(body, time_limit: float):

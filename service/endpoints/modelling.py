@@ -5,17 +5,22 @@ examples and registry entries.
 
 from __future__ import annotations
 
+from functools import cache
 from typing import Any
 
 import numpy as np
 
 from models.modelling import (
-    IdentifiedModel,
+    AnyModel,
+    Coupling,
     IdentifyHorizon,
     IdentifyRequest,
     IdentifyResponse,
     PropagateRequest,
     PropagateResponse,
+    SampleIdentifyHorizon,
+    SampleIdentifyResponse,
+    SampleModel,
     SimulatedPoints,
     SimulateRequest,
     SimulateResponse,
@@ -23,10 +28,13 @@ from models.modelling import (
 from ocp.errors import DomainError, SolverFailure
 from ocp.modelling import liouville
 from service.endpoints.common import (
+    BASE_COST,
     _cells,
     _extensions_factor,
     _geodesic_cost,
+    entropic_seconds,
     finite,
+    report_progress,
 )
 from service.endpoints.registry import Endpoint, Example, Inputs, Split, register
 from service.endpoints.transport import (
@@ -35,10 +43,30 @@ from service.endpoints.transport import (
 
 
 def identify_cost(body: IdentifyRequest) -> float:
-    """Of one horizon: the horizons run in parallel, each its own task."""
+    """Of one horizon: the horizons run in parallel, each its own task (on samples, the largest)."""
+    if body.on_samples:
+        return max(_snapshot_horizon_cost(body, j) for j in range(body.horizons))
     return _extensions_factor(body) * _geodesic_cost(
         body.method, _cells(body.grid), body.time_steps, body.frames_per_horizon, body.tolerance, body.max_iterations
     )
+
+
+def _snapshot_horizon_cost(body: IdentifyRequest, j: int) -> float:
+    """The exact LP ≈ 1.2e-7 s per pair of points (2000² in 2-D: 0.5 s) and its field's Sinkhorn
+    solve ≈ 100 iterations; the entropic map as :func:`entropic_seconds` says."""
+    a, b = body.horizon_snapshots(j)
+    n, m, d = len(a.points), len(b.points), a.dim
+    if _coupling(body, n, m) is Coupling.lp:
+        return BASE_COST + 1.2e-7 * n * m + 100 * n * m * (2 * d + 3) * 1e-10
+    return BASE_COST + entropic_seconds(n, m, d, body.epsilon == "auto")
+
+
+def _coupling(body: IdentifyRequest, n: int, m: int) -> Coupling:
+    from ocp.modelling.snapshots import AUTO_LP_POINTS
+
+    if body.coupling is not Coupling.auto:
+        return body.coupling
+    return Coupling.lp if max(n, m) <= AUTO_LP_POINTS else Coupling.entropic
 
 
 def propagate_cost(body: PropagateRequest) -> float:
@@ -48,10 +76,17 @@ def propagate_cost(body: PropagateRequest) -> float:
 
 
 def simulate_cost(body: SimulateRequest) -> float:
-    """Classical RK4 on the multilinear field, vectorised over points: ≈ 2e-5 s per point and
-    output time, more with many frames (a ``model_job``'s frames are unknown here)."""
+    """On a grid, classical RK4 on the multilinear field, vectorised over points: ≈ 2e-5 s per
+    point and output time, more with many frames (a ``model_job``'s frames are unknown here). On
+    samples, one evaluation of each horizon's map at the points (as an entropic map's iteration,
+    :func:`entropic_seconds`), a preimage (≈ 10 more) when t0 is inside a horizon."""
     points = len(body.points) if body.points is not None else (body.count or 1)
-    frames = 0 if body.model is None else sum(len(h.frames) for h in body.model.horizons)
+    model = body.model
+    if isinstance(model, SampleModel):
+        d = model.dim
+        pairs = sum(len(h.map.points) for h in model.horizons) * (points + len(body.queries) * 10)
+        return 0.005 + 2 * pairs * (2 * d + 3) * 1e-10
+    frames = 0 if model is None else sum(len(h.frames) for h in model.horizons)
     return 0.005 + 2e-5 * points * (len(body.times) + frames)
 
 
@@ -63,6 +98,8 @@ def identify_parts(body: IdentifyRequest) -> list[IdentifyRequest]:
 
 
 def identify_frame(body: IdentifyRequest) -> tuple[bytes, bytes, bytes]:
+    if body.grid is None:
+        return b'{"horizons":[', b",", b"]}"
     return b'{"grid":' + body.grid.model_dump_json().encode() + b',"horizons":[', b",", b"]}"
 
 
@@ -90,7 +127,9 @@ async def fetch_identify_result(job_id: str | None, store: Any) -> tuple:
 
 def identify_horizon_json(body: IdentifyRequest, time_limit: float) -> bytes:
     """An identify request of one horizon (a part, :meth:`~models.IdentifyRequest.horizon`):
-    the geodesic η_0 → η_1 in physical time."""
+    the geodesic η_0 → η_1 in physical time, or on samples the map between the two snapshots."""
+    if body.on_samples:
+        return _snapshot_horizon_json(body, time_limit)
     # proximal starts from the static geodesic where it can (plain W₂): the identification's
     # horizons move mass by about a cell, where the coarse-to-fine start creeps for thousands of
     # iterations (see ocp.geodesic.proximal._static_start)
@@ -99,13 +138,48 @@ def identify_horizon_json(body: IdentifyRequest, time_limit: float) -> bytes:
     return IdentifyHorizon.of(result, start, end, body.frames_per_horizon).model_dump_json().encode()
 
 
+def _snapshot_horizon_json(body: IdentifyRequest, time_limit: float) -> bytes:
+    import time
+
+    from ocp.modelling.snapshots import couple
+
+    started = time.perf_counter()
+    source, target = body.horizon_snapshots(0)
+    start, end = body.observations[0].time, body.observations[1].time
+    horizon = couple(
+        source,
+        target,
+        start,
+        end,
+        _coupling(body, len(source.points), len(target.points)).value,
+        body.resolved_epsilon(),
+        body.frames_per_horizon,
+        time_limit=time_limit,
+        progress=report_progress,
+    )
+    # a solve stopped by the time limit is answered, its report saying so (sinkhorn.converged)
+    return SampleIdentifyHorizon.of(horizon, time.perf_counter() - started).model_dump_json().encode()
+
+
+@cache
+def _model_adapter():
+    from pydantic import TypeAdapter
+
+    return TypeAdapter(AnyModel)
+
+
+def _parse_model(model_json: bytes):
+    """A stored identify result as the model simulate takes (on a grid or on samples)."""
+    return _model_adapter().validate_json(model_json)
+
+
 def simulate_json(body: SimulateRequest, model_json: bytes | None, time_limit: float) -> bytes:
     """``model_json``: the stored result of the identify job ``body.model_job`` names."""
     if model_json is not None:
         from pydantic import ValidationError
 
         try:
-            model = IdentifiedModel.model_validate_json(model_json)
+            model = _parse_model(model_json)
         except ValidationError as exc:  # the limits changed since the job ran, say
             raise SolverFailure(f"the model of job {body.model_job} no longer validates: {exc}") from None
         body = body.with_model(model)
@@ -113,7 +187,12 @@ def simulate_json(body: SimulateRequest, model_json: bytes | None, time_limit: f
     field = body.model.to_ocp()
     t0 = field.span[0] if body.t0 is None else body.t0
     paths = finite(field.integrate(body.start_points(), t0, body.times, time_limit=time_limit))
-    velocities = [finite(field.velocity(np.asarray([q.point], float), q.time)[0]).tolist() for q in body.queries]
+    velocities: list = [None] * len(body.queries)
+    for t in dict.fromkeys(q.time for q in body.queries):  # the queries of one time at once
+        index = [i for i, q in enumerate(body.queries) if q.time == t]
+        v = finite(field.velocity(np.asarray([body.queries[i].point for i in index], float), t))
+        for i, row in zip(index, v, strict=True):
+            velocities[i] = row.tolist()
     return (
         SimulateResponse(
             times=[SimulatedPoints(time=t, points=p.tolist()) for t, p in zip(body.times, paths, strict=True)],
@@ -179,6 +258,25 @@ IDENTIFY = {
     ),
 }
 
+
+def _snapshot(seed: int, shift: float, stretch: float, n: int = 30) -> list[list[float]]:
+    """n points in 3-D, a fixed draw (rounded to 2 decimals: the example is literal JSON)."""
+    r = np.random.default_rng(seed)
+    points = r.standard_normal((n, 3)) * [stretch, 1.0, 0.5] + [shift, 0.0, 0.0]
+    return np.round(points, 2).tolist()
+
+
+IDENTIFY["snapshots"] = Example(
+    summary="Three snapshots of 30 points in 3-D, no grid: the exact LP per horizon (coupling auto)",
+    value={
+        "observations": [
+            {"time": t, "density": {"kind": "samples", "points": _snapshot(j, shift, stretch)}}
+            for j, (t, shift, stretch) in enumerate([(0.0, -1.0, 0.6), (0.4, 0.0, 1.0), (1.0, 1.0, 1.5)])
+        ],
+        "frames_per_horizon": 3,
+    },
+)
+
 SIMULATE = {
     "constant_field": Example(
         summary="Two points through a one-horizon model with a constant field",
@@ -238,6 +336,7 @@ register(
         IDENTIFY,
         identify_cost,
         split=Split(identify_parts, identify_frame),
+        alternatives=(SampleIdentifyResponse,),
     )
 )
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, fields
+from functools import reduce
+from operator import or_
 from typing import Any, TypedDict
 
 from pydantic import BaseModel
@@ -48,7 +50,9 @@ class Inputs:
 @dataclass(frozen=True)
 class Endpoint:
     """One solve route. ``solve(body, *inputs, time_limit) -> bytes`` runs in a worker (for a
-    split endpoint, once per part); ``cost(body)``: estimated seconds on one core."""
+    split endpoint, once per part); ``cost(body)``: estimated seconds on one core. ``response`` is
+    what it answers, or ``alternatives`` for some requests (identify on samples, say): the route
+    declares their union."""
 
     kind: str
     path: str
@@ -62,6 +66,17 @@ class Endpoint:
     cost: Callable[[Any], float]
     split: Split | None = None
     inputs: Inputs | None = None
+    alternatives: tuple[type[BaseModel], ...] = ()
+
+    @property
+    def responses(self) -> tuple[type[BaseModel], ...]:
+        """Every model an answer can be, ``response`` first."""
+        return (self.response, *self.alternatives)
+
+    @property
+    def response_type(self) -> Any:
+        """The answer's type: ``response``, or the union of :attr:`responses`."""
+        return reduce(or_, self.responses) if self.alternatives else self.response
 
     def __reduce__(self):
         # an entry of the registry travels to workers as its kind (a few bytes per call); any

@@ -26,6 +26,8 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from pydantic import TypeAdapter
+
 from models.encoding import ArrayEncoding, arrays_as
 from service.endpoints import Endpoint
 from service.errors import Abandoned
@@ -187,7 +189,10 @@ def execute(ep: Endpoint, part: bytes, limits: Any, arrays: ArrayEncoding, *args
 def reencode(ep: Endpoint, result: bytes, arrays: ArrayEncoding) -> bytes:
     """A stored response of ``ep`` with its grid arrays written as ``arrays`` says."""
     with arrays_as(arrays):
-        return ep.response.model_validate_json(result).model_dump_json().encode()
+        if not ep.alternatives:
+            return ep.response.model_validate_json(result).model_dump_json().encode()
+        adapter = TypeAdapter(ep.response_type)
+        return adapter.dump_json(adapter.validate_json(result))
 
 
 # -- on the event loop -------------------------------------------------------------------------

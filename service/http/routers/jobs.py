@@ -217,7 +217,7 @@ def result_schemas(endpoints: dict[str, Endpoint]) -> list[dict]:
     a client trying them in order (as generated clients parse a union) meets the right one before
     any whose required fields are a subset of its own (a Brenier map has W₂'s three, and more)."""
     models = sorted(
-        {ep.response for ep in endpoints.values()},
+        {model for ep in endpoints.values() for model in ep.responses},
         key=lambda model: (-sum(f.is_required() for f in model.model_fields.values()), model.__name__),
     )
     return [{"$ref": f"#/components/schemas/{model.__name__}"} for model in models]

@@ -59,7 +59,7 @@ def router(endpoints: Iterable[Endpoint]) -> APIRouter:
             summary=ep.summary,
             description=ep.description,
             tags=[ep.tag],
-            response_model=ep.response,
+            response_model=ep.response_type,
             openapi_extra={**request_body(ep.request, ep.examples), "parameters": [ARRAYS_PARAMETER]},
         )
     return r
