@@ -256,10 +256,12 @@ def scale(client, n: int, d: int, snapshots: int = 10) -> None:
         )
     )
     print(f"response: {len(result.content) / 2**20:.0f} MB (base64 arrays)")
+    print("peak RSS by process (MB):", {pid: round(v / 2**20) for pid, v in sorted(PEAKS.items())})
 
 
 def worker_peak_rss() -> int:
-    """The largest VmHWM (peak resident memory) among this process's descendants, in bytes."""
+    """The largest VmHWM (peak resident memory) among this process's descendants, in bytes (the
+    workers, and the zygote they fork from)."""
     parent, peak = {}, {}
     for status in Path("/proc").glob("[0-9]*/status"):
         try:
@@ -276,7 +278,11 @@ def worker_peak_rss() -> int:
             p = parent.get(p, 0)
         if p == me:
             best = max(best, peak[pid])
+            PEAKS[pid] = max(PEAKS.get(pid, 0), peak[pid])
     return best
+
+
+PEAKS: dict[int, int] = {}
 
 
 def main() -> None:

@@ -209,3 +209,44 @@ def test_options_of_the_other_space_are_refused(client):
     ]:
         r = client.post("/v1/models/identify", json=body)
         assert r.status_code in (413, 422) and words in r.json()["detail"], r.text
+
+
+def _decoded(value):
+    """``value`` with every encoded array decoded to nested lists."""
+    from models.arrays import decode_ndarray
+
+    if isinstance(value, dict) and {"dtype", "shape", "data"} <= set(value):
+        return np.asarray(decode_ndarray(value)).tolist()
+    if isinstance(value, dict):
+        return {k: _decoded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_decoded(v) for v in value]
+    return value
+
+
+def _timeless(value):
+    """``value`` without its ``seconds`` (the one thing two solves of one request differ in)."""
+    if isinstance(value, dict):
+        return {k: _timeless(v) for k, v in value.items() if k != "seconds"}
+    if isinstance(value, list):
+        return [_timeless(v) for v in value]
+    return value
+
+
+def test_a_stored_identify_result_fetched_as_base64_is_the_json_one():
+    """A job's result re-encoded a horizon at a time (on samples and on a grid) decodes to the
+    numbers of its JSON form, and its JSON form is the direct answer's."""
+    from service.endpoints.modelling import IDENTIFY
+
+    rng = np.random.default_rng(4)
+    on_samples = {
+        "observations": [{"time": float(t), "density": samples(rng.normal(size=(50, 4)) + t)} for t in range(3)]
+    }
+    with jobs_client() as c:
+        for body in (on_samples, IDENTIFY["gaussians"]["value"]):
+            job = submit(c, "identify", body)
+            assert wait_for(c, job["id"], finished)["state"] == "succeeded"
+            plain = c.get(f"/v1/jobs/{job['id']}/result").json()
+            encoded = c.get(f"/v1/jobs/{job['id']}/result?arrays=base64").json()
+            assert encoded != plain and _decoded(encoded) == plain
+            assert _timeless(plain) == _timeless(c.post("/v1/models/identify", json=body).json())

@@ -20,13 +20,14 @@ is refused (503, with the wait as Retry-After and the advice to submit a job).
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import pickle
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from pydantic import TypeAdapter
+from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from models.encoding import ArrayEncoding, arrays_as
 from service.endpoints import Endpoint
@@ -187,12 +188,49 @@ def execute(ep: Endpoint, part: bytes, limits: Any, arrays: ArrayEncoding, *args
 
 
 def reencode(ep: Endpoint, result: bytes, arrays: ArrayEncoding) -> bytes:
-    """A stored response of ``ep`` with its grid arrays written as ``arrays`` says."""
+    """A stored response of ``ep`` with its grid arrays written as ``arrays`` says.
+
+    A split endpoint's answer is re-encoded a part at a time (each item of its list of parts,
+    identify's horizons, validated and written alone, then dropped): validated whole, a 160 MB
+    identify-on-samples result (9 horizons of 10 000 points in 30-D) took 1.5 GB beyond the
+    worker's own."""
     with arrays_as(arrays):
+        if ep.split is not None:
+            return _reencode_by_parts(ep, json.loads(result))
         if not ep.alternatives:
             return ep.response.model_validate_json(result).model_dump_json().encode()
         adapter = TypeAdapter(ep.response_type)
         return adapter.dump_json(adapter.validate_json(result))
+
+
+def _reencode_by_parts(ep: Endpoint, data: dict) -> bytes:
+    """The response whose fields besides its list of parts validate (the first of ``ep.responses``
+    that does), its parts validated one by one."""
+    for model in ep.responses:
+        name, item = _parts_field(model)
+        try:
+            head = model.model_validate({**data, name: []})
+        except ValidationError:
+            continue
+        parts = data.pop(name)
+        written = []
+        for k in range(len(parts)):
+            written.append(item.model_validate(parts[k]).model_dump_json().encode())
+            parts[k] = None
+        empty = f'"{name}":[]'.encode()
+        prefix, found, suffix = head.model_dump_json().encode().partition(empty)
+        assert found, (model.__name__, name)
+        return prefix + f'"{name}":['.encode() + b",".join(written) + b"]" + suffix
+    raise ValueError(f"the stored result is none of {[m.__name__ for m in ep.responses]}")
+
+
+def _parts_field(model: type[BaseModel]) -> tuple[str, type[BaseModel]]:
+    """The field of ``model`` that is a list of models (a split endpoint's parts) and its item type."""
+    for name, info in model.model_fields.items():
+        args = getattr(info.annotation, "__args__", ())
+        if getattr(info.annotation, "__origin__", None) is list and args and issubclass(args[0], BaseModel):
+            return name, args[0]
+    raise TypeError(f"{model.__name__} has no list of parts")
 
 
 # -- on the event loop -------------------------------------------------------------------------
