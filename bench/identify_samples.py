@@ -19,7 +19,11 @@ its time (the mean W² between two independent draws of the true law, over ``--f
 * **simulated**: fresh draws of η₀ through the model to each of t₁ … t₈, against the snapshot;
 * **velocity**: the model's v(x, t) against the true field f(x) at points of the true flow (a fresh
   draw moved by it) at t₁ … t₇ and the horizons' midpoints: ‖v − f‖ / ‖f‖ (L2 over the
-  points), the mean over those times.
+  points), the mean over those times, and ‖v‖/‖f‖ beside it.
+
+In 10-D the floor is mostly the 8 linear coordinates' sampling noise (even the independent coupling
+is within 1.5× of it), so the table gives the Duffing block's ratios (x₁, x₂, against their own
+floor) too.
 
 In 2-D the grid identify (``--grid`` ², the proximal default on the rasterised snapshots) on the
 same data runs beside it, its predictions by simulate from the same points.
@@ -131,7 +135,10 @@ def case(client, d: int, n: int, floors: int, grid: int, seed: int = 0) -> list[
     a = linear_block(d - 2) if d > 2 else None
     rng = np.random.default_rng(seed)
     snaps = [draw(rng, n, d, t, a) for t in TIMES]
-    floor = [np.mean([w2(draw(rng, n, d, t, a), draw(rng, n, d, t, a)) for _ in range(floors)]) for t in TIMES]
+    pairs = [[(draw(rng, n, d, t, a), draw(rng, n, d, t, a)) for _ in range(floors)] for t in TIMES]
+    floor = [np.mean([w2(p, q) for p, q in at]) for at in pairs]
+    # in 10-D the floor is mostly the linear block's sampling noise: the Duffing block (x₁, x₂) alone too
+    floor2 = [np.mean([w2(p[:, :2], q[:, :2]) for p, q in at]) for at in pairs]
     observed = list(range(0, len(TIMES), 2))
     held = [k for k in range(len(TIMES)) if k not in observed]
     fresh = rng.uniform(-2, 2, (n, d))
@@ -143,8 +150,10 @@ def case(client, d: int, n: int, floors: int, grid: int, seed: int = 0) -> list[
     probes = {t: flow(probe0, t, a) for t in probe_times}
     queries = [{"time": t, "point": p.tolist()} for t in probe_times for p in probes[t]]
 
-    def ratio(k: int, pts: np.ndarray, weights=None) -> float:
-        return w2(pts, snaps[k], weights) / floor[k]
+    def ratio(k: int, pts: np.ndarray, weights=None) -> np.ndarray:
+        """W² to the snapshot over the floor, and on the Duffing block over its floor."""
+        full = w2(pts, snaps[k], weights) / floor[k]
+        return np.array([full, w2(pts[:, :2], snaps[k][:, :2], weights) / floor2[k] if d > 2 else full])
 
     def horizon_of(k: int) -> int:
         return max(j for j, o in enumerate(observed) if o < k)
@@ -160,17 +169,18 @@ def case(client, d: int, n: int, floors: int, grid: int, seed: int = 0) -> list[
         lp_held.append(ratio(k, pts, mass))
         pick = rng.permutation(n)
         indep_held.append(ratio(k, (1 - s) * snaps[i0] + s * snaps[i1][pick]))
-    rows.append([f"{d}-D", "exact-LP interpolation (POT)", *summary(lp_held), "", "", "", ""])
-    rows.append([f"{d}-D", "independent coupling", *summary(indep_held), "", "", "", ""])
+    rows.append([f"{d}-D", "exact-LP interpolation (POT)", *summary(lp_held), "", "", "", "", block(d, lp_held)])
+    rows.append([f"{d}-D", "independent coupling", *summary(indep_held), "", "", "", "", block(d, indep_held)])
 
     variants = [("samples, coupling entropic", {"coupling": "entropic"}), ("samples, coupling lp", {"coupling": "lp"})]
     if d == 2 and grid:
         g = {"lower": [-4.0, -4.0], "upper": [4.0, 4.0], "shape": [grid, grid]}
-        variants.append((f"grid {grid}², proximal", {"grid": g}))
+        # (nine frames a horizon: the grid model's field is linear in time between frames)
+        variants.append((f"grid {grid}², proximal", {"grid": g, "frames_per_horizon": 9}))
     for name, options in variants:
         request = {
             "observations": [{"time": TIMES[k], "density": samples(snaps[k])} for k in observed],
-            "frames_per_horizon": 2,
+            "frames_per_horizon": 2,  # (the model on samples needs none: its maps are its field)
             **options,
         }
         model, seconds = run_job(client, "identify", request)
@@ -187,6 +197,7 @@ def case(client, d: int, n: int, floors: int, grid: int, seed: int = 0) -> list[
             np.linalg.norm(v[i] - field(probes[t], a)) / np.linalg.norm(field(probes[t], a))
             for i, t in enumerate(probe_times)
         ]
+        speeds = [np.linalg.norm(v[i]) / np.linalg.norm(field(probes[t], a)) for i, t in enumerate(probe_times)]
         eps = [h.get("epsilon_choice", {}).get("epsilon") for h in model["horizons"]]
         note = f"{seconds:.1f} s" + (f", ε/median {np.mean(eps_ratio(model)):.3g}" if all(eps) else "")
         rows.append(
@@ -195,8 +206,9 @@ def case(client, d: int, n: int, floors: int, grid: int, seed: int = 0) -> list[
                 name,
                 *summary(predicted),
                 *summary(simulated),
-                f"{np.mean(errors):.3f}",
+                f"{np.mean(errors):.3f} ({np.mean(speeds):.2f})",
                 note,
+                block(d, predicted, simulated),
             ]
         )
     print(f"floors ({d}-D):", " ".join(f"{f:.4g}" for f in floor), flush=True)
@@ -207,8 +219,19 @@ def eps_ratio(model: dict) -> list[float]:
     return [h["epsilon_choice"]["epsilon"] / h["epsilon_choice"]["scale"] for h in model["horizons"]]
 
 
-def summary(values: list[float]) -> list[str]:
-    return [f"{np.mean(values):.2f}", f"{np.min(values):.2f}–{np.max(values):.2f}"]
+def summary(values: list[np.ndarray]) -> list[str]:
+    full = [v[0] for v in values]
+    return [f"{np.mean(full):.2f}", f"{np.min(full):.2f}–{np.max(full):.2f}"]
+
+
+def block(d: int, held: list[np.ndarray], simulated: list[np.ndarray] | None = None) -> str:
+    """The Duffing block's held-out and simulated ratios (mean, and the largest simulated)."""
+    if d == 2:
+        return ""
+    text = f"{np.mean([v[1] for v in held]):.2f}"
+    if simulated:
+        text += f" / {np.mean([v[1] for v in simulated]):.2f} (≤ {np.max([v[1] for v in simulated]):.2f})"
+    return text
 
 
 def scale(client, n: int, d: int, snapshots: int = 10) -> None:
@@ -319,8 +342,9 @@ def main() -> None:
                     "range",
                     "simulated / floor (mean)",
                     "range",
-                    "velocity rel. L2",
+                    "velocity rel. L2 (‖v‖/‖f‖)",
                     "identify",
+                    "x₁, x₂ only: held out / simulated",
                 ],
                 rows,
             )

@@ -158,7 +158,7 @@ class Observation(_Request):
 class Coupling(StrEnum):
     """How identify on samples couples consecutive snapshots: ``lp`` the exact LP (up to
     ``max_samples`` points a snapshot), ``entropic`` the entropic map (up to
-    ``max_entropic_samples``), ``auto`` the LP up to 1000 points a snapshot and the entropic map
+    ``max_entropic_samples``), ``auto`` the LP up to 2000 points a snapshot and the entropic map
     above."""
 
     auto = "auto"
@@ -214,7 +214,7 @@ class IdentifyRequest(_DynamicOptions):
     coupling: Coupling = Field(
         Coupling.auto,
         description="on samples (no grid): `lp` the exact LP, `entropic` the entropic map, `auto` the LP up to "
-        "1000 points a snapshot and the entropic map above",
+        "2000 points a snapshot and the entropic map above",
     )
     epsilon: Epsilon = Field(
         "auto",

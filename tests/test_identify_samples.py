@@ -129,12 +129,12 @@ def test_simulate_is_the_interpolation_and_its_flow_property():
 
 def test_fresh_draws_simulated_through_the_model_land_on_the_next_snapshot(client):
     """Monte-Carlo of simulate: fresh draws of η₀ through a model identified on 2000-point Gaussian
-    snapshots (inline, and as the identify job's id) have the next snapshot's mean and covariance."""
+    snapshots (entropic inline, and auto — the LP — as the identify job's id) have the next
+    snapshot's mean and covariance."""
     rng = np.random.default_rng(2)
     x, y = gaussian_draw(rng, M0, S0, 2000), gaussian_draw(rng, M1, S1, 2000)
     obs = [{"time": 0.0, "density": samples(x)}, {"time": 2.0, "density": samples(y)}]
-    model = client.post("/v1/models/identify", json={"observations": obs}).json()
-    assert model["horizons"][0]["coupling"] == "entropic"  # auto: 2000 points are above the LP's share
+    model = client.post("/v1/models/identify", json={"observations": obs, "coupling": "entropic"}).json()
     body = {"initial": {"kind": "gaussian", "mean": M0.tolist(), "cov": S0.tolist()}, "count": 4000, "seed": 5}
     out = client.post("/v1/models/simulate", json={"model": model, **body, "times": [1.0, 2.0]}).json()["times"]
     end = np.asarray(out[1]["points"])
@@ -144,8 +144,9 @@ def test_fresh_draws_simulated_through_the_model_land_on_the_next_snapshot(clien
     ts = 0.5 * (np.eye(2) + bures_map(S0, S1))
     np.testing.assert_allclose(np.cov(mid.T), ts @ S0 @ ts.T, atol=0.1)
     with jobs_client() as c:
-        job = submit(c, "identify", {"observations": obs, "coupling": "lp"})
+        job = submit(c, "identify", {"observations": obs})
         assert wait_for(c, job["id"], finished)["state"] == "succeeded"
+        assert c.get(f"/v1/jobs/{job['id']}/result").json()["horizons"][0]["coupling"] == "lp"  # auto: ≤ 2000
         by_job = c.post("/v1/models/simulate", json={"model_job": job["id"], **body, "times": [2.0]})
         assert by_job.status_code == 200, by_job.text
         end = np.asarray(by_job.json()["times"][0]["points"])

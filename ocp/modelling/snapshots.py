@@ -47,8 +47,11 @@ LP_FIELD_EPSILON = 2.0**-6
 LP_FIELD_TOLERANCE = 1e-3
 
 #: ``auto`` couples a horizon by the exact LP when neither snapshot has more points than this, and
-#: by the entropic map above (the LP's time grows faster than n², and its plan is n × m)
-AUTO_LP_POINTS = 1000
+#: by the entropic map above (the LP's time grows faster than n², and its plan is n × m). On the
+#: Duffing case of ``bench/identify_samples.py`` at 2000 points the LP is as fast (3–5 s for four
+#: horizons), as good in 2-D, and in 10-D much better on the two Duffing coordinates, which the
+#: entropic map's one ε (chosen on all ten) smooths away
+AUTO_LP_POINTS = 2000
 
 #: Newton's stopping rule for preimages: the residual |T_s(z) − x| below this fraction of the
 #: snapshots' spread
@@ -82,6 +85,13 @@ class SnapshotHorizon:
     plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
+def resolve_coupling(coupling: str, n: int, m: int) -> str:
+    """``coupling`` with ``auto`` resolved for snapshots of n and m points (:data:`AUTO_LP_POINTS`)."""
+    if coupling != "auto":
+        return coupling
+    return "lp" if max(n, m) <= AUTO_LP_POINTS else "entropic"
+
+
 def couple(
     source: Empirical,
     target: Empirical,
@@ -100,8 +110,7 @@ def couple(
 
     if source.dim != target.dim:
         raise DomainError(f"the snapshots are {source.dim}- and {target.dim}-dimensional")
-    if coupling == "auto":
-        coupling = "lp" if max(len(source.points), len(target.points)) <= AUTO_LP_POINTS else "entropic"
+    coupling = resolve_coupling(coupling, len(source.points), len(target.points))
     deadline = None if time_limit is None else time.perf_counter() + time_limit
     s = np.linspace(0.0, 1.0, frames)
     times = start + s * (end - start)

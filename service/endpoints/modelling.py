@@ -62,11 +62,9 @@ def _snapshot_horizon_cost(body: IdentifyRequest, j: int) -> float:
 
 
 def _coupling(body: IdentifyRequest, n: int, m: int) -> Coupling:
-    from ocp.modelling.snapshots import AUTO_LP_POINTS
+    from ocp.modelling.snapshots import resolve_coupling
 
-    if body.coupling is not Coupling.auto:
-        return body.coupling
-    return Coupling.lp if max(n, m) <= AUTO_LP_POINTS else Coupling.entropic
+    return Coupling(resolve_coupling(body.coupling.value, n, m))
 
 
 def propagate_cost(body: PropagateRequest) -> float:
