@@ -28,8 +28,9 @@ floor) too.
 In 2-D the grid identify (``--grid`` ², the proximal default on the rasterised snapshots) on the
 same data runs beside it, its predictions by simulate from the same points.
 
-``--scale``: 10 snapshots of 10 000 points in d = 30 identified at the defaults (coupling auto →
-entropic, ε auto), frames returned as base64; seconds and the workers' peak RSS.
+``--scale``: 10 snapshots of 10 000 points in d = 30 (sent as base64 float32) identified at the
+defaults (coupling auto → entropic, ε auto; the settings' defaults but ``max_response_values``),
+frames returned as base64; seconds and the workers' peak RSS.
 """
 
 from __future__ import annotations
@@ -240,7 +241,7 @@ def scale(client, n: int, d: int, snapshots: int = 10) -> None:
     x = rng.standard_normal((n, d)) * np.linspace(0.5, 2.0, d)
     obs = []
     for j in range(snapshots):
-        obs.append({"time": 0.5 * j + 0.1 * j * j, "density": samples(x)})
+        obs.append({"time": 0.5 * j + 0.1 * j * j, "density": {"kind": "samples", "points": encoded(x)}})
         x = 0.95 * x @ rotation.T + 0.2 + 0.1 * rng.standard_normal((n, d))
     request = {"observations": obs, "frames_per_horizon": 2}
     t0 = time.perf_counter()
@@ -280,6 +281,15 @@ def scale(client, n: int, d: int, snapshots: int = 10) -> None:
     )
     print(f"response: {len(result.content) / 2**20:.0f} MB (base64 arrays)")
     print("peak RSS by process (MB):", {pid: round(v / 2**20) for pid, v in sorted(PEAKS.items())})
+
+
+def encoded(a: np.ndarray) -> dict:
+    """An array as the service takes it base64-encoded (float32: 1.2 MB a snapshot, where JSON lists
+    take 6 MB and 10 of them are over the default body limit)."""
+    import base64
+
+    data = np.ascontiguousarray(a, dtype="<f4")
+    return {"dtype": "float32", "shape": list(a.shape), "data": base64.b64encode(data.tobytes()).decode()}
 
 
 def worker_peak_rss() -> int:
@@ -324,7 +334,9 @@ def main() -> None:
     from service.app import create_app
     from service.settings import Settings
 
-    settings = Settings(workers=2, max_response_values=2**24, max_body_bytes=2**30, job_time_limit=3600)
+    # the defaults but one: 9 horizons × (2 frames + the map) of 10 000 points in 30-D are 8.46 M
+    # numbers, past the default max_response_values (8 388 608)
+    settings = Settings(workers=2, max_response_values=2**24)
     print(machine())
     with TestClient(create_app(settings)) as client:
         if args.scale:
