@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import math
-from enum import StrEnum
 from itertools import pairwise
 from typing import Annotated, Any, Literal
 
@@ -33,21 +32,17 @@ from models.arrays import (
     symmetric_array,
 )
 from models.base import (
-    EPSILON_CHOICE_FIELD,
-    EntropicMap,
     Epsilon,
-    EpsilonChoiceReport,
     GridArray,
     OutMatrix,
     OutVector,
     RasterMethod,
-    SinkhornReport,
     _grid_axes,
     _l,
     _Request,
 )
 from models.densities import Density, GaussianDensity, Grid, SamplesDensity
-from models.output_maps import EntropicMapArrays
+from models.snapshots import Coupling, SampleModel
 from models.systems import ContinuousSystemModel
 from models.transport import (
     POTENTIAL_ENERGY,
@@ -153,17 +148,6 @@ def initial_samples(init, count: int | None, seed: int) -> tuple[np.ndarray, np.
 class Observation(_Request):
     time: FiniteFloat
     density: Density
-
-
-class Coupling(StrEnum):
-    """How identify on samples couples consecutive snapshots: ``lp`` the exact LP (up to
-    ``max_samples`` points a snapshot), ``entropic`` the entropic map (up to
-    ``max_entropic_samples``), ``auto`` the LP up to 2000 points a snapshot and the entropic map
-    above."""
-
-    auto = "auto"
-    lp = "lp"
-    entropic = "entropic"
 
 
 SAMPLES_SPACE = (
@@ -405,46 +389,6 @@ class IdentifiedModel(BaseModel):
         )
 
 
-class SampleModelHorizon(BaseModel):
-    model_config = ConfigDict(extra="ignore")
-    start: FiniteFloat
-    end: FiniteFloat
-    map: EntropicMapArrays = Field(description="the horizon's map T, as identify on samples gives it")
-
-
-class SampleModel(BaseModel):
-    """An identify-on-samples result (its horizons' spans and maps; other fields are ignored): on
-    each horizon the McCann interpolation (1 − s) I + s T of its map."""
-
-    model_config = ConfigDict(extra="ignore")
-    horizons: Annotated[list[SampleModelHorizon], Field(min_length=1)]
-
-    @model_validator(mode="after")
-    def _consistent(self):
-        previous_end = None
-        d = self.horizons[0].map.dim
-        for j, h in enumerate(self.horizons):
-            if not h.end > h.start:
-                raise ValueError(f"horizons[{j}]: end must exceed start")
-            if previous_end is not None and h.start != previous_end:
-                raise ValueError(
-                    f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({previous_end})"
-                )
-            if h.map.dim != d:
-                raise ValueError(f"horizons[{j}].map is {h.map.dim}-dimensional, horizons[0].map {d}-dimensional")
-            previous_end = h.end
-        return self
-
-    @property
-    def dim(self) -> int:
-        return self.horizons[0].map.dim
-
-    def to_ocp(self):
-        from ocp.modelling.snapshots import HorizonMap, SampleFlow
-
-        return SampleFlow([HorizonMap(h.start, h.end, h.map.to_entropic_map()) for h in self.horizons])
-
-
 def _model_space(value: Any) -> str:
     """A model on a grid has one; a model on samples has none."""
     if isinstance(value, dict):
@@ -614,55 +558,6 @@ class IdentifyHorizon(BaseModel):
 class IdentifyResponse(BaseModel):
     grid: Grid
     horizons: list[IdentifyHorizon]
-
-
-class SampleFrame(BaseModel):
-    time: float = Field(description="physical time t_j + s Δt_j")
-    points: GridArray = Field(description="the interpolation's points, k × d")
-    weights: GridArray = Field(description="their masses, k, summing to 1")
-
-
-class SampleIdentifyHorizon(BaseModel):
-    start: float
-    end: float
-    coupling: Coupling = Field(description="the coupling used (`auto` resolved): lp or entropic")
-    squared_distance: float = Field(
-        description="lp: W₂² of the snapshots (the exact LP); entropic: the map's cost Σ a_i |T(x_i) − x_i|², "
-        "the kinetic energy of the interpolation (≥ W₂², → W₂² as ε → 0)"
-    )
-    frames: list[SampleFrame] = Field(
-        description="the displacement interpolation: entropic, the source's points moved by s (T − I); lp, the "
-        "optimal plan's pairs (1 − s) x_i + s y_k with their masses"
-    )
-    map: EntropicMap = Field(
-        description="the horizon's map T, defined at every x: the model's velocity is v(x, t) = (T(z) − z)/Δt_j with "
-        "(1 − s) z + s T(z) = x; for lp the entropic map at a small ε started from the LP's duals (the LP's pairing "
-        "extended to every point)"
-    )
-    sinkhorn: SinkhornReport = Field(description="how the Sinkhorn solve of the map ended")
-    epsilon_choice: EpsilonChoiceReport | None = EPSILON_CHOICE_FIELD
-
-    @classmethod
-    def of(cls, h, seconds: float) -> SampleIdentifyHorizon:
-        """From an :class:`ocp.modelling.snapshots.SnapshotHorizon`."""
-        r = h.entropic
-        return cls(
-            start=h.start,
-            end=h.end,
-            coupling=Coupling(h.coupling),
-            squared_distance=h.squared_distance,
-            frames=[SampleFrame(time=f.time, points=f.points, weights=f.weights) for f in h.frames],
-            map=EntropicMap.of(h.map),
-            sinkhorn=SinkhornReport.of(r, seconds),
-            epsilon_choice=None if r.choice is None else EpsilonChoiceReport.of(r.choice),
-        )
-
-
-class SampleIdentifyResponse(BaseModel):
-    """Identify on samples: per horizon the map between consecutive snapshots and its displacement
-    interpolation; as a whole a model ``/v1/models/simulate`` takes."""
-
-    horizons: list[SampleIdentifyHorizon]
 
 
 class SimulatedPoints(BaseModel):

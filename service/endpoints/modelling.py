@@ -18,13 +18,12 @@ from models.modelling import (
     IdentifyResponse,
     PropagateRequest,
     PropagateResponse,
-    SampleIdentifyHorizon,
-    SampleIdentifyResponse,
     SampleModel,
     SimulatedPoints,
     SimulateRequest,
     SimulateResponse,
 )
+from models.snapshots import SampleIdentifyHorizon, SampleIdentifyResponse
 from ocp.errors import DomainError, SolverFailure
 from ocp.modelling import liouville
 from service.endpoints.common import (
