@@ -28,6 +28,7 @@ from service.http.routers import add_body_schemas, figures, jobs, ops, solves, u
 from service.jobs.manager import JobManager
 from service.jobs.store import open_store
 from service.logs import RequestIds
+from service.runtime.cores import CoreShare
 from service.runtime.dispatch import Executor, Lanes
 from service.runtime.pool import SolverPool
 from service.settings import Settings
@@ -112,17 +113,27 @@ def _openapi(app: FastAPI):
 def _lanes(settings: Settings) -> Lanes:
     """The interactive and quick lanes are always local worker processes; the batch lane local
     ones or Ray."""
+    # the quick and batch lanes' running solves share the cores (service.runtime.cores); every
+    # worker starts with as many threads as one solve may take (one zygote forks them all)
+    cores = CoreShare(settings.solve_threads)
     common: dict[str, Any] = {
-        "blas_threads": settings.blas_threads,
+        "blas_threads": settings.solve_threads,
         "max_pending": settings.max_pending_solves,
         "cancel_grace": settings.cancel_grace,
         "start_method": settings.worker_start,
     }
     # interactive calls are short closed forms: recycling (a 1.4 s start on a busy CPU every
     # few seconds under load) would cost more than any leak it bounds
-    interactive = SolverPool(settings.interactive_workers, name="interactive", pipeline=32, warm=False, **common)
+    interactive = SolverPool(
+        settings.interactive_workers, name="interactive", pipeline=32, warm=False, call_threads=1, **common
+    )
     quick = SolverPool(
-        settings.quick_workers, name="quick", nice=settings.quick_nice, max_tasks=settings.worker_max_tasks, **common
+        settings.quick_workers,
+        name="quick",
+        nice=settings.quick_nice,
+        max_tasks=settings.worker_max_tasks,
+        cores=cores,
+        **common,
     )
     batch: Executor
     if settings.executor == "ray":
@@ -132,12 +143,17 @@ def _lanes(settings: Settings) -> Lanes:
             settings.ray_address,
             settings.ray_task_cpus,
             settings.workers,
-            blas_threads=settings.blas_threads,
+            blas_threads=settings.blas_threads or max(1, int(settings.ray_task_cpus)),
             max_pending=settings.max_pending_solves,
         )
     else:
         batch = SolverPool(
-            settings.workers, name="batch", nice=settings.batch_nice, max_tasks=settings.worker_max_tasks, **common
+            settings.workers,
+            name="batch",
+            nice=settings.batch_nice,
+            max_tasks=settings.worker_max_tasks,
+            cores=cores,
+            **common,
         )
     return Lanes(
         interactive=interactive,

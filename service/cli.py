@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     # process imports the app (forked workers: the zygote does, once for all); on 2 cores, one
     # more beside it would slow both
     prestart(
-        min(1, settings.interactive_workers), settings.blas_threads, warm=False, start_method=settings.worker_start
+        min(1, settings.interactive_workers), settings.solve_threads, warm=False, start_method=settings.worker_start
     )
 
     import uvicorn

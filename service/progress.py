@@ -7,7 +7,7 @@ task; in a Ray task it goes to the task's sink; anywhere else it does nothing. A
 endpoints' solve functions import it, and so do the worker that sets its channel and the pool on
 the other end of it, which speak its frames.
 
-Frames are length-prefixed pickles. To the worker: ``("call", task_id, fn, args)`` and
+Frames are length-prefixed pickles. To the worker: ``("call", task_id, fn, args, threads)`` and
 ``("cancel", task_id)``. From it: ``("ready", pid)`` once, then per task ``("progress", task_id,
 data)`` any number of times and one of ``("ok", task_id, result)`` or ``("error", task_id,
 exception, traceback_text)``.
@@ -62,17 +62,26 @@ task: int | None = None
 last_sent = 0.0
 #: tasks the service has cancelled (read from the channel at each report)
 cancelled: set[int] = set()
+#: the threads the running task may use (its share of the cores; what the worker last applied)
+threads = 0
 #: where progress goes when the task runs elsewhere than in a pool worker (a Ray task)
 sink: Callable[[dict], None] | None = None
 
 
 def _poll_cancel() -> None:
-    """Read every frame waiting on the channel (only cancels arrive while a task runs)."""
+    """Read every frame waiting on the channel (while a task runs only cancels and new shares of
+    the cores arrive; a share is applied here, between two of the solver's steps)."""
+    global threads  # noqa: PLW0603 (the worker's one thread count)
     assert channel is not None
     while select.select([channel], [], [], 0)[0]:
         frame = pickle.loads(recv_frame(channel))
         if frame[0] == "cancel":
             cancelled.add(frame[1])
+        elif frame[0] == "threads" and frame[1] == task and frame[2] != threads:
+            from service.runtime.cores import apply_threads
+
+            apply_threads(frame[2])
+            threads = frame[2]
     if task in cancelled:
         raise TaskCancelled(f"task {task} cancelled")
 

@@ -79,7 +79,9 @@ class Settings(BaseSettings):
         description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane (they run at full speed when the CPU is otherwise idle).",
     )
     blas_threads: int = Field(
-        1, ge=1, description="BLAS/OpenMP threads per worker process (OMP_NUM_THREADS and friends)."
+        0,
+        ge=0,
+        description="Most threads one solve uses (numba's kernels, BLAS, OpenMP); 0: the CPUs available. The running solves of the quick and batch lanes share them equally, re-shared as solves start and end (a lone solve uses every core, two on two cores one each); closed forms use one.",
     )
     worker_start: Literal["fork", "spawn"] = Field(
         "fork" if sys.platform.startswith("linux") else "spawn",
@@ -211,6 +213,11 @@ class Settings(BaseSettings):
         "json",
         description="`json`: one JSON object per line with request and job ids; `text`: for reading in a terminal.",
     )
+
+    @property
+    def solve_threads(self) -> int:
+        """``blas_threads`` resolved: the most threads one solve uses."""
+        return self.blas_threads or available_cpus()
 
     @property
     def limits(self) -> Limits:

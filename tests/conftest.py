@@ -74,13 +74,15 @@ def store_url(request) -> str:
 
 
 @contextmanager
-def zygote_stopped(blas_threads: int = 1):
-    """This process's worker zygote (for ``blas_threads``) stopped by SIGSTOP for the block: no
+def zygote_stopped(blas_threads: int | None = None):
+    """This process's worker zygote (for ``blas_threads``, by default the service's: its solves'
+    thread count) stopped by SIGSTOP for the block: no
     worker it would fork starts until the block ends (a start held as long as the test needs,
     where a fork is otherwise up within 20 ms). Started first if it is not running."""
     from service.runtime.launch import zygote_for
     from service.runtime.pool import SolverPool
 
+    blas_threads = blas_threads or Settings().solve_threads
     zygote = zygote_for(blas_threads)
     if zygote.pid is None or not Path(f"/proc/{zygote.pid}").exists():
 

@@ -289,3 +289,59 @@ def test_a_ray_join_that_fails_is_tried_again_in_the_background(monkeypatch):
         f"batch: joining Ray; 1 joins failed, the last: {reason}",
         f"batch: joining Ray; 2 joins failed, the last: {reason}",
     ]
+
+
+def test_the_running_solves_share_the_cores_equally_and_are_told_when_it_changes():
+    from service.runtime.cores import CoreShare
+
+    told: dict[str, list[int]] = {"a": [], "b": [], "c": []}
+    share = CoreShare(4)
+    assert share.start(1, told["a"].append) == 4
+    assert share.start(2, told["b"].append) == 2 and told["a"] == [2]
+    assert share.start(3, told["c"].append) == 1 and told == {"a": [2, 1], "b": [1], "c": []}
+    share.end(2)
+    assert told == {"a": [2, 1, 2], "b": [1], "c": [2]}
+    share.end(2)  # (an abandoned task ends once)
+    share.end(1)
+    share.end(3)
+    assert share.start(4, told["a"].append) == 4 and CoreShare(1).start(1, print) == 1
+
+
+def test_a_lone_solve_takes_every_core_and_a_second_one_half():
+    """Two pools sharing two cores: a call alone runs on two numba and BLAS threads; one that starts
+    while another runs on one (and the running one is told its new share)."""
+    from service.runtime.cores import CoreShare, threads_now
+
+    async def scenario():
+        cores = CoreShare(2)
+        a, b = SolverPool(1, blas_threads=2, cores=cores), SolverPool(1, blas_threads=2, cores=cores)
+        try:
+            alone = await a.run(threads_now)
+            sleeping = asyncio.create_task(a.run(time.sleep, 1.0))
+            while a.busy == 0:
+                await asyncio.sleep(0.01)
+            beside = await b.run(threads_now)
+            await sleeping
+            after = await b.run(threads_now)
+            return alone, beside, after
+        finally:
+            await a.close()
+            await b.close()
+
+    assert run(scenario()) == ((2, 2), (1, 1), (2, 2))
+
+
+def test_pipelined_calls_with_large_arguments_and_answers_do_not_deadlock():
+    """Calls sent to a worker in one write while it answers the first: the pool reads the answers
+    while it is still writing the later calls (a 10 MB identify request parsed beside another
+    once filled both sockets' buffers: the worker blocked sending, the pool writing)."""
+
+    async def scenario():
+        pool = SolverPool(1, pipeline=4, warm=False)
+        try:
+            payloads = [bytes([k]) * 8_000_000 for k in range(3)]
+            return await asyncio.wait_for(asyncio.gather(*(pool.run(bytes.upper, p) for p in payloads)), 60)
+        finally:
+            await pool.close()
+
+    assert [len(r) for r in run(scenario())] == [8_000_000] * 3

@@ -88,10 +88,7 @@ class _Grid:
     def __init__(self, grid) -> None:
         self.grid = grid
         self.shape = tuple(int(n) for n in grid.shape)
-        # threads of the kernels and transforms: numba's (NUMBA_NUM_THREADS, which the service's
-        # workers set to blas_threads), on grids large enough to share (a thread's start costs
-        # more than a 64² transform)
-        self.threads = kernels.get_num_threads() if int(np.prod(self.shape)) >= PARALLEL_CELLS else 1
+        self._parallel = int(np.prod(self.shape)) >= PARALLEL_CELLS
         if min(self.shape) < 2:
             from ocp.errors import DomainError
 
@@ -117,6 +114,13 @@ class _Grid:
         self.inv_laplacian = 1.0 / eig
         self.inv_laplacian.flat[0] = 0.0
         self.inv_laplacian32 = self.inv_laplacian.astype(np.float32)
+
+    @property
+    def threads(self) -> int:
+        """Threads of the kernels and transforms: numba's current count (in the service, the solve's
+        share of the cores, which may change between two iterations), on grids large enough to
+        share (a thread's start costs more than a 64² transform)."""
+        return kernels.get_num_threads() if self._parallel else 1
 
     def solve_poisson(self, f: np.ndarray) -> np.ndarray:
         """(−Δ)⁻¹ f with Neumann conditions on the box, mean zero (f's mean is ignored); in

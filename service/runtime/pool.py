@@ -34,6 +34,7 @@ from typing import Any
 
 from service.errors import ServiceUnavailable
 from service.progress import HEADER
+from service.runtime.cores import CoreShare
 from service.runtime.launch import DEFAULT_START, exit_text, launch
 
 log = logging.getLogger("densitrack")
@@ -103,6 +104,16 @@ class _Worker:
             self.process.kill()
 
 
+def _teller(worker: _Worker, task_id: int) -> Callable[[int], None]:
+    """Tells ``worker`` its running task's new share of the cores (applied at its next report)."""
+
+    def tell(threads: int) -> None:
+        if worker.process.returncode is None and not worker.writer.is_closing():
+            worker.send_nowait(("threads", task_id, threads))
+
+    return tell
+
+
 class SolverPool:
     """``workers`` solver processes fed from one queue; ``await pool.run(fn, *args)``.
 
@@ -110,7 +121,9 @@ class SolverPool:
     solves waiting for a worker — beyond it :meth:`run` raises :class:`QueueFull`;
     ``max_tasks`` (0: never) recycles a worker after that many tasks; ``pipeline`` > 1 sends
     up to that many waiting tasks to a worker at once (for short tasks: the worker need not
-    wait for the loop between two of them); ``start_method`` is ``"fork"`` (from the zygote) or
+    wait for the loop between two of them); ``cores`` (a :class:`~service.runtime.cores.CoreShare`)
+    gives each running task its share of the cores, ``call_threads`` the threads of each call of a
+    pool without; ``start_method`` is ``"fork"`` (from the zygote) or
     ``"spawn"`` (see :mod:`service.runtime.launch`); ``warm`` has each worker load the compiled kernels
     before it says it is ready (not worth it for a lane of closed forms).
     """
@@ -128,8 +141,15 @@ class SolverPool:
         pipeline: int = 1,
         warm: bool = True,
         start_method: str = DEFAULT_START,
+        cores: CoreShare | None = None,
+        call_threads: int | None = None,
     ) -> None:
         self.workers, self.blas_threads = workers, blas_threads
+        if cores is not None and pipeline != 1:
+            raise ValueError("a pool whose tasks share cores sends one call at a time (pipeline 1)")
+        #: the cores this pool's running tasks share with other pools'; without, each call uses
+        #: ``call_threads`` (by default ``blas_threads``, what the workers start with)
+        self.cores, self.call_threads = cores, call_threads or blas_threads
         self.name, self.nice, self.max_pending, self.max_tasks = name, nice, max_pending, max_tasks
         self.cancel_grace, self.pipeline, self.warm = cancel_grace, pipeline, warm
         if start_method not in ("fork", "spawn"):
@@ -393,9 +413,15 @@ class SolverPool:
         answers in order, each call's progress frames before its result."""
         frames, sent = [], []
         for task in batch:
+            threads = self.call_threads
+            if self.cores is not None:  # (a batch of one: see __init__)
+                threads = self.cores.start(id(task), _teller(worker, id(task)))
             try:
-                data = pickle.dumps(("call", id(task), task.fn, task.args), protocol=pickle.HIGHEST_PROTOCOL)
+                call = ("call", id(task), task.fn, task.args, threads)
+                data = pickle.dumps(call, protocol=pickle.HIGHEST_PROTOCOL)
             except (pickle.PicklingError, TypeError, AttributeError) as exc:  # the call would not pickle
+                if self.cores is not None:
+                    self.cores.end(id(task))
                 task.future.set_exception(RemoteError(exc, "(while sending the call to a worker)"))
                 continue
             frames.append(HEADER.pack(len(data)) + data)
@@ -403,7 +429,19 @@ class SolverPool:
         if not sent:
             return
         worker.writer.write(b"".join(frames))
-        await worker.writer.drain()
+        # the answers are read while the later calls are still being written: a worker answering
+        # a large first call blocks until its answer is read, and would never read the rest
+        draining = asyncio.ensure_future(worker.writer.drain())
+        try:
+            await self._answers(worker, sent)
+        finally:
+            if not draining.done():
+                draining.cancel()
+            with contextlib.suppress(asyncio.CancelledError, ConnectionError):
+                await draining
+
+    async def _answers(self, worker: _Worker, sent: list[_Task]) -> None:
+        """Read the answers of ``sent`` (each call's progress frames before its result)."""
         for task in sent:
             worker.current, task.worker, task.started = task, worker, time.monotonic()
             if task.on_start is not None and not task.future.done():
@@ -425,6 +463,8 @@ class SolverPool:
                     break
             finally:
                 worker.current, task.worker = None, None
+                if self.cores is not None:
+                    self.cores.end(id(task))
 
     def _abandon(self, task: _Task) -> None:
         """The caller stopped waiting: stop the task if a worker is running it."""

@@ -14,7 +14,8 @@ imports POT in a background thread while it waits for its first call (a call tha
 sooner waits on the import lock; the compiled kernels load at the first call that needs one:
 the interactive lane's closed forms do not).
 
-Frames to the worker: ``("call", task_id, fn, args)`` and ``("cancel", task_id)``. Frames
+Frames to the worker: ``("call", task_id, fn, args, threads)``, ``("cancel", task_id)`` and
+``("threads", task_id, threads)`` (the task's new share of the cores, :mod:`service.runtime.cores`). Frames
 from it: ``("ready", pid)`` once, then per task ``("progress", task_id, data)`` any number
 of times and one of ``("ok", task_id, result)`` or ``("error", task_id, exception,
 traceback_text)``.
@@ -95,6 +96,7 @@ def main(fd: int, nice: int = 0, warm: bool = True, parent: int | None = None) -
     progress.channel = sock
     preload(READY)  # what a call's pickle names (0.3 s at its first call otherwise), and the solvers
     from service.runtime.calls import run_checked
+    from service.runtime.cores import apply_threads
 
     if warm:
         preload()  # POT and the compiled kernels too, before "ready" (forked: already imported)
@@ -125,7 +127,12 @@ def main(fd: int, nice: int = 0, warm: bool = True, parent: int | None = None) -
             if frame[0] == "cancel":  # for a task that has already ended
                 progress.cancelled.discard(frame[1])
                 continue
-            _, task_id, fn, args = frame
+            if frame[0] == "threads":  # a new share of the cores for a task that has already ended
+                continue
+            _, task_id, fn, args, threads = frame
+            if threads != progress.threads:
+                apply_threads(threads)
+                progress.threads = threads
             progress.task, progress.last_sent = task_id, 0.0
             result = run_checked(fn, args)
             reply: tuple = ("ok", task_id, result)
