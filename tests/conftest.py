@@ -22,6 +22,10 @@ ROOT = Path(__file__).resolve().parent.parent
 #: job stores of the tests' apps and servers live here, never in the user's state directory
 TEST_STATE = Path(tempfile.mkdtemp(prefix="densitrack-tests-"))
 os.environ["XDG_STATE_HOME"] = str(TEST_STATE)
+# the suite runs two test processes on two cores (pytest -n 2), each with its services: a solve
+# takes one thread (each service's cores are shared among its own solves only, so two services'
+# solves on all cores oversubscribed them: the suite took 485 s instead of 404)
+os.environ.setdefault("DENSITRACK_BLAS_THREADS", "1")
 
 
 def job_db() -> Path:
