@@ -496,20 +496,21 @@ def test_a_client_that_leaves_stops_its_solve_and_frees_the_worker():
     try:
         with pytest.raises(httpx.ReadTimeout):  # a long solve, given up after a second
             httpx.post(f"{url}/v1/transport/geodesic", json=geodesic(128, long=True), timeout=1.0)
-        # the one batch worker is free again: the next batch solve is not queued behind the
-        # abandoned one, which had minutes to go
-        t0 = time.monotonic()
+        # the one batch worker is free again: the next batch solve runs once the abandoned one,
+        # which had minutes to go, has been stopped — not after it has run to its end
         body = geodesic(32)
         endpoint = ENDPOINTS["geodesic"]
         assert endpoint.cost(endpoint.request.model_validate(body)) > 0.05  # the batch lane's (0.36 s)
-        r = httpx.post(f"{url}/v1/transport/geodesic", json=body, timeout=120)
+        # (no bound on the wall time: on a busy machine the niced batch worker yields the CPU to
+        # everything else, and a 120 s bound failed beside two busy loops; a hang is for
+        # pytest-timeout to report, and the metrics below say whether the abandoned solve stopped)
+        r = httpx.post(f"{url}/v1/transport/geodesic", json=body, timeout=None)
         assert r.status_code == 200, r.text
-        # not queued: the wall time is the solve's own plus the round trip (the abandoned solve had
-        # minutes to go; an absolute 40 s bound failed on a machine where this solve alone took ~40 s)
-        waited = time.monotonic() - t0 - r.json()["convergence"]["seconds"]
-        assert waited < 15.0, waited
         metrics = httpx.get(f"{url}/metrics").text
+        # stopped, not finished: had the second solve waited for the first to end, its outcome
+        # would be "ok" and no solve "cancelled"
         assert 'densitrack_solve_seconds_count{kind="geodesic",outcome="cancelled"} 1.0' in metrics
+        assert 'densitrack_solve_seconds_count{kind="geodesic",outcome="ok"} 1.0' in metrics
     finally:
         stop_server(proc)
 
