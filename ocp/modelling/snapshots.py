@@ -35,7 +35,7 @@ import numpy as np
 
 from ocp.errors import DomainError, SolverFailure
 from ocp.transport.discrete import Empirical
-from ocp.transport.entropic import EntropicMap, EntropicResult, median_cost
+from ocp.transport.entropic import EntropicMap, EntropicResult, map_cost, median_cost
 
 #: ε of an ``lp`` horizon's field, as a fraction of the median of ½|x − y|², and the marginal
 #: error its Sinkhorn solve (started from the LP's duals) stops at: at the source points the map
@@ -71,9 +71,8 @@ class Frame:
 class SnapshotHorizon:
     """One horizon's model: its ``map`` (the field's, see the module), W² (``squared_distance``: the
     LP's value, or the entropic map's cost Σ a_i |T(x_i) − x_i|², the kinetic energy of its
-    interpolation), its frames, and the solves behind it (``entropic``: the Sinkhorn solve and the
-    ε choice; for ``lp`` the smoothing solve; ``plan``: the LP's (source index, target index,
-    mass) triples)."""
+    interpolation), its frames, and the solve behind the map (``entropic``: the Sinkhorn solve and
+    the ε choice; for ``lp`` the smoothing solve)."""
 
     start: float
     end: float
@@ -82,7 +81,11 @@ class SnapshotHorizon:
     squared_distance: float
     frames: list[Frame]
     entropic: EntropicResult
-    plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
+def _frames(times: np.ndarray, s: np.ndarray, a: np.ndarray, b: np.ndarray, weights: np.ndarray) -> list[Frame]:
+    """The points (1 − s) a + s b with ``weights`` at each fraction s (physical time t)."""
+    return [Frame(float(t), (1 - si) * a + si * b, weights) for t, si in zip(times, s, strict=True)]
 
 
 def resolve_coupling(coupling: str, n: int, m: int) -> str:
@@ -106,6 +109,7 @@ def couple(
     """The model of the horizon [start, end] between two snapshots (see the module), by ``coupling``
     ``lp``, ``entropic`` (at ``epsilon``, or the hold-out choice when None) or ``auto``
     (:data:`AUTO_LP_POINTS`); ``frames`` frames at s = 0, 1/(F − 1), …, 1."""
+    from ocp.transport.discrete import exact_plan
     from ocp.transport.entropic import entropic_map, sinkhorn
 
     if source.dim != target.dim:
@@ -117,39 +121,25 @@ def couple(
     if coupling == "entropic":
         result = entropic_map(source, target, epsilon, time_limit=time_limit, progress=progress)
         m = result.map
-        moved = m.evaluate(source.points)
-        out = [
-            Frame(float(t), (1 - si) * source.points + si * moved, source.weights)
-            for t, si in zip(times, s, strict=True)
-        ]
+        out = _frames(times, s, source.points, m.evaluate(source.points), source.weights)
         return SnapshotHorizon(start, end, "entropic", m, result.squared_distance, out, result)
     if coupling != "lp":
         raise DomainError(f"unknown coupling {coupling!r}; use lp, entropic or auto")
-    import ot
-
-    x, y = source.points, target.points
-    cost = 0.5 * ot.dist(x, y)
-    from ocp.transport.discrete import EMD_MAX_ITERATIONS
-
-    plan, log = ot.emd(source.weights, target.weights, cost, numItermax=EMD_MAX_ITERATIONS, log=True)
-    if log.get("warning"):
-        raise SolverFailure(f"the exact transport LP stopped early: {log['warning']}")
-    i, k = np.nonzero(plan > 0)
-    mass = plan[i, k]
-    value = 2.0 * float(log["cost"])
-    del plan, cost
+    lp = exact_plan(source, target)
+    i, k = np.nonzero(lp.plan > 0)
+    out = _frames(times, s, source.points[i], target.points[k], lp.plan[i, k])
     if progress is not None:
-        progress({"phase": "exact LP", "squared_distance": value})
-    # the LP's duals (for the cost ½|x − y|², as this module's potentials) start Sinkhorn at a small ε
-    start_potentials = (np.asarray(log["u"], float), np.asarray(log["v"], float))
-    smoothing = LP_FIELD_EPSILON * median_cost(x, y)
+        progress({"phase": "exact LP", "squared_distance": lp.squared_distance})
+    # the LP's duals (halved: this module's potentials are for the cost ½|x − y|²) start Sinkhorn
+    # at a small ε
+    assert lp.potentials is not None
+    f, g = lp.potentials
+    smoothing = LP_FIELD_EPSILON * median_cost(source.points, target.points)
     solve = sinkhorn(
-        source, target, smoothing, LP_FIELD_TOLERANCE, start=start_potentials, deadline=deadline, progress=progress
+        source, target, smoothing, LP_FIELD_TOLERANCE, start=(0.5 * f, 0.5 * g), deadline=deadline, progress=progress
     )
-    m = solve.map
-    cost_of_map = float(source.weights @ np.sum((m.evaluate(x) - x) ** 2, axis=1))
-    out = [Frame(float(t), (1 - si) * x[i] + si * y[k], mass) for t, si in zip(times, s, strict=True)]
-    return SnapshotHorizon(start, end, "lp", m, value, out, EntropicResult(solve, cost_of_map), (i, k, mass))
+    result = EntropicResult(solve, map_cost(solve.map, source))
+    return SnapshotHorizon(start, end, "lp", solve.map, lp.squared_distance, out, result)
 
 
 def preimage(m: EntropicMap, x: np.ndarray, s: float, scale: float = 1.0, max_iterations: int = 60) -> np.ndarray:

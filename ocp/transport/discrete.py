@@ -51,10 +51,12 @@ class Empirical:
 
 @dataclass(frozen=True)
 class DiscretePlan:
-    """The exact LP's optimal plan between weighted samples and its value, W₂²."""
+    """The exact LP's optimal plan between weighted samples, its value W₂², and the LP's dual
+    potentials (f, g) for the cost |x − y|²: f_i + g_j ≤ |x_i − y_j|², with equality on the plan."""
 
     squared_distance: float
     plan: np.ndarray  # (n, m), rows sum to the source weights
+    potentials: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def _emd(source: Empirical, target: Empirical, want_plan: bool):
@@ -66,7 +68,7 @@ def _emd(source: Empirical, target: Empirical, want_plan: bool):
     plan, log = ot.emd(source.weights, target.weights, cost, numItermax=EMD_MAX_ITERATIONS, log=True)
     if log.get("warning"):
         raise SolverFailure(f"the exact transport LP stopped early: {log['warning']}")
-    return float(log["cost"]), (plan if want_plan else None)
+    return float(log["cost"]), (plan if want_plan else None), (np.asarray(log["u"]), np.asarray(log["v"]))
 
 
 def exact_squared_distance(source: Empirical, target: Empirical) -> float:
@@ -86,10 +88,11 @@ def exact_plan(source: Empirical, target: Empirical) -> DiscretePlan:
     Returns
     -------
     DiscretePlan
-        ``plan`` (n, m), rows summing to the source weights, columns to the target's.
+        ``plan`` (n, m), rows summing to the source weights, columns to the target's, and the
+        LP's dual potentials.
     """
-    value, plan = _emd(source, target, want_plan=True)
-    return DiscretePlan(value, plan)
+    value, plan, potentials = _emd(source, target, want_plan=True)
+    return DiscretePlan(value, plan, potentials)
 
 
 def quantile_squared_distance(source: Empirical, target: Empirical) -> float:

@@ -415,7 +415,8 @@ def _map_of(solve: EntropicSolve, centre: EntropicSolve | None) -> EntropicMap:
     return EntropicMap(plain.points, plain.weights, plain.potential, plain.epsilon, centre.map)
 
 
-def _map_cost(m: EntropicMap, source: Empirical) -> float:
+def map_cost(m: EntropicMap, source: Empirical) -> float:
+    """Σ_i a_i |T(x_i) − x_i|²: what the map moves the source by, in W₂²'s units."""
     moved = m.evaluate(source.points) - source.points
     return float(source.weights @ np.einsum("ij,ij->i", moved, moved))
 
@@ -456,4 +457,4 @@ def entropic_map(
 
     solve = solve_to(target)
     centre = solve_to(source) if debias else None
-    return EntropicResult(solve, _map_cost(_map_of(solve, centre), source), choice, centre)
+    return EntropicResult(solve, map_cost(_map_of(solve, centre), source), choice, centre)
