@@ -410,3 +410,15 @@ class SolverReport(BaseModel):
     )
     certified: bool | None = None
     mean: SolverReport | None = Field(None, description="the mean part's QP solver")
+
+
+def check_chained(horizons) -> None:
+    """A model's horizons (each with ``start`` and ``end``): each ends after it starts, where the
+    next one starts; a ValueError names the first that does not."""
+    for j, h in enumerate(horizons):
+        if not h.end > h.start:
+            raise ValueError(f"horizons[{j}]: end must exceed start")
+        if j and h.start != horizons[j - 1].end:
+            raise ValueError(
+                f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({horizons[j - 1].end})"
+            )

@@ -40,6 +40,7 @@ from models.base import (
     _grid_axes,
     _l,
     _Request,
+    check_chained,
 )
 from models.densities import Density, GaussianDensity, Grid, SamplesDensity
 from models.snapshots import Coupling, SampleModel
@@ -349,15 +350,8 @@ class IdentifiedModel(BaseModel):
     def _consistent(self):
         _grid_axes(self.grid, "model.grid")
         shape = (self.grid.dim, *self.grid.shape)
-        previous_end = None
+        check_chained(self.horizons)
         for j, h in enumerate(self.horizons):
-            if not h.end > h.start:
-                raise ValueError(f"horizons[{j}]: end must exceed start")
-            if previous_end is not None and h.start != previous_end:
-                raise ValueError(
-                    f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({previous_end})"
-                )
-            previous_end = h.end
             times = [f.time for f in h.frames]
             if times[0] != h.start or times[-1] != h.end or any(b <= a for a, b in pairwise(times)):
                 raise ValueError(f"horizons[{j}]: frame times must increase from start to end")

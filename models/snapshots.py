@@ -17,6 +17,7 @@ from models.base import (
     EpsilonChoiceReport,
     GridArray,
     SinkhornReport,
+    check_chained,
 )
 from models.output_maps import EntropicMapArrays
 
@@ -48,18 +49,11 @@ class SampleModel(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self):
-        previous_end = None
+        check_chained(self.horizons)
         d = self.horizons[0].map.dim
         for j, h in enumerate(self.horizons):
-            if not h.end > h.start:
-                raise ValueError(f"horizons[{j}]: end must exceed start")
-            if previous_end is not None and h.start != previous_end:
-                raise ValueError(
-                    f"horizons[{j}] starts at {h.start}, not where horizons[{j - 1}] ends ({previous_end})"
-                )
             if h.map.dim != d:
                 raise ValueError(f"horizons[{j}].map is {h.map.dim}-dimensional, horizons[0].map {d}-dimensional")
-            previous_end = h.end
         return self
 
     @property
