@@ -314,14 +314,19 @@ def test_a_lone_solve_takes_every_core_and_a_second_one_half():
 
     async def scenario():
         cores = CoreShare(2)
-        a, b = SolverPool(1, blas_threads=2, cores=cores), SolverPool(1, blas_threads=2, cores=cores)
+        a = SolverPool(1, blas_threads=2, cores=cores, cancel_grace=0.1)
+        b = SolverPool(1, blas_threads=2, cores=cores)
         try:
-            alone = await a.run(threads_now)
-            sleeping = asyncio.create_task(a.run(time.sleep, 1.0))
+            alone = await b.run(threads_now)
+            # a call that runs until it is cancelled (no wall-clock assumption: it holds its share
+            # for as long as the other call takes, however busy the machine)
+            holding = asyncio.create_task(a.run(time.sleep, 3600))
             while a.busy == 0:
                 await asyncio.sleep(0.01)
             beside = await b.run(threads_now)
-            await sleeping
+            holding.cancel()  # time.sleep reports no progress: its worker is killed, its share freed
+            while a.busy:
+                await asyncio.sleep(0.01)
             after = await b.run(threads_now)
             return alone, beside, after
         finally:
