@@ -49,7 +49,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import itertools
 
-from _harness import machine, table
+from _harness import PEAKS, encoded, machine, table, worker_peak_rss
 
 TIMES = [0.0, 0.3, 0.8, 1.2, 1.9, 2.5, 3.3, 4.0, 5.0]
 
@@ -281,41 +281,6 @@ def scale(client, n: int, d: int, snapshots: int = 10) -> None:
     )
     print(f"response: {len(result.content) / 2**20:.0f} MB (base64 arrays)")
     print("peak RSS by process (MB):", {pid: round(v / 2**20) for pid, v in sorted(PEAKS.items())})
-
-
-def encoded(a: np.ndarray) -> dict:
-    """An array as the service takes it base64-encoded (float32: 1.2 MB a snapshot, where JSON lists
-    take 6 MB and 10 of them are over the default body limit)."""
-    import base64
-
-    data = np.ascontiguousarray(a, dtype="<f4")
-    return {"dtype": "float32", "shape": list(a.shape), "data": base64.b64encode(data.tobytes()).decode()}
-
-
-def worker_peak_rss() -> int:
-    """The largest VmHWM (peak resident memory) among this process's descendants, in bytes (the
-    workers, and the zygote they fork from)."""
-    parent, peak = {}, {}
-    for status in Path("/proc").glob("[0-9]*/status"):
-        try:
-            fields = dict(line.split(":", 1) for line in status.read_text().splitlines() if ":" in line)
-        except OSError:
-            continue
-        pid = int(status.parent.name)
-        parent[pid] = int(fields.get("PPid", "0"))
-        peak[pid] = int(fields.get("VmHWM", "0 kB").split()[0]) * 1024
-    me, best = os.getpid(), 0
-    for pid in parent:
-        p = parent[pid]
-        while p and p != me:
-            p = parent.get(p, 0)
-        if p == me:
-            best = max(best, peak[pid])
-            PEAKS[pid] = max(PEAKS.get(pid, 0), peak[pid])
-    return best
-
-
-PEAKS: dict[int, int] = {}
 
 
 def main() -> None:
