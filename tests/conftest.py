@@ -12,6 +12,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
+import numba
 import pytest
 from fastapi.testclient import TestClient
 
@@ -26,6 +27,10 @@ os.environ["XDG_STATE_HOME"] = str(TEST_STATE)
 # takes one thread (each service's cores are shared among its own solves only, so two services'
 # solves on all cores oversubscribed them: the suite took 485 s instead of 404)
 os.environ.setdefault("DENSITRACK_BLAS_THREADS", "1")
+# and so does a solve in a test's own process: numba's OpenMP threads spin while they wait, and two
+# processes of two threads on two cores made tests/test_geodesic.py take 414 s instead of 58 (the
+# kernels' threaded paths are tested with explicit thread counts, tests/test_geodesic.py)
+numba.set_num_threads(1)
 
 
 def job_db() -> Path:

@@ -31,11 +31,13 @@ def _kernels():
         for name, value in vars(module).items():
             if isinstance(value, CPUDispatcher) and value.__module__ == module.__name__:
                 yield f"{module.__name__}.{name}", value
+            for i, dispatcher in enumerate(getattr(value, "dispatchers", ())):  # a threaded kernel's two
+                yield f"{module.__name__}.{name}[{i}]", dispatcher
 
 
 def test_every_kernel_has_its_signatures_and_compiles_no_other():
     kernels = dict(_kernels())
-    assert "ocp.static.kernels.legendre" in kernels and "ocp.geodesic.kernels.relax" in kernels
+    assert "ocp.static.kernels.legendre" in kernels and "ocp.geodesic.kernels.relax[0]" in kernels
     for name, dispatcher in kernels.items():
         if dispatcher.targetoptions.get("inline") == "always":  # inlined into its callers, never called
             continue

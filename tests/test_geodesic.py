@@ -121,6 +121,39 @@ def test_graph_projection_solves_its_tridiagonal_systems(shape, T, dtype):
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("shape,T", [((70, 9), 5), ((9, 70), 5), ((4, 3, 5), 3), ((33,), 40)])
+def test_threaded_kernels_give_what_one_thread_gives(shape, T, dtype, monkeypatch):
+    """Every operator of the iteration with its kernels split into 3 bands (rows, or within a row
+    where there are fewer rows than threads: the time axis) against 1: the same numbers (the
+    residual's sum, added per band, to rounding). The suite's processes run numba on one thread,
+    so the bands are what is tested here, not the threads."""
+    from ocp.geodesic import kernels
+
+    r = rng(9)
+    grid = Grid((0.0,) * len(shape), (1.0,) * len(shape), shape)
+    problem = BenamouBrenierProblem(grid, r.random(shape) + 0.1, r.random(shape) + 0.1, T)
+    disc = Staggered.of(problem)
+    U = [u.astype(dtype) for u in _random_U(disc, r)]
+    V = r.normal(size=disc.centred_shape).astype(dtype)
+    w, y, z = (r.normal(size=5000).astype(dtype) for _ in range(3))
+
+    def everything():
+        GU, GV = disc.project_graph(U, V)
+        w1 = w.copy()
+        step = kernels.relax(w1, y, z, 1.9, kernels.threads(w1.size))
+        out = np.empty_like(w)
+        kernels.reflect(z, w, out, kernels.threads(w.size))
+        return [*disc.project_continuity(U), *GU, GV, disc.divergence(U), prox_energy(V, 2.0), w1, out], step
+
+    one, step_one = everything()
+    monkeypatch.setattr(kernels, "threads", lambda values: 3)
+    three, step_three = everything()
+    for a, b in zip(one, three, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(step_three, step_one, rtol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_prox_is_the_cubics_largest_root_in_both_precisions(dtype):
     """The compiled prox against the cubic g³ − a g² − c = 0 solved per cell by numpy's
     companion-matrix roots (f = max(g − β, 0) for its largest real root, m = m̃ f/g), on cells

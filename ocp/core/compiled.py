@@ -19,6 +19,7 @@ import os
 import tempfile
 from collections.abc import Callable, Iterator
 
+import numpy as np
 from numba import config, njit
 
 try:
@@ -26,7 +27,7 @@ try:
 except ImportError:  # not POSIX: numba's cache is used unlocked
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["CACHE", "kernel"]
+__all__ = ["CACHE", "kernel", "threaded_kernel"]
 
 CACHE = True  # compiled once per machine (numba's on-disk cache beside the module, or NUMBA_CACHE_DIR)
 
@@ -57,5 +58,28 @@ def kernel(signatures: list[str], **options) -> Callable[[Callable], Callable]:
     def compile_now(fn: Callable) -> Callable:
         with _machine_lock():
             return njit(signatures, cache=CACHE, nogil=True, **options)(fn)
+
+    return compile_now
+
+
+def threaded_kernel(single: list[str], double: list[str], **options) -> Callable[[Callable], Callable]:
+    """A kernel whose ``single``-precision signatures run numba's ``parallel=True`` (its prange
+    loops shared among threads) and whose ``double`` ones run sequentially (prange as range):
+    the solvers iterate in float32 and compute their returned iterate once in float64, and a
+    parallel signature takes several times a sequential one to compile (the geodesic kernels:
+    72 s with both precisions parallel, on a fresh machine's first import). Returns a function
+    that calls the one for its first argument's dtype; ``.dispatchers`` holds both."""
+
+    def compile_now(fn: Callable) -> Callable:
+        threaded = kernel(single, parallel=True, **options)(fn)
+        sequential = kernel(double, **options)(fn)
+
+        def call(first, *args):
+            return (threaded if first.dtype == np.float32 else sequential)(first, *args)
+
+        call.__name__, call.__qualname__, call.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
+        call.__module__ = fn.__module__
+        call.dispatchers = (threaded, sequential)  # type: ignore[attr-defined]
+        return call
 
     return compile_now

@@ -50,7 +50,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import map_coordinates
 
 from ocp.core.grid import Grid, block_mean
 from ocp.geodesic import kernels
@@ -70,14 +69,14 @@ def prox_energy(V: np.ndarray, gamma: float, out: np.ndarray | None = None) -> n
     out = np.empty_like(V) if out is None else out
     flat, beta = kernels.view(V, (V.shape[0], -1)), 2.0 * gamma
     dest = kernels.view(out, (out.shape[0], -1), written=True)
-    m2 = np.einsum("i...,i...->...", flat[1:], flat[1:])
-    u = np.empty(flat.shape[1])
-    ratio = np.empty_like(m2)
-    kernels.cardano_cubes(flat[0], m2, beta, u)
-    np.cbrt(u, out=u)
-    if kernels.prox_ratio(flat[0], m2, beta, u, dest[0], ratio):
+    n = flat.shape[1]
+    threads = kernels.threads(flat.size)
+    m2, ratio, u = np.empty(n, flat.dtype), np.empty(n, flat.dtype), np.empty(n)
+    kernels.cardano_cubes(flat, beta, m2, u, threads)
+    kernels.cube_root_guess(u.view(np.uint64), threads)
+    if kernels.prox_ratio(flat, beta, m2, u, dest[0], ratio, threads):
         kernels.prox_negative(m2, beta, u, dest[0], ratio)
-    np.multiply(flat[1:], ratio, out=dest[1:])
+    kernels.scale_rows(flat, ratio, dest, threads)
     return out
 
 
@@ -118,19 +117,21 @@ class ProximalSolver:
         for depth, level in enumerate(levels):
             last = depth == len(levels) - 1
             disc = Staggered.of(level)
-            if state is not None:
+            if state is not None and depth > 0:  # (the static start is on this level already)
                 state = _prolong(state, levels[depth - 1], level)
             tol = self.tolerance if last else self.tolerance * self.coarse_tolerance_ratio
-            state, info = self._iterate(disc, level, state, tol, start, history, progress, total, len(levels))
+            state, info = self._iterate(
+                disc, level, state, tol, start, history, progress, total, len(levels), keep_state=not last
+            )
             total += info["iterations"]
-        zU, _zV, energy, residual, converged, status, change = info["z"]
+        zU, energy, residual, converged, status, change = info["z"]
         if problem.obstacle is not None:  # exactly no mass in it (the iteration gets there only in the limit)
             # its CG iterations relay the last progress, as the iterations did (cancellation)
             relay = None if progress is None or not history else (lambda: progress(history[-1]))
             zU = disc.project_continuity_outside(zU, problem.obstacle, callback=relay)
         return StaggeredSolution(disc, zU, energy, converged, status, total, residual, change, history)
 
-    def _iterate(self, disc, problem, state, tol, start, history, progress, offset, levels=1):
+    def _iterate(self, disc, problem, state, tol, start, history, progress, offset, levels=1, keep_state=True):
         layout = _Layout(disc)
         w = layout.empty(self.dtype)
         wU, wV = layout.views(w)
@@ -148,10 +149,9 @@ class ProximalSolver:
         shift_it = None if shift is None else shift.astype(self.dtype)
         keep = None if problem.obstacle is None else (~problem.obstacle).astype(np.float64)
         keep_it = None if keep is None else keep.astype(self.dtype)
-        z, r, y = (layout.empty(self.dtype) for _ in range(3))
+        z, r = layout.empty(self.dtype), layout.empty(self.dtype)  # r = 2z − w, then projected in place
         zU, zV = layout.views(z)
         rU, rV = layout.views(r)
-        yU, yV = layout.views(y)
         gamma, alpha = self.gamma, self.alpha
         # W² is relative to its own size, down to 1e-10 of the box's squared diameter (W² ≤ that):
         # source = target has W² = 0, whose rounding-level wiggles must not count as change
@@ -172,9 +172,9 @@ class ProximalSolver:
             it += 1
             disc.project_continuity(wU, out=zU)
             _prox(wV, gamma, shift_it, keep_it, zV)
-            kernels.reflect(z, w, r)
-            disc.project_graph(rU, rV, out=(yU, yV))
-            step2 = kernels.relax(w, y, z, alpha)  # |y − z|²: w moves by α(y − z)
+            kernels.reflect(z, w, r, kernels.threads(z.size))
+            disc.project_graph(rU, rV, out=(rU, rV))  # y = P₂(r), in r's place
+            step2 = kernels.relax(w, r, z, alpha, kernels.threads(w.size))  # |y − z|²: w moves by α(y − z)
             if it % self.check_every == 0 or it == self.max_iterations:  # the last one is checked too
                 residual = float(np.sqrt(step2) / max(float(np.linalg.norm(z)), 1e-300))
                 energy = disc.squared_distance(zV)
@@ -191,13 +191,17 @@ class ProximalSolver:
                 if seconds > self.time_limit:
                     status = "time_limit"
                     break
-        # the iterate returned, in double precision
-        wU, wV = [u.astype(np.float64) for u in wU], wV.astype(np.float64)
-        wU[0][0], wU[0][-1] = disc.normalise(problem.source), disc.normalise(problem.target)
-        zU = disc.project_continuity(wU)
-        zV = _prox(wV, gamma, shift, keep, np.empty_like(wV))
-        energy = disc.squared_distance(zV)
-        return (wU, wV), {"iterations": it, "z": (zU, zV, energy, residual, converged, status, change)}
+        del z, r, zU, zV, rU, rV  # (at 48³ × 32 each vector is 115 MB)
+        # the iterate returned, in double precision (in place, one part at a time)
+        U = [u.astype(np.float64) for u in wU]
+        U[0][0], U[0][-1] = disc.normalise(problem.source), disc.normalise(problem.target)
+        U = disc.project_continuity(U, out=U)
+        V = wV.astype(np.float64)
+        energy = disc.squared_distance(_prox(V, gamma, shift, keep, V))
+        del V
+        # the DR state, for the next level (in the iterations' precision), or None on the last
+        state = (wU, wV) if keep_state else None
+        return state, {"iterations": it, "z": (U, energy, residual, converged, status, change)}
 
 
 def _change(energies: list[float], window: int, floor: float) -> float:
@@ -305,6 +309,25 @@ def _levels(problem: BenamouBrenierProblem, coarsest: int) -> list[BenamouBrenie
     return levels[::-1]
 
 
+def _linear_along(arr: np.ndarray, axis: int, x: np.ndarray) -> np.ndarray:
+    """``arr`` interpolated linearly along ``axis`` at the fractional indices ``x``, clamped to
+    the end values outside (map_coordinates' order 1, mode "nearest", one axis at a time: the
+    multilinear interpolation is their product, and at 48³ × 32 this takes 0.2 s where
+    map_coordinates on the whole space-time grid took 3.8 s)."""
+    n = arr.shape[axis]
+    x = np.clip(x, 0.0, n - 1)
+    i0 = np.minimum(np.floor(x).astype(np.intp), max(n - 2, 0))
+    i1 = np.minimum(i0 + 1, n - 1)
+    shape = [1] * arr.ndim
+    shape[axis] = x.size
+    w = (x - i0).reshape(shape)
+    a0, a1 = np.take(arr, i0, axis=axis), np.take(arr, i1, axis=axis)
+    a1 -= a0
+    a1 *= w
+    a0 += a1
+    return a0
+
+
 def _same_topology(fine: np.ndarray, coarse: np.ndarray, source: np.ndarray, target: np.ndarray) -> bool:
     """Whether the coarse obstacle leaves as many connected free regions as the fine one, and
     the (coarse) densities no mass under it."""
@@ -335,8 +358,9 @@ def _prolong(state, coarse: BenamouBrenierProblem, fine: BenamouBrenierProblem):
         return out
 
     def interp(arr, staggered_axis):
-        coords = np.meshgrid(*positions(df, staggered_axis), indexing="ij")
-        return map_coordinates(arr, coords, order=1, mode="nearest")
+        for axis, x in enumerate(positions(df, staggered_axis)):
+            arr = _linear_along(arr, axis, x)
+        return arr
 
     U: list[np.ndarray] = [interp(wU[0], 0)] + [interp(wU[1 + i], i + 1) for i in range(d)]
     U += [interp(u, None) for u in wU[1 + d :]]  # the source (unbalanced), cell-centred

@@ -144,30 +144,35 @@ class Staggered:
 
     # -- operators -----------------------------------------------------------------------
     def interpolate(self, U: list[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
-        """I U: the centred averages, shape (1 + d, T, n…)."""
-        V = np.empty(self.centred_shape) if out is None else out
-        f = U[0]
-        np.add(f[:-1], f[1:], out=V[0])
-        for i in range(self.dim):
-            m = U[1 + i]
-            a = i + 1
-            np.add(_take(m, a, slice(None, -1)), _take(m, a, slice(1, None)), out=V[1 + i])
-        V[: 1 + self.dim] *= 0.5
+        """I U: the centred averages, shape (1 + d, T, n…) (of U's precision unless ``out`` is given)."""
+        V = np.empty(self.centred_shape, np.result_type(*U)) if out is None else out
+        for v in range(1 + self.dim):
+            u, w = self._rows(U[v], v, V.dtype), self._rows(V[v], v, written=True)
+            kernels.midpoints(u, w, w, self._inner(v), False, kernels.threads(u.size))
         if self.unbalanced:
             V[-1] = U[-1]
         return V
 
     def divergence(self, U: list[np.ndarray]) -> np.ndarray:
         """div U on the space-time cells, shape (T, n…)."""
-        out = np.diff(U[0], axis=0)
-        out *= 1.0 / self.ds
-        for i in range(self.dim):
-            d = np.diff(U[1 + i], axis=i + 1)
-            d *= 1.0 / self.spacing[i]
-            out += d
+        out = np.empty(self.cell_shape, np.result_type(*U))
+        for v in range(1 + self.dim):
+            u, o = self._rows(U[v], v, out.dtype), self._rows(out, v, written=True)
+            kernels.add_difference(u, 1.0 / self._axis(v)[1], o, self._inner(v), v == 0, kernels.threads(u.size))
         if self.unbalanced:
             out -= U[-1] * self.inv_delta
         return out
+
+    def _rows(self, a: np.ndarray, v: int, dtype=None, written: bool = False) -> np.ndarray:
+        """Variable v's array (or one on the cells) as the rows of the kernels' staggered operators
+        (:mod:`.kernels`): (lines before v's staggered axis, the rest); of ``dtype`` if given."""
+        if dtype is not None and a.dtype != dtype:
+            a = a.astype(dtype)
+        return kernels.view(a, (self._outer(self._axis(v)[0]), -1), written=written)
+
+    def _inner(self, v: int) -> int:
+        """The values between two faces of variable v along its staggered axis."""
+        return math.prod(self._sizes[self._axis(v)[0] + 1 :])
 
     @property
     def _sizes(self) -> tuple[int, ...]:
@@ -205,22 +210,24 @@ class Staggered:
         U − D* p with D D* p = div U, D the divergence restricted to interior faces (so
         D D* is the Neumann Laplacian of the space-time cells); unbalanced, the source gains
         p / δ' (the constraint is D U − ξ/δ' = 0)."""
-        r = sfft.dctn(self.divergence(U), type=2, norm="ortho", overwrite_x=True)
+        div = self.divergence(U)
+        threads = kernels.threads(div.size)
+        r = sfft.dctn(div, type=2, norm="ortho", overwrite_x=True, workers=threads)
         r *= self._cast(r.dtype)
-        p = sfft.idctn(r, type=2, norm="ortho", overwrite_x=True)
+        p = sfft.idctn(r, type=2, norm="ortho", overwrite_x=True, workers=threads)
         out = [np.empty_like(u) for u in U] if out is None else out
         # D* p on interior faces is minus the difference quotient of p across the face
         for v, (u, o) in enumerate(zip(U, out, strict=True)):
             if v == 1 + self.dim:  # the source
                 np.add(u, p * self.inv_delta, out=o)
                 continue
-            a, h = self._axis(v)
-            outer, n = self._outer(a), self._sizes[a]
             kernels.add_gradient(
-                kernels.view(u, (outer, n + 1, -1)),
-                kernels.view(p, (outer, n, -1)),
-                1.0 / h,
-                kernels.view(o, (outer, n + 1, -1), written=True),
+                self._rows(u, v),
+                self._rows(p, v),
+                1.0 / self._axis(v)[1],
+                self._rows(o, v, written=True),
+                self._inner(v),
+                threads,
             )
         return out
 
@@ -229,20 +236,26 @@ class Staggered:
 
         Per variable, U_int ← U_int + (Id + I*I)⁻¹ I*(V − I U) along its staggered axis,
         where Id + I*I on interior faces is tridiagonal (¼, 3/2, ¼): one Thomas sweep per
-        line (:func:`.kernels.graph_update`)."""
+        line (:func:`.kernels.graph_update`). ``out`` may be (U, V) itself."""
         outU, outV = ([np.empty_like(u) for u in U], np.empty_like(V)) if out is None else out
-        R = np.subtract(V, self.interpolate(U, out=outV), out=outV)
+        for v in range(1 + self.dim):  # R = V − I U
+            u, r = self._rows(U[v], v, V.dtype), self._rows(V[v], v)
+            kernels.midpoints(u, r, self._rows(outV[v], v, written=True), self._inner(v), True, kernels.threads(u.size))
+        R = outV
         for v, (u, o) in enumerate(zip(U, outU, strict=True)):
-            if o is not u:
-                o[...] = u
             if v == 1 + self.dim:  # the source, its own centred value: the mean of the two
-                o += 0.5 * R[v]
+                np.add(u, 0.5 * (V[v] - u), out=o)
                 continue
             a, _h = self._axis(v)
             outer, n = self._outer(a), self._sizes[a]
             cp, inv = self._thomas[v]
             kernels.graph_update(
-                kernels.view(R[v], (outer, n, -1)), kernels.view(o, (outer, n + 1, -1), written=True), cp, inv
+                kernels.view(R[v], (outer, n, -1)),
+                kernels.view(u, (outer, n + 1, -1)),
+                kernels.view(o, (outer, n + 1, -1), written=True),
+                cp,
+                inv,
+                kernels.threads(R[v].size),
             )
         return outU, self.interpolate(outU, out=outV)
 
