@@ -62,24 +62,27 @@ def kernel(signatures: list[str], **options) -> Callable[[Callable], Callable]:
     return compile_now
 
 
-def threaded_kernel(single: list[str], double: list[str], **options) -> Callable[[Callable], Callable]:
-    """A kernel whose ``single``-precision signatures run numba's ``parallel=True`` (its prange
-    loops shared among threads) and whose ``double`` ones run sequentially (prange as range):
-    the solvers iterate in float32 and compute their returned iterate once in float64, and a
-    parallel signature takes several times a sequential one to compile (the geodesic kernels:
-    72 s with both precisions parallel, on a fresh machine's first import). Returns a function
-    that calls the one for its first argument's dtype; ``.dispatchers`` holds both."""
+def threaded_kernel(signatures: list[str], threaded: list[str], **options) -> Callable[[Callable], Callable]:
+    """A kernel whose last argument is its thread count, compiled sequentially (prange as range)
+    for ``signatures`` and with numba's ``parallel=True`` (its prange loops shared among threads)
+    for ``threaded``, those of them a solver's iterations call (not float64, the precision of a
+    solver's returned iterate). A call with one thread, or of float64 arrays, takes the
+    sequential one: a parallel region costs microseconds to
+    start even on one thread, and a parallel signature several times a sequential one to compile
+    (the geodesic kernels: 72 s with both precisions parallel on a fresh machine's first import).
+    Returns a function that picks by its first argument's dtype and the thread count;
+    ``.dispatchers`` holds both."""
 
     def compile_now(fn: Callable) -> Callable:
-        threaded = kernel(single, parallel=True, **options)(fn)
-        sequential = kernel(double, **options)(fn)
+        parallel = kernel(threaded, parallel=True, **options)(fn)
+        sequential = kernel(signatures, **options)(fn)
 
         def call(first, *args):
-            return (threaded if first.dtype == np.float32 else sequential)(first, *args)
+            return (parallel if args[-1] > 1 and first.dtype != np.float64 else sequential)(first, *args)
 
         call.__name__, call.__qualname__, call.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
         call.__module__ = fn.__module__
-        call.dispatchers = (threaded, sequential)  # type: ignore[attr-defined]
+        call.dispatchers = (parallel, sequential)  # type: ignore[attr-defined]
         return call
 
     return compile_now

@@ -20,8 +20,8 @@ is declared with its signatures, in both precisions (:mod:`ocp.core.compiled`).
 
 Threads: every kernel but :func:`prox_negative` (rare cells) takes ``threads``, which share it in
 contiguous bands (:func:`threads`: numba's count, re-read at each call, so that a solve follows the
-service's share of the cores); in float32 only, the iterations' precision (float64, the returned
-iterate's, runs sequentially: :func:`ocp.core.compiled.threaded_kernel`). Measured at 48³ × 32
+service's share of the cores) when there are more than one, in the iterations' float32 (float64,
+the returned iterate's, and one thread run sequentially: :func:`ocp.core.compiled.threaded_kernel`). Measured at 48³ × 32
 (float32, min of 7, 2 cores): an iteration's operators 265 ms → 208 on one thread (the cube root
 by Newton's method, the divergence, means and residual of the graph projection fused into single
 passes) → 129 on two (the loops are memory-bound: two threads gain 1.6×, not 2×).
@@ -45,9 +45,9 @@ _FAST = {"nsz", "arcp", "contract"}
 _TYPES = ("float32", "float64")
 
 
-#: arrays of fewer values run on one thread (a parallel region costs microseconds to start: a
-#: coarse level's whole iteration takes a millisecond)
-PARALLEL_VALUES = 1 << 16
+#: arrays of fewer values run on one thread (a parallel region costs microseconds to start, and
+#: 2¹⁶ and 2¹⁸ measured alike at 64² × 32 and 128² × 32; at 48³ × 32 every array is above both)
+PARALLEL_VALUES = 1 << 18
 
 
 def threads(values: int) -> int:
@@ -62,8 +62,9 @@ def _each(signature: str) -> list[str]:
 
 
 def _threaded(signature: str, **options):
-    """A kernel of ``signature`` (written with ``{T}``): threaded in float32, sequential in float64."""
-    return threaded_kernel([signature.format(T="float32")], [signature.format(T="float64")], **options)
+    """A kernel of ``signature`` (written with ``{T}``) in both precisions, threaded in float32
+    (:func:`ocp.core.compiled.threaded_kernel`)."""
+    return threaded_kernel(_each(signature), [signature.format(T="float32")], **options)
 
 
 @njit(inline="always")
@@ -121,7 +122,7 @@ def _guess(bits):
         bits[i] = bits[i] // np.uint64(3) + magic
 
 
-@kernel(["void(uint64[::1], int64)"], fastmath=_FAST, parallel=True)
+@threaded_kernel(["void(uint64[::1], int64)"], ["void(uint64[::1], int64)"], fastmath=_FAST)
 def cube_root_guess(bits: np.ndarray, threads: int) -> None:
     """In place, on the bits of nonnegative doubles x (an array's ``view(np.uint64)``): the bits
     of a guess of ∛x within 4 %. numpy's ``cbrt`` takes 15 ns a value (53 ms at 48³ × 32, three
