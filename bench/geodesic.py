@@ -1,6 +1,6 @@
 """Benamou–Brenier geodesics: the proximal and IPOPT solvers beside the exact discrete LP.
 
-    python bench/geodesic.py [--quick]
+    python bench/geodesic.py [--quick] [--three-d]
 
 One table from one run. Per case (on [0, 1]^d: a Gaussian translated; translated and
 rescaled; one bump splitting into two; a disk to a ring) and grid × time steps: the
@@ -16,6 +16,15 @@ A second table, the extensions only the dynamic form has, each beside the same c
 without its obstacle (W against the centre's shortest path through the gap, the largest mass
 share inside the wall over the frames), and the translated Gaussian balanced and unbalanced
 (δ = 0.3, the target's mass 1.5×).
+
+``--three-d``: only the 3-D rows, through the service (``densitrack serve``, default settings, a
+geodesic job with base64 arrays in and out): a Gaussian translated and a ball (r < 0.2) to a shell
+(0.3 < r < 0.4) on [0, 1]³ at 48³ × 32, proximal and static; then 64³ × 32 (proximal, with the
+space-time and time limits raised). Per row: the solver's seconds, the job's wall time, the
+workers' peak RSS, iterations, W² against the exact value (the Gaussians: |Δμ|², their truncation
+at 3.75σ is below the digits shown; the ball → shell: the radial quadrature of the continuous
+densities, and in brackets the 1-D W² of the gridded cells' radii, the gridded problem's radial
+part). Goal: 48³ × 32 in ≤ 20 s and ≤ 1 GB, W² within 1 %.
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 import ot
-from _harness import machine, table
+from _harness import encoded, machine, served, table, worker_peak_rss
 
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
 from tests.cases import GEODESIC_CASES, geodesic_case, wall_case
@@ -51,8 +60,12 @@ def exact(grid, a, b):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="only 1-D, 32² and 64²")
+    ap.add_argument("--three-d", action="store_true", help="only the 3-D rows, through the service")
     args = ap.parse_args()
     print(f"machine: {machine()}")
+    if args.three_d:
+        print(three_d())
+        return
     runs = [  # (d, n, T, methods, exact?)
         (1, 256, 32, ("ipopt", "proximal"), True),
         (2, 32, 16, ("ipopt", "proximal"), True),
@@ -154,6 +167,77 @@ def extensions() -> str:
         print(" | ".join(map(str, rows[-1])), flush=True)
     header = ["case", "extension", "iterations", "seconds", "× without", "W² (WFR²)", "W vs shortest path"]
     return table([*header, "max mass share in the wall", "masses", "converged"], rows)
+
+
+def ball_shell_exact(grid) -> tuple[float, float]:
+    """W² of the uniform ball r < 0.2 to the shell 0.3 < r < 0.4 by the radial quadrature of the
+    monotone radial map, and the 1-D W² of the gridded cells' radii (the gridded pair's radial part)."""
+    from scipy.integrate import quad
+
+    def image(r):
+        return (0.3**3 + (r / 0.2) ** 3 * (0.4**3 - 0.3**3)) ** (1 / 3)
+
+    continuous = quad(lambda r: (image(r) - r) ** 2 * 3 * r**2 / 0.2**3, 0.0, 0.2)[0]
+    _, a, b = geodesic_case("disk_ring", grid.shape[0], 3)
+    r = np.linalg.norm(grid.centres - 0.5, axis=1)
+    return continuous, float(ot.wasserstein_1d(r, r, a.ravel() / a.sum(), b.ravel() / b.sum(), p=2))
+
+
+def three_d() -> str:
+    import httpx
+
+    runs = [
+        (48, 32, ("proximal", "static"), {}),
+        (64, 32, ("proximal",), {"DENSITRACK_MAX_SPACE_TIME_CELLS": 8_388_608, "DENSITRACK_SOLVER_TIME_LIMIT": 600}),
+    ]
+    rows = []
+    for n, T, methods, settings in runs:
+        with served(**settings) as url, httpx.Client(base_url=url, timeout=600) as client:
+            for name in ("translate", "disk_ring"):
+                grid, a, b = geodesic_case(name, n, 3)
+                if name == "translate":
+                    exact, note = 3 * 0.4**2, ""
+                else:
+                    exact, radial = ball_shell_exact(grid)
+                box = {"lower": [0.0] * 3, "upper": [1.0] * 3, "shape": [n] * 3}
+                for method in methods:
+                    request = {
+                        "source": {"kind": "grid", "grid": box, "values": encoded(a)},
+                        "target": {"kind": "grid", "grid": box, "values": encoded(b)},
+                        "time_steps": T,
+                        "method": method,
+                    }
+                    t0 = time.perf_counter()
+                    r = client.post("/v1/jobs?arrays=base64", json={"kind": "geodesic", "request": request})
+                    r.raise_for_status()
+                    job, peak = r.json()["id"], 0
+                    while client.get(f"/v1/jobs/{job}").json()["state"] in ("queued", "running"):
+                        peak = max(peak, worker_peak_rss())
+                        time.sleep(0.1)
+                    wall = time.perf_counter() - t0
+                    result = client.get(f"/v1/jobs/{job}/result?arrays=base64").json()
+                    peak = max(peak, worker_peak_rss())
+                    conv, w2 = result["convergence"], result["squared_distance"]
+                    if name == "disk_ring":
+                        note = f" ({100 * (w2 / radial - 1):+.2f} %)"
+                    rows.append(
+                        [
+                            "Gaussian translated" if name == "translate" else "ball → shell",
+                            f"{n}³×{T}",
+                            method,
+                            conv["iterations"],
+                            f"{conv['seconds']:.1f}",
+                            f"{wall:.1f}",
+                            f"{peak / 2**30:.2f}",
+                            f"{w2:.6f}",
+                            f"{exact:.6f}",
+                            f"{100 * (w2 / exact - 1):+.2f} %{note}",
+                            conv.get("status", "converged" if conv["converged"] else "—"),
+                        ]
+                    )
+                    print(" | ".join(map(str, rows[-1])), flush=True)
+    header = ["case", "grid×T", "method", "iterations", "solver s", "job s", "workers' peak GB", "W²", "exact W²"]
+    return table([*header, "error", "status"], rows)
 
 
 if __name__ == "__main__":

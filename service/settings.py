@@ -184,7 +184,9 @@ class Settings(BaseSettings):
     max_path_steps: int = Field(1000, ge=1, description="Most synthetic times s in one path.")
     max_steering_steps: int = Field(512, ge=1, description="Longest covariance-steering horizon N.")
     max_space_time_cells: int = Field(
-        2_097_152, ge=1, description="Most grid cells × time steps of one geodesic (proximal solver)."
+        4_194_304,
+        ge=1,
+        description="Most grid cells × time steps of one geodesic (proximal solver; 48³ × 32 = 3.5 M takes about 0.9 GB in its worker).",
     )
     max_ipopt_space_time_cells: int = Field(
         16_384, ge=1, description="Most grid cells × time steps of one geodesic solved by IPOPT."
