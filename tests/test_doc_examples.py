@@ -103,18 +103,30 @@ def same_json(doc, live, ids: dict[str, str], where: str = "") -> None:
         assert isinstance(live, (int, float)) and _close(float(doc), float(live)), (where, doc, live)
 
 
-def same_text(doc: str, live: str, ids: dict[str, str]) -> None:
+def same_text(doc: str, live: str, ids: dict[str, str], truncated: bool = False) -> None:
+    """The same text but for ids and numbers (close). ``truncated`` (``head -c``): cut at a byte
+    count, which the digits of the numbers before it move, so the two are compared up to the
+    shorter one's end, and a number the cut runs into is not compared."""
     for documented in set(_ID.findall(doc)):
         found = _ID.search(live[doc.index(documented) :]) if doc.index(documented) < len(live) else None
         if found is not None:
             ids.setdefault(documented, found.group())
     doc = _ID.sub(lambda m: ids.get(m.group(), m.group()), doc)
-    assert _NUMBER.sub("#", doc) == _NUMBER.sub("#", live), (doc, live)
-    for a, b in zip(_NUMBER.findall(doc), _NUMBER.findall(live), strict=True):
+    masked_doc, masked_live = _NUMBER.sub("#", doc), _NUMBER.sub("#", live)
+    if truncated:
+        n = min(len(masked_doc), len(masked_live))
+        masked_doc, masked_live = masked_doc[:n], masked_live[:n]
+        doc, live = (
+            text[: m.start()] if (m := re.search(_NUMBER.pattern + "$", text)) else text for text in (doc, live)
+        )
+    assert masked_doc == masked_live, (doc, live)
+    for a, b in zip(_NUMBER.findall(doc), _NUMBER.findall(live), strict=not truncated):
         assert _close(float(a), float(b)), (a, b)
 
 
-def compare(expected: list[str], actual: list[str], ids: dict[str, str], volatile_headers: bool) -> None:
+def compare(
+    expected: list[str], actual: list[str], ids: dict[str, str], volatile_headers: bool, truncated: bool = False
+) -> None:
     if volatile_headers:  # curl -i: the status line and the header names, then the body
         split = expected.index("") if "" in expected else len(expected)
         live_split = actual.index("") if "" in actual else len(actual)
@@ -130,7 +142,7 @@ def compare(expected: list[str], actual: list[str], ids: dict[str, str], volatil
     try:
         doc, live = json.loads(doc_text), json.loads(live_text)
     except ValueError:
-        same_text(doc_text, live_text, ids)
+        same_text(doc_text, live_text, ids, truncated)
     else:
         same_json(doc, live, ids)
 
@@ -187,7 +199,7 @@ def test_every_example_gives_the_output_shown(served, path):
             if _progress(actual) != seen:
                 t0, seen = time.monotonic(), _progress(actual)
         try:
-            compare(expected, actual, ids, " -si " in f" {command} " or "curl -si" in command)
+            compare(expected, actual, ids, " -si " in f" {command} " or "curl -si" in command, "| head -c" in command)
         except AssertionError as exc:
             raise AssertionError(f"{path.name}:{number}: {command[:120]}\n{exc}") from None
 
