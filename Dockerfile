@@ -37,7 +37,7 @@ WORKDIR /home/densitrack
 # the numba kernels (static engine, proximal splitting) compiled once into the image (a worker
 # then loads them at start)
 ENV NUMBA_CACHE_DIR=/home/densitrack/.cache/numba
-RUN python -c "from ocp import warm_up; warm_up()"
+RUN python -c "from ocp import warm_up; warm_up(threaded=True)"
 # and matplotlib's font cache (the figures of job results), built once
 RUN python -c "import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot"
 EXPOSE 8000

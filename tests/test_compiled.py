@@ -31,8 +31,9 @@ def _kernels():
         for name, value in vars(module).items():
             if isinstance(value, CPUDispatcher) and value.__module__ == module.__name__:
                 yield f"{module.__name__}.{name}", value
-            for i, dispatcher in enumerate(getattr(value, "dispatchers", ())):  # a threaded kernel's two
-                yield f"{module.__name__}.{name}[{i}]", dispatcher
+            if hasattr(value, "dispatchers"):  # a threaded kernel's two builds (the threaded one compiled now)
+                for i, dispatcher in enumerate(value.dispatchers()):
+                    yield f"{module.__name__}.{name}[{i}]", dispatcher
 
 
 def test_every_kernel_has_its_signatures_and_compiles_no_other():
@@ -99,3 +100,14 @@ def test_a_second_process_waits_for_the_one_compiling(tmp_path):
         os.close(fd)  # releases the lock
     out, _ = child.communicate(timeout=start_bound())
     assert child.returncode == 0 and out.strip() == "42"
+
+
+def test_the_images_warm_up_line_compiles_the_threaded_builds():
+    """The Dockerfile's warm-up command, as written, runs (here: compiles or loads the threaded
+    builds the suite's one-thread solves never call)."""
+    line = next(line for line in (ROOT / "Dockerfile").read_text().splitlines() if "warm_up" in line)
+    command = line.split('python -c "', 1)[1].rsplit('"', 1)[0]
+    assert "threaded=True" in command
+    exec(command, {})
+    for dispatcher in geodesic_kernels.relax.dispatchers():
+        assert dispatcher.signatures

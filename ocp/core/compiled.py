@@ -27,7 +27,7 @@ try:
 except ImportError:  # not POSIX: numba's cache is used unlocked
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["CACHE", "kernel", "threaded_kernel"]
+__all__ = ["CACHE", "compile_threaded", "kernel", "threaded_kernel"]
 
 CACHE = True  # compiled once per machine (numba's on-disk cache beside the module, or NUMBA_CACHE_DIR)
 
@@ -62,27 +62,47 @@ def kernel(signatures: list[str], **options) -> Callable[[Callable], Callable]:
     return compile_now
 
 
+#: the threaded builds not compiled yet (:func:`compile_threaded`)
+_PENDING: list[Callable[[], object]] = []
+
+
 def threaded_kernel(signatures: list[str], threaded: list[str], **options) -> Callable[[Callable], Callable]:
     """A kernel whose last argument is its thread count, compiled sequentially (prange as range)
-    for ``signatures`` and with numba's ``parallel=True`` (its prange loops shared among threads)
-    for ``threaded``, those of them a solver's iterations call (not float64, the precision of a
-    solver's returned iterate). A call with one thread, or of float64 arrays, takes the
-    sequential one: a parallel region costs microseconds to
-    start even on one thread, and a parallel signature several times a sequential one to compile
-    (the geodesic kernels: 72 s with both precisions parallel on a fresh machine's first import).
-    Returns a function that picks by its first argument's dtype and the thread count;
-    ``.dispatchers`` holds both."""
+    for ``signatures`` now, and with numba's ``parallel=True`` (its prange loops shared among
+    threads) for ``threaded`` — those a solver's iterations call (not float64, the precision of a
+    solver's returned iterate) — at its first call with more than one thread, or by
+    :func:`compile_threaded` (the image's build does it). A call with one thread, or of float64
+    arrays, takes the sequential build: a parallel region costs microseconds to start even on one
+    thread. A parallel signature takes several times a sequential one to compile (the geodesic
+    kernels' threaded builds: 19 s on 2 cores), which an environment that never runs a solve on
+    several threads — the test suite, a fresh virtualenv's smoke test — need not pay. Returns a
+    function that picks by its first argument's dtype and the thread count; ``.dispatchers()``
+    gives both builds (compiling the threaded one)."""
 
     def compile_now(fn: Callable) -> Callable:
-        parallel = kernel(threaded, parallel=True, **options)(fn)
         sequential = kernel(signatures, **options)(fn)
+        built: list[Callable] = []
+
+        def parallel() -> Callable:
+            if not built:
+                built.append(kernel(threaded, parallel=True, **options)(fn))
+            return built[0]
 
         def call(first, *args):
-            return (parallel if args[-1] > 1 and first.dtype != np.float64 else sequential)(first, *args)
+            if args[-1] > 1 and first.dtype != np.float64:
+                return (built[0] if built else parallel())(first, *args)
+            return sequential(first, *args)
 
         call.__name__, call.__qualname__, call.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
         call.__module__ = fn.__module__
-        call.dispatchers = (parallel, sequential)  # type: ignore[attr-defined]
+        call.dispatchers = lambda: (parallel(), sequential)  # type: ignore[attr-defined]
+        _PENDING.append(parallel)
         return call
 
     return compile_now
+
+
+def compile_threaded() -> None:
+    """Compile (or load from the cache) every threaded build declared so far."""
+    for build in _PENDING:
+        build()
