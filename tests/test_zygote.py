@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import operator
 import os
 import signal
@@ -126,6 +127,45 @@ def test_a_zygote_killed_takes_its_workers_and_the_pool_starts_a_new_one():
             assert await asyncio.wait_for(pool.run(os.getppid), start_bound()) == zygote.pid
             assert zygote.pid != first and zygote.starts == starts + 1
             assert worker not in pool._live and pool.restarts == 1
+        finally:
+            await pool.close()
+
+    run(scenario())
+
+
+def _sockets_of(pid: int) -> set[str]:
+    out = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if target.startswith("socket:"):
+                out.add(target)
+    return out
+
+
+def test_no_worker_holds_a_siblings_socket_and_a_killed_one_is_seen_dead():
+    """Workers asked for while the zygote imports are forked together: each closes the sockets
+    the zygote holds for the others. (One that kept a sibling's open kept that sibling's socket
+    alive after it was killed: the pool never read the end of its answer, and its lane hung.)"""
+
+    async def scenario():
+        pool = SolverPool(3, blas_threads=5)  # a zygote of its own, asked for three workers at once
+        try:
+            await pool.start()
+            pids = list(pool._live)
+            held = [_sockets_of(pid) for pid in pids]
+            for i in range(len(held)):
+                for j in range(i + 1, len(held)):
+                    assert not held[i] & held[j], (pids[i], pids[j], held[i] & held[j])
+            task = asyncio.create_task(pool.run(time.sleep, 30))
+            t0 = time.monotonic()
+            while not any(w.current is not None for w in pool._live.values()):
+                assert time.monotonic() - t0 < start_bound()
+                await asyncio.sleep(0.01)
+            busy = next(w for w in pool._live.values() if w.current is not None)
+            os.kill(busy.pid, signal.SIGKILL)
+            with pytest.raises(WorkerLost, match="exit code -9"):
+                await asyncio.wait_for(task, start_bound())
         finally:
             await pool.close()
 

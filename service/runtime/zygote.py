@@ -120,6 +120,10 @@ def serve(fd: int, parent: int) -> None:
     selector.register(ctrl, selectors.EVENT_READ)
     selector.register(sig_r, selectors.EVENT_READ)
     parts = [selector, ctrl, sig_r, sig_w]  # what a child closes
+    # the workers' sockets received and not yet handed to their child: a child forked while the
+    # zygote holds another's must close it, or a killed worker's socket stays open in its sibling
+    # and the service never reads its end (a batch lane hung so after a cancel-kill)
+    held: set[int] = set()
 
     def receive(block: bool = True) -> tuple[bytes, list[int]] | None:
         """The next request and its descriptors; None at EOF (the service has gone). Not
@@ -132,6 +136,7 @@ def serve(fd: int, parent: int) -> None:
             raise
         except OSError:
             return None
+        held.update(fds)
         return (data, fds) if data else None
 
     def fork(data: bytes, fds: list[int]) -> None:
@@ -144,12 +149,14 @@ def serve(fd: int, parent: int) -> None:
         except OSError as exc:
             for child_fd in fds:
                 os.close(child_fd)
+                held.discard(child_fd)
             ctrl.send(MESSAGE.pack(b"e", request, exc.errno or 0))
             return
         if pid == 0:
-            _child(fds[0], nice, warm, zygote, parts, handlers)
+            _child(fds[0], nice, warm, zygote, [*parts, *(held - set(fds))], handlers)
         for child_fd in fds:
             os.close(child_fd)
+            held.discard(child_fd)
         ctrl.send(MESSAGE.pack(b"f", request, pid))
 
     def wait() -> None:
