@@ -1,6 +1,6 @@
 """Density steering end to end over HTTP, with POT's LP alone and covariance steering beside it.
 
-    python bench/density_steering.py [--samples 1000] [--steps 50] [--repeats 3]
+    python bench/density_steering.py [--samples 1000] [--steps 50] [--repeats 3] [--thin]
 
 One run prints, for each case, the service's wall time (request to parsed answer, median of the
 repeats) next to its reference measured in the same run: ``samples`` (n → n samples in d = 2
@@ -12,6 +12,13 @@ base64 float32 arrays) beside ``POST /v1/brenier-map`` (``static``) on the same 
 W₂ from a closed loop of 2000 fresh draws to a target draw next to a fresh draw's. Goals (issue
 31): samples 1000 → 1000 over 50 steps ≤ 3 s, a 128² grid pair over 50 steps ≤ 5 s, Gaussians
 d = 6, N = 100 ≤ 0.2 s.
+
+``--thin``: only the grid cases whose targets are thin or split (issue 44), in-process
+(``steer_grid``), on 48² over [−2, 2]², N = 10: two bumps onto an elliptic ring through a double
+integrator with one input, and one bump onto two far apart (B = dt·I); per case and coupling
+(``lp``, ``static``) its seconds, cost, and the closed loop's W² from 2000 fresh draws to a target
+draw against a fresh draw's (the floor), means over 10 target draws (on the split target a draw's
+share of each bump varies, and with it the floor, several-fold). Goal: within 2× the floor.
 """
 
 from __future__ import annotations
@@ -52,8 +59,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--grid", type=int, default=128, help="cells per axis of the grid case")
+    ap.add_argument("--thin", action="store_true", help="only the thin and split grid targets, in-process")
     args = ap.parse_args()
     print(f"machine: {machine()}")
+    if args.thin:
+        print(thin_rows())
+        return
     rng = np.random.default_rng(0)
     rows = []
     with served(workers=2) as url, httpx.Client(base_url=url, timeout=600) as c:
@@ -184,6 +195,72 @@ def grid_rows(c: httpx.Client, repeats: int, n: int, N: int) -> list[list[str]]:
         ],
         [f"  closed loop W₂ to a target draw: {w_loop:.4f}", "", "a fresh draw's", f"{w_fresh:.4f}"],
     ]
+
+
+def thin_rows() -> str:
+    from ocp.control.density_steering import discrete_reach, steer_grid
+    from ocp.control.feedback import LinearSystem
+    from ocp.core.grid import Grid, GridDensity
+
+    n, N = 48, 10
+    dt = 1.0 / N
+    grid = Grid((-2.0, -2.0), (2.0, 2.0), (n, n))
+    ax = -2.0 + (np.arange(n) + 0.5) * 4.0 / n
+    X, Y = np.meshgrid(ax, ax, indexing="ij")
+    A = np.array([[1.0, dt], [0.0, 1.0]])
+    ring = np.exp(-((np.sqrt((X / 1.2) ** 2 + (Y / 0.8) ** 2) - 1.0) ** 2) / (2 * 0.06**2))
+    cases = [
+        (
+            "two bumps → elliptic ring",
+            np.array([[0.5 * dt * dt], [dt]]),
+            bumps(n, [(-1.0, 0.6), (-1.0, -0.6)], 0.25),
+            ring,
+        ),
+        (
+            "one bump → two far apart",
+            np.eye(2) * dt,
+            bumps(n, [(-1.2, 0.0)], 0.3),
+            bumps(n, [(1.0, 1.2), (1.0, -1.2)], 0.15),
+        ),
+    ]
+    rng = np.random.default_rng(1)
+
+    def draw(v, k):
+        cell = rng.choice(v.size, size=k, p=(v / v.sum()).ravel())
+        idx = np.stack(np.unravel_index(cell, v.shape), axis=1)
+        return np.asarray(grid.lower) + (idx + rng.random((k, 2))) * grid.spacing
+
+    rows = []
+    for name, B, v0, v1 in cases:
+        reach = discrete_reach([LinearSystem(A, B)] * N, np.eye(B.shape[1]))
+        for method in ("lp", "static"):
+            t0 = time.perf_counter()
+            result = steer_grid(reach, GridDensity.normalised(grid, v0), GridDensity.normalised(grid, v1), method)
+            seconds = time.perf_counter() - t0
+            x = draw(v0, 2000)
+            for k in range(N):
+                x = x @ A.T + result.policy.controls_at(k, x) @ B.T
+            loop, floor = [], []
+            for _ in range(10):
+                y, fresh = draw(v1, 2000), draw(v1, 2000)
+                loop.append(ot.emd2([], [], ot.dist(x, y)))
+                floor.append(ot.emd2([], [], ot.dist(fresh, y)))
+            ratio = np.mean(loop) / np.mean(floor)
+            rows.append(
+                [
+                    name,
+                    method,
+                    f"{seconds:.2f}",
+                    f"{result.cost:.4f}",
+                    f"{np.mean(loop):.5f}",
+                    f"{np.mean(floor):.5f}",
+                    f"{ratio:.2f}",
+                ]
+            )
+            print(" | ".join(rows[-1]), flush=True)
+    return table(
+        ["case (48², N = 10)", "coupling", "seconds", "cost", "closed loop W²", "fresh-draw W²", "ratio"], rows
+    )
 
 
 if __name__ == "__main__":
