@@ -86,12 +86,16 @@ def _add_square(v, out, first):
 
 
 @njit(error_model="numpy", fastmath=_FAST, inline="always")
+def _cardano_u3(a, c):
+    """Cardano's u³ of g³ − a g² − c = 0 for a ≥ 0, c ≥ 0, without cancellation."""
+    a3 = a * a * a * (1.0 / 27.0)
+    return a3 + 0.5 * c + math.sqrt(c * (a3 + 0.25 * c))
+
+
+@njit(error_model="numpy", fastmath=_FAST, inline="always")
 def _cubes(f, beta, m2, u3):
     for i in range(f.shape[0]):
-        a = max(float(f[i]) + beta, 0.0)
-        c = 0.5 * beta * float(m2[i])
-        a3 = a * a * a * (1.0 / 27.0)
-        u3[i] = a3 + 0.5 * c + math.sqrt(c * (a3 + 0.25 * c))
+        u3[i] = _cardano_u3(max(float(f[i]) + beta, 0.0), 0.5 * beta * float(m2[i]))
 
 
 @_threaded("void({T}[:, ::1], float64, {T}[::1], float64[::1], int64)", error_model="numpy", fastmath=_FAST)
@@ -140,8 +144,7 @@ def _ratio(f, beta, m2, u, f_out, ratio):
         a = float(f[i]) + beta
         c = 0.5 * beta * float(m2[i])
         ap = max(a, 0.0)
-        a3 = ap * ap * ap * (1.0 / 27.0)
-        x = a3 + 0.5 * c + math.sqrt(c * (a3 + 0.25 * c))
+        x = _cardano_u3(ap, c)  # (cube_root_guess overwrote it with the guess's bits)
         ui = u[i]
         for _ in range(4):
             ui = (2.0 * ui + x / (ui * ui)) * (1.0 / 3.0)
@@ -345,6 +348,17 @@ def relax(w: np.ndarray, y: np.ndarray, z: np.ndarray, alpha: float, threads: in
 # ``threads`` share the rows, or (fewer rows than threads: the time axis) each row's range.
 
 
+@njit(inline="always")
+def _row_band(t: int, threads: int, rows: int, n: int) -> tuple[int, int, int, int]:
+    """Thread t's rows k0 … k1 − 1 and range lo … hi − 1 of each: a band of the rows (all of each
+    row), or, with fewer rows than threads, every row and a band of range(n)."""
+    if rows >= threads:
+        k0, k1 = _band(t, threads, rows)
+        return k0, k1, 0, n
+    lo, hi = _band(t, threads, n)
+    return 0, rows, lo, hi
+
+
 @njit(fastmath=_FAST, inline="always")
 def _midpoints(u, v, out, inner, subtract):
     for i in range(out.shape[0]):
@@ -357,16 +371,10 @@ def midpoints(u: np.ndarray, v: np.ndarray, out: np.ndarray, inner: int, subtrac
     """out = I u, the means of each cell's two faces (rows of (n + 1)·inner → n·inner), or
     with ``subtract`` out = v − I u (``v`` is read only then; ``out`` may be ``v``)."""
     rows, n = out.shape
-    if rows >= threads:
-        for t in prange(threads):
-            lo, hi = _band(t, threads, rows)
-            for k in range(lo, hi):
-                _midpoints(u[k], v[k], out[k], inner, subtract)
-    else:
-        for t in prange(threads):
-            lo, hi = _band(t, threads, n)
-            for k in range(rows):
-                _midpoints(u[k][lo : hi + inner], v[k][lo:hi], out[k][lo:hi], inner, subtract)
+    for t in prange(threads):
+        k0, k1, lo, hi = _row_band(t, threads, rows, n)
+        for k in range(k0, k1):
+            _midpoints(u[k][lo : hi + inner], v[k][lo:hi], out[k][lo:hi], inner, subtract)
 
 
 @njit(fastmath=_FAST, inline="always")
@@ -381,16 +389,10 @@ def add_difference(u: np.ndarray, scale: float, out: np.ndarray, inner: int, fir
     """out += scale · (difference of u across each cell) (rows as :func:`midpoints`): one
     variable's part of div U; ``first``: out = that part (out's values are not read)."""
     rows, n = out.shape
-    if rows >= threads:
-        for t in prange(threads):
-            lo, hi = _band(t, threads, rows)
-            for k in range(lo, hi):
-                _difference(u[k], scale, out[k], inner, first)
-    else:
-        for t in prange(threads):
-            lo, hi = _band(t, threads, n)
-            for k in range(rows):
-                _difference(u[k][lo : hi + inner], scale, out[k][lo:hi], inner, first)
+    for t in prange(threads):
+        k0, k1, lo, hi = _row_band(t, threads, rows, n)
+        for k in range(k0, k1):
+            _difference(u[k][lo : hi + inner], scale, out[k][lo:hi], inner, first)
 
 
 @njit(fastmath=_FAST, inline="always")
@@ -412,21 +414,13 @@ def add_gradient(u: np.ndarray, p: np.ndarray, scale: float, out: np.ndarray, in
     cells n·inner): out = u + scale · (p above − p below) on the interior faces, u's values on
     the two end faces. ``out`` may be ``u``."""
     rows, n = u.shape[0], p.shape[1]
-    if rows >= threads:
-        for t in prange(threads):
-            lo, hi = _band(t, threads, rows)
-            for k in range(lo, hi):
-                _copy(u[k][:inner], out[k][:inner])
-                _copy(u[k][n:], out[k][n:])
-                _gradient(u[k], p[k], scale, out[k], inner)
-    else:
-        for t in prange(threads):
-            lo, hi = _band(t, threads, n - inner)  # the interior faces inner … n − 1, shifted
-            for k in range(rows):
-                _gradient(u[k][lo : hi + inner], p[k][lo : hi + inner], scale, out[k][lo : hi + inner], inner)
-        for k in range(rows):
-            _copy(u[k][:inner], out[k][:inner])
-            _copy(u[k][n:], out[k][n:])
+    for t in prange(threads):
+        k0, k1, lo, hi = _row_band(t, threads, rows, n - inner)  # the interior faces inner … n − 1, shifted
+        for k in range(k0, k1):
+            _gradient(u[k][lo : hi + inner], p[k][lo : hi + inner], scale, out[k][lo : hi + inner], inner)
+    for k in range(rows):  # the two end faces
+        _copy(u[k][:inner], out[k][:inner])
+        _copy(u[k][n:], out[k][n:])
 
 
 def view(a: np.ndarray, shape: tuple[int, ...], written: bool = False) -> np.ndarray:
