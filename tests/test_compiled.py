@@ -111,3 +111,18 @@ def test_the_images_warm_up_line_compiles_the_threaded_builds():
     exec(command, {})
     for dispatcher in geodesic_kernels.relax.dispatchers():
         assert dispatcher.signatures
+
+
+def test_a_threaded_build_has_cache_entries_of_its_own():
+    """numba's cache keys a build by name and signature, not by its flags: a threaded build under
+    the sequential one's name loaded the sequential machine code (at 48³ × 32 the prox took 37 ms
+    on two threads as on one; 20 ms with entries of its own)."""
+    names = set()
+    for name, value in vars(geodesic_kernels).items():
+        if hasattr(value, "dispatchers"):
+            threaded, sequential = value.dispatchers()
+            assert threaded.targetoptions.get("parallel") and not sequential.targetoptions.get("parallel"), name
+            pair = {d._cache._cache_file._index_name for d in (threaded, sequential)}
+            assert len(pair) == 2, name
+            names |= pair
+    assert len(names) >= 20

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import types
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -85,13 +86,16 @@ def threaded_kernel(signatures: list[str], threaded: list[str], **options) -> Ca
 
         def parallel() -> Callable:
             if not built:
-                built.append(kernel(threaded, parallel=True, **options)(fn))
+                # a twin of its own name: numba's cache keys a build by name and signature, not by
+                # its flags, and the sequential build's float32 code would be loaded for this one
+                twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+                twin.__qualname__ = f"{fn.__qualname__}.threaded"
+                built.append(kernel(threaded, parallel=True, **options)(twin))
             return built[0]
 
         def call(first, *args):
-            if args[-1] > 1 and first.dtype != np.float64:
-                return (built[0] if built else parallel())(first, *args)
-            return sequential(first, *args)
+            build = parallel() if args[-1] > 1 and first.dtype != np.float64 else sequential
+            return build(first, *args)
 
         call.__name__, call.__qualname__, call.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
         call.__module__ = fn.__module__
