@@ -364,12 +364,49 @@ def test_grid_costs_the_exact_lp_on_cell_masses_and_static_within_three_percent(
     Phi, W, _ = stacked([A] * 50, [B] * 50, np.eye(2))
     gap = x1[None, :, :] - (x0 @ Phi.T)[:, None, :]
     a, b = (np.asarray(d["values"]).ravel() for d in (initial, target))
-    exact = ot.emd2(a / a.sum(), b / b.sum(), np.einsum("ijk,kl,ijl->ij", gap, W, gap), numItermax=10**7)
+    cost = np.einsum("ijk,kl,ijl->ij", gap, W, gap)
+    exact = ot.emd2(a / a.sum(), b / b.sum(), cost, numItermax=10**7)
+    # the cells with mass: at least 1e-6 of the heaviest cell's
+    i, j = a >= 1e-6 * a.max(), b >= 1e-6 * b.max()
+    assert 0 < i.sum() < a.size and 0 < j.sum() < b.size
+    on_mass = ot.emd2(a[i] / a[i].sum(), b[j] / b[j].sum(), cost[np.ix_(i, j)], numItermax=10**7)
     body = {"system": DRIFT, "steps": 50, "initial": initial, "target": target}
     lp = post(client, {**body, "method": "lp"})
-    np.testing.assert_allclose(lp["cost"], exact, rtol=1e-8)
+    np.testing.assert_allclose(lp["cost"], on_mass, rtol=1e-8)
+    np.testing.assert_allclose(lp["cost"], exact, rtol=1e-5)
     assert post(client, body)["method"] == "lp"  # auto, 1024 cells
     np.testing.assert_allclose(post(client, {**body, "method": "static"})["cost"], exact, rtol=0.03)
+
+
+def test_a_grid_policy_lands_on_a_target_thinner_than_a_cell(client):
+    """Two bumps onto an elliptic ring (its width 0.06, a cell 0.083) through a double integrator
+    with one input, 10 steps: ``auto`` takes the LP (1126 and 556 cells with mass, the tails' other
+    1178 and 1748 below 1e-6 of the peak), and the closed loop from fresh draws lands as close (W²)
+    to a draw of the ring as another draw does, within 2× (1.4×; a feedback that averages the paths'
+    ends instead of their inputs landed at 5.8×)."""
+    n, N = 48, 10
+    dt = 1.0 / N
+    initial, _ = grid_density(*SQUARE, [n, n], bumps([(-1.0, 0.6), (-1.0, -0.6)], 0.25))
+    target, _ = grid_density(
+        *SQUARE, [n, n], lambda x: np.exp(-((np.hypot(x[:, 0] / 1.2, x[:, 1] / 0.8) - 1.0) ** 2) / (2 * 0.06**2))
+    )
+    A, B = np.array([[1.0, dt], [0.0, 1.0]]), np.array([[0.5 * dt * dt], [dt]])
+    out = post(
+        client,
+        {"system": {"A": A.tolist(), "B": B.tolist()}, "steps": N, "initial": initial, "target": target},
+    )
+    assert out["method"] == "lp" and out["policy"]["kind"] == "grid"
+    u = feedback(out["policy"])
+    rng = np.random.default_rng(3)
+    x = draw(initial, 2000, rng)
+    for k in range(N):
+        x = x @ A.T + u(k, x) @ B.T
+    loop, floor = [], []
+    for _ in range(5):
+        y, fresh = draw(target, 2000, rng), draw(target, 2000, rng)
+        loop.append(w2(x, y) ** 2)
+        floor.append(w2(fresh, y) ** 2)
+    assert np.mean(loop) <= 2.0 * np.mean(floor), (np.mean(loop), np.mean(floor))
 
 
 CONTINUOUS = {"A": [[0.0, 1.0], [0.0, 0.0]], "B": [[0.0], [1.0]]}
@@ -456,6 +493,33 @@ def test_grids_with_noise_cost_the_gaussian_bridge_and_tend_to_the_noiseless_cos
     assert gaps[0] > gaps[1] > gaps[2] > 0 and gaps[2] < 2e-3, gaps
 
 
+def test_the_grid_bridge_policy_by_monte_carlo_ends_where_the_gaussian_bridges_does(client):
+    """Gaussians given on a grid, ε = 0.2: Euler–Maruyama of dx = (Ax + Bu) dt + √ε B dw with the
+    returned grid feedback ends with the moments that the closed form's affine policy, simulated
+    the same way (its own time discretisation's bias included), ends with: within 0.021 at 48²
+    (the ends' covariance was 32 off when the feedback averaged the ends, not the inputs)."""
+    eps, N, sub, n = 0.2, 50, 8, 48
+    lower, upper = [-2.5, -3.0], [3.5, 3.0]
+    initial, _ = grid_density(lower, upper, [n, n], gaussian_pdf(M0, S0))
+    target, _ = grid_density(lower, upper, [n, n], gaussian_pdf(M1, S1))
+    grid = post(client, bridge_body(eps, steps=N, initial=initial, target=target))
+    affine = post(client, bridge_body(eps, steps=N))["policy"]
+    K, v, mu = (np.array(affine[key]) for key in ("gains", "feedforward", "means"))
+    policies = {"grid": feedback(grid["policy"]), "affine": lambda k, x: (x - mu[k]) @ K[k].T + v[k]}
+    A, B = np.array(CONTINUOUS["A"]), np.array(CONTINUOUS["B"])
+    ends = {}
+    for name, u in policies.items():
+        rng = np.random.default_rng(6)
+        x = rng.multivariate_normal(M0, S0, size=5000)
+        dt = 1.0 / (N * sub)
+        for k in range(N):
+            for _ in range(sub):
+                x = x + (x @ A.T + u(k, x) @ B.T) * dt + np.sqrt(eps * dt) * rng.standard_normal((len(x), 1)) @ B.T
+        ends[name] = x
+    np.testing.assert_allclose(ends["grid"].mean(axis=0), ends["affine"].mean(axis=0), atol=0.03)
+    np.testing.assert_allclose(np.cov(ends["grid"].T), np.cov(ends["affine"].T), atol=0.05)
+
+
 @pytest.mark.parametrize(
     ("change", "where", "says"),
     [
@@ -493,7 +557,8 @@ def test_bad_noise_and_grid_requests_are_422(client, change, where, says):
 
 
 def test_the_lp_on_grids_is_bounded_by_max_samples(client):
-    initial, _ = grid_density(*SQUARE, [80, 80], bumps([(-1.0, 0.0)], 0.35))
+    # every one of the 6400 cells holds more than 1e-6 of the peak's mass (the limit counts those)
+    initial, _ = grid_density(*SQUARE, [80, 80], bumps([(0.0, 0.0)], 1.0))
     body = {"system": DRIFT, "steps": 5, "initial": initial, "target": initial, "method": "lp"}
     r = client.post("/v1/control/density-steering", json=body)
     assert r.status_code == 413 and "max_samples" in r.json()["detail"], r.text

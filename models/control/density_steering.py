@@ -48,7 +48,9 @@ class DensitySteeringMethod(StrEnum):
     in reduced coordinates, the back-and-forth engine; ``sinkhorn``: grids with noise, the discrete
     Schrödinger bridge between the cell masses (POT, log domain). ``auto`` (default): ``bures``
     for Gaussians, ``lp`` for samples; for grids ``sinkhorn`` with noise, else ``lp`` while both
-    have at most ``LP_CELLS`` cells with mass, ``static`` beyond."""
+    have at most ``LP_CELLS`` (1536) cells with mass, ``static`` beyond. A grid cell has mass when
+    it holds at least 1e-6 of its density's heaviest cell's; ``lp`` and ``sinkhorn`` couple those
+    cells only (the rest hold about 1e-6 of a Gaussian's mass)."""
 
     auto = "auto"
     bures = "bures"
@@ -162,8 +164,14 @@ class DensitySteeringRequest(_Request):
         return DensitySteeringMethod.lp if max(self.cells_with_mass()) <= LP_CELLS else DensitySteeringMethod.static
 
     def cells_with_mass(self) -> tuple[int, int]:
-        """Grid densities: the initial's and the target's cells with positive values."""
-        return tuple(int(np.count_nonzero(as_array(getattr(d, "values", [])))) for d in (self.initial, self.target))  # type: ignore[return-value]
+        """Grid densities: the initial's and the target's cells with mass, those holding at least
+        ``MASS_THRESHOLD`` (1e-6) of their density's heaviest cell's (the ones the couplings use)."""
+        from ocp.core.grid import with_mass
+
+        counts = [
+            int(np.count_nonzero(with_mass(as_array(getattr(d, "values", []))))) for d in (self.initial, self.target)
+        ]
+        return counts[0], counts[1]
 
     def reach(self):
         """The least-energy transfers' :class:`~ocp.control.density_steering.Reach`."""

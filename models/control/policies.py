@@ -18,8 +18,9 @@ from models.base import (
 )
 from models.densities import Grid
 
-#: ``auto``, density feedback)
-LP_CELLS = 1024
+#: grids: ``auto`` takes the exact LP while each density has at most this many cells with mass
+#: (density steering, density feedback)
+LP_CELLS = 1536
 
 
 class AffinePolicyResult(BaseModel):

@@ -65,6 +65,19 @@ class GridDensity:
         return (self.values * self.grid.cell_volume).ravel()
 
 
+#: a cell has mass when it holds at least this share of its density's heaviest cell's: below it
+#: lie the tails (about this share of a 2-D Gaussian's mass), which would make a coupling of cell
+#: masses several times larger (two bumps of sd 0.25 on 48²: 2304 positive cells, 1126 with mass)
+MASS_THRESHOLD = 1e-6
+
+
+def with_mass(values) -> np.ndarray:
+    """Which cells of a grid density's ``values`` have mass (:data:`MASS_THRESHOLD`)."""
+    values = np.asarray(values, dtype=float)
+    top = float(values.max()) if values.size else 0.0
+    return (values >= MASS_THRESHOLD * top) & (values > 0)
+
+
 def check_box(grid: Grid) -> None:
     """A box whose squared size is finite (transport costs are squared lengths)."""
     extent = np.asarray(grid.upper, float) - np.asarray(grid.lower, float)

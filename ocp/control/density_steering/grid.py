@@ -11,7 +11,7 @@ import numpy as np
 
 from ocp.control.density_steering.policies import GridPolicy, SteeringResult
 from ocp.control.density_steering.reach import Reach
-from ocp.core.grid import Grid, GridDensity
+from ocp.core.grid import Grid, GridDensity, with_mass
 from ocp.core.grid_map import evaluate_on_grid
 from ocp.core.linalg import psd_power
 from ocp.errors import DomainError, SolverFailure
@@ -31,8 +31,9 @@ class Pairs:
 
 
 def _positive_cells(density: GridDensity) -> tuple[np.ndarray, np.ndarray]:
+    """The centres of the cells with mass (:func:`with_mass`) and their masses, summing to 1."""
     masses = density.values.ravel() * density.grid.cell_volume
-    keep = np.flatnonzero(masses > 0)
+    keep = np.flatnonzero(with_mass(masses))
     return density.grid.centres[keep], masses[keep] / masses[keep].sum()
 
 
@@ -138,7 +139,7 @@ def _static_pairs(
     found = solve(StaticTransportProblem(ygrid, source, goal), "static", **options)
     # the initial cells with mass, split into k^d sub-cells
     grid = initial.grid
-    k = int(max(1, min(3, np.floor((MAX_PAIRS / max(1, int(np.count_nonzero(initial.values)))) ** (1 / grid.dim)))))
+    k = int(max(1, min(3, np.floor((MAX_PAIRS / max(1, len(x0))) ** (1 / grid.dim)))))
     offsets = (np.arange(k) + 0.5) / k - 0.5
     sub = np.stack(np.meshgrid(*[offsets] * grid.dim, indexing="ij"), -1).reshape(-1, grid.dim) * grid.spacing
     starts = (x0[:, None, :] + sub[None]).reshape(-1, grid.dim)
@@ -189,35 +190,42 @@ def grid_feedback(reach: Reach, pairs: Pairs, grid: Grid, noise: float = 0.0) ->
     """The feedback (N, m, *grid.shape) at the centres of ``grid``: at step k the least-energy
     input to the expected end, ``u_k(z) = to_go[k] (E[x_N | x_k = z] − to_end[k] z)``.
 
-    The pairs' paths at step k (with noise: their bridges' Gaussians around them) are deposited on
-    the centres, their mass and their ends' first moment, and the ratio is the conditional mean;
-    centres no path comes near take the nearest centre's. On the paths this is each path's own
-    input; off them it steers toward where the nearby mass is going."""
+    What is averaged is each path's own input at its own state, ``to_go[k] (x_N − to_end[k] x_k)``:
+    the pairs' paths at step k are deposited on the centres (cloud in cell), their mass and
+    ``x_N − to_end[k] x_k``, and the ratio is the conditional mean. Averaging the ends instead and
+    subtracting ``to_end[k] z`` at the centre would add ``to_end[k] (x̄ − z)``, a first-order error
+    wherever the paths in a cell sit off its centre: on a ring thinner than a cell it was 7× the
+    fresh-draw floor where this is 1.25×. With noise the bridges' Gaussians around the paths
+    spread the deposit, and since a bridge's input at z is ``to_go[k] (x_N − to_end[k] z)``, the
+    spread's own shift of the centroid is added back. Centres no path comes near take the nearest
+    centre's expected end: off the paths it steers toward where the nearby mass is going."""
     from scipy.ndimage import distance_transform_edt
     from scipy.signal import fftconvolve
 
     d, size = grid.dim, grid.size
     z = grid.centres
     gap = pairs.ends - pairs.starts @ reach.Phi.T
-    weighted_ends = (pairs.ends * pairs.weights[:, None]).T
     out = np.empty((reach.steps, reach.to_go.shape[1], *grid.shape))
     for k in range(reach.steps):
         at = pairs.starts @ reach.P[k].T + gap @ reach.Q[k].T
+        rest = (pairs.ends - at @ reach.to_end[k].T) * pairs.weights[:, None]
         idx, wts = _cic(grid, at)
         flat = idx.ravel()
-        moments = [np.bincount(flat, weights=(wts * pairs.weights).ravel(), minlength=size)]
-        moments += [np.bincount(flat, weights=(wts * weighted_ends[a]).ravel(), minlength=size) for a in range(d)]
-        fields = [m.reshape(grid.shape) for m in moments]
+        mass = np.bincount(flat, weights=(wts * pairs.weights).ravel(), minlength=size)
+        fields = [mass] + [np.bincount(flat, weights=(wts * rest[:, a]).ravel(), minlength=size) for a in range(d)]
+        centroid = z
         kernel = _smoothing(grid, noise * reach.bridge[k]) if noise > 0 else None
         if kernel is not None:
-            fields = [fftconvolve(f, kernel, mode="same") for f in fields]
-        mass = fields[0]
-        valid = mass > 1e-12 * mass.max()
-        expected = np.stack([np.where(valid, f, 0.0) / np.where(valid, mass, 1.0) for f in fields[1:]])
+            fields += [mass * z[:, a] for a in range(d)]
+            fields = [fftconvolve(f.reshape(grid.shape), kernel, mode="same").ravel() for f in fields]
+        valid = fields[0] > 1e-12 * fields[0].max()
+        share = np.where(valid, 1.0 / np.where(valid, fields[0], 1.0), 0.0)
+        if kernel is not None:
+            centroid = np.stack(fields[1 + d :], axis=1) * share[:, None]
+        expected = np.stack(fields[1 : 1 + d], axis=1) * share[:, None] + centroid @ reach.to_end[k].T
         if not valid.all():
-            nearest = distance_transform_edt(~valid, return_distances=False, return_indices=True)
-            expected = expected[(slice(None), *nearest)]
-        expected = expected.reshape(d, size).T
+            nearest = distance_transform_edt(~valid.reshape(grid.shape), return_distances=False, return_indices=True)
+            expected = expected.T.reshape(d, *grid.shape)[(slice(None), *nearest)].reshape(d, size).T
         u = (expected - z @ reach.to_end[k].T) @ reach.to_go[k].T
         out[k] = u.T.reshape(-1, *grid.shape)
     return out
