@@ -8,6 +8,7 @@ import signal
 import threading
 import time
 
+import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
@@ -66,7 +67,16 @@ def metric(text: str, name: str, **labels) -> float:
     return 0.0
 
 
-def test_metrics_count_requests_by_route_template_and_solves_by_kind(client):
+@pytest.fixture(scope="module")
+def own_client():
+    """An app of its own: the session's may still be finishing an earlier test's solve, which its
+    counters would count here (seen once: 4 wasserstein solves for this test's 3)."""
+    with TestClient(create_app(Settings(workers=2))) as c:
+        yield wait_warm(c)
+
+
+def test_metrics_count_requests_by_route_template_and_solves_by_kind(own_client):
+    client = own_client
     before = client.get("/metrics").text
     body = {
         "source": {"kind": "gaussian", "mean": [0.0], "cov": [[1.0]]},
