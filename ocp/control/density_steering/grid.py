@@ -30,7 +30,7 @@ class Pairs:
     weights: np.ndarray
 
 
-def _positive_cells(density: GridDensity) -> tuple[np.ndarray, np.ndarray]:
+def _cells_with_mass(density: GridDensity) -> tuple[np.ndarray, np.ndarray]:
     """The centres of the cells with mass (:func:`with_mass`) and their masses, summing to 1."""
     masses = density.values.ravel() * density.grid.cell_volume
     keep = np.flatnonzero(with_mass(masses))
@@ -38,8 +38,8 @@ def _positive_cells(density: GridDensity) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _lp_pairs(reach: Reach, initial: GridDensity, target: GridDensity) -> tuple[float, Pairs]:
-    x0, a = _positive_cells(initial)
-    x1, b = _positive_cells(target)
+    x0, a = _cells_with_mass(initial)
+    x1, b = _cells_with_mass(target)
     plan = exact_plan(Empirical(reach.reduce(x0, True), a), Empirical(reach.reduce(x1, False), b))
     i, j = np.nonzero(plan.plan > 0)
     return plan.squared_distance, Pairs(x0[i], x1[j], plan.plan[i, j] / plan.plan[i, j].sum())
@@ -53,8 +53,8 @@ def _sinkhorn_pairs(
     uniform within its cells: ``E c − 2ε H(x₁|x₀) + ε log det(2πεG)``."""
     import ot
 
-    x0, a = _positive_cells(initial)
-    x1, b = _positive_cells(target)
+    x0, a = _cells_with_mass(initial)
+    x1, b = _cells_with_mass(target)
     C = ot.dist(reach.reduce(x0, True), reach.reduce(x1, False))
     try:
         plan = entropic_plan(a, b, C, 2.0 * noise, deadline=deadline)
@@ -124,8 +124,8 @@ def _static_pairs(
         )
     # quadratic transport commutes with translations: solve between the densities centred on
     # their means, so that the grid spends its cells on their shapes, not on the gap between them
-    x0, a = _positive_cells(initial)
-    x1, b = _positive_cells(target)
+    x0, a = _cells_with_mass(initial)
+    x1, b = _cells_with_mass(target)
     m0, m1 = a @ x0 @ M0.T, b @ x1 @ inv_root
     corners = np.vstack([_support_corners(initial) @ M0.T - m0, _support_corners(target) @ inv_root - m1])
     cells = 4 * max(initial.grid.size, target.grid.size)
@@ -194,8 +194,8 @@ def grid_feedback(reach: Reach, pairs: Pairs, grid: Grid, noise: float = 0.0) ->
     the pairs' paths at step k are deposited on the centres (cloud in cell), their mass and
     ``x_N − to_end[k] x_k``, and the ratio is the conditional mean. Averaging the ends instead and
     subtracting ``to_end[k] z`` at the centre would add ``to_end[k] (x̄ − z)``, a first-order error
-    wherever the paths in a cell sit off its centre: on a ring thinner than a cell it was 7× the
-    fresh-draw floor where this is 1.25×. With noise the bridges' Gaussians around the paths
+    wherever the paths in a cell sit off its centre: on a ring thinner than a cell it was 5.8× the
+    fresh-draw floor where this is 1.04× (``bench/density_steering.py --thin``). With noise the bridges' Gaussians around the paths
     spread the deposit, and since a bridge's input at z is ``to_go[k] (x_N − to_end[k] z)``, the
     spread's own shift of the centroid is added back. Centres no path comes near take the nearest
     centre's expected end: off the paths it steers toward where the nearby mass is going."""
