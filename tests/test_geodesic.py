@@ -446,3 +446,28 @@ def test_the_static_start_reaches_the_same_optimum_in_fewer_iterations():
     grid, a, b = geodesic_case("translate", 32)
     warm = ProximalSolver(start="static")(BenamouBrenierProblem(grid, a, b, 16))
     np.testing.assert_allclose(warm.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
+
+
+def test_the_static_starts_frames_computed_on_threads_are_the_static_geodesics():
+    """The static start computes its displacement frames on the solve's threads (each frame's
+    pushes in a thread of its own): on two threads its densities on the time faces are the static
+    geodesic's frames k/T, normalised, in order, with the given ends."""
+    import numba
+
+    from ocp.geodesic.proximal import _static_start
+    from ocp.static import StaticSolver
+
+    grid, a, b = geodesic_case("disk_ring", 12, 3)
+    problem = BenamouBrenierProblem(grid, a, b, 6)
+    disc = Staggered.of(problem)
+    static = StaticSolver()(problem)
+    expected = [disc.normalise(problem.source)] + [disc.normalise(static.density_at(k / 6)) for k in range(1, 6)]
+    expected.append(disc.normalise(problem.target))
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(2)
+        U, _ = _static_start(problem, float("inf"))
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_allclose(U[0], np.stack(expected), rtol=1e-12, atol=1e-15)
+    assert len(U) == 4 and all(np.abs(m).max() > 0 for m in U[1:])

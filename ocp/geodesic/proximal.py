@@ -47,9 +47,11 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+from numba import get_num_threads
 
 from ocp.core.grid import Grid, block_mean
 from ocp.geodesic import kernels
@@ -230,9 +232,12 @@ def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: C
     limit = None if not np.isfinite(time_limit) else time_limit
     static = StaticSolver(time_limit=limit)(problem, progress)  # its progress relays cancellation
     T = disc.time_steps
-    f = np.stack([disc.normalise(static.density_at(k / T)) for k in range(T + 1)])
-    f[0], f[-1] = disc.normalise(problem.source), disc.normalise(problem.target)
-    frames = [static.frame((k + 0.5) / T) for k in range(T)]
+    # the 2T − 1 displacement frames (two push-forwards each) are independent, and the push kernel
+    # releases the GIL: they share the solve's threads (48³ × 32, Gaussians: 7 s on one, 4.1 s on two)
+    with ThreadPoolExecutor(max(1, get_num_threads())) as pool:
+        densities = list(pool.map(lambda k: static.density_at(k / T), range(1, T)))
+        frames = list(pool.map(lambda k: static.frame((k + 0.5) / T), range(T)))
+    f = np.stack([disc.normalise(r) for r in [problem.source, *densities, problem.target]])
     scale = disc.volume / (disc.length * disc.mass)  # grid units → normalised momentum
     U = [f]
     for i in range(disc.dim):
