@@ -126,6 +126,14 @@ def bumps(n: int, centres, sd: float) -> np.ndarray:
     return sum(np.exp(-((X - a) ** 2 + (Y - b) ** 2) / (2 * sd**2)) for a, b in centres)
 
 
+def draw(rng: np.random.Generator, v: np.ndarray, k: int) -> np.ndarray:
+    """k fresh draws of the cell values ``v`` on [−2, 2]² (as :func:`bumps`): a cell by its mass,
+    then uniform in it."""
+    cell = rng.choice(v.size, size=k, p=(v / v.sum()).ravel())
+    idx = np.stack(np.unravel_index(cell, v.shape), axis=1)
+    return -2.0 + (idx + rng.random((k, 2))) * (4.0 / np.asarray(v.shape))
+
+
 def decode(a) -> np.ndarray:
     import base64
 
@@ -172,19 +180,13 @@ def grid_rows(c: httpx.Client, repeats: int, n: int, N: int) -> list[list[str]]:
     lo, hi = [a[0] for a in axes], [a[-1] for a in axes]
     controls = [decode(u) for u in out["policy"]["controls"]]
     rng = np.random.default_rng(1)
-    h = 4.0 / n
 
-    def draw(v, k):
-        cell = rng.choice(v.size, size=k, p=(v / v.sum()).ravel())
-        idx = np.stack(np.unravel_index(cell, v.shape), axis=1)
-        return -2.0 + (idx + rng.random((k, 2))) * h
-
-    x = draw(v0, 2000)
+    x = draw(rng, v0, 2000)
     for k in range(N):
         xc = np.clip(x, lo, hi)
         u = np.stack([RegularGridInterpolator(axes, controls[k][a])(xc) for a in range(len(controls[k]))], axis=1)
         x = x @ A.T + u @ B.T
-    y, fresh = draw(v1, 2000), draw(v1, 2000)
+    y, fresh = draw(rng, v1, 2000), draw(rng, v1, 2000)
     w_loop, w_fresh = (float(np.sqrt(ot.emd2([], [], ot.dist(p, y)))) for p in (x, fresh))
     return [
         [
@@ -225,11 +227,6 @@ def thin_rows() -> str:
     ]
     rng = np.random.default_rng(1)
 
-    def draw(v, k):
-        cell = rng.choice(v.size, size=k, p=(v / v.sum()).ravel())
-        idx = np.stack(np.unravel_index(cell, v.shape), axis=1)
-        return np.asarray(grid.lower) + (idx + rng.random((k, 2))) * grid.spacing
-
     rows = []
     for name, B, v0, v1 in cases:
         reach = discrete_reach([LinearSystem(A, B)] * N, np.eye(B.shape[1]))
@@ -237,12 +234,12 @@ def thin_rows() -> str:
             t0 = time.perf_counter()
             result = steer_grid(reach, GridDensity.normalised(grid, v0), GridDensity.normalised(grid, v1), method)
             seconds = time.perf_counter() - t0
-            x = draw(v0, 2000)
+            x = draw(rng, v0, 2000)
             for k in range(N):
                 x = x @ A.T + result.policy.controls_at(k, x) @ B.T
             loop, floor = [], []
             for _ in range(10):
-                y, fresh = draw(v1, 2000), draw(v1, 2000)
+                y, fresh = draw(rng, v1, 2000), draw(rng, v1, 2000)
                 loop.append(ot.emd2([], [], ot.dist(x, y)))
                 floor.append(ot.emd2([], [], ot.dist(fresh, y)))
             ratio = np.mean(loop) / np.mean(floor)

@@ -110,7 +110,7 @@ def zygote_stopped(blas_threads: int | None = None):
 
 
 #: the shared app's solver time limit: long enough that no accuracy test's solve is cut short on a
-#: busy machine (the lanes' workers are niced: beside two busy loops a 0.6 s Monge–Ampère solve
+#: busy machine (the lanes' workers are niced: beside two busy loops a 0.7 s Monge–Ampère solve
 #: in a batch worker took over 60 s, the default limit, and returned its 25th iterate); what a
 #: limit does is tested with limits of its own
 SESSION_SOLVER_TIME_LIMIT = 480.0

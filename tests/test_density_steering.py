@@ -374,7 +374,7 @@ def test_grid_costs_the_exact_lp_on_cell_masses_and_static_within_three_percent(
     lp = post(client, {**body, "method": "lp"})
     np.testing.assert_allclose(lp["cost"], on_mass, rtol=1e-8)
     np.testing.assert_allclose(lp["cost"], exact, rtol=1e-5)
-    assert post(client, body)["method"] == "lp"  # auto, 1024 cells
+    assert post(client, body)["method"] == "lp"  # auto: at most 1024 cells with mass
     np.testing.assert_allclose(post(client, {**body, "method": "static"})["cost"], exact, rtol=0.03)
 
 

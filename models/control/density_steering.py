@@ -31,6 +31,7 @@ from models.control.common import check_state_dims, check_weight, per_step_syste
 from models.control.policies import LP_CELLS, AffinePolicyResult, GridPolicyResult, SamplesPolicyResult, _policy_result
 from models.densities import Density, Grid
 from models.systems import LinearSystem
+from ocp.core.grid import with_mass
 
 
 class Dynamics(StrEnum):
@@ -166,8 +167,6 @@ class DensitySteeringRequest(_Request):
     def cells_with_mass(self) -> tuple[int, int]:
         """Grid densities: the initial's and the target's cells with mass, those holding at least
         ``MASS_THRESHOLD`` (1e-6) of their density's heaviest cell's (the ones the couplings use)."""
-        from ocp.core.grid import with_mass
-
         counts = [
             int(np.count_nonzero(with_mass(as_array(getattr(d, "values", []))))) for d in (self.initial, self.target)
         ]

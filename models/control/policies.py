@@ -19,7 +19,7 @@ from models.base import (
 from models.densities import Grid
 
 #: grids: ``auto`` takes the exact LP while each density has at most this many cells with mass
-#: (density steering, density feedback)
+#: (density steering: :func:`ocp.core.grid.with_mass`; density feedback: its nonzero cells)
 LP_CELLS = 1536
 
 

@@ -192,12 +192,12 @@ def grid_feedback(reach: Reach, pairs: Pairs, grid: Grid, noise: float = 0.0) ->
 
     What is averaged is each path's own input at its own state, ``to_go[k] (x_N − to_end[k] x_k)``:
     the pairs' paths at step k are deposited on the centres (cloud in cell), their mass and
-    ``x_N − to_end[k] x_k``, and the ratio is the conditional mean. Averaging the ends instead and
-    subtracting ``to_end[k] z`` at the centre would add ``to_end[k] (x̄ − z)``, a first-order error
-    wherever the paths in a cell sit off its centre: on a ring thinner than a cell it was 5.8× the
-    fresh-draw floor where this is 1.04× (``bench/density_steering.py --thin``). With noise the bridges' Gaussians around the paths
-    spread the deposit, and since a bridge's input at z is ``to_go[k] (x_N − to_end[k] z)``, the
-    spread's own shift of the centroid is added back. Centres no path comes near take the nearest
+    ``x_N − to_end[k] x_k``, and the ratio is the conditional mean. (Averaging the ends and
+    subtracting ``to_end[k] z`` at the centre adds ``to_end[k] (x̄ − z)``, a first-order error
+    wherever a cell's paths sit off its centre: 5.8× the fresh-draw floor on a ring thinner than a
+    cell, against 1.04×, ``bench/density_steering.py --thin``.) With noise the bridges' Gaussians
+    around the paths spread the deposit, and since a bridge's input at z is
+    ``to_go[k] (x_N − to_end[k] z)``, the spread's own shift of the centroid is added back. Centres no path comes near take the nearest
     centre's expected end: off the paths it steers toward where the nearby mass is going."""
     from scipy.ndimage import distance_transform_edt
     from scipy.signal import fftconvolve
