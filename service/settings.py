@@ -76,7 +76,7 @@ class Settings(BaseSettings):
         19,
         ge=0,
         le=19,
-        description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane (they run at full speed when the CPU is otherwise idle). Niceness ranks against every process of the host: beside two busy loops on 2 cores a 0.7 s solve took 133 s (and the quick lane's niceness too); on a shared host set both to 0.",
+        description="CPU niceness of batch workers: long solves yield the CPU to the HTTP loop and the interactive lane (they run at full speed when the CPU is otherwise idle). Niceness, the quick lane's too, ranks against every process on the host: beside two busy loops on 2 cores a 0.7 s solve took 133 s. On a shared host set both to 0.",
     )
     blas_threads: int = Field(
         0,

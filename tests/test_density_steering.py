@@ -382,8 +382,8 @@ def test_a_grid_policy_lands_on_a_target_thinner_than_a_cell(client):
     """Two bumps onto an elliptic ring (its width 0.06, a cell 0.083) through a double integrator
     with one input, 10 steps: ``auto`` takes the LP (1126 and 556 cells with mass, the tails' other
     1178 and 1748 below 1e-6 of the peak), and the closed loop from fresh draws lands as close (W²)
-    to a draw of the ring as another draw does, within 2× (1.4×; a feedback that averages the paths'
-    ends instead of their inputs landed at 5.8×)."""
+    to a draw of the ring as another draw does, within 2× (1.4× with this seed; a feedback that
+    averages the paths' ends instead of their inputs: 4.6×)."""
     n, N = 48, 10
     dt = 1.0 / N
     initial, _ = grid_density(*SQUARE, [n, n], bumps([(-1.0, 0.6), (-1.0, -0.6)], 0.25))

@@ -197,8 +197,9 @@ def grid_feedback(reach: Reach, pairs: Pairs, grid: Grid, noise: float = 0.0) ->
     wherever a cell's paths sit off its centre: 5.8× the fresh-draw floor on a ring thinner than a
     cell, against 1.04×, ``bench/density_steering.py --thin``.) With noise the bridges' Gaussians
     around the paths spread the deposit, and since a bridge's input at z is
-    ``to_go[k] (x_N − to_end[k] z)``, the spread's own shift of the centroid is added back. Centres no path comes near take the nearest
-    centre's expected end: off the paths it steers toward where the nearby mass is going."""
+    ``to_go[k] (x_N − to_end[k] z)``, the spread's own shift of the centroid is added back.
+    Centres no path comes near take the nearest centre's expected end: off the paths it steers
+    toward where the nearby mass is going."""
     from scipy.ndimage import distance_transform_edt
     from scipy.signal import fftconvolve
 
