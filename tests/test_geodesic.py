@@ -16,6 +16,7 @@ from ocp.core.grid import Grid, gaussian_on_grid
 from ocp.geodesic import BenamouBrenierProblem, IpoptSolver, ProximalSolver
 from ocp.geodesic.proximal import prox_energy
 from ocp.geodesic.staggered import Staggered
+from ocp.static import StaticSolver
 from ocp.transport import gaussian as og
 from tests.cases import GEODESIC_CASES, geodesic_case
 from tests.factories import rng
@@ -439,13 +440,28 @@ def test_the_static_start_reaches_the_same_optimum_in_fewer_iterations():
 
     problem = BenamouBrenierProblem(grid, bump(0.45), bump(0.52), 8)
     exact = IpoptSolver()(problem)
-    cold = ProximalSolver()(problem)
+    cold = ProximalSolver(start="linear")(problem)
     warm = ProximalSolver(start="static")(problem)
-    assert warm.converged and warm.iterations * 3 <= cold.iterations
+    splitting = warm.iterations - StaticSolver()(problem).iterations  # (the count includes the static solve's)
+    assert warm.converged and splitting * 3 <= cold.iterations
     np.testing.assert_allclose(warm.squared_distance, exact.squared_distance, rtol=5e-3)
     grid, a, b = geodesic_case("translate", 32)
     warm = ProximalSolver(start="static")(BenamouBrenierProblem(grid, a, b, 16))
     np.testing.assert_allclose(warm.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
+
+
+def test_the_default_start_is_the_static_geodesic_one_level_below_the_finest():
+    """A plain problem starts from the static geodesic on the level below the finest: on the
+    bench's smooth cases at 32²×16 it meets the exact LP as the linear start on every level does,
+    in fewer iterations (the static solve's counted); an unknown start is refused."""
+    for name in ("translate", "split"):
+        grid, a, b = geodesic_case(name, 32)
+        problem = BenamouBrenierProblem(grid, a, b, 16)
+        default, linear = ProximalSolver()(problem), ProximalSolver(start="linear")(problem)
+        assert default.converged and default.iterations < linear.iterations
+        np.testing.assert_allclose(default.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
+    with pytest.raises(ValueError, match="start must be one of"):
+        ProximalSolver(start="cold")
 
 
 def test_the_static_starts_frames_computed_on_threads_are_the_static_geodesics():
@@ -466,7 +482,7 @@ def test_the_static_starts_frames_computed_on_threads_are_the_static_geodesics()
     before = numba.get_num_threads()
     try:
         numba.set_num_threads(2)
-        U, _ = _static_start(problem, float("inf"))
+        (U, _), _ = _static_start(problem, float("inf"))
     finally:
         numba.set_num_threads(before)
     np.testing.assert_allclose(U[0], np.stack(expected), rtol=1e-12, atol=1e-15)

@@ -10,7 +10,15 @@ and centred variables of :mod:`.staggered`, minimise G₁(z) + G₂(z) where
 by w ← w + α (prox_γG₂(2 z − w) − z), z = prox_γG₁(w). In normalised units (mean
 density 1, longest side 1) one (γ, α) works on every grid. The solve runs coarse to fine:
 each level halves space and time until the coarsest is small, the DR state found on a
-level is interpolated to the next. Coarse levels are solved to 0.3 × ``tolerance``: their
+level is interpolated to the next. A plain W₂ problem starts on the level below the finest from
+the static engine's geodesic (``start="coarse_static"``) and has two levels; the others start on
+the coarsest from ρ linear in s. Measured on 2 cores against that linear start on every level
+(the bench's cases; min of 3): at 64²×32 the three smooth ones in 0.52–0.60 s instead of
+0.75–0.84, the disk → ring in 1.50 s instead of 1.22; at 128²×32 1.8–2.2 s against 1.8–3.1; at
+48³ × 32 the translated Gaussians in 11.2 s instead of 20.1 and the ball → shell in 26.6 s
+instead of 32.2 (through the service). Sharp edges are what a spatial prolongation costs: the
+ring and the shell take 140–150 fine iterations after it from either start, where a prolongation
+in time alone (48³ × 16 → 48³ × 32) takes 80. Coarse levels are solved to 0.3 × ``tolerance``: their
 iterations are cheap, and the intermediate densities — which converge much more slowly
 than W₂² — start closer on the fine level (measured at 64²×32 against the loose 1e-3:
 both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half the L1 error of the frames).
@@ -82,6 +90,9 @@ def prox_energy(V: np.ndarray, gamma: float, out: np.ndarray | None = None) -> n
     return out
 
 
+STARTS = ("coarse_static", "static", "linear")  # see ProximalSolver.start
+
+
 @dataclass(frozen=True)
 class ProximalSolver:
     """``solver(problem) -> GeodesicResult``; see the module docstring."""
@@ -96,9 +107,15 @@ class ProximalSolver:
     coarse_tolerance_ratio: float = 0.3  # coarser levels are solved to 0.3 × tolerance (see below)
     time_limit: float = float("inf")
     dtype: type = np.float32  # of the iterations; the returned iterate is recomputed in float64
-    # "linear": coarse to fine from ρ linear in s; "static": on the fine grid alone, from the static
-    # engine's displacement interpolation and its momentum (plain W₂ problems; see _static_start)
-    start: str = "linear"
+    # plain W₂ problems only (the others start "linear"): "coarse_static", from the static engine's
+    # displacement interpolation and its momentum (_static_start) on the level below the finest,
+    # then that level and the finest; "static", the same on the fine grid alone; "linear", coarse
+    # to fine from ρ linear in s on every level
+    start: str = "coarse_static"
+
+    def __post_init__(self) -> None:
+        if self.start not in STARTS:
+            raise ValueError(f"start must be one of {', '.join(STARTS)}, not {self.start!r}")
 
     def __call__(self, problem: BenamouBrenierProblem, progress: ProgressCallback | None = None) -> GeodesicResult:
         start = time.perf_counter()
@@ -109,12 +126,12 @@ class ProximalSolver:
         """The solution in the staggered (normalised) variables, before conversion to the grid's units."""
         start = time.perf_counter()
         levels = _levels(problem, self.coarsest_cells)
-        state = None
+        state, total = None, 0  # total: the iterations so far (the static start's included)
         if problem.potential is None and np.array_equal(problem.source, problem.target):
             levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
-        elif self.start == "static" and problem.plain:
-            levels, state = [problem], _static_start(problem, self.time_limit, progress)
-        total = 0
+        elif self.start != "linear" and problem.plain:
+            levels = [problem] if self.start == "static" else levels[-2:]
+            state, total = _static_start(levels[0], self.time_limit, progress)
         history: list[Progress] = []
         for depth, level in enumerate(levels):
             last = depth == len(levels) - 1
@@ -222,7 +239,7 @@ def _change(energies: list[float], window: int, floor: float) -> float:
 def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: Callable[..., None] | None = None):
     """A DR state on the problem's own grid from the static engine's geodesic: f on the time
     faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres averaged
-    across each face, V = I U. On the Duffing horizons (64²×32, where mass moves by about a
+    across each face, V = I U; and the static solve's iterations. On the Duffing horizons (64²×32, where mass moves by about a
     cell and the coarse-to-fine start creeps: 1840–13500 iterations) it converges in 100–1390,
     and closer to the discretisation's optimum (measured on [t1, t2], [t4, t5], [t7, t8],
     [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1, +13.6 %)."""
@@ -247,7 +264,7 @@ def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: C
             _take(m, i + 1, slice(None, -1)) + _take(m, i + 1, slice(1, None))
         )
         U.append(faces)
-    return U, disc.interpolate(U)
+    return (U, disc.interpolate(U)), static.iterations
 
 
 def _prox(V: np.ndarray, gamma: float, shift: np.ndarray | None, keep: np.ndarray | None, out: np.ndarray):
