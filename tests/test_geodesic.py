@@ -462,6 +462,12 @@ def test_the_default_start_is_the_static_geodesic_one_level_below_the_finest():
         np.testing.assert_allclose(default.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
     with pytest.raises(ValueError, match="start must be one of"):
         ProximalSolver(start="cold")
+    # a grid with one cell along an axis, which the static engine refuses, starts linear
+    grid = Grid((0.0, 0.0), (1.0, 1.0), (1, 32))
+    x = grid.axes()[1]
+    a, b = (np.exp(-((x - c) ** 2) / 0.005)[None] for c in (0.3, 0.6))
+    problem = BenamouBrenierProblem(grid, a / a.sum() * 32, b / b.sum() * 32, 16)
+    assert ProximalSolver()(problem).squared_distance == ProximalSolver(start="linear")(problem).squared_distance
 
 
 def test_the_static_starts_frames_computed_on_threads_are_the_static_geodesics():

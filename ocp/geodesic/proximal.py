@@ -18,8 +18,8 @@ the coarsest from ρ linear in s. Measured on 2 cores against that linear start 
 48³ × 32 the translated Gaussians in 11.2 s instead of 20.1 and the ball → shell in 26.6 s
 instead of 32.2 (through the service). Sharp edges are what a spatial prolongation costs: the
 ring and the shell take 140–150 fine iterations after it from either start, where a prolongation
-in time alone (48³ × 16 → 48³ × 32) takes 80. Coarse levels are solved to 0.3 × ``tolerance``: their
-iterations are cheap, and the intermediate densities — which converge much more slowly
+in time alone (48³ × 16 → 48³ × 32) takes 80. Coarse levels are solved to 0.3 × ``tolerance``:
+their iterations are cheap, and the intermediate densities — which converge much more slowly
 than W₂² — start closer on the fine level (measured at 64²×32 against the loose 1e-3:
 both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half the L1 error of the frames).
 
@@ -129,7 +129,7 @@ class ProximalSolver:
         state, total = None, 0  # total: the iterations so far (the static start's included)
         if problem.potential is None and np.array_equal(problem.source, problem.target):
             levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
-        elif self.start != "linear" and problem.plain:
+        elif self.start != "linear" and problem.plain and min(problem.grid.shape) >= 2:  # (static's least)
             levels = [problem] if self.start == "static" else levels[-2:]
             state, total = _static_start(levels[0], self.time_limit, progress)
         history: list[Progress] = []
@@ -239,9 +239,9 @@ def _change(energies: list[float], window: int, floor: float) -> float:
 def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: Callable[..., None] | None = None):
     """A DR state on the problem's own grid from the static engine's geodesic: f on the time
     faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres averaged
-    across each face, V = I U; and the static solve's iterations. On the Duffing horizons (64²×32, where mass moves by about a
-    cell and the coarse-to-fine start creeps: 1840–13500 iterations) it converges in 100–1390,
-    and closer to the discretisation's optimum (measured on [t1, t2], [t4, t5], [t7, t8],
+    across each face, V = I U; and the static solve's iterations. On the Duffing horizons (64²×32,
+    where mass moves by about a cell and the coarse-to-fine start creeps: 1840–13500 iterations)
+    it converges in 100–1390, and closer to the discretisation's optimum (measured on [t1, t2], [t4, t5], [t7, t8],
     [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1, +13.6 %)."""
     from ocp.static import StaticSolver
 
