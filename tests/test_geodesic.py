@@ -477,7 +477,6 @@ def test_the_static_starts_frames_computed_on_threads_are_the_static_geodesics()
     import numba
 
     from ocp.geodesic.proximal import _static_start
-    from ocp.static import StaticSolver
 
     grid, a, b = geodesic_case("disk_ring", 12, 3)
     problem = BenamouBrenierProblem(grid, a, b, 6)

@@ -65,6 +65,7 @@ from ocp.core.grid import Grid, block_mean
 from ocp.geodesic import kernels
 from ocp.geodesic.problem import BenamouBrenierProblem, GeodesicResult, Progress, ProgressCallback
 from ocp.geodesic.staggered import Staggered, StaggeredSolution, _take
+from ocp.static.problem import MIN_CELLS
 
 
 def prox_energy(V: np.ndarray, gamma: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -108,9 +109,10 @@ class ProximalSolver:
     time_limit: float = float("inf")
     dtype: type = np.float32  # of the iterations; the returned iterate is recomputed in float64
     # plain W₂ problems only (the others start "linear"): "coarse_static", from the static engine's
-    # displacement interpolation and its momentum (_static_start) on the level below the finest,
-    # then that level and the finest; "static", the same on the fine grid alone; "linear", coarse
-    # to fine from ρ linear in s on every level
+    # displacement interpolation and its momentum (_static_start) on the level below the finest
+    # (the finest if it has none), then that level and the finest; "static", the same on the fine
+    # grid alone; "linear", coarse to fine from ρ linear in s on every level; a grid the static
+    # engine refuses (fewer than MIN_CELLS along an axis) starts "linear"
     start: str = "coarse_static"
 
     def __post_init__(self) -> None:
@@ -129,7 +131,7 @@ class ProximalSolver:
         state, total = None, 0  # total: the iterations so far (the static start's included)
         if problem.potential is None and np.array_equal(problem.source, problem.target):
             levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
-        elif self.start != "linear" and problem.plain and min(problem.grid.shape) >= 2:  # (static's least)
+        elif self.start != "linear" and problem.plain and min(problem.grid.shape) >= MIN_CELLS:
             levels = [problem] if self.start == "static" else levels[-2:]
             state, total = _static_start(levels[0], self.time_limit, progress)
         history: list[Progress] = []
@@ -241,8 +243,8 @@ def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: C
     faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres averaged
     across each face, V = I U; and the static solve's iterations. On the Duffing horizons (64²×32,
     where mass moves by about a cell and the coarse-to-fine start creeps: 1840–13500 iterations)
-    it converges in 100–1390, and closer to the discretisation's optimum (measured on [t1, t2], [t4, t5], [t7, t8],
-    [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1, +13.6 %)."""
+    it converges in 100–1390, and closer to the discretisation's optimum (measured on [t1, t2],
+    [t4, t5], [t7, t8], [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1, +13.6 %)."""
     from ocp.static import StaticSolver
 
     disc = Staggered.of(problem)

@@ -55,6 +55,7 @@ from scipy import fft
 from ocp.core.grid import block_mean
 from ocp.static import kernels
 from ocp.static.problem import (
+    MIN_CELLS,
     Displacement,
     StaticProgress,
     StaticProgressCallback,
@@ -89,10 +90,12 @@ class _Grid:
         self.grid = grid
         self.shape = tuple(int(n) for n in grid.shape)
         self._parallel = int(np.prod(self.shape)) >= PARALLEL_CELLS
-        if min(self.shape) < 2:
+        if min(self.shape) < MIN_CELLS:
             from ocp.errors import DomainError
 
-            raise DomainError("the static method needs at least 2 cells along every axis of the grid", ("grid",))
+            raise DomainError(
+                f"the static method needs at least {MIN_CELLS} cells along every axis of the grid", ("grid",)
+            )
         self.d = len(self.shape)
         self.spacing = np.asarray(grid.spacing, float)
         self.lower = np.asarray(grid.lower, float)

@@ -27,6 +27,9 @@ import numpy as np
 from ocp.core.grid import Grid, check_box, unit_density
 from ocp.core.report import SolverReport
 
+#: the static method's grids have at least this many cells along every axis
+MIN_CELLS = 2
+
 
 @dataclass(frozen=True)
 class StaticTransportProblem:
