@@ -61,6 +61,26 @@ def test_the_2d_push_kernel_is_the_general_one():
         np.testing.assert_allclose(mom, out[0][1], atol=1e-15)
 
 
+def test_the_3d_push_kernel_is_the_general_one():
+    """Written out for d = 3: the general kernel's deposits, on a map that stretches cells over
+    several (sub-cells) and pushes mass against the box's faces (clamped)."""
+    grid = Grid((-1.0, -2.0, 0.0), (2.0, 1.0, 1.5), (7, 6, 5))
+    g = _Grid(grid)
+    mu = rng(4).random(g.shape) * g.cell
+    stretch = 2.2 * g.half_sq + 0.04 * np.cos(3 * g.x[0] + g.x[1] - 2 * g.x[2])
+    corners = g.corner_map(stretch).reshape(3, -1)
+    for s in (0.4, 1.0):
+        out = []
+        for kernel, threads in ((kernels.push, ()), (kernels.push_3d, (1,)), (kernels.push_3d, (3,))):
+            rho, mom = np.zeros(mu.size), np.zeros((3, mu.size))
+            kernel(mu.ravel(), corners, g.shape_arr, g.lower, g.spacing, s, 32, rho, mom, True, *threads)
+            out.append((rho, mom))
+        for rho, mom in out[1:]:  # one band of slabs, and three summed
+            np.testing.assert_allclose(rho, out[0][0], rtol=1e-13, atol=1e-16)
+            np.testing.assert_allclose(mom, out[0][1], rtol=1e-13, atol=1e-16)
+        np.testing.assert_allclose(out[0][0].sum(), mu.sum(), rtol=1e-13)
+
+
 # -- Gaussian → Gaussian on 256²: the closed forms ------------------------------------------------
 
 

@@ -198,6 +198,8 @@ class _Grid:
         )
         if self.d == 2:
             kernels.push_2d(*args, self.threads)
+        elif self.d == 3:
+            kernels.push_3d(*args, self.threads)
         else:
             kernels.push(*args)
         rho = rho.reshape(self.shape) / self.cell

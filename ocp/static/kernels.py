@@ -16,7 +16,8 @@
   over several cells still covers them; each sub-cell's centre is mapped by multilinear
   interpolation of the corner images and its mass deposited on the 2^d nearest cell centres
   (cloud in cell), clamped to the box. Every sub-cell deposits weights summing to 1, so the
-  total mass is conserved exactly.
+  total mass is conserved exactly. :func:`push_2d` and :func:`push_3d` write it out for d = 2
+  and d = 3, in bands of the source's rows or slabs shared among numba's threads.
 
 All arrays are flat, C order (axis 0 outermost); ``shape`` gives the grid. Each kernel is declared
 with its numba signatures and compiled (or loaded from numba's cache) when this module is imported:
@@ -30,7 +31,7 @@ from numba import get_num_threads, prange
 
 from ocp.core.compiled import kernel
 
-__all__ = ["get_num_threads", "legendre", "legendre_1d", "push", "push_2d"]
+__all__ = ["get_num_threads", "legendre", "legendre_1d", "push", "push_2d", "push_3d"]
 
 
 @kernel(["void(float64[::1], float64[::1], float64[::1], float64[::1], int64[::1])"])
@@ -362,6 +363,127 @@ def push_2d(
     for t in prange(threads):
         lo, hi = t * shape[0] // threads, (t + 1) * shape[0] // threads
         _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
+    for t in range(threads):
+        rho += bands[t]
+        if with_momentum:
+            momentum += moments[t]
+
+
+@kernel([f"void({_PUSH}, int64, int64)"])
+def _push_3d_slabs(
+    mass: np.ndarray,
+    corners: np.ndarray,
+    shape: np.ndarray,
+    lower: np.ndarray,
+    spacing: np.ndarray,
+    s: float,
+    max_split: int,
+    rho: np.ndarray,
+    momentum: np.ndarray,
+    with_momentum: bool,
+    first: int,
+    last: int,
+) -> None:
+    """:func:`push_3d` of the source's slabs ``first`` ≤ i < ``last``. Corner q of cell (i, j, jj)
+    is (i + q₂, j + q₁, jj + q₀) for the bits q₂q₁q₀ of q; P its displaced position, D its displacement."""
+    n1, n2 = shape[1], shape[2]
+    c1, c2 = n1 + 1, n2 + 1
+    inv = 1.0 / spacing
+    P, D, wq = np.empty((8, 3)), np.empty((8, 3)), np.empty(8)
+    k = np.empty(3, np.int64)
+    disp, base, frac = np.empty(3), np.empty(3, np.int64), np.empty(3)
+    for i in range(first, last):
+        for j in range(n1):
+            for jj in range(n2):
+                m = mass[(i * n1 + j) * n2 + jj]
+                if m <= 0.0:
+                    continue
+                for q in range(8):
+                    ci, cj, cl = i + (q >> 2), j + ((q >> 1) & 1), jj + (q & 1)
+                    flat = (ci * c1 + cj) * c2 + cl
+                    x = (lower[0] + ci * spacing[0], lower[1] + cj * spacing[1], lower[2] + cl * spacing[2])
+                    for a in range(3):
+                        D[q, a] = corners[a, flat] - x[a]
+                        P[q, a] = x[a] + s * D[q, a]
+                # sub-cells along axis a: the longest image of the cell's edges along a, in cells
+                total = 1
+                for a in range(3):
+                    bit = 4 >> a
+                    stretch = 0.0
+                    for q in range(8):
+                        if q & bit == 0:
+                            for b in range(3):
+                                stretch = max(stretch, abs(P[q | bit, b] - P[q, b]) * inv[b])
+                    k[a] = min(max(int(np.ceil(stretch - 1e-9)), 1), max_split)
+                    total *= k[a]
+                w = m / total
+                for u in range(k[0]):
+                    fu = (u + 0.5) / k[0]
+                    for v in range(k[1]):
+                        fv = (v + 0.5) / k[1]
+                        for t in range(k[2]):
+                            ft = (t + 0.5) / k[2]
+                            for q in range(8):
+                                wq[q] = (
+                                    (fu if q & 4 else 1.0 - fu)
+                                    * (fv if q & 2 else 1.0 - fv)
+                                    * (ft if q & 1 else 1.0 - ft)
+                                )
+                            for a in range(3):
+                                pa, da = 0.0, 0.0
+                                for q in range(8):
+                                    pa += wq[q] * P[q, a]
+                                    da += wq[q] * D[q, a]
+                                disp[a] = da
+                                # cloud in cell onto the 8 nearest centres, clamped to the box
+                                c = (pa - lower[a]) * inv[a] - 0.5
+                                b0 = int(np.floor(c))
+                                f = c - b0
+                                if b0 < 0:
+                                    b0, f = 0, 0.0
+                                elif b0 >= shape[a] - 1:
+                                    b0, f = shape[a] - 1, 0.0
+                                base[a], frac[a] = b0, f
+                            for q in range(8):
+                                e = w
+                                up0, up1, up2 = q >> 2, (q >> 1) & 1, q & 1
+                                if (up0 and frac[0] == 0.0) or (up1 and frac[1] == 0.0) or (up2 and frac[2] == 0.0):
+                                    continue
+                                e *= frac[0] if up0 else 1.0 - frac[0]
+                                e *= frac[1] if up1 else 1.0 - frac[1]
+                                e *= frac[2] if up2 else 1.0 - frac[2]
+                                if e == 0.0:
+                                    continue
+                                p = ((base[0] + up0) * n1 + base[1] + up1) * n2 + base[2] + up2
+                                rho[p] += e
+                                if with_momentum:
+                                    for a in range(3):
+                                        momentum[a, p] += e * disp[a]
+
+
+@kernel([f"void({_PUSH}, int64)"], parallel=True)
+def push_3d(
+    mass: np.ndarray,
+    corners: np.ndarray,
+    shape: np.ndarray,
+    lower: np.ndarray,
+    spacing: np.ndarray,
+    s: float,
+    max_split: int,
+    rho: np.ndarray,
+    momentum: np.ndarray,
+    with_momentum: bool,
+    threads: int,
+) -> None:
+    """:func:`push` written out for d = 3, in bands of the source's slabs as :func:`push_2d`."""
+    if threads <= 1:
+        _push_3d_slabs(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, 0, shape[0])
+        return
+    bands = np.zeros((threads, rho.shape[0]))
+    moments = np.zeros((threads, momentum.shape[0], momentum.shape[1]))
+    for t in prange(threads):
+        lo, hi = t * shape[0] // threads, (t + 1) * shape[0] // threads
+        _push_3d_slabs(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
     for t in range(threads):
         rho += bands[t]
         if with_momentum:
