@@ -186,7 +186,7 @@ class Settings(BaseSettings):
     max_space_time_cells: int = Field(
         4_194_304,
         ge=1,
-        description="Most grid cells × time steps of one geodesic (proximal solver; 48³ × 32 = 3.5 M takes about 0.8 GB in its worker).",
+        description="Most grid cells × time steps of one geodesic (proximal solver; 48³ × 32 = 3.5 M takes about 0.9 GB in its worker).",
     )
     max_ipopt_space_time_cells: int = Field(
         16_384, ge=1, description="Most grid cells × time steps of one geodesic solved by IPOPT."

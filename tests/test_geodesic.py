@@ -450,16 +450,20 @@ def test_the_static_start_reaches_the_same_optimum_in_fewer_iterations():
     np.testing.assert_allclose(warm.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
 
 
-def test_the_default_start_is_the_static_geodesic_one_level_below_the_finest():
-    """A plain problem starts from the static geodesic on the level below the finest: on the
-    bench's smooth cases at 32²×16 it meets the exact LP as the linear start on every level does,
-    in fewer iterations (the static solve's counted); an unknown start is refused."""
-    for name in ("translate", "split"):
+def test_the_default_start_is_the_fine_static_geodesic_with_the_coarse_levels_dual():
+    """A plain problem is solved on the level below the finest from its static geodesic, then on
+    the finest from the finest's static geodesic with that level's dual: on the bench's cases at
+    32²×16, sharp edges included, it meets the exact LP as the linear start on every level does,
+    in fewer iterations (the static solves' counted) than the coarse static start alone, which
+    takes fewer than the linear one; an unknown start is refused."""
+    for name in ("translate", "split", "disk_ring"):
         grid, a, b = geodesic_case(name, 32)
         problem = BenamouBrenierProblem(grid, a, b, 16)
-        default, linear = ProximalSolver()(problem), ProximalSolver(start="linear")(problem)
-        assert default.converged and default.iterations < linear.iterations
-        np.testing.assert_allclose(default.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
+        runs = [ProximalSolver(start=s)(problem) for s in ("static_dual", "coarse_static", "linear")]
+        assert ProximalSolver().start == "static_dual" and all(r.converged for r in runs)
+        assert runs[0].iterations < runs[1].iterations < runs[2].iterations
+        for r in runs:
+            np.testing.assert_allclose(r.squared_distance, grid_lp(grid, a, b), rtol=1e-2)
     with pytest.raises(ValueError, match="start must be one of"):
         ProximalSolver(start="cold")
     # a grid with one cell along an axis, which the static engine refuses, starts linear
@@ -468,6 +472,30 @@ def test_the_default_start_is_the_static_geodesic_one_level_below_the_finest():
     a, b = (np.exp(-((x - c) ** 2) / 0.005)[None] for c in (0.3, 0.6))
     problem = BenamouBrenierProblem(grid, a / a.sum() * 32, b / b.sum() * 32, 16)
     assert ProximalSolver()(problem).squared_distance == ProximalSolver(start="linear")(problem).squared_distance
+
+
+def test_the_fine_start_keeps_the_prolonged_states_dual_and_takes_the_static_primal():
+    """The finest level's start: a DR state w whose primal z = prox_γG₁(w) (z_U divergence-free,
+    z_V the energy's prox) is replaced by the static start's state, w − z kept."""
+    from ocp.geodesic.proximal import _static_start, _with_static_primal
+
+    grid, a, b = geodesic_case("disk_ring", 16)
+    problem = BenamouBrenierProblem(grid, a, b, 8)
+    disc = Staggered.of(problem)
+    (U, V), _ = _static_start(problem, float("inf"))
+    g = rng(3)
+    wU = [u.copy() for u in U]
+    for v, u in enumerate(wU):  # the interior faces (the projection keeps the boundary values)
+        inner = np.moveaxis(u, 0 if v == 0 else v, 0)[1:-1]
+        inner += 0.1 * g.standard_normal(inner.shape)
+    wV = V + 0.1 * g.standard_normal(V.shape)
+    zU, zV = disc.project_continuity(wU), prox_energy(wV, 2.0)
+    np.testing.assert_allclose(disc.divergence(zU), 0.0, atol=1e-9)
+    dual = [w - z for w, z in zip([*wU, wV], [*zU, zV], strict=True)]
+    (sU, sV), iterations = _with_static_primal(([u.copy() for u in wU], wV.copy()), problem, 2.0, float("inf"))
+    assert iterations == StaticSolver()(problem).iterations
+    for got, static, kept in zip([*sU, sV], [*U, V], dual, strict=True):
+        np.testing.assert_allclose(got - static, kept, atol=1e-12)
 
 
 def test_the_static_starts_frames_computed_on_threads_are_the_static_geodesics():

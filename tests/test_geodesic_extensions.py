@@ -86,15 +86,18 @@ def test_proximal_and_ipopt_agree_within_half_a_percent(name):
 
 
 def test_a_constant_potential_adds_v_times_the_mass_and_changes_nothing_else():
+    """Against the plain problem from the start a problem with a potential takes (linear): from
+    the default static start, closer to the optimum, its frames differ by the linear start's own
+    error (0.03–0.04 in L1 at this tolerance) rather than by anything the potential does."""
     grid, a, b = geodesic_case("translate", 32)
-    plain = ProximalSolver(tolerance=1e-4)(BenamouBrenierProblem(grid, a, b, 16))
+    plain = ProximalSolver(tolerance=1e-4, start="linear")(BenamouBrenierProblem(grid, a, b, 16))
     shifted = ProximalSolver(tolerance=1e-4)(BenamouBrenierProblem(grid, a, b, 16, potential=np.full(grid.shape, 2.5)))
     assert plain.potential_energy == 0.0
     np.testing.assert_allclose(shifted.potential_energy, 2.5, rtol=1e-9)  # V × mass × ∫ds
     np.testing.assert_allclose(shifted.squared_distance, plain.squared_distance, rtol=2e-3)
     for s in (0.25, 0.5):
         diff = np.abs(shifted.frame(s).density - plain.frame(s).density).sum() * grid.cell_volume
-        assert diff < 0.02
+        assert diff < 0.01
 
 
 def test_a_barrier_potential_bends_the_path_as_an_obstacle_of_its_shape_does():

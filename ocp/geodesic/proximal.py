@@ -10,18 +10,24 @@ and centred variables of :mod:`.staggered`, minimise G₁(z) + G₂(z) where
 by w ← w + α (prox_γG₂(2 z − w) − z), z = prox_γG₁(w). In normalised units (mean
 density 1, longest side 1) one (γ, α) works on every grid. The solve runs coarse to fine:
 each level halves space and time until the coarsest is small, the DR state found on a
-level is interpolated to the next. A plain W₂ problem starts on the level below the finest from
-the static engine's geodesic (``start="coarse_static"``) and has two levels; the others start on
-the coarsest from ρ linear in s. Measured on 2 cores against that linear start on every level
-(the bench's cases; min of 3): at 64²×32 the three smooth ones in 0.52–0.60 s instead of
-0.75–0.84, the disk → ring in 1.50 s instead of 1.22; at 128²×32 1.8–2.2 s against 1.8–3.1; at
-48³ × 32 the translated Gaussians in 11.2 s instead of 20.1 and the ball → shell in 26.6 s
-instead of 32.2 (through the service). Sharp edges are what a spatial prolongation costs: the
-ring and the shell take 140–150 fine iterations after it from either start, where a prolongation
-in time alone (48³ × 16 → 48³ × 32) takes 80. Coarse levels are solved to 0.3 × ``tolerance``:
-their iterations are cheap, and the intermediate densities — which converge much more slowly
-than W₂² — start closer on the fine level (measured at 64²×32 against the loose 1e-3:
-both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half the L1 error of the frames).
+level is interpolated to the next. A plain W₂ problem has two levels (``start="static_dual"``):
+the level below the finest starts from the static engine's geodesic and is solved to
+``tolerance``; the finest starts from its own static geodesic as the primal, with the dual of
+the coarse solution interpolated (:func:`_with_static_primal`). A coarse optimum interpolated
+blurs sharp edges, which the finest level takes 140–150 iterations to undo (the disk → ring, the
+ball → shell; 80 after an interpolation in time alone), and the static geodesic alone has no
+dual (from it a Gaussian pair takes 100 fine iterations; from the interpolated optimum, 30).
+Measured on 2 cores (the bench's cases; min of 3) against the coarse static start alone (the
+interpolated optimum; ``"coarse_static"``) and ρ linear in s on every level (``"linear"``): at
+64²×32 0.45–0.66 s against 0.50–0.94 and 0.70–1.01, at 128²×32 1.41–1.68 s against 1.61–2.18 and
+1.60–2.62; at 48³ × 32 (in-process, min of 2) the ball → shell in 16.9 s against 28.1 (coarse
+static), the translated Gaussians in 11.8 s against 11.1. Its frames are as far from the
+optimum's (32²×16, tolerance 3e-4, L1 against a run to 1e-6: 0.025–0.10 against 0.07–0.10;
+closer on the translate and the ring, farther on the split). Other problems start on the coarsest level from ρ linear in s, and their coarser levels
+(and ``coarse_static``'s) are solved to 0.3 × ``tolerance``: the intermediate densities — which
+converge much more slowly than W₂² — then start closer on the fine level (measured at 64²×32
+against the loose 1e-3: both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half the L1 error of
+the frames).
 
 Accuracy: W₂² converges first; the frames follow. With the default tolerance 3e-4, W₂²
 is within 0.2 % of the discretisation's optimum while the intermediate densities are a
@@ -91,7 +97,7 @@ def prox_energy(V: np.ndarray, gamma: float, out: np.ndarray | None = None) -> n
     return out
 
 
-STARTS = ("coarse_static", "static", "linear")  # see ProximalSolver.start
+STARTS = ("static_dual", "coarse_static", "static", "linear")  # see ProximalSolver.start
 
 
 @dataclass(frozen=True)
@@ -105,15 +111,17 @@ class ProximalSolver:
     check_every: int = 10
     change_window: int = 3  # W²'s change: the larger of the last and the mean over this many checks
     coarsest_cells: int = 8  # the coarsest level has at least this many cells per axis
-    coarse_tolerance_ratio: float = 0.3  # coarser levels are solved to 0.3 × tolerance (see below)
+    coarse_tolerance_ratio: float = 0.3  # coarser levels are solved to 0.3 × tolerance (but static_dual's)
     time_limit: float = float("inf")
     dtype: type = np.float32  # of the iterations; the returned iterate is recomputed in float64
     # plain W₂ problems only (the others start "linear"): "coarse_static", from the static engine's
     # displacement interpolation and its momentum (_static_start) on the level below the finest
-    # (the finest if it has none), then that level and the finest; "static", the same on the fine
-    # grid alone; "linear", coarse to fine from ρ linear in s on every level; a grid the static
-    # engine refuses (fewer than MIN_CELLS along an axis) starts "linear"
-    start: str = "coarse_static"
+    # (the finest if it has none), then that level and the finest; "static_dual", the same, but
+    # that level solved to ``tolerance`` and the finest started from its own static geodesic with
+    # that level's dual (_with_static_primal); "static", the static start on the fine grid alone;
+    # "linear", coarse to fine from ρ linear in s on every level; a grid the static engine
+    # refuses (fewer than MIN_CELLS along an axis) starts "linear"
+    start: str = "static_dual"
 
     def __post_init__(self) -> None:
         if self.start not in STARTS:
@@ -128,19 +136,28 @@ class ProximalSolver:
         """The solution in the staggered (normalised) variables, before conversion to the grid's units."""
         start = time.perf_counter()
         levels = _levels(problem, self.coarsest_cells)
-        state, total = None, 0  # total: the iterations so far (the static start's included)
+        state, total = None, 0  # total: the iterations so far (the static starts' included)
+        ratio, dual = self.coarse_tolerance_ratio, False  # dual: the finest starts _with_static_primal
         if problem.potential is None and np.array_equal(problem.source, problem.target):
             levels = [problem]  # no coarse levels: the fine one is solved at once (see _iterate)
         elif self.start != "linear" and problem.plain and min(problem.grid.shape) >= MIN_CELLS:
             levels = [problem] if self.start == "static" else levels[-2:]
-            state, total = _static_start(levels[0], self.time_limit, progress)
+            state, total = _static_start(levels[0], self.time_limit, progress, self.dtype)
+            if self.start == "static_dual" and len(levels) == 2:
+                # the coarse level gives the fine one its dual only, whose accuracy matters less
+                ratio, dual = 1.0, True
         history: list[Progress] = []
         for depth, level in enumerate(levels):
             last = depth == len(levels) - 1
             disc = Staggered.of(level)
             if state is not None and depth > 0:  # (the static start is on this level already)
                 state = _prolong(state, levels[depth - 1], level)
-            tol = self.tolerance if last else self.tolerance * self.coarse_tolerance_ratio
+                left = self.time_limit - (time.perf_counter() - start)
+                if dual and last and left > 0:
+                    relay = None if progress is None else _relay(progress, history[-1], total, start)
+                    state, iterations = _with_static_primal(state, level, self.gamma, left, relay)
+                    total += iterations
+            tol = self.tolerance if last else self.tolerance * ratio
             state, info = self._iterate(
                 disc, level, state, tol, start, history, progress, total, len(levels), keep_state=not last
             )
@@ -238,35 +255,70 @@ def _change(energies: list[float], window: int, floor: float) -> float:
     return max(last, abs(energies[-1] - energies[-1 - window]) / (window * scale))
 
 
-def _static_start(problem: BenamouBrenierProblem, time_limit: float, progress: Callable[..., None] | None = None):
-    """A DR state on the problem's own grid from the static engine's geodesic: f on the time
-    faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres averaged
-    across each face, V = I U; and the static solve's iterations. On the Duffing horizons (64²×32,
-    where mass moves by about a cell and the coarse-to-fine start creeps: 1840–13500 iterations)
-    it converges in 100–1390, and closer to the discretisation's optimum (measured on [t1, t2],
-    [t4, t5], [t7, t8], [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1, +13.6 %)."""
+def _static_start(
+    problem: BenamouBrenierProblem, time_limit: float, progress: Callable[..., None] | None = None, dtype=np.float64
+):
+    """A DR state on the problem's own grid from the static engine's geodesic, of ``dtype``: f on
+    the time faces its frames ρ(k/T), m on the space faces its momentum ρv at the time centres
+    averaged across each face, V = I U; and the static solve's iterations. On the Duffing horizons
+    (64²×32, where mass moves by about a cell and the coarse-to-fine start creeps: 1840–13500
+    iterations) it converges in 100–1390, and closer to the discretisation's optimum (measured on
+    [t1, t2], [t4, t5], [t7, t8], [t9, t10]: +0.2, +1.7, +5.6, +8.8 % against +0.8, +2.3, +7.1,
+    +13.6 %)."""
     from ocp.static import StaticSolver
 
     disc = Staggered.of(problem)
     limit = None if not np.isfinite(time_limit) else time_limit
     static = StaticSolver(time_limit=limit)(problem, progress)  # its progress relays cancellation
     T = disc.time_steps
-    # the 2T − 1 displacement frames (two push-forwards each) are independent, and the push kernel
-    # releases the GIL: they share the solve's threads (48³ × 32, Gaussians: 7 s on one, 4.1 s on two)
-    with ThreadPoolExecutor(max(1, get_num_threads())) as pool:
-        densities = list(pool.map(lambda k: static.density_at(k / T), range(1, T)))
-        frames = list(pool.map(lambda k: static.frame((k + 0.5) / T), range(T)))
-    f = np.stack([disc.normalise(r) for r in [problem.source, *densities, problem.target]])
+    f = np.empty((T + 1, *disc.shape), dtype)
+    f[0], f[-1] = disc.normalise(problem.source), disc.normalise(problem.target)
+    faces = [np.zeros(disc.face_shape(i), dtype) for i in range(disc.dim)]
     scale = disc.volume / (disc.length * disc.mass)  # grid units → normalised momentum
-    U = [f]
-    for i in range(disc.dim):
-        m = np.stack([fr.density * fr.velocity[i] for fr in frames]) * scale  # (T, *shape), cell centres
-        faces = np.zeros(disc.face_shape(i))
-        _take(faces, i + 1, slice(1, -1))[...] = 0.5 * (
-            _take(m, i + 1, slice(None, -1)) + _take(m, i + 1, slice(1, None))
-        )
-        U.append(faces)
+    # the 2T − 1 displacement frames (two push-forwards each) are independent, and the push kernel
+    # releases the GIL: they share the solve's threads (48³ × 32, Gaussians: 7 s on one, 4.1 s on
+    # two), and each is stored as it comes (at 48³ × 32 all of them took 140 MB)
+    with ThreadPoolExecutor(max(1, get_num_threads())) as pool:
+        for k, rho in enumerate(pool.map(lambda k: static.density_at(k / T), range(1, T)), start=1):
+            f[k] = disc.normalise(rho)
+        for k, frame in enumerate(pool.map(lambda k: static.frame((k + 0.5) / T), range(T))):
+            for i in range(disc.dim):
+                m = frame.density * frame.velocity[i] * scale  # at the cell centres
+                _take(faces[i][k], i, slice(1, -1))[...] = 0.5 * (
+                    _take(m, i, slice(None, -1)) + _take(m, i, slice(1, None))
+                )
+    U = [f, *faces]
     return (U, disc.interpolate(U)), static.iterations
+
+
+def _relay(progress: ProgressCallback, last: Progress, offset: int, start: float) -> Callable[..., None]:
+    """The static solve's reports as the splitting's: its iterations counted after ``offset``, the
+    splitting's ``last`` residual and W² (cancellation and a rising count reach the job)."""
+
+    def relay(p) -> None:
+        seconds = time.perf_counter() - start
+        progress(Progress(offset + p.iteration, last.residual, last.squared_distance, seconds, last.bound))
+
+    return relay
+
+
+def _with_static_primal(state, problem: BenamouBrenierProblem, gamma: float, time_limit: float, progress=None):
+    """The prolonged DR state w = z + (w − z), z = prox_γG₁(w) its primal, with z replaced by the
+    static geodesic on ``problem``'s own grid (:func:`_static_start`), and the static solve's
+    iterations; w − z, γ times a subgradient of G₁ at z (the dual), is kept. A coarse optimum
+    prolonged blurs sharp edges, which the fine level then takes 140–150 iterations to undo (the
+    disk → ring, ball → shell), while the static geodesic has them but no dual: from it alone the
+    splitting takes 100 iterations even on a Gaussian pair, where the prolonged optimum takes 30.
+    In place, in the state's precision (plain problems: no potential, no obstacle)."""
+    wU, wV = state
+    disc = Staggered.of(problem)
+    for w, z in zip(wU, disc.project_continuity(wU), strict=True):  # w − z, before the static start
+        w -= z
+    wV -= prox_energy(wV, gamma)
+    (sU, sV), iterations = _static_start(problem, time_limit, progress, wV.dtype)
+    for w, s in zip([*wU, wV], [*sU, sV], strict=True):
+        w += s
+    return (wU, wV), iterations
 
 
 def _prox(V: np.ndarray, gamma: float, shift: np.ndarray | None, keep: np.ndarray | None, out: np.ndarray):
