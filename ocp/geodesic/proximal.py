@@ -10,24 +10,24 @@ and centred variables of :mod:`.staggered`, minimise G₁(z) + G₂(z) where
 by w ← w + α (prox_γG₂(2 z − w) − z), z = prox_γG₁(w). In normalised units (mean
 density 1, longest side 1) one (γ, α) works on every grid. The solve runs coarse to fine:
 each level halves space and time until the coarsest is small, the DR state found on a
-level is interpolated to the next. A plain W₂ problem has two levels (``start="static_dual"``):
-the level below the finest starts from the static engine's geodesic and is solved to
-``tolerance``; the finest starts from its own static geodesic as the primal, with the dual of
-the coarse solution interpolated (:func:`_with_static_primal`). A coarse optimum interpolated
-blurs sharp edges, which the finest level takes 140–150 iterations to undo (the disk → ring, the
-ball → shell; 80 after an interpolation in time alone), and the static geodesic alone has no
-dual (from it a Gaussian pair takes 100 fine iterations; from the interpolated optimum, 30).
-Measured on 2 cores (the bench's cases; min of 3) against the coarse static start alone (the
-interpolated optimum; ``"coarse_static"``) and ρ linear in s on every level (``"linear"``): at
-64²×32 0.45–0.66 s against 0.50–0.94 and 0.70–1.01, at 128²×32 1.41–1.68 s against 1.61–2.18 and
-1.60–2.62; at 48³ × 32 (in-process, min of 2) the ball → shell in 16.9 s against 28.1 (coarse
-static), the translated Gaussians in 11.8 s against 11.1. Its frames are as far from the
-optimum's (32²×16, tolerance 3e-4, L1 against a run to 1e-6: 0.025–0.10 against 0.07–0.10;
-closer on the translate and the ring, farther on the split). Other problems start on the coarsest level from ρ linear in s, and their coarser levels
-(and ``coarse_static``'s) are solved to 0.3 × ``tolerance``: the intermediate densities — which
-converge much more slowly than W₂² — then start closer on the fine level (measured at 64²×32
-against the loose 1e-3: both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half the L1 error of
-the frames).
+level is interpolated to the next. A plain W₂ problem has two levels (``start="static_dual"``): the
+level below the finest starts from the static engine's geodesic and is solved to ``tolerance``; the
+finest starts from its own static geodesic as the primal, with the dual of the coarse solution
+interpolated (:func:`_with_static_primal`). A coarse optimum interpolated blurs sharp edges, which
+the finest level takes 140–150 iterations to undo (the disk → ring, the ball → shell; 80 after an
+interpolation in time alone), and the static geodesic alone has no dual (from it a Gaussian pair
+takes 100 fine iterations; from the interpolated optimum, 30). Measured on 2 cores (the bench's
+cases; min of 3) against the coarse static start alone (the interpolated optimum;
+``"coarse_static"``) and ρ linear in s on every level (``"linear"``): at 64²×32 0.45–0.66 s against
+0.50–0.94 and 0.70–1.01, at 128²×32 1.41–1.68 s against 1.61–2.18 and 1.60–2.62; at 48³ × 32
+(in-process, min of 2) the ball → shell in 16.9 s against 28.1 (coarse static), the translated
+Gaussians in 11.8 s against 11.1. Its frames are as far from the optimum's (32²×16, tolerance 3e-4,
+L1 against a run to 1e-6: 0.025–0.10 against 0.07–0.10; closer on the translate and the ring,
+farther on the split). Other problems start on the coarsest level from ρ linear in s, and their
+coarser levels (and ``coarse_static``'s) are solved to 0.3 × ``tolerance``: the intermediate
+densities — which converge much more slowly than W₂² — then start closer on the fine level
+(measured at 64²×32 against the loose 1e-3: both faster, 1.2–1.8 s instead of 1.5–2.3 s, and half
+the L1 error of the frames).
 
 Accuracy: W₂² converges first; the frames follow. With the default tolerance 3e-4, W₂²
 is within 0.2 % of the discretisation's optimum while the intermediate densities are a
@@ -276,8 +276,8 @@ def _static_start(
     faces = [np.zeros(disc.face_shape(i), dtype) for i in range(disc.dim)]
     scale = disc.volume / (disc.length * disc.mass)  # grid units → normalised momentum
     # the 2T − 1 displacement frames (two push-forwards each) are independent, and the push kernel
-    # releases the GIL: they share the solve's threads (48³ × 32, Gaussians: 7 s on one, 4.1 s on
-    # two), and each is stored as it comes (at 48³ × 32 all of them took 140 MB)
+    # releases the GIL: they share the solve's threads (48³ × 32, Gaussians, the whole start: 3.5 s
+    # on one, 2.3 s on two), and each is stored as it comes (at 48³ × 32 all of them took 140 MB)
     with ThreadPoolExecutor(max(1, get_num_threads())) as pool:
         for k, rho in enumerate(pool.map(lambda k: static.density_at(k / T), range(1, T)), start=1):
             f[k] = disc.normalise(rho)
