@@ -11,6 +11,7 @@ from pathlib import Path
 import httpx
 import pytest
 from selenium import webdriver
+from selenium.common.exceptions import StaleElementReferenceException
 from selenium.webdriver.chrome.options import Options
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
@@ -61,8 +62,16 @@ def browser(tmp_path_factory):
 
 
 def _wait(driver, condition, what: str, timeout: float | None = None):
-    """Wait for ``condition(driver)`` (truthy), bounded by what this session measured of starts."""
-    return WebDriverWait(driver, timeout or start_bound(), poll_frequency=0.05).until(condition, what)
+    """Wait for ``condition(driver)`` (truthy), bounded by what this session measured of starts. The
+    job table is re-rendered as jobs report, so an element found may be replaced before it is read
+    or clicked (stale): that attempt counts as not yet."""
+    wait = WebDriverWait(driver, timeout or start_bound(), 0.05, ignored_exceptions=[StaleElementReferenceException])
+    return wait.until(condition, what)
+
+
+def _click(driver, selector: str, what: str) -> None:
+    """Click the element of ``selector``, found again if the table replaced it first."""
+    _wait(driver, lambda d: d.find_element(By.CSS_SELECTOR, selector).click() or True, what)
 
 
 def _listed(driver) -> bool:
@@ -141,12 +150,15 @@ def test_a_running_jobs_progress_bar_moves_and_its_cancel_button_stops_it(server
     seen: list[float] = []
     t0 = time.monotonic()
     while len(set(seen)) < 3 and time.monotonic() - t0 < start_bound():
-        value = browser.find_element(By.CSS_SELECTOR, bar).get_attribute("value")
+        try:
+            value = browser.find_element(By.CSS_SELECTOR, bar).get_attribute("value")
+        except StaleElementReferenceException:  # the row was re-rendered between the two calls
+            continue
         if value not in (None, "", "0") and (not seen or float(value) != seen[-1]):
             seen.append(float(value))
         time.sleep(0.1)
     assert len(seen) >= 3 and seen == sorted(seen) and 0 < seen[-1] < 1, seen  # it moved, forward
-    browser.find_element(By.CSS_SELECTOR, f'tr[data-job="{job_id}"] button.cancel').click()
+    _click(browser, f'tr[data-job="{job_id}"] button.cancel', "the cancel button is clicked")
     _wait(browser, lambda d: _state(d, job_id) == "cancelled", "the job is cancelled")
     assert httpx.get(f"{server}/v1/jobs/{job_id}", headers=auth).json()["state"] == "cancelled"
 
