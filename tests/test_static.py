@@ -52,7 +52,7 @@ def test_the_2d_push_kernel_is_the_general_one():
     mu = rng(2).random(g.shape) * g.cell
     corners = g.corner_map(1.4 * g.half_sq + 0.03 * np.cos(4 * g.x[0] + g.x[1])).reshape(2, -1)
     out = []
-    for kernel, threads in ((kernels.push, ()), (kernels.push_2d, (1,)), (kernels.push_2d, (3,))):
+    for kernel, threads in ((kernels.push, ()), (kernels.push_banded, (1,)), (kernels.push_banded, (3,))):
         rho, mom = np.zeros(mu.size), np.zeros((2, mu.size))
         kernel(mu.ravel(), corners, g.shape_arr, g.lower, g.spacing, 0.4, 32, rho, mom, True, *threads)
         out.append((rho, mom))
@@ -71,7 +71,7 @@ def test_the_3d_push_kernel_is_the_general_one():
     corners = g.corner_map(stretch).reshape(3, -1)
     for s in (0.4, 1.0):
         out = []
-        for kernel, threads in ((kernels.push, ()), (kernels.push_3d, (1,)), (kernels.push_3d, (3,))):
+        for kernel, threads in ((kernels.push, ()), (kernels.push_banded, (1,)), (kernels.push_banded, (3,))):
             rho, mom = np.zeros(mu.size), np.zeros((3, mu.size))
             kernel(mu.ravel(), corners, g.shape_arr, g.lower, g.spacing, s, 32, rho, mom, True, *threads)
             out.append((rho, mom))

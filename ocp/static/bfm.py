@@ -196,10 +196,8 @@ class _Grid:
             mom,
             momentum,
         )
-        if self.d == 2:
-            kernels.push_2d(*args, self.threads)
-        elif self.d == 3:
-            kernels.push_3d(*args, self.threads)
+        if self.d in (2, 3):
+            kernels.push_banded(*args, self.threads)
         else:
             kernels.push(*args)
         rho = rho.reshape(self.shape) / self.cell

@@ -16,8 +16,8 @@
   over several cells still covers them; each sub-cell's centre is mapped by multilinear
   interpolation of the corner images and its mass deposited on the 2^d nearest cell centres
   (cloud in cell), clamped to the box. Every sub-cell deposits weights summing to 1, so the
-  total mass is conserved exactly. :func:`push_2d` and :func:`push_3d` write it out for d = 2
-  and d = 3, in bands of the source's rows or slabs shared among numba's threads.
+  total mass is conserved exactly. :func:`push_banded` writes it out for d = 2 and d = 3, in
+  bands of the source's rows or slabs shared among numba's threads.
 
 All arrays are flat, C order (axis 0 outermost); ``shape`` gives the grid. Each kernel is declared
 with its numba signatures and compiled (or loaded from numba's cache) when this module is imported:
@@ -27,11 +27,11 @@ see :mod:`ocp.core.compiled` for why.
 from __future__ import annotations
 
 import numpy as np
-from numba import get_num_threads, prange
+from numba import get_num_threads, njit, prange
 
 from ocp.core.compiled import kernel
 
-__all__ = ["get_num_threads", "legendre", "legendre_1d", "push", "push_2d", "push_3d"]
+__all__ = ["get_num_threads", "legendre", "legendre_1d", "push", "push_banded"]
 
 
 @kernel(["void(float64[::1], float64[::1], float64[::1], float64[::1], int64[::1])"])
@@ -259,7 +259,7 @@ def _push_2d_rows(
     first: int,
     last: int,
 ) -> None:
-    """:func:`push_2d` of the source's rows ``first`` ≤ i < ``last``."""
+    """:func:`push_banded` of the source's rows ``first`` ≤ i < ``last``."""
     n0, n1 = shape[0], shape[1]
     c1 = n1 + 1
     l0, l1 = lower[0], lower[1]
@@ -338,37 +338,6 @@ def _push_2d_rows(
                                 momentum[1, p + n1 + 1] += e11 * dy
 
 
-@kernel([f"void({_PUSH}, int64)"], parallel=True)
-def push_2d(
-    mass: np.ndarray,
-    corners: np.ndarray,
-    shape: np.ndarray,
-    lower: np.ndarray,
-    spacing: np.ndarray,
-    s: float,
-    max_split: int,
-    rho: np.ndarray,
-    momentum: np.ndarray,
-    with_momentum: bool,
-    threads: int,
-) -> None:
-    """:func:`push` written out for d = 2 (the common case; 3× faster than the general loop at
-    256²); the source's rows in as many bands as numba has threads, each deposited into its own
-    buffer (a deposit lands anywhere), the buffers summed."""
-    if threads <= 1:
-        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, 0, shape[0])
-        return
-    bands = np.zeros((threads, rho.shape[0]))
-    moments = np.zeros((threads, momentum.shape[0], momentum.shape[1]))
-    for t in prange(threads):
-        lo, hi = t * shape[0] // threads, (t + 1) * shape[0] // threads
-        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
-    for t in range(threads):
-        rho += bands[t]
-        if with_momentum:
-            momentum += moments[t]
-
-
 @kernel([f"void({_PUSH}, int64, int64)"])
 def _push_3d_slabs(
     mass: np.ndarray,
@@ -384,7 +353,7 @@ def _push_3d_slabs(
     first: int,
     last: int,
 ) -> None:
-    """:func:`push_3d` of the source's slabs ``first`` ≤ i < ``last``. Corner q of cell (i, j, jj)
+    """:func:`push_banded` of the source's slabs ``first`` ≤ i < ``last``. Corner q of cell (i, j, jj)
     is (i + q₂, j + q₁, jj + q₀) for the bits q₂q₁q₀ of q; P its displaced position, D its displacement."""
     n1, n2 = shape[1], shape[2]
     c1, c2 = n1 + 1, n2 + 1
@@ -461,8 +430,17 @@ def _push_3d_slabs(
                                         momentum[a, p] += e * disp[a]
 
 
+@njit(inline="always")
+def _push_band(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, first, last):
+    """The written-out push of the source's rows (d = 2) or slabs (d = 3) ``first`` ≤ i < ``last``."""
+    if shape.shape[0] == 2:
+        _push_2d_rows(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, first, last)
+    else:
+        _push_3d_slabs(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, first, last)
+
+
 @kernel([f"void({_PUSH}, int64)"], parallel=True)
-def push_3d(
+def push_banded(
     mass: np.ndarray,
     corners: np.ndarray,
     shape: np.ndarray,
@@ -475,15 +453,17 @@ def push_3d(
     with_momentum: bool,
     threads: int,
 ) -> None:
-    """:func:`push` written out for d = 3, in bands of the source's slabs as :func:`push_2d`."""
+    """:func:`push` written out for d = 2 and d = 3 (at 256² 3× faster than the general loop; at 48³
+    2×); the source's rows or slabs in as many bands as ``threads``, each deposited into its own
+    buffer (a deposit lands anywhere), the buffers summed."""
     if threads <= 1:
-        _push_3d_slabs(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, 0, shape[0])
+        _push_band(mass, corners, shape, lower, spacing, s, max_split, rho, momentum, with_momentum, 0, shape[0])
         return
     bands = np.zeros((threads, rho.shape[0]))
     moments = np.zeros((threads, momentum.shape[0], momentum.shape[1]))
     for t in prange(threads):
         lo, hi = t * shape[0] // threads, (t + 1) * shape[0] // threads
-        _push_3d_slabs(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
+        _push_band(mass, corners, shape, lower, spacing, s, max_split, bands[t], moments[t], with_momentum, lo, hi)
     for t in range(threads):
         rho += bands[t]
         if with_momentum:
